@@ -1,0 +1,3 @@
+//! bex on-robot core (being written: see issue 3).
+#![no_std]
+#![forbid(unsafe_code)]

@@ -1,0 +1,2 @@
+//! One module per `bex` subcommand: argument parsing and user-facing output only.
+pub mod rollout;

@@ -1,0 +1,3 @@
+//! bex host side: MuJoCo tasks, SAC with bounded exploration, world-model ensemble, export.
+pub mod cli;
+pub mod tasks;

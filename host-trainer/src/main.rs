@@ -1,0 +1,22 @@
+//! `bex`: the researcher's command line (train, evaluate, plot, tabulate, export, check tasks).
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "bex", version, about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Step a task from a given state with given actions and print every step as JSON Lines.
+    Rollout(bex::cli::rollout::Args),
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Rollout(args) => bex::cli::rollout::run(args),
+    }
+}

@@ -1,0 +1,1 @@
+//! MuJoCo tasks (being written: see issue 2).
