@@ -1,0 +1,662 @@
+//! The one set of hyper-parameters of a run.
+//!
+//! Every field is at once a TOML key (snake_case) and a `bex train` flag (kebab-case); both come
+//! from the single list in [`config_fields!`], so they cannot drift apart. Precedence, lowest first:
+//! defaults, `--preset`, `--config file.toml`, flags. The effective config is saved with each run.
+//!
+//! This module owns parsing and validation; it never decides what a value does.
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+/// What went wrong with a configuration: one sentence for the user.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config file {path}: {message}")]
+    File { path: String, message: String },
+    #[error("invalid config: {0}")]
+    Invalid(String),
+    #[error("`{key}` = {value} is out of range: {expected}")]
+    OutOfRange {
+        key: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+}
+
+/// The six methods of the paper's Table 1.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// Soft Actor-Critic, Stable-Baselines3 defaults.
+    Sac,
+    /// SAC with bounded exploration.
+    SacBe,
+    /// SAC with Q + beta * uncertainty action selection (after Yao et al.).
+    SacQu,
+    /// SAC with model-based value expansion (Feinberg et al.).
+    SacMve,
+    /// MVE with bounded exploration.
+    SacMveBe,
+    /// MVE with Q + beta * uncertainty action selection.
+    SacMveQu,
+}
+
+impl Algo {
+    pub const ALL: [Algo; 6] = [
+        Algo::Sac,
+        Algo::SacBe,
+        Algo::SacQu,
+        Algo::SacMve,
+        Algo::SacMveBe,
+        Algo::SacMveQu,
+    ];
+
+    /// Whether the method trains a world-model ensemble.
+    pub fn uses_model(self) -> bool {
+        self != Algo::Sac
+    }
+
+    /// Whether critic targets use model-based value expansion.
+    pub fn uses_value_expansion(self) -> bool {
+        matches!(self, Algo::SacMve | Algo::SacMveBe | Algo::SacMveQu)
+    }
+
+    /// How the executed action is chosen during training.
+    pub fn exploration(self) -> Exploration {
+        match self {
+            Algo::Sac | Algo::SacMve => Exploration::Policy,
+            Algo::SacBe | Algo::SacMveBe => Exploration::Bounded,
+            Algo::SacQu | Algo::SacMveQu => Exploration::QUncertainty,
+        }
+    }
+
+    /// The name used on the command line, in run names and in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Sac => "sac",
+            Algo::SacBe => "sac-be",
+            Algo::SacQu => "sac-qu",
+            Algo::SacMve => "sac-mve",
+            Algo::SacMveBe => "sac-mve-be",
+            Algo::SacMveQu => "sac-mve-qu",
+        }
+    }
+}
+
+impl fmt::Display for Algo {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How a training action is picked from the policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Exploration {
+    /// One sample of the squashed Gaussian (plain SAC).
+    Policy,
+    /// Candidates, ensemble uncertainty, Gibbs draws, closest to the mean (the paper).
+    Bounded,
+    /// Candidates, argmax of min Q + beta * uncertainty.
+    QUncertainty,
+}
+
+/// How uncertainties are normalised over the candidates before the Gibbs distribution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Normalisation {
+    /// Min-max to [0, 1] (default).
+    MinMax,
+    /// Zero mean, unit standard deviation.
+    ZScore,
+    /// Raw uncertainties.
+    None,
+}
+
+/// Which selection rule bounded exploration uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// The paper: S draws from the Gibbs distribution, execute the one closest to tanh(mu).
+    Paper,
+    /// The authors' later code: one draw from softmax((1-b) softmax(log pi) + b softmax(u)).
+    Authors,
+}
+
+/// Named bundles of values applied before the config file and the flags.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// The paper's section 5: N = 100 candidates, M = 5 members, H = 2, G = 10 updates per env step
+    /// for every model.
+    Paper,
+}
+
+/// Hidden layer widths, written `256,256` on the command line and `[256, 256]` in TOML.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Layers(pub Vec<usize>);
+
+impl FromStr for Layers {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        s.split(',')
+            .map(|w| {
+                w.trim()
+                    .parse::<usize>()
+                    .map_err(|_| format!("`{s}` is not a comma-separated list of widths"))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map(Layers)
+    }
+}
+
+/// SAC's entropy target: `auto` is Stable-Baselines3's -dim(A).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum TargetEntropy {
+    Auto,
+    Value(f64),
+}
+
+impl TargetEntropy {
+    pub fn resolve(self, action_dim: usize) -> f64 {
+        match self {
+            TargetEntropy::Auto => -(action_dim as f64),
+            TargetEntropy::Value(v) => v,
+        }
+    }
+}
+
+impl FromStr for TargetEntropy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(TargetEntropy::Auto),
+            _ => s
+                .parse::<f64>()
+                .map(TargetEntropy::Value)
+                .map_err(|_| format!("`{s}` is neither `auto` nor a number")),
+        }
+    }
+}
+
+impl Serialize for TargetEntropy {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            TargetEntropy::Auto => s.serialize_str("auto"),
+            TargetEntropy::Value(v) => s.serialize_f64(*v),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for TargetEntropy {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f64),
+            Text(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Number(v) => Ok(TargetEntropy::Value(v)),
+            Raw::Text(t) => t.parse().map_err(serde::de::Error::custom),
+        }
+    }
+}
+
+/// Declares `Config` (serde), its `Default`, and `Overrides` (clap, every field optional) from one
+/// list, so a TOML key and a flag exist for every field.
+macro_rules! config_fields {
+    ($( $(#[doc = $doc:literal])+ $field:ident : $ty:ty = $default:expr, )+) => {
+        /// Every hyper-parameter of a run. A run is a pure function of this struct.
+        #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct Config {
+            $( $(#[doc = $doc])+ pub $field: $ty, )+
+        }
+
+        impl Default for Config {
+            fn default() -> Self {
+                Self { $( $field: $default, )+ }
+            }
+        }
+
+        /// One optional flag per `Config` field; a given flag overrides the file and the preset.
+        #[derive(clap::Args, Clone, Debug, Default)]
+        pub struct Overrides {
+            $( $(#[doc = $doc])+ #[arg(long, help_heading = "Config (also TOML keys)")] pub $field: Option<$ty>, )+
+        }
+
+        impl Overrides {
+            /// Writes every given flag into `config`.
+            pub fn apply(self, config: &mut Config) {
+                $( if let Some(value) = self.$field { config.$field = value; } )+
+            }
+
+            /// Whether no flag was given.
+            pub fn is_empty(&self) -> bool {
+                true $( && self.$field.is_none() )+
+            }
+        }
+    };
+}
+
+config_fields! {
+    /// Gymnasium task id, e.g. HalfCheetah-v4 (`bex_tasks`' list).
+    task: String = "HalfCheetah-v4".to_string(),
+    /// Method: sac, sac-be, sac-qu, sac-mve, sac-mve-be, sac-mve-qu.
+    algo: Algo = Algo::Sac,
+    /// Seed of every random choice in the run (networks, noise, replay sampling, resets).
+    seed: u64 = 0,
+    /// Environment steps to train for (the paper: 2e6 model-free, 1.2e6 model-based).
+    steps: u64 = 1_000_000,
+    /// Hidden widths of the actor and of each critic (SB3 default [256, 256]).
+    hidden: Layers = Layers(vec![256, 256]),
+    /// Adam learning rate of actor, critics and temperature (SB3 default 3e-4).
+    learning_rate: f64 = 3e-4,
+    /// Discount factor (SB3 default 0.99).
+    gamma: f64 = 0.99,
+    /// Polyak coefficient of the target critics (SB3 default 0.005).
+    tau: f64 = 0.005,
+    /// SAC minibatch size (SB3 default 256).
+    batch_size: usize = 256,
+    /// Replay buffer capacity in transitions (SB3 default 1e6).
+    buffer_size: usize = 1_000_000,
+    /// Steps of uniform random actions before learning starts (SB3 default 100).
+    learning_starts: u64 = 100,
+    /// SAC gradient steps per environment step, G (SB3 default 1; the paper 10).
+    updates_per_step: usize = 1,
+    /// Initial entropy temperature alpha (SB3 default "auto_1.0").
+    initial_alpha: f64 = 1.0,
+    /// Entropy target, `auto` = -dim(A) (SB3 default).
+    target_entropy: TargetEntropy = TargetEntropy::Auto,
+    /// Lower clamp of the policy's log standard deviation (SB3 LOG_STD_MIN).
+    log_std_min: f64 = -20.0,
+    /// Upper clamp of the policy's log standard deviation (SB3 LOG_STD_MAX).
+    log_std_max: f64 = 2.0,
+    /// Environment steps between deterministic evaluations (the paper and SB3 zoo: 1e4).
+    eval_every: u64 = 10_000,
+    /// Episodes per evaluation (the paper: 10).
+    eval_episodes: usize = 10,
+    /// Environment steps between checkpoints; one is written at the first episode end after each.
+    checkpoint_every: u64 = 50_000,
+    /// World-model ensemble size, M (the paper: 5).
+    members: usize = 5,
+    /// Hidden widths of each ensemble member (the authors' library: [128, 128]; MBPO: 4 x 200).
+    model_hidden: Layers = Layers(vec![128, 128]),
+    /// Probabilistic heads with Gaussian NLL (true) or deterministic MSE (false) (the authors' library: true).
+    model_probabilistic: bool = true,
+    /// Adam learning rate of the ensemble (MBPO: 1e-3).
+    model_learning_rate: f64 = 1e-3,
+    /// Minibatch size drawn by each member, with its own bootstrap indices (MBPO: 256).
+    model_batch_size: usize = 256,
+    /// Ensemble gradient steps per environment step (default 1; the paper 10).
+    model_updates_per_step: usize = 1,
+    /// Environment steps between refreshes of the ensemble's normalisation statistics from replay.
+    normaliser_refresh_every: u64 = 1_000,
+    /// Action candidates sampled from the policy per step, N (the paper: 100).
+    candidates: usize = 100,
+    /// Draws from the Gibbs distribution, S (the paper's knob; large S stays near SAC).
+    draws: usize = 5,
+    /// Temperature T of the Gibbs distribution over normalised uncertainties (the paper: 1).
+    gibbs_temperature: f64 = 1.0,
+    /// Normalisation of uncertainties over candidates: min-max, z-score, none (default min-max).
+    normalisation: Normalisation = Normalisation::MinMax,
+    /// Bounded-exploration rule: paper (S draws, closest to mean) or authors (mixed softmax).
+    selection: Selection = Selection::Paper,
+    /// Weight b of the uncertainty softmax in the authors' rule.
+    mix: f64 = 0.5,
+    /// Weight beta of the uncertainty in QU's argmax of min Q + beta * u.
+    qu_beta: f64 = 1.0,
+    /// Model steps of value expansion, H (the paper: 2, after MBPO).
+    horizon: usize = 2,
+}
+
+impl Config {
+    /// The defaults with `preset` applied.
+    pub fn with_preset(preset: Option<Preset>) -> Self {
+        let mut config = Config::default();
+        if let Some(Preset::Paper) = preset {
+            config.candidates = 100;
+            config.members = 5;
+            config.horizon = 2;
+            config.updates_per_step = 10;
+            config.model_updates_per_step = 10;
+        }
+        config
+    }
+
+    /// Parses a complete config (a saved `config.toml`): every key must be present and known.
+    pub fn from_toml(text: &str, path: &str) -> Result<Self, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| ConfigError::File {
+            path: path.to_string(),
+            message: one_line(&e.to_string()),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Overwrites the keys present in `text` (a partial TOML file); unknown keys are an error.
+    pub fn merge_toml(&self, text: &str, path: &str) -> Result<Self, ConfigError> {
+        let file_error = |message: String| ConfigError::File {
+            path: path.to_string(),
+            message,
+        };
+        let given: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| file_error(one_line(&e.to_string())))?;
+        let mut merged = toml::Table::try_from(self).map_err(|e| file_error(e.to_string()))?;
+        for (key, value) in given {
+            if !merged.contains_key(&key) {
+                return Err(file_error(format!("unknown key `{key}`")));
+            }
+            merged.insert(key, value);
+        }
+        merged
+            .try_into()
+            .map_err(|e: toml::de::Error| file_error(one_line(&e.to_string())))
+    }
+
+    /// The effective config as TOML, the way it is saved in a run directory.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("every Config field has a TOML representation")
+    }
+
+    /// Keys whose values differ between `self` and `other`, as `key: a -> b` lines.
+    pub fn differences(&self, other: &Config) -> Vec<String> {
+        let (a, b) = (toml::Table::try_from(self), toml::Table::try_from(other));
+        let (Ok(a), Ok(b)) = (a, b) else {
+            return vec!["(unrepresentable config)".into()];
+        };
+        a.iter()
+            .filter(|(k, v)| b.get(*k) != Some(v))
+            .map(|(k, v)| {
+                format!(
+                    "{k}: {v} -> {}",
+                    b.get(k).map(|v| v.to_string()).unwrap_or_default()
+                )
+            })
+            .collect()
+    }
+
+    /// Checks every value against its meaningful range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        fn check(
+            ok: bool,
+            key: &'static str,
+            value: impl fmt::Display,
+            expected: &'static str,
+        ) -> Result<(), ConfigError> {
+            if ok {
+                Ok(())
+            } else {
+                Err(ConfigError::OutOfRange {
+                    key,
+                    value: value.to_string(),
+                    expected,
+                })
+            }
+        }
+        let layers_ok = |l: &Layers| !l.0.is_empty() && l.0.iter().all(|&w| w > 0);
+        check(!self.task.is_empty(), "task", "\"\"", "a task id")?;
+        check(self.steps > 0, "steps", self.steps, "at least 1")?;
+        check(
+            layers_ok(&self.hidden),
+            "hidden",
+            format!("{:?}", self.hidden.0),
+            "one or more positive widths",
+        )?;
+        check(
+            self.learning_rate > 0.0 && self.learning_rate.is_finite(),
+            "learning_rate",
+            self.learning_rate,
+            "> 0",
+        )?;
+        check(
+            (0.0..1.0).contains(&self.gamma),
+            "gamma",
+            self.gamma,
+            "in [0, 1)",
+        )?;
+        check(
+            self.tau > 0.0 && self.tau <= 1.0,
+            "tau",
+            self.tau,
+            "in (0, 1]",
+        )?;
+        check(
+            self.batch_size > 0,
+            "batch_size",
+            self.batch_size,
+            "at least 1",
+        )?;
+        check(
+            self.buffer_size >= self.batch_size,
+            "buffer_size",
+            self.buffer_size,
+            ">= batch_size",
+        )?;
+        check(
+            self.updates_per_step > 0,
+            "updates_per_step",
+            self.updates_per_step,
+            "at least 1",
+        )?;
+        check(
+            self.initial_alpha > 0.0 && self.initial_alpha.is_finite(),
+            "initial_alpha",
+            self.initial_alpha,
+            "> 0",
+        )?;
+        if let TargetEntropy::Value(v) = self.target_entropy {
+            check(
+                v.is_finite(),
+                "target_entropy",
+                v,
+                "`auto` or a finite number",
+            )?;
+        }
+        check(
+            self.log_std_min < self.log_std_max,
+            "log_std_min",
+            self.log_std_min,
+            "< log_std_max",
+        )?;
+        check(
+            self.eval_every > 0,
+            "eval_every",
+            self.eval_every,
+            "at least 1",
+        )?;
+        check(
+            self.eval_episodes > 0,
+            "eval_episodes",
+            self.eval_episodes,
+            "at least 1",
+        )?;
+        check(
+            self.checkpoint_every > 0,
+            "checkpoint_every",
+            self.checkpoint_every,
+            "at least 1",
+        )?;
+        check(
+            self.members >= 2,
+            "members",
+            self.members,
+            "at least 2 (uncertainty is a variance across members)",
+        )?;
+        check(
+            layers_ok(&self.model_hidden),
+            "model_hidden",
+            format!("{:?}", self.model_hidden.0),
+            "one or more positive widths",
+        )?;
+        check(
+            self.model_learning_rate > 0.0 && self.model_learning_rate.is_finite(),
+            "model_learning_rate",
+            self.model_learning_rate,
+            "> 0",
+        )?;
+        check(
+            self.model_batch_size > 0,
+            "model_batch_size",
+            self.model_batch_size,
+            "at least 1",
+        )?;
+        check(
+            self.model_updates_per_step > 0,
+            "model_updates_per_step",
+            self.model_updates_per_step,
+            "at least 1",
+        )?;
+        check(
+            self.normaliser_refresh_every > 0,
+            "normaliser_refresh_every",
+            self.normaliser_refresh_every,
+            "at least 1",
+        )?;
+        check(
+            self.candidates >= 1 && self.candidates <= 1024,
+            "candidates",
+            self.candidates,
+            "in [1, 1024]",
+        )?;
+        check(self.draws >= 1, "draws", self.draws, "at least 1")?;
+        check(
+            self.gibbs_temperature > 0.0 && self.gibbs_temperature.is_finite(),
+            "gibbs_temperature",
+            self.gibbs_temperature,
+            "> 0",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.mix),
+            "mix",
+            self.mix,
+            "in [0, 1]",
+        )?;
+        check(self.qu_beta.is_finite(), "qu_beta", self.qu_beta, "finite")?;
+        check(self.horizon >= 1, "horizon", self.horizon, "at least 1")?;
+        Ok(())
+    }
+}
+
+fn one_line(message: &str) -> String {
+    message.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_stable_baselines3_sac() {
+        let c = Config::default();
+        assert_eq!(c.hidden.0, vec![256, 256]);
+        assert_eq!((c.learning_rate, c.gamma, c.tau), (3e-4, 0.99, 0.005));
+        assert_eq!(
+            (
+                c.batch_size,
+                c.buffer_size,
+                c.learning_starts,
+                c.updates_per_step
+            ),
+            (256, 1_000_000, 100, 1)
+        );
+        assert_eq!((c.initial_alpha, c.target_entropy.resolve(6)), (1.0, -6.0));
+        assert_eq!((c.log_std_min, c.log_std_max), (-20.0, 2.0));
+        assert_eq!((c.eval_every, c.eval_episodes), (10_000, 10));
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn paper_preset_updates_every_model_ten_times() {
+        let c = Config::with_preset(Some(Preset::Paper));
+        assert_eq!((c.updates_per_step, c.model_updates_per_step), (10, 10));
+        assert_eq!((c.candidates, c.members, c.horizon), (100, 5, 2));
+    }
+
+    #[test]
+    fn saved_config_round_trips() {
+        let c = Config {
+            algo: Algo::SacMveBe,
+            target_entropy: TargetEntropy::Value(-3.5),
+            selection: Selection::Authors,
+            ..Config::default()
+        };
+        let back = Config::from_toml(&c.to_toml(), "config.toml").unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn partial_file_overrides_only_its_keys() {
+        let base = Config::with_preset(Some(Preset::Paper));
+        let merged = base
+            .merge_toml(
+                "algo = \"sac-be\"\ngamma = 0.98\nhidden = [64, 64]\n",
+                "f.toml",
+            )
+            .unwrap();
+        assert_eq!(
+            (merged.algo, merged.gamma, merged.hidden.0.clone()),
+            (Algo::SacBe, 0.98, vec![64, 64])
+        );
+        assert_eq!(merged.updates_per_step, 10);
+    }
+
+    #[test]
+    fn unknown_key_is_rejected_by_name() {
+        let err = Config::default()
+            .merge_toml("gama = 0.9\n", "f.toml")
+            .unwrap_err();
+        assert!(err.to_string().contains("unknown key `gama`"), "{err}");
+        let err = Config::from_toml(
+            &format!("{}gama = 0.9\n", Config::default().to_toml()),
+            "c.toml",
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("gama"), "{err}");
+    }
+
+    #[test]
+    fn wrong_type_and_out_of_range_are_rejected() {
+        assert!(
+            Config::default()
+                .merge_toml("batch_size = \"big\"\n", "f.toml")
+                .is_err()
+        );
+        let c = Config {
+            gamma: 1.0,
+            ..Config::default()
+        };
+        assert!(matches!(
+            c.validate(),
+            Err(ConfigError::OutOfRange { key: "gamma", .. })
+        ));
+        let c = Config {
+            buffer_size: 10,
+            ..Config::default()
+        };
+        assert!(matches!(
+            c.validate(),
+            Err(ConfigError::OutOfRange {
+                key: "buffer_size",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn flags_parse_layers_and_entropy() {
+        assert_eq!("64, 32".parse::<Layers>().unwrap().0, vec![64, 32]);
+        assert!("64,x".parse::<Layers>().is_err());
+        assert_eq!(
+            "auto".parse::<TargetEntropy>().unwrap(),
+            TargetEntropy::Auto
+        );
+        assert_eq!(
+            "-2".parse::<TargetEntropy>().unwrap(),
+            TargetEntropy::Value(-2.0)
+        );
+    }
+}
