@@ -1,0 +1,398 @@
+//! One call per control tick: observation in, action in env units out.
+//!
+//! Owns the tick: input checks, the int8 actor, candidate sampling, the ensemble's uncertainty
+//! and the call into [`crate::select`]. All scratch lives in fixed-size arrays inside the
+//! [`Controller`] value, sized by its const generics; a model that does not fit is rejected by
+//! [`Controller::new`], so `act` never runs out of space. It never allocates, blocks or panics.
+
+use crate::math;
+use crate::mlp::quantise_input;
+use crate::rng::Rng;
+use crate::select::{self, SelectError, SelectionRule};
+use crate::weights::{FormatError, Model};
+use core::fmt;
+
+/// How the controller chooses the action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Mode {
+    /// The deterministic policy `tanh(mu)` (evaluation).
+    Mean,
+    /// Bounded exploration: `N` candidates, ensemble uncertainty, the file's selection rule.
+    Bounded,
+}
+
+/// Why a controller could not be built or a tick could not run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Error {
+    /// The weights file is invalid.
+    Format(FormatError),
+    /// A model dimension exceeds the controller's compiled capacity.
+    Capacity {
+        /// Which capacity (the const generic's name).
+        what: &'static str,
+        /// What the model needs.
+        needed: usize,
+        /// What the controller type holds.
+        capacity: usize,
+    },
+    /// The observation has the wrong number of values.
+    ObservationLength {
+        /// The model's observation dimension.
+        expected: usize,
+        /// The observation's length.
+        got: usize,
+    },
+    /// The observation holds a NaN or infinity.
+    NonFiniteObservation,
+    /// Bounded mode was asked of a model exported without an ensemble.
+    NoEnsemble,
+    /// Selection failed (an uncertainty or candidate became non-finite).
+    Select(SelectError),
+}
+
+impl Error {
+    /// A small stable number per variant, for wire protocols ([`crate::pil`]) and LEDs.
+    pub fn code(&self) -> u8 {
+        match self {
+            Self::Format(_) => 1,
+            Self::Capacity { .. } => 2,
+            Self::ObservationLength { .. } => 3,
+            Self::NonFiniteObservation => 4,
+            Self::NoEnsemble => 5,
+            Self::Select(_) => 6,
+        }
+    }
+}
+
+impl fmt::Display for Error {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Format(e) => e.fmt(f),
+            Self::Capacity {
+                what,
+                needed,
+                capacity,
+            } => {
+                write!(
+                    f,
+                    "the model needs {what} = {needed}, the controller holds {capacity}"
+                )
+            }
+            Self::ObservationLength { expected, got } => {
+                write!(
+                    f,
+                    "observation has {got} values, the model expects {expected}"
+                )
+            }
+            Self::NonFiniteObservation => f.write_str("observation holds a NaN or infinite value"),
+            Self::NoEnsemble => {
+                f.write_str("bounded mode needs a model exported with its ensemble")
+            }
+            Self::Select(e) => e.fmt(f),
+        }
+    }
+}
+
+impl core::error::Error for Error {}
+
+impl From<FormatError> for Error {
+    fn from(e: FormatError) -> Self {
+        Self::Format(e)
+    }
+}
+
+impl From<SelectError> for Error {
+    fn from(e: SelectError) -> Self {
+        Self::Select(e)
+    }
+}
+
+/// `ln(sqrt(2 pi))`, the Gaussian log-density's constant.
+const HALF_LN_TAU: f32 = 0.918_938_5;
+
+/// The on-robot policy: a model plus every buffer a tick needs.
+///
+/// Capacities: `OBS` >= observation dim `D`; `HIDDEN` >= every hidden width; `MEMBERS` >= `M`;
+/// `CANDIDATES` >= `N`; `ACTIONS` >= action dim `A`. Memory is about
+/// `4 (N A + 2 N + M HIDDEN + M D) + 2 HIDDEN + D + A` bytes plus the [`Model`] view.
+pub struct Controller<
+    'm,
+    const OBS: usize,
+    const HIDDEN: usize,
+    const MEMBERS: usize,
+    const CANDIDATES: usize,
+    const ACTIONS: usize,
+> {
+    model: Model<'m>,
+    rng: Rng,
+    /// Quantised network input (observation, or the ensemble's normalised state).
+    input: [i8; OBS],
+    /// Quantised candidate action (the ensemble's action input).
+    action_input: [i8; ACTIONS],
+    ping: [i8; HIDDEN],
+    pong: [i8; HIDDEN],
+    mu: [f32; ACTIONS],
+    sigma: [f32; ACTIONS],
+    /// `tanh(mu)`, the point bounded selection stays close to.
+    mean_action: [f32; ACTIONS],
+    candidates: [[f32; ACTIONS]; CANDIDATES],
+    /// `log pi(a_n | s)`, only for the authors' rule.
+    log_pi: [f32; CANDIDATES],
+    uncertainty: [f32; CANDIDATES],
+    scratch: [f32; CANDIDATES],
+    /// Each member's first-layer accumulators for the state part, once per tick.
+    state_acc: [[i32; HIDDEN]; MEMBERS],
+    /// One candidate's predicted normalised deltas, member-major (`[M][D]` flattened).
+    predictions: [[f32; OBS]; MEMBERS],
+    action: [f32; ACTIONS],
+}
+
+/// Generous capacities for running on a host (firmware-sim, tests): obs 128, hidden 256,
+/// members 8, candidates 128, actions 16. Several tens of KiB: box it or keep it off small stacks.
+pub type HostController<'m> = Controller<'m, 128, 256, 8, 128, 16>;
+
+fn fits(what: &'static str, needed: usize, capacity: usize) -> Result<(), Error> {
+    if needed <= capacity {
+        Ok(())
+    } else {
+        Err(Error::Capacity {
+            what,
+            needed,
+            capacity,
+        })
+    }
+}
+
+impl<
+    'm,
+    const OBS: usize,
+    const HIDDEN: usize,
+    const MEMBERS: usize,
+    const CANDIDATES: usize,
+    const ACTIONS: usize,
+> Controller<'m, OBS, HIDDEN, MEMBERS, CANDIDATES, ACTIONS>
+{
+    /// A controller for `model`, its PRNG seeded with `seed`. Fails when the model exceeds a capacity.
+    pub fn new(model: Model<'m>, seed: u64) -> Result<Self, Error> {
+        fits("OBS", model.obs_dim(), OBS)?;
+        fits("ACTIONS", model.action_dim(), ACTIONS)?;
+        fits("HIDDEN", model.max_hidden(), HIDDEN)?;
+        fits("MEMBERS", model.members(), MEMBERS)?;
+        if model.members() > 0 {
+            fits(
+                "CANDIDATES",
+                usize::from(model.selection().candidates),
+                CANDIDATES,
+            )?;
+        }
+        Ok(Self {
+            model,
+            rng: Rng::new(seed),
+            input: [0; OBS],
+            action_input: [0; ACTIONS],
+            ping: [0; HIDDEN],
+            pong: [0; HIDDEN],
+            mu: [0.0; ACTIONS],
+            sigma: [0.0; ACTIONS],
+            mean_action: [0.0; ACTIONS],
+            candidates: [[0.0; ACTIONS]; CANDIDATES],
+            log_pi: [0.0; CANDIDATES],
+            uncertainty: [0.0; CANDIDATES],
+            scratch: [0.0; CANDIDATES],
+            state_acc: [[0; HIDDEN]; MEMBERS],
+            predictions: [[0.0; OBS]; MEMBERS],
+            action: [0.0; ACTIONS],
+        })
+    }
+
+    /// The model this controller runs.
+    pub fn model(&self) -> &Model<'m> {
+        &self.model
+    }
+
+    /// The PRNG (export its state for checkpoints; replace it to resume).
+    pub fn rng_mut(&mut self) -> &mut Rng {
+        &mut self.rng
+    }
+
+    /// One control tick: the action for `obs` (raw observation, `D` values), in env units.
+    pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<&[f32], Error> {
+        let (d, a) = (self.model.obs_dim(), self.model.action_dim());
+        if obs.len() != d {
+            return Err(Error::ObservationLength {
+                expected: d,
+                got: obs.len(),
+            });
+        }
+        if !obs.iter().all(|x| x.is_finite()) {
+            return Err(Error::NonFiniteObservation);
+        }
+        self.policy(obs, mode == Mode::Bounded);
+        let chosen = match mode {
+            Mode::Mean => self.mean_action,
+            Mode::Bounded => {
+                if self.model.members() == 0 {
+                    return Err(Error::NoEnsemble);
+                }
+                let n = self.sample_candidates();
+                self.candidate_uncertainty(obs, n)?;
+                let index = self.select(n)?;
+                let mut chosen = [0.0; ACTIONS];
+                let packed = self
+                    .candidates
+                    .as_flattened()
+                    .get(index * a..(index + 1) * a)
+                    .unwrap_or(&[]);
+                chosen.iter_mut().zip(packed).for_each(|(c, p)| *c = *p);
+                chosen
+            }
+        };
+        let scale = self.model.action_scale();
+        let bias = self.model.action_bias();
+        for (((out, c), s), b) in self
+            .action
+            .iter_mut()
+            .zip(&chosen)
+            .zip(scale.iter())
+            .zip(bias.iter())
+        {
+            *out = c * s + b;
+        }
+        Ok(&self.action[..a])
+    }
+
+    /// The int8 actor: `mu`, `tanh(mu)` and (for bounded mode) `sigma = exp(clamp(log_std))`.
+    fn policy(&mut self, obs: &[f32], with_sigma: bool) {
+        let actor = &self.model.p.actor;
+        let (d, a) = (self.model.obs_dim(), self.model.action_dim());
+        quantise_input(&actor.input, 0, obs, &mut self.input[..d]);
+        let (mut x, mut y) = (&mut self.ping, &mut self.pong);
+        let mut width = d;
+        for (i, layer) in actor.trunk.iter().enumerate() {
+            let out = usize::from(layer.out_dim);
+            let input: &[i8] = if i == 0 {
+                &self.input[..d]
+            } else {
+                &x[..width]
+            };
+            layer.forward(0, input, &mut y[..out]);
+            core::mem::swap(&mut x, &mut y);
+            width = out;
+        }
+        let features = &x[..width];
+        actor.mean.forward(0, features, &mut self.mu[..a]);
+        for (m, mu) in self.mean_action.iter_mut().zip(&self.mu[..a]) {
+            *m = math::tanh(*mu);
+        }
+        if with_sigma {
+            actor.log_std.forward(0, features, &mut self.sigma[..a]);
+            for s in &mut self.sigma[..a] {
+                *s = math::exp(s.clamp(crate::LOG_STD_MIN, crate::LOG_STD_MAX));
+            }
+        }
+    }
+
+    /// Step 1 of bounded exploration: `a_n = tanh(mu + sigma * eps_n)`, and `log pi(a_n)` for the
+    /// authors' rule (SB3's squashed-Gaussian density, with its `1e-6` inside the log).
+    /// Candidates are stored packed, `A` values each, in the `CANDIDATES x ACTIONS` buffer.
+    fn sample_candidates(&mut self) -> usize {
+        let a = self.model.action_dim();
+        let n = usize::from(self.model.selection().candidates);
+        let with_log_pi = self.model.selection().rule == SelectionRule::Authors;
+        let packed = self.candidates.as_flattened_mut().chunks_exact_mut(a);
+        for (candidate, log_pi) in packed.zip(self.log_pi.iter_mut()).take(n) {
+            let mut density = 0.0;
+            for ((c, mu), sigma) in candidate
+                .iter_mut()
+                .zip(&self.mu[..a])
+                .zip(&self.sigma[..a])
+            {
+                let eps = self.rng.normal();
+                *c = math::tanh(mu + sigma * eps);
+                if with_log_pi {
+                    density += -0.5 * eps * eps
+                        - math::ln(*sigma)
+                        - HALF_LN_TAU
+                        - math::ln(1.0 - *c * *c + 1e-6);
+                }
+            }
+            *log_pi = density;
+        }
+        n
+    }
+
+    /// Step 2: every member's prediction for every candidate, reduced to `u_n` candidate by
+    /// candidate, so only one candidate's `M x D` predictions are ever held. The state part of
+    /// each member's first layer is accumulated once per tick; only the action part is per candidate.
+    fn candidate_uncertainty(&mut self, obs: &[f32], n: usize) -> Result<(), Error> {
+        let (d, a) = (self.model.obs_dim(), self.model.action_dim());
+        let ensemble = self.model.p.ensemble.as_ref().ok_or(Error::NoEnsemble)?;
+        let first = ensemble.hidden.first().ok_or(Error::NoEnsemble)?;
+        let m = usize::from(ensemble.members);
+        let first_width = usize::from(first.out_dim);
+        quantise_input(&ensemble.input, 0, obs, &mut self.input[..d]);
+        for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
+            first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width]);
+        }
+        let candidates = self.candidates.as_flattened().chunks_exact(a);
+        for (candidate, u) in candidates.zip(self.uncertainty.iter_mut()).take(n) {
+            quantise_input(&ensemble.input, d, candidate, &mut self.action_input[..a]);
+            // Member-major, D values each: the layout `select::uncertainty` reads.
+            let predictions = self.predictions.as_flattened_mut().chunks_exact_mut(d);
+            for ((member, acc), prediction) in
+                self.state_acc.iter().enumerate().take(m).zip(predictions)
+            {
+                let (mut x, mut y) = (&mut self.ping, &mut self.pong);
+                first.forward_tail_columns(
+                    member,
+                    &acc[..first_width],
+                    &self.action_input[..a],
+                    &mut x[..first_width],
+                );
+                let mut width = first_width;
+                for layer in ensemble.hidden.iter().skip(1) {
+                    let out = usize::from(layer.out_dim);
+                    layer.forward(member, &x[..width], &mut y[..out]);
+                    core::mem::swap(&mut x, &mut y);
+                    width = out;
+                }
+                ensemble.output.forward(member, &x[..width], prediction);
+            }
+            let predictions = self.predictions.as_flattened().get(..m * d).unwrap_or(&[]);
+            select::uncertainty(predictions, m, 1, d, core::slice::from_mut(u))?;
+        }
+        Ok(())
+    }
+
+    /// Steps 3-5 (or the authors' rule): the index of the executed candidate.
+    fn select(&mut self, n: usize) -> Result<usize, Error> {
+        let params = self.model.selection();
+        let a = self.model.action_dim();
+        let u = &self.uncertainty[..n];
+        let index = match params.rule {
+            SelectionRule::Paper => {
+                let candidates = self.candidates.as_flattened().get(..n * a).unwrap_or(&[]);
+                select::bounded(
+                    candidates,
+                    a,
+                    &self.mean_action[..a],
+                    u,
+                    &params,
+                    &mut self.rng,
+                    &mut self.scratch,
+                )?
+            }
+            SelectionRule::Authors => select::authors(
+                &self.log_pi[..n],
+                u,
+                params.mix,
+                &mut self.rng,
+                &mut self.scratch,
+            )?,
+        };
+        Ok(index)
+    }
+}

@@ -1,0 +1,117 @@
+//! The host side of the weights file (feature `std`): float networks, the quantizer and the writer.
+//!
+//! Owns the one writer of the format [`crate::weights`] reads: [`build`] calibrates activation
+//! scales on observations from the replay buffer, quantises the actor and the ensemble (int8
+//! weights per row, TFLite multipliers, folded zero points and input affine), serialises the
+//! payload with postcard, frames it with magic, version and CRC, reads it back with
+//! [`Model::from_bytes`] and measures the quantisation error against the f32 reference passes
+//! ([`QuantReport`]). It must never write a file the reader rejects: `build` checks its own output.
+
+mod float;
+mod quantize;
+mod random;
+
+pub use float::{FloatActor, FloatEnsemble, FloatLayer, FloatMlp};
+pub use quantize::{LayerError, QuantReport};
+
+use crate::select::{SelectError, SelectionParams};
+use crate::weights::FormatError;
+use std::vec::Vec;
+
+/// Everything a weights file is built from.
+#[derive(Clone, Copy, Debug)]
+pub struct ModelSpec<'a> {
+    /// Task id stored in the file (e.g. `"Hopper-v5"`).
+    pub task: &'a str,
+    /// Observation dimension `D`.
+    pub obs_dim: usize,
+    /// Action dimension `A`.
+    pub action_dim: usize,
+    /// The trained actor.
+    pub actor: &'a FloatActor,
+    /// The world-model ensemble (`None` exports an actor-only file: Mode::Mean only).
+    pub ensemble: Option<&'a FloatEnsemble>,
+    /// World-model observation normaliser, `D` values (ignored without an ensemble but stored).
+    pub obs_mean: &'a [f32],
+    /// World-model observation normaliser, `D` positive values.
+    pub obs_std: &'a [f32],
+    /// World-model delta normaliser, `D` values.
+    pub delta_mean: &'a [f32],
+    /// World-model delta normaliser, `D` positive values.
+    pub delta_std: &'a [f32],
+    /// Env action = `tanh(mu) * action_scale + action_bias`, `A` values each.
+    pub action_scale: &'a [f32],
+    /// See `action_scale`.
+    pub action_bias: &'a [f32],
+    /// Selection parameters the robot will use in bounded mode.
+    pub selection: SelectionParams,
+    /// `K x D` raw observations (row-major) to calibrate activation ranges on, `K >= 1`.
+    pub calibration: &'a [f32],
+}
+
+/// A written weights file and its measured quantisation error.
+#[derive(Clone, Debug)]
+pub struct Built {
+    /// The complete file.
+    pub bytes: Vec<u8>,
+    /// Quantised vs f32 error on the calibration set.
+    pub report: QuantReport,
+}
+
+/// Why a spec cannot be turned into a weights file.
+#[derive(Clone, Debug, PartialEq)]
+pub enum BuildError {
+    /// A network or statistic has a shape that does not fit the spec's dims.
+    Shape {
+        /// Which part.
+        what: &'static str,
+    },
+    /// A weight, statistic or calibration value is NaN or infinite.
+    NonFinite {
+        /// Which part.
+        what: &'static str,
+    },
+    /// A statistic that must be positive is not (e.g. `obs_std`, `delta_std`).
+    NotPositive {
+        /// Which part.
+        what: &'static str,
+    },
+    /// More hidden layers, dims or members than the format holds.
+    TooLarge {
+        /// Which part.
+        what: &'static str,
+    },
+    /// A quantised bias does not fit an i32 (weights far outside any trained range).
+    Overflow {
+        /// Which layer.
+        what: &'static str,
+    },
+    /// The selection parameters are unusable.
+    Selection(SelectError),
+    /// The written file failed its own read-back (a bug in the writer).
+    ReadBack(FormatError),
+}
+
+impl core::fmt::Display for BuildError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::Shape { what } => write!(f, "{what} does not match the model's dimensions"),
+            Self::NonFinite { what } => write!(f, "{what} holds a NaN or infinite value"),
+            Self::NotPositive { what } => write!(f, "{what} must be positive"),
+            Self::TooLarge { what } => write!(f, "{what} exceeds what the weights format holds"),
+            Self::Overflow { what } => write!(f, "{what}: a quantised bias overflows int32"),
+            Self::Selection(e) => write!(f, "selection parameters: {e}"),
+            Self::ReadBack(e) => write!(
+                f,
+                "the written weights file does not read back ({e}): this is a bug"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for BuildError {}
+
+/// Quantises and writes the model described by `spec`, and reports its quantisation error.
+pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
+    quantize::build(spec)
+}

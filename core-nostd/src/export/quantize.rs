@@ -1,0 +1,826 @@
+//! Post-training quantisation of the float networks into the weights format, and its report.
+//!
+//! Scheme (TFLite int8): weights symmetric per output row (`s_w = max|row| / 127`); activations
+//! int8 with a per-layer scale and zero point calibrated on the calibration set (post-ReLU
+//! `[0, max]` onto `[-128, 127]`); biases int32 in units of `s_in s_w` with the input zero point
+//! folded in; requantisation multiplier `s_in s_w / s_out` as Q31 plus shift. Inputs are signed
+//! with zero point 0: the actor's raw observation through a per-dimension affine onto
+//! `[-1, 1]` over the calibration range widened by [`INPUT_HEADROOM`] (folded into the first
+//! layer's weights and bias, so the float network is unchanged); the ensemble's z-scored state and
+//! action with one scale covering both. Output layers are dequantised straight from int32.
+
+use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
+use super::{BuildError, Built, ModelSpec};
+use crate::mlp::quantise_input;
+use crate::quant::{MAX_SHIFT, MIN_SHIFT};
+use crate::rng::Rng;
+use crate::weights::{
+    F32s, FORMAT_VERSION, HEADER_LEN, I32s, InputQuant, MAGIC, MAX_HIDDEN_LAYERS, Model, Payload,
+    QActor, QEnsemble, QHead, QLayer,
+};
+use crate::{LOG_STD_MAX, LOG_STD_MIN};
+use serde::Serialize;
+use std::string::{String, ToString};
+use std::vec::Vec;
+use std::{format, vec};
+
+/// Factor by which the calibration range of each input is widened, so states slightly outside
+/// the calibration set are represented rather than clipped (costs a third of a bit).
+pub const INPUT_HEADROOM: f32 = 1.25;
+/// Smallest half-range of an actor input dimension (a dimension constant over the calibration
+/// set still gets a usable scale).
+const MIN_HALF_RANGE: f32 = 1e-3;
+/// Most calibration rows used; longer sets are subsampled evenly.
+pub const MAX_CALIBRATION: usize = 2048;
+/// Policy actions sampled per calibration state (besides `tanh(mu)`) for the ensemble's inputs.
+const CALIBRATION_ACTIONS: usize = 3;
+/// Zero point of every post-ReLU activation: real 0 at the bottom of the int8 range.
+const RELU_ZERO_POINT: i8 = -128;
+
+/// Error of one quantised layer against the f32 reference, over the calibration set (errors
+/// propagate: layer `l` sees the quantised output of layer `l - 1`, as on the robot).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct LayerError {
+    /// E.g. `actor.trunk.0`, `actor.mean`, `ensemble.hidden.1`, `ensemble.output`.
+    pub layer: String,
+    /// Largest absolute error of a dequantised output.
+    pub max_abs_error: f32,
+    /// Root-mean-square error.
+    pub rms_error: f32,
+    /// Largest absolute f32 output, for scale.
+    pub max_abs_reference: f32,
+}
+
+/// Quantised vs f32 error of a built model.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct QuantReport {
+    /// Calibration observations used.
+    pub samples: usize,
+    /// Per-layer errors, network by network, input side first.
+    pub layers: Vec<LayerError>,
+    /// Largest absolute error of the deterministic action, env units.
+    pub action_max_abs_error: f32,
+    /// RMS error of the deterministic action, env units.
+    pub action_rms_error: f32,
+}
+
+impl core::fmt::Display for QuantReport {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        writeln!(
+            f,
+            "{:<20} {:>12} {:>12} {:>12}",
+            "layer", "max |err|", "rms err", "max |f32|"
+        )?;
+        for l in &self.layers {
+            writeln!(
+                f,
+                "{:<20} {:>12.5} {:>12.5} {:>12.5}",
+                l.layer, l.max_abs_error, l.rms_error, l.max_abs_reference
+            )?;
+        }
+        write!(
+            f,
+            "action (env units): max |err| {:.5}, rms {:.5}, over {} calibration states",
+            self.action_max_abs_error, self.action_rms_error, self.samples
+        )
+    }
+}
+
+#[derive(Default)]
+struct ErrorAccumulator {
+    max_abs: f32,
+    sum_sq: f64,
+    count: usize,
+    max_ref: f32,
+}
+
+impl ErrorAccumulator {
+    fn add(&mut self, quantised: f32, reference: f32) {
+        let e = (quantised - reference).abs();
+        self.max_abs = self.max_abs.max(e);
+        self.sum_sq += f64::from(e) * f64::from(e);
+        self.count += 1;
+        self.max_ref = self.max_ref.max(reference.abs());
+    }
+    fn rms(&self) -> f32 {
+        if self.count == 0 {
+            0.0
+        } else {
+            (self.sum_sq / self.count as f64).sqrt() as f32
+        }
+    }
+    fn finish(&self, layer: String) -> LayerError {
+        LayerError {
+            layer,
+            max_abs_error: self.max_abs,
+            rms_error: self.rms(),
+            max_abs_reference: self.max_ref,
+        }
+    }
+}
+
+fn f32_bytes(xs: impl IntoIterator<Item = f32>) -> Vec<u8> {
+    xs.into_iter().flat_map(f32::to_le_bytes).collect()
+}
+
+fn i32_bytes(xs: impl IntoIterator<Item = i32>) -> Vec<u8> {
+    xs.into_iter().flat_map(i32::to_le_bytes).collect()
+}
+
+/// TFLite's `QuantizeMultiplier`: `real = multiplier * 2^(shift - 31)`, multiplier in `[2^30, 2^31)`.
+fn quantize_multiplier(real: f64, what: &'static str) -> Result<(i32, i8), BuildError> {
+    if real <= 0.0 {
+        return Ok((0, 0));
+    }
+    let (fraction, exponent) = libm::frexp(real);
+    let mut q = (fraction * (1u64 << 31) as f64).round() as i64;
+    let mut shift = exponent;
+    if q == 1 << 31 {
+        q /= 2;
+        shift += 1;
+    }
+    if shift < MIN_SHIFT {
+        return Ok((0, 0));
+    }
+    if shift > MAX_SHIFT {
+        return Err(BuildError::Overflow { what });
+    }
+    Ok((q as i32, shift as i8))
+}
+
+/// Per-row symmetric int8 weights and their scales.
+fn quantise_rows(weights: &[f64], in_dim: usize) -> (Vec<u8>, Vec<f64>) {
+    let mut q = Vec::with_capacity(weights.len());
+    let mut scales = Vec::new();
+    for row in weights.chunks_exact(in_dim) {
+        let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+        let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
+        scales.push(scale);
+        q.extend(
+            row.iter()
+                .map(|w| ((w / scale).round().clamp(-127.0, 127.0) as i8) as u8),
+        );
+    }
+    (q, scales)
+}
+
+/// `round(b / (s_in s_w)) - zp_in * sum(w_q)` per row, checked to fit an i32.
+fn quantise_bias(
+    bias: &[f64],
+    wq: &[u8],
+    in_dim: usize,
+    s_in: f64,
+    row_scales: &[f64],
+    zp_in: i8,
+    what: &'static str,
+) -> Result<Vec<i32>, BuildError> {
+    bias.iter()
+        .zip(wq.chunks_exact(in_dim))
+        .zip(row_scales)
+        .map(|((b, row), s_w)| {
+            let sum: i64 = row.iter().map(|&w| i64::from(w as i8)).sum();
+            let q = (b / (s_in * s_w)).round() - (i64::from(zp_in) * sum) as f64;
+            if q.abs() < f64::from(i32::MAX) {
+                Ok(q as i32)
+            } else {
+                Err(BuildError::Overflow { what })
+            }
+        })
+        .collect()
+}
+
+/// An int8 layer being written: all members' rows stacked.
+#[derive(Default)]
+struct LayerBytes {
+    in_dim: u16,
+    out_dim: u16,
+    weights: Vec<u8>,
+    bias: Vec<u8>,
+    multiplier: Vec<u8>,
+    shift: Vec<u8>,
+    /// Head layers: `s_in s_w` per row.
+    scale: Vec<u8>,
+}
+
+impl LayerBytes {
+    fn new(in_dim: usize, out_dim: usize) -> Self {
+        Self {
+            in_dim: in_dim as u16,
+            out_dim: out_dim as u16,
+            ..Self::default()
+        }
+    }
+
+    /// Appends one member's hidden layer (`w`, `b` as f64) requantised from `s_in` to `s_out`.
+    fn push_hidden(
+        &mut self,
+        w: &[f64],
+        b: &[f64],
+        s_in: f64,
+        zp_in: i8,
+        s_out: f64,
+        what: &'static str,
+    ) -> Result<(), BuildError> {
+        let in_dim = usize::from(self.in_dim);
+        let (wq, scales) = quantise_rows(w, in_dim);
+        let bias = quantise_bias(b, &wq, in_dim, s_in, &scales, zp_in, what)?;
+        for s_w in &scales {
+            let (m, shift) = quantize_multiplier(s_in * s_w / s_out, what)?;
+            self.multiplier.extend(m.to_le_bytes());
+            self.shift.push(shift as u8);
+        }
+        self.weights.extend(wq);
+        self.bias.extend(i32_bytes(bias));
+        Ok(())
+    }
+
+    /// Appends one member's output layer, dequantised by `s_in s_w` per row.
+    fn push_head(
+        &mut self,
+        w: &[f64],
+        b: &[f64],
+        s_in: f64,
+        zp_in: i8,
+        what: &'static str,
+    ) -> Result<(), BuildError> {
+        let in_dim = usize::from(self.in_dim);
+        let (wq, scales) = quantise_rows(w, in_dim);
+        let bias = quantise_bias(b, &wq, in_dim, s_in, &scales, zp_in, what)?;
+        self.scale
+            .extend(f32_bytes(scales.iter().map(|s_w| (s_in * s_w) as f32)));
+        self.weights.extend(wq);
+        self.bias.extend(i32_bytes(bias));
+        Ok(())
+    }
+
+    fn hidden(&self) -> QLayer<'_> {
+        QLayer {
+            in_dim: self.in_dim,
+            out_dim: self.out_dim,
+            weights: &self.weights,
+            bias: I32s(&self.bias),
+            multiplier: I32s(&self.multiplier),
+            shift: &self.shift,
+            output_zero_point: RELU_ZERO_POINT,
+        }
+    }
+
+    fn head(&self) -> QHead<'_> {
+        QHead {
+            in_dim: self.in_dim,
+            out_dim: self.out_dim,
+            weights: &self.weights,
+            bias: I32s(&self.bias),
+            scale: F32s(&self.scale),
+        }
+    }
+}
+
+fn widen(layer: &FloatLayer) -> (Vec<f64>, Vec<f64>) {
+    (
+        layer.weights.iter().map(|&w| f64::from(w)).collect(),
+        layer.bias.iter().map(|&b| f64::from(b)).collect(),
+    )
+}
+
+/// Scale of a post-ReLU activation whose calibrated maximum is `max`.
+fn relu_scale(max: f32) -> f64 {
+    if max > 0.0 {
+        f64::from(max) / 255.0
+    } else {
+        1.0 / 255.0
+    }
+}
+
+fn check_vec(what: &'static str, xs: &[f32], len: usize) -> Result<(), BuildError> {
+    if xs.len() != len {
+        return Err(BuildError::Shape { what });
+    }
+    if !xs.iter().all(|x| x.is_finite()) {
+        return Err(BuildError::NonFinite { what });
+    }
+    Ok(())
+}
+
+fn check_positive(what: &'static str, xs: &[f32]) -> Result<(), BuildError> {
+    if xs.iter().all(|&x| x > 0.0) {
+        Ok(())
+    } else {
+        Err(BuildError::NotPositive { what })
+    }
+}
+
+fn check_actor(actor: &FloatActor, d: usize, a: usize) -> Result<(), BuildError> {
+    let trunk = &actor.trunk.layers;
+    if trunk.is_empty() {
+        return Err(BuildError::Shape {
+            what: "actor trunk (needs at least one hidden layer)",
+        });
+    }
+    if trunk.len() > MAX_HIDDEN_LAYERS {
+        return Err(BuildError::TooLarge {
+            what: "actor trunk depth",
+        });
+    }
+    let mut width = d;
+    for layer in trunk {
+        layer.check("actor trunk layer")?;
+        if layer.in_dim != width || layer.out_dim > usize::from(u16::MAX) {
+            return Err(BuildError::Shape {
+                what: "actor trunk layer",
+            });
+        }
+        width = layer.out_dim;
+    }
+    for (head, what) in [
+        (&actor.mean, "actor mean head"),
+        (&actor.log_std, "actor log_std head"),
+    ] {
+        head.check(what)?;
+        if head.in_dim != width || head.out_dim != a {
+            return Err(BuildError::Shape { what });
+        }
+    }
+    Ok(())
+}
+
+fn check_ensemble(ensemble: &FloatEnsemble, d: usize, a: usize) -> Result<(), BuildError> {
+    let Some(first) = ensemble.members.first() else {
+        return Err(BuildError::Shape {
+            what: "ensemble (no members)",
+        });
+    };
+    if ensemble.members.len() > usize::from(u8::MAX) {
+        return Err(BuildError::TooLarge {
+            what: "ensemble members",
+        });
+    }
+    if first.layers.len() < 2 {
+        return Err(BuildError::Shape {
+            what: "ensemble member (needs a hidden and an output layer)",
+        });
+    }
+    if first.layers.len() - 1 > MAX_HIDDEN_LAYERS {
+        return Err(BuildError::TooLarge {
+            what: "ensemble member depth",
+        });
+    }
+    for member in &ensemble.members {
+        if member.layers.len() != first.layers.len() {
+            return Err(BuildError::Shape {
+                what: "ensemble members of different depths",
+            });
+        }
+        let mut width = d + a;
+        for (layer, reference) in member.layers.iter().zip(&first.layers) {
+            layer.check("ensemble layer")?;
+            if layer.in_dim != width
+                || layer.out_dim != reference.out_dim
+                || layer.out_dim > usize::from(u16::MAX)
+            {
+                return Err(BuildError::Shape {
+                    what: "ensemble layer",
+                });
+            }
+            width = layer.out_dim;
+        }
+        if width != d {
+            return Err(BuildError::Shape {
+                what: "ensemble output (must be the D state deltas)",
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Evenly spaced calibration rows, at most [`MAX_CALIBRATION`].
+fn calibration_rows(calibration: &[f32], d: usize) -> Vec<&[f32]> {
+    let rows: Vec<&[f32]> = calibration.chunks_exact(d).collect();
+    let step = rows.len().div_ceil(MAX_CALIBRATION).max(1);
+    rows.into_iter().step_by(step).collect()
+}
+
+pub(super) fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
+    let (d, a) = (spec.obs_dim, spec.action_dim);
+    if d == 0 || a == 0 || d > usize::from(u16::MAX) || a > usize::from(u16::MAX) {
+        return Err(BuildError::Shape {
+            what: "obs_dim/action_dim",
+        });
+    }
+    spec.selection.validate().map_err(BuildError::Selection)?;
+    check_vec("obs_mean", spec.obs_mean, d)?;
+    check_vec("obs_std", spec.obs_std, d)?;
+    check_vec("delta_mean", spec.delta_mean, d)?;
+    check_vec("delta_std", spec.delta_std, d)?;
+    check_vec("action_scale", spec.action_scale, a)?;
+    check_vec("action_bias", spec.action_bias, a)?;
+    check_positive("obs_std", spec.obs_std)?;
+    check_positive("delta_std", spec.delta_std)?;
+    if spec.calibration.is_empty() || !spec.calibration.len().is_multiple_of(d) {
+        return Err(BuildError::Shape {
+            what: "calibration (needs K >= 1 rows of obs_dim values)",
+        });
+    }
+    if !spec.calibration.iter().all(|x| x.is_finite()) {
+        return Err(BuildError::NonFinite {
+            what: "calibration",
+        });
+    }
+    check_actor(spec.actor, d, a)?;
+    if let Some(e) = spec.ensemble {
+        check_ensemble(e, d, a)?;
+    }
+    let rows = calibration_rows(spec.calibration, d);
+
+    let actor = ActorBytes::quantise(spec.actor, &rows, d)?;
+    let ensemble_inputs = spec.ensemble.map(|_| ensemble_calibration(spec, &rows));
+    let ensemble = match (spec.ensemble, &ensemble_inputs) {
+        (Some(e), Some(inputs)) => Some(EnsembleBytes::quantise(e, spec, inputs)?),
+        _ => None,
+    };
+
+    let payload = Payload {
+        task: spec.task,
+        obs_dim: d as u16,
+        action_dim: a as u16,
+        selection: spec.selection,
+        obs_mean: F32s(&f32_bytes(spec.obs_mean.iter().copied())),
+        obs_std: F32s(&f32_bytes(spec.obs_std.iter().copied())),
+        delta_mean: F32s(&f32_bytes(spec.delta_mean.iter().copied())),
+        delta_std: F32s(&f32_bytes(spec.delta_std.iter().copied())),
+        action_scale: F32s(&f32_bytes(spec.action_scale.iter().copied())),
+        action_bias: F32s(&f32_bytes(spec.action_bias.iter().copied())),
+        actor: actor.view()?,
+        ensemble: ensemble.as_ref().map(EnsembleBytes::view).transpose()?,
+    };
+    let bytes = frame(&payload);
+    let model = Model::from_bytes(&bytes).map_err(BuildError::ReadBack)?;
+    let mut report = QuantReport {
+        samples: rows.len(),
+        layers: Vec::new(),
+        action_max_abs_error: 0.0,
+        action_rms_error: 0.0,
+    };
+    actor.report(&model, spec, &rows, &mut report);
+    if let (Some(e), Some(inputs)) = (&ensemble, &ensemble_inputs) {
+        e.report(&model, spec, inputs, &mut report);
+    }
+    drop(model);
+    Ok(Built { bytes, report })
+}
+
+/// Header (magic, version, reserved, length, CRC) followed by the postcard payload.
+fn frame(payload: &Payload<'_>) -> Vec<u8> {
+    // Serialising into a Vec cannot fail: every field is a plain value or a byte slice.
+    let body = postcard::to_allocvec(payload).unwrap_or_default();
+    let mut bytes = Vec::with_capacity(HEADER_LEN + body.len());
+    bytes.extend(MAGIC);
+    bytes.extend(FORMAT_VERSION.to_le_bytes());
+    bytes.extend([0, 0]);
+    bytes.extend((body.len() as u32).to_le_bytes());
+    bytes.extend(crate::crc::crc32(&body).to_le_bytes());
+    bytes.extend(body);
+    bytes
+}
+
+struct ActorBytes {
+    offset: Vec<u8>,
+    gain: Vec<u8>,
+    trunk: Vec<LayerBytes>,
+    /// Output scale of every trunk layer.
+    trunk_scales: Vec<f64>,
+    mean: LayerBytes,
+    log_std: LayerBytes,
+}
+
+impl ActorBytes {
+    fn quantise(actor: &FloatActor, rows: &[&[f32]], d: usize) -> Result<Self, BuildError> {
+        // Per-dimension affine onto [-1, 1] over the widened calibration range.
+        let mut lo = vec![f32::INFINITY; d];
+        let mut hi = vec![f32::NEG_INFINITY; d];
+        for row in rows {
+            for k in 0..d {
+                lo[k] = lo[k].min(row[k]);
+                hi[k] = hi[k].max(row[k]);
+            }
+        }
+        let centre: Vec<f64> = lo
+            .iter()
+            .zip(&hi)
+            .map(|(l, h)| (f64::from(*l) + f64::from(*h)) / 2.0)
+            .collect();
+        let half: Vec<f64> = lo
+            .iter()
+            .zip(&hi)
+            .map(|(l, h)| {
+                ((f64::from(*h) - f64::from(*l)) / 2.0 * f64::from(INPUT_HEADROOM))
+                    .max(f64::from(MIN_HALF_RANGE))
+            })
+            .collect();
+        let s_input = 1.0 / 127.0;
+
+        // Calibrated maximum of every trunk activation.
+        let mut max_act = vec![0.0f32; actor.trunk.layers.len()];
+        for row in rows {
+            let mut x = row.to_vec();
+            for (layer, m) in actor.trunk.layers.iter().zip(&mut max_act) {
+                x = layer.forward(&x);
+                relu(&mut x);
+                *m = x.iter().fold(*m, |m, v| m.max(*v));
+            }
+        }
+        let trunk_scales: Vec<f64> = max_act.iter().map(|&m| relu_scale(m)).collect();
+
+        let mut trunk = Vec::new();
+        let (mut s_in, mut zp_in) = (s_input, 0i8);
+        for (i, (layer, &s_out)) in actor.trunk.layers.iter().zip(&trunk_scales).enumerate() {
+            let (mut w, mut b) = widen(layer);
+            if i == 0 {
+                // x = centre + half * x', so W x + b = (W diag(half)) x' + (b + W centre).
+                for (row, bias) in w.chunks_exact_mut(d).zip(&mut b) {
+                    *bias += row.iter().zip(&centre).map(|(w, c)| w * c).sum::<f64>();
+                    row.iter_mut().zip(&half).for_each(|(w, h)| *w *= h);
+                }
+            }
+            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim);
+            bytes.push_hidden(&w, &b, s_in, zp_in, s_out, "actor trunk")?;
+            trunk.push(bytes);
+            (s_in, zp_in) = (s_out, RELU_ZERO_POINT);
+        }
+        let head = |layer: &FloatLayer, what| {
+            let (w, b) = widen(layer);
+            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim);
+            bytes.push_head(&w, &b, s_in, zp_in, what).map(|()| bytes)
+        };
+        let mean = head(&actor.mean, "actor mean head")?;
+        let log_std = head(&actor.log_std, "actor log_std head")?;
+        Ok(Self {
+            offset: f32_bytes(centre.iter().map(|&c| c as f32)),
+            gain: f32_bytes(half.iter().map(|&h| (1.0 / (h * s_input)) as f32)),
+            trunk,
+            trunk_scales,
+            mean,
+            log_std,
+        })
+    }
+
+    fn view(&self) -> Result<QActor<'_>, BuildError> {
+        let trunk = self
+            .trunk
+            .iter()
+            .map(LayerBytes::hidden)
+            .collect::<heapless::Vec<_, MAX_HIDDEN_LAYERS>>();
+        Ok(QActor {
+            input: InputQuant {
+                offset: F32s(&self.offset),
+                gain: F32s(&self.gain),
+            },
+            trunk,
+            mean: self.mean.head(),
+            log_std: self.log_std.head(),
+        })
+    }
+
+    fn report(
+        &self,
+        model: &Model<'_>,
+        spec: &ModelSpec<'_>,
+        rows: &[&[f32]],
+        report: &mut QuantReport,
+    ) {
+        let q = &model.p.actor;
+        let (d, a) = (spec.obs_dim, spec.action_dim);
+        let mut trunk_err: Vec<ErrorAccumulator> = self
+            .trunk
+            .iter()
+            .map(|_| ErrorAccumulator::default())
+            .collect();
+        let mut mean_err = ErrorAccumulator::default();
+        let mut log_std_err = ErrorAccumulator::default();
+        let mut action_err = ErrorAccumulator::default();
+        for row in rows {
+            let mut xq = vec![0i8; d];
+            quantise_input(&q.input, 0, row, &mut xq);
+            let mut x = row.to_vec();
+            for ((layer, qlayer), (err, &s_out)) in spec
+                .actor
+                .trunk
+                .layers
+                .iter()
+                .zip(&q.trunk)
+                .zip(trunk_err.iter_mut().zip(&self.trunk_scales))
+            {
+                x = layer.forward(&x);
+                relu(&mut x);
+                let mut yq = vec![0i8; layer.out_dim];
+                qlayer.forward(0, &xq, &mut yq);
+                for (f, &qv) in x.iter().zip(&yq) {
+                    err.add(
+                        (s_out * (f64::from(qv) - f64::from(RELU_ZERO_POINT))) as f32,
+                        *f,
+                    );
+                }
+                xq = yq;
+            }
+            let (mu_f, log_std_f) = (spec.actor.mean.forward(&x), spec.actor.log_std.forward(&x));
+            let (mut mu_q, mut log_std_q) = (vec![0.0; a], vec![0.0; a]);
+            q.mean.forward(0, &xq, &mut mu_q);
+            q.log_std.forward(0, &xq, &mut log_std_q);
+            for k in 0..a {
+                mean_err.add(mu_q[k], mu_f[k]);
+                log_std_err.add(
+                    log_std_q[k].clamp(LOG_STD_MIN, LOG_STD_MAX),
+                    log_std_f[k].clamp(LOG_STD_MIN, LOG_STD_MAX),
+                );
+                let env = |mu: f32| libm::tanhf(mu) * spec.action_scale[k] + spec.action_bias[k];
+                action_err.add(env(mu_q[k]), env(mu_f[k]));
+            }
+        }
+        for (i, e) in trunk_err.iter().enumerate() {
+            report.layers.push(e.finish(format!("actor.trunk.{i}")));
+        }
+        report
+            .layers
+            .push(mean_err.finish("actor.mean".to_string()));
+        report
+            .layers
+            .push(log_std_err.finish("actor.log_std".to_string()));
+        report.action_max_abs_error = action_err.max_abs;
+        report.action_rms_error = action_err.rms();
+    }
+}
+
+/// Calibration inputs of the ensemble: raw `(s, a)` rows, `a` drawn from the float policy at
+/// each calibration state (its mean and [`CALIBRATION_ACTIONS`] samples, fixed seed).
+fn ensemble_calibration(spec: &ModelSpec<'_>, rows: &[&[f32]]) -> Vec<Vec<f32>> {
+    let mut rng = Rng::new(0);
+    let mut inputs = Vec::new();
+    for row in rows {
+        let (mu, log_std) = spec.actor.forward(row);
+        for sample in 0..=CALIBRATION_ACTIONS {
+            let mut input = row.to_vec();
+            input.extend(mu.iter().zip(&log_std).map(|(m, l)| {
+                let eps = if sample == 0 { 0.0 } else { rng.normal() };
+                libm::tanhf(m + libm::expf(*l) * eps)
+            }));
+            inputs.push(input);
+        }
+    }
+    inputs
+}
+
+/// The float network's input for a raw `(s, a)` row: `((s - mean) / std, a)`.
+fn normalised(spec: &ModelSpec<'_>, raw: &[f32]) -> Vec<f32> {
+    let d = spec.obs_dim;
+    let mut x = raw.to_vec();
+    for k in 0..d {
+        x[k] = (raw[k] - spec.obs_mean[k]) / spec.obs_std[k];
+    }
+    x
+}
+
+struct EnsembleBytes {
+    members: u8,
+    offset: Vec<u8>,
+    gain: Vec<u8>,
+    hidden: Vec<LayerBytes>,
+    /// `[layer][member]` output scale of every hidden layer.
+    hidden_scales: Vec<Vec<f64>>,
+    output: LayerBytes,
+}
+
+impl EnsembleBytes {
+    fn quantise(
+        ensemble: &FloatEnsemble,
+        spec: &ModelSpec<'_>,
+        inputs: &[Vec<f32>],
+    ) -> Result<Self, BuildError> {
+        let (d, a) = (spec.obs_dim, spec.action_dim);
+        let depth = ensemble.members[0].layers.len() - 1;
+        // One input scale for z-scored state and action together (actions span [-1, 1]).
+        let max_input = inputs
+            .iter()
+            .flat_map(|raw| normalised(spec, raw))
+            .fold(1.0f32, |m, v| m.max(v.abs()));
+        let s_input = f64::from(max_input * INPUT_HEADROOM) / 127.0;
+        let mut max_act = vec![vec![0.0f32; ensemble.members.len()]; depth];
+        for raw in inputs {
+            let x = normalised(spec, raw);
+            for (m, member) in ensemble.members.iter().enumerate() {
+                for (l, y) in member.forward_trace(&x).iter().take(depth).enumerate() {
+                    max_act[l][m] = y.iter().fold(max_act[l][m], |acc, v| acc.max(*v));
+                }
+            }
+        }
+        let hidden_scales: Vec<Vec<f64>> = max_act
+            .iter()
+            .map(|per| per.iter().map(|&m| relu_scale(m)).collect())
+            .collect();
+        let first = &ensemble.members[0].layers;
+        let mut hidden: Vec<LayerBytes> = first[..depth]
+            .iter()
+            .map(|l| LayerBytes::new(l.in_dim, l.out_dim))
+            .collect();
+        let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim);
+        for (m, member) in ensemble.members.iter().enumerate() {
+            let (mut s_in, mut zp_in) = (s_input, 0i8);
+            for (l, layer) in member.layers[..depth].iter().enumerate() {
+                let (w, b) = widen(layer);
+                let s_out = hidden_scales[l][m];
+                hidden[l].push_hidden(&w, &b, s_in, zp_in, s_out, "ensemble hidden layer")?;
+                (s_in, zp_in) = (s_out, RELU_ZERO_POINT);
+            }
+            let (w, b) = widen(&member.layers[depth]);
+            output.push_head(&w, &b, s_in, zp_in, "ensemble output layer")?;
+        }
+        let offset = f32_bytes(
+            spec.obs_mean
+                .iter()
+                .copied()
+                .chain(core::iter::repeat_n(0.0, a)),
+        );
+        let gain = f32_bytes(
+            spec.obs_std
+                .iter()
+                .map(|s| (1.0 / (f64::from(*s) * s_input)) as f32)
+                .chain(core::iter::repeat_n((1.0 / s_input) as f32, a)),
+        );
+        debug_assert_eq!(offset.len(), 4 * (d + a));
+        Ok(Self {
+            members: ensemble.members.len() as u8,
+            offset,
+            gain,
+            hidden,
+            hidden_scales,
+            output,
+        })
+    }
+
+    fn view(&self) -> Result<QEnsemble<'_>, BuildError> {
+        let hidden = self
+            .hidden
+            .iter()
+            .map(LayerBytes::hidden)
+            .collect::<heapless::Vec<_, MAX_HIDDEN_LAYERS>>();
+        Ok(QEnsemble {
+            members: self.members,
+            input: InputQuant {
+                offset: F32s(&self.offset),
+                gain: F32s(&self.gain),
+            },
+            hidden,
+            output: self.output.head(),
+        })
+    }
+
+    fn report(
+        &self,
+        model: &Model<'_>,
+        spec: &ModelSpec<'_>,
+        inputs: &[Vec<f32>],
+        report: &mut QuantReport,
+    ) {
+        let Some(q) = &model.p.ensemble else { return };
+        let ensemble = spec.ensemble.map_or(&[][..], |e| &e.members[..]);
+        let mut hidden_err: Vec<ErrorAccumulator> = self
+            .hidden
+            .iter()
+            .map(|_| ErrorAccumulator::default())
+            .collect();
+        let mut output_err = ErrorAccumulator::default();
+        for raw in inputs {
+            let x = normalised(spec, raw);
+            let mut xq0 = vec![0i8; raw.len()];
+            quantise_input(&q.input, 0, raw, &mut xq0);
+            for (m, member) in ensemble.iter().enumerate() {
+                let trace = member.forward_trace(&x);
+                let mut xq = xq0.clone();
+                for (l, (qlayer, err)) in q.hidden.iter().zip(&mut hidden_err).enumerate() {
+                    let mut yq = vec![0i8; usize::from(qlayer.out_dim)];
+                    qlayer.forward(m, &xq, &mut yq);
+                    let s_out = self.hidden_scales[l][m];
+                    for (f, &qv) in trace[l].iter().zip(&yq) {
+                        err.add(
+                            (s_out * (f64::from(qv) - f64::from(RELU_ZERO_POINT))) as f32,
+                            *f,
+                        );
+                    }
+                    xq = yq;
+                }
+                let mut y = vec![0.0; spec.obs_dim];
+                q.output.forward(m, &xq, &mut y);
+                if let Some(reference) = trace.last() {
+                    for (qv, f) in y.iter().zip(reference) {
+                        output_err.add(*qv, *f);
+                    }
+                }
+            }
+        }
+        for (i, e) in hidden_err.iter().enumerate() {
+            report.layers.push(e.finish(format!("ensemble.hidden.{i}")));
+        }
+        report
+            .layers
+            .push(output_err.finish("ensemble.output".to_string()));
+    }
+}

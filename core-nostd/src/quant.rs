@@ -1,0 +1,128 @@
+//! Integer arithmetic of the int8 layers: TFLite's fixed-point requantisation and the dot product.
+//!
+//! Owns the bit-level definition of "int8 inference" in bex: weights int8 symmetric per output
+//! row, activations int8 with a per-layer scale and zero point, int32 accumulators, and
+//! requantisation by a Q31 multiplier and a power-of-two shift, rounding exactly as TFLite's
+//! `MultiplyByQuantizedMultiplier` (so a core without an FPU computes the same hidden layers).
+//! Everything is pure integer arithmetic with no overflow-dependent behaviour, so the host and
+//! the Cortex-M4 produce identical bits. Nothing here may allocate, panic or use floats.
+
+/// TFLite's `SaturatingRoundingDoublingHighMul`: `round(a * b / 2^31)`, saturating the one
+/// overflowing case `a = b = i32::MIN`.
+#[inline(always)]
+pub fn saturating_rounding_doubling_high_mul(a: i32, b: i32) -> i32 {
+    if a == i32::MIN && b == i32::MIN {
+        return i32::MAX;
+    }
+    let ab = i64::from(a) * i64::from(b);
+    let nudge: i64 = if ab >= 0 { 1 << 30 } else { 1 - (1 << 30) };
+    // i64 division truncates toward zero, as in the C++ reference.
+    ((ab + nudge) / (1i64 << 31)) as i32
+}
+
+/// TFLite's `RoundingDivideByPOT`: `x / 2^exponent` rounded half away from zero, `exponent <= 31`.
+#[inline(always)]
+pub fn rounding_divide_by_pot(x: i32, exponent: u32) -> i32 {
+    let exponent = exponent.min(31);
+    let mask = ((1u32 << exponent) - 1) as i32;
+    let remainder = x & mask;
+    let threshold = (mask >> 1) + i32::from(x < 0);
+    (x >> exponent) + i32::from(remainder > threshold)
+}
+
+/// TFLite's `MultiplyByQuantizedMultiplier`: `x * multiplier * 2^shift / 2^31`, rounded.
+///
+/// `shift` is in `[MIN_SHIFT, MAX_SHIFT]` (the reader checks it); a positive shift saturates
+/// instead of wrapping when `x << shift` would overflow (TFLite leaves that case undefined).
+#[inline(always)]
+pub fn multiply_by_quantized_multiplier(x: i32, multiplier: i32, shift: i8) -> i32 {
+    let shift = i32::from(shift);
+    let left = shift.clamp(0, MAX_SHIFT);
+    let right = (-shift).clamp(0, -MIN_SHIFT) as u32;
+    rounding_divide_by_pot(
+        saturating_rounding_doubling_high_mul(x.saturating_mul(1 << left), multiplier),
+        right,
+    )
+}
+
+/// Smallest requantisation shift a weights file may hold.
+pub const MIN_SHIFT: i32 = -31;
+/// Largest requantisation shift a weights file may hold.
+pub const MAX_SHIFT: i32 = 30;
+
+/// `sum_k w[k] * x[k]` over int8 weights (as stored bytes) and int8 activations, in int32.
+///
+/// Written as four independent lanes over chunks of four so LLVM keeps the loads wide and the
+/// multiply-accumulates independent on the Cortex-M4; with at most 65 535 inputs of magnitude
+/// 128 x 128 the sum cannot overflow an i32 (2^30 > 65 535 * 2^14).
+#[inline(always)]
+pub fn dot(w: &[u8], x: &[i8]) -> i32 {
+    let mut acc = [0i32; 4];
+    let mut wc = w.chunks_exact(4);
+    let mut xc = x.chunks_exact(4);
+    for (w4, x4) in (&mut wc).zip(&mut xc) {
+        for l in 0..4 {
+            acc[l] += i32::from(w4[l] as i8) * i32::from(x4[l]);
+        }
+    }
+    let tail: i32 = wc
+        .remainder()
+        .iter()
+        .zip(xc.remainder())
+        .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
+        .sum();
+    acc[0] + acc[1] + acc[2] + acc[3] + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn doubling_high_mul_rounds_to_nearest() {
+        // 0.5 (Q31) * 3 = 1.5 -> 2; -1.5 -> -2 (nudge away from zero).
+        assert_eq!(saturating_rounding_doubling_high_mul(3, 1 << 30), 2);
+        assert_eq!(saturating_rounding_doubling_high_mul(-3, 1 << 30), -1);
+        assert_eq!(
+            saturating_rounding_doubling_high_mul(i32::MIN, i32::MIN),
+            i32::MAX
+        );
+    }
+
+    #[test]
+    fn rounding_divide_by_pot_rounds_half_away_from_zero() {
+        assert_eq!(rounding_divide_by_pot(5, 1), 3);
+        assert_eq!(rounding_divide_by_pot(-5, 1), -3);
+        assert_eq!(rounding_divide_by_pot(4, 1), 2);
+        assert_eq!(rounding_divide_by_pot(-4, 2), -1);
+        assert_eq!(rounding_divide_by_pot(i32::MIN, 31), -1);
+        assert_eq!(rounding_divide_by_pot(i32::MAX, 31), 1);
+    }
+
+    #[test]
+    fn multiplier_matches_real_arithmetic() {
+        // 0.75 = 0.75 * 2^0 as Q31 multiplier with shift 0; and 0.1875 = 0.75 * 2^-2.
+        let m = (0.75 * 2f64.powi(31)) as i32;
+        assert_eq!(multiply_by_quantized_multiplier(1000, m, 0), 750);
+        assert_eq!(multiply_by_quantized_multiplier(1000, m, -2), 188);
+        assert_eq!(multiply_by_quantized_multiplier(-1000, m, -2), -188);
+        assert_eq!(multiply_by_quantized_multiplier(1000, m, 2), 3000);
+        // x << 30 saturates to i32::MAX rather than wrapping.
+        assert_eq!(
+            multiply_by_quantized_multiplier(i32::MAX, m, 30),
+            saturating_rounding_doubling_high_mul(i32::MAX, m)
+        );
+    }
+
+    #[test]
+    fn dot_matches_naive_sum_for_all_lengths() {
+        let w: [u8; 11] = [0x80, 0x7F, 3, 0xFD, 9, 0, 1, 2, 0xFF, 4, 5];
+        let x: [i8; 11] = [-128, 127, -3, 4, 5, 6, -7, 8, 9, -10, 11];
+        for n in 0..=11 {
+            let naive: i32 = (0..n)
+                .map(|k| i32::from(w[k] as i8) * i32::from(x[k]))
+                .sum();
+            assert_eq!(dot(&w[..n], &x[..n]), naive, "n = {n}");
+        }
+    }
+}

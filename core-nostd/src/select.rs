@@ -1,0 +1,565 @@
+//! Bounded selection: which of the policy's candidate actions the agent executes.
+//!
+//! The one implementation of the selection rule, on plain slices, called by both the trainer's
+//! exploration and the robot's [`Controller`](crate::Controller), so the two cannot disagree.
+//! It follows DESIGN.md, "Bounded exploration", steps 2-5:
+//!
+//! 2. [`uncertainty`]: `u_n = sum_d Var_m[delta_{m,n,d}]`, the variance across the `M` members'
+//!    normalised predicted deltas, summed over the `D` state dimensions (the paper's eq. 2,
+//!    population variance with divisor `M`).
+//! 3. [`gibbs`]: normalise `u` over the `N` candidates ([`Normalisation`], default min-max to
+//!    `[0, 1]`), then `p_n = exp(u~_n / T) / sum_k exp(u~_k / T)`.
+//! 4. draw `S` indices from `p`, with replacement;
+//! 5. execute the drawn candidate closest (squared L2 in the `[-1, 1]` action space) to the policy
+//!    mean `tanh(mu)`. Steps 4 and 5 are [`bounded`]: `S = 1` samples the Gibbs distribution,
+//!    large `S` converges to the candidate closest to the mean (plain SAC's deterministic action).
+//!
+//! Alternatives: [`authors`], the rule of the authors' later library code (one draw from
+//! `softmax((1 - b) softmax(log pi) + b softmax(u))`), never the default; and [`q_uncertainty`],
+//! the QU baseline's `argmax_n [Q(s, a_n) + beta u_n]`.
+//!
+//! Conventions: softmaxes subtract the maximum logit first, so they never overflow and their
+//! normaliser is at least 1; ties (in distance or in score) go to the lowest candidate index;
+//! every slice length is checked and every non-finite input is an error, never a panic and never a
+//! NaN index. Nothing here allocates; scratch space is the caller's.
+
+use crate::rng::Rng;
+use core::fmt;
+use serde::{Deserialize, Serialize};
+
+/// How the uncertainties are normalised over the `N` candidates before the Gibbs distribution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Normalisation {
+    /// `(u - min) / (max - min)`, to `[0, 1]` (the design's default); all zeros when `max == min`.
+    #[default]
+    MinMax,
+    /// `(u - mean) / std` (population std); all zeros when `std == 0`.
+    ZScore,
+    /// Raw uncertainties.
+    None,
+}
+
+/// Which selection rule turns candidates and uncertainties into one executed action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum SelectionRule {
+    /// The paper's rule: `S` Gibbs draws, closest to the mean ([`bounded`]).
+    #[default]
+    Paper,
+    /// The authors' library rule: one draw from `softmax((1-b) softmax(log pi) + b softmax(u))` ([`authors`]).
+    Authors,
+}
+
+/// Parameters of bounded selection, stored in the weights file and in the trainer's config.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct SelectionParams {
+    /// `N`, candidates drawn from the policy per step (paper default 100).
+    pub candidates: u16,
+    /// `S`, Gibbs draws per step, with replacement (paper default 5; large `S` stays near SAC).
+    pub draws: u16,
+    /// `T`, Gibbs temperature (paper default 1).
+    pub temperature: f32,
+    /// Normalisation of `u` over the candidates (design default min-max).
+    pub normalisation: Normalisation,
+    /// Selection rule (default the paper's).
+    pub rule: SelectionRule,
+    /// `b`, weight of the uncertainty distribution in the authors' rule; read by no other rule
+    /// (no published default: 0.5 weighs policy and uncertainty equally).
+    pub mix: f32,
+}
+
+impl Default for SelectionParams {
+    fn default() -> Self {
+        Self {
+            candidates: 100,
+            draws: 5,
+            temperature: 1.0,
+            normalisation: Normalisation::MinMax,
+            rule: SelectionRule::Paper,
+            mix: 0.5,
+        }
+    }
+}
+
+impl SelectionParams {
+    /// Checks every field is usable: `N >= 1`, `S >= 1`, `T` finite and positive, `b` in `[0, 1]`.
+    pub fn validate(&self) -> Result<(), SelectError> {
+        if self.candidates == 0 {
+            return Err(SelectError::NoCandidates);
+        }
+        if self.draws == 0 {
+            return Err(SelectError::NoDraws);
+        }
+        check_temperature(self.temperature)?;
+        check_mix(self.mix)
+    }
+}
+
+/// Why a selection could not be made. Each variant is a caller's mistake or a non-finite input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum SelectError {
+    /// A slice does not have the length the other arguments imply.
+    Length {
+        /// Which argument.
+        what: &'static str,
+        /// The length it must have (for scratch: at least this).
+        expected: usize,
+        /// The length it has.
+        got: usize,
+    },
+    /// There are no candidates (`N = 0`) or no members.
+    NoCandidates,
+    /// `S = 0` draws were asked for.
+    NoDraws,
+    /// The temperature is not finite and positive.
+    Temperature,
+    /// The mixing weight `b` is not in `[0, 1]`.
+    Mix,
+    /// An input (or a value derived from it, like `u / T`) is NaN or infinite.
+    NonFinite {
+        /// Which argument.
+        what: &'static str,
+    },
+}
+
+impl fmt::Display for SelectError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Length {
+                what,
+                expected,
+                got,
+            } => {
+                write!(f, "`{what}` has length {got}, expected {expected}")
+            }
+            Self::NoCandidates => {
+                f.write_str("selection needs at least one candidate and one member")
+            }
+            Self::NoDraws => f.write_str("bounded selection needs at least one draw (S >= 1)"),
+            Self::Temperature => f.write_str("the Gibbs temperature must be finite and positive"),
+            Self::Mix => f.write_str("the authors' mixing weight must lie in [0, 1]"),
+            Self::NonFinite { what } => write!(f, "`{what}` holds a NaN or infinite value"),
+        }
+    }
+}
+
+impl core::error::Error for SelectError {}
+
+fn check_len(what: &'static str, slice_len: usize, expected: usize) -> Result<(), SelectError> {
+    if slice_len == expected {
+        Ok(())
+    } else {
+        Err(SelectError::Length {
+            what,
+            expected,
+            got: slice_len,
+        })
+    }
+}
+
+fn check_scratch(slice_len: usize, needed: usize) -> Result<(), SelectError> {
+    if slice_len >= needed {
+        Ok(())
+    } else {
+        Err(SelectError::Length {
+            what: "scratch",
+            expected: needed,
+            got: slice_len,
+        })
+    }
+}
+
+fn check_finite(what: &'static str, xs: &[f32]) -> Result<(), SelectError> {
+    if xs.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(SelectError::NonFinite { what })
+    }
+}
+
+fn check_temperature(t: f32) -> Result<(), SelectError> {
+    if t.is_finite() && t > 0.0 {
+        Ok(())
+    } else {
+        Err(SelectError::Temperature)
+    }
+}
+
+fn check_mix(b: f32) -> Result<(), SelectError> {
+    if (0.0..=1.0).contains(&b) {
+        Ok(())
+    } else {
+        Err(SelectError::Mix)
+    }
+}
+
+/// Step 2, the paper's eq. 2: `out[n] = sum_d Var_m predictions[(m * candidates + n) * state_dim + d]`.
+///
+/// `predictions` holds member `m`'s normalised predicted delta for candidate `n`; the variance is
+/// the population variance across the `members` (divisor `M`), computed in two passes (mean, then
+/// squared deviations) so it stays accurate when the deltas are large and close together.
+pub fn uncertainty(
+    predictions: &[f32],
+    members: usize,
+    candidates: usize,
+    state_dim: usize,
+    out: &mut [f32],
+) -> Result<(), SelectError> {
+    if members == 0 || candidates == 0 {
+        return Err(SelectError::NoCandidates);
+    }
+    let expected = members
+        .checked_mul(candidates)
+        .and_then(|x| x.checked_mul(state_dim))
+        .ok_or(SelectError::Length {
+            what: "predictions",
+            expected: usize::MAX,
+            got: predictions.len(),
+        })?;
+    check_len("predictions", predictions.len(), expected)?;
+    check_len("out", out.len(), candidates)?;
+    check_finite("predictions", predictions)?;
+    let inv_m = 1.0 / members as f32;
+    for (n, u) in out.iter_mut().enumerate() {
+        let mut total = 0.0f32;
+        for d in 0..state_dim {
+            let at = |m: usize| predictions[(m * candidates + n) * state_dim + d];
+            let mean = (0..members).map(at).sum::<f32>() * inv_m;
+            let var = (0..members)
+                .map(|m| (at(m) - mean) * (at(m) - mean))
+                .sum::<f32>()
+                * inv_m;
+            total += var;
+        }
+        *u = total;
+    }
+    check_finite("uncertainty", out)
+}
+
+/// Step 3: the Gibbs distribution over the normalised uncertainties, written to `probs`.
+pub fn gibbs(
+    uncertainty: &[f32],
+    temperature: f32,
+    norm: Normalisation,
+    probs: &mut [f32],
+) -> Result<(), SelectError> {
+    let n = uncertainty.len();
+    if n == 0 {
+        return Err(SelectError::NoCandidates);
+    }
+    check_len("probs", probs.len(), n)?;
+    check_temperature(temperature)?;
+    check_finite("uncertainty", uncertainty)?;
+    // Affine map u~ = (u - shift) * gain, then the logits u~ / T.
+    let (shift, gain) = match norm {
+        Normalisation::MinMax => {
+            let lo = uncertainty.iter().copied().fold(f32::INFINITY, f32::min);
+            let hi = uncertainty
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max);
+            let range = hi - lo;
+            (lo, if range > 0.0 { 1.0 / range } else { 0.0 })
+        }
+        Normalisation::ZScore => {
+            let mean = uncertainty.iter().sum::<f32>() / n as f32;
+            let var = uncertainty
+                .iter()
+                .map(|u| (u - mean) * (u - mean))
+                .sum::<f32>()
+                / n as f32;
+            let std = libm::sqrtf(var);
+            (mean, if std > 0.0 { 1.0 / std } else { 0.0 })
+        }
+        Normalisation::None => (0.0, 1.0),
+    };
+    for (p, u) in probs.iter_mut().zip(uncertainty) {
+        *p = (u - shift) * gain / temperature;
+    }
+    check_finite("uncertainty / temperature", probs)?;
+    softmax_in_place(probs);
+    Ok(())
+}
+
+/// Steps 3-5, the paper's rule: Gibbs probabilities over `uncertainty`, `params.draws` draws with
+/// replacement, and the index of the drawn candidate closest to `mean`.
+///
+/// `candidates` is `N x action_dim`, row-major, in `[-1, 1]`; `mean` is `tanh(mu)`; `N` is the
+/// length of `uncertainty` (`params.candidates` is how many the caller drew). `scratch` needs
+/// `N` values and holds the Gibbs probabilities afterwards.
+pub fn bounded(
+    candidates: &[f32],
+    action_dim: usize,
+    mean: &[f32],
+    uncertainty: &[f32],
+    params: &SelectionParams,
+    rng: &mut Rng,
+    scratch: &mut [f32],
+) -> Result<usize, SelectError> {
+    let n = uncertainty.len();
+    if n == 0 {
+        return Err(SelectError::NoCandidates);
+    }
+    if params.draws == 0 {
+        return Err(SelectError::NoDraws);
+    }
+    let expected = n.saturating_mul(action_dim);
+    check_len("candidates", candidates.len(), expected)?;
+    check_len("mean", mean.len(), action_dim)?;
+    check_scratch(scratch.len(), n)?;
+    check_finite("candidates", candidates)?;
+    check_finite("mean", mean)?;
+    let probs = &mut scratch[..n];
+    gibbs(uncertainty, params.temperature, params.normalisation, probs)?;
+
+    let mut best: Option<(f32, usize)> = None;
+    for _ in 0..params.draws {
+        let drawn = draw(probs, rng);
+        let distance =
+            closest_to_mean_distance(&candidates[drawn * action_dim..][..action_dim], mean);
+        let better = match best {
+            None => true,
+            Some((d, i)) => distance < d || (distance == d && drawn < i),
+        };
+        if better {
+            best = Some((distance, drawn));
+        }
+    }
+    // draws >= 1, so `best` is set; the fallback keeps the function total without a panic path.
+    Ok(best.map_or(0, |(_, i)| i))
+}
+
+/// Squared L2 distance of one candidate to the policy mean (step 5's criterion).
+fn closest_to_mean_distance(candidate: &[f32], mean: &[f32]) -> f32 {
+    candidate
+        .iter()
+        .zip(mean)
+        .map(|(a, m)| (a - m) * (a - m))
+        .sum()
+}
+
+/// The authors' rule: one draw from `softmax((1 - mix) softmax(log_pi) + mix softmax(uncertainty))`.
+///
+/// `log_pi[n]` is the policy's log-density of candidate `n`; `scratch` needs `N` values.
+pub fn authors(
+    log_pi: &[f32],
+    uncertainty: &[f32],
+    mix: f32,
+    rng: &mut Rng,
+    scratch: &mut [f32],
+) -> Result<usize, SelectError> {
+    let n = uncertainty.len();
+    if n == 0 {
+        return Err(SelectError::NoCandidates);
+    }
+    check_len("log_pi", log_pi.len(), n)?;
+    check_scratch(scratch.len(), n)?;
+    check_mix(mix)?;
+    check_finite("log_pi", log_pi)?;
+    check_finite("uncertainty", uncertainty)?;
+    let mixed = &mut scratch[..n];
+    mixed.copy_from_slice(log_pi);
+    softmax_in_place(mixed);
+    let u_max = uncertainty
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
+    let u_sum: f32 = uncertainty.iter().map(|u| libm::expf(u - u_max)).sum();
+    for (p, u) in mixed.iter_mut().zip(uncertainty) {
+        *p = (1.0 - mix) * *p + mix * libm::expf(u - u_max) / u_sum;
+    }
+    softmax_in_place(mixed);
+    Ok(draw(mixed, rng))
+}
+
+/// QU: `argmax_n [q[n] + beta * uncertainty[n]]`, lowest index on ties.
+///
+/// `q[n]` is `min(Q1, Q2)(s, a_n)`.
+pub fn q_uncertainty(q: &[f32], uncertainty: &[f32], beta: f32) -> Result<usize, SelectError> {
+    let n = uncertainty.len();
+    if n == 0 {
+        return Err(SelectError::NoCandidates);
+    }
+    check_len("q", q.len(), n)?;
+    check_finite("q", q)?;
+    check_finite("uncertainty", uncertainty)?;
+    if !beta.is_finite() {
+        return Err(SelectError::NonFinite { what: "beta" });
+    }
+    let mut best = (f32::NEG_INFINITY, 0);
+    for (i, (q, u)) in q.iter().zip(uncertainty).enumerate() {
+        let score = q + beta * u;
+        if !score.is_finite() {
+            return Err(SelectError::NonFinite {
+                what: "q + beta * uncertainty",
+            });
+        }
+        // Strictly greater: an equal later score keeps the lower index.
+        if score > best.0 {
+            best = (score, i);
+        }
+    }
+    Ok(best.1)
+}
+
+/// Numerically stable softmax of finite logits, in place: the largest term is `exp(0) = 1`, so
+/// the normaliser is in `[1, N]` and nothing overflows or divides by zero.
+fn softmax_in_place(x: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0f32;
+    for v in x.iter_mut() {
+        *v = libm::expf(*v - max);
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    for v in x.iter_mut() {
+        *v *= inv;
+    }
+}
+
+/// One index drawn from the probabilities `p` (non-negative, summing to about 1), by inverting
+/// the cumulative sum; rounding that leaves the uniform past the last partial sum falls back to
+/// the last index with non-zero probability.
+fn draw(p: &[f32], rng: &mut Rng) -> usize {
+    let total: f32 = p.iter().sum();
+    let r = rng.uniform() * total;
+    let mut cumulative = 0.0f32;
+    let mut last_positive = 0;
+    for (i, &pi) in p.iter().enumerate() {
+        if pi > 0.0 {
+            cumulative += pi;
+            last_positive = i;
+            if r < cumulative {
+                return i;
+            }
+        }
+    }
+    last_positive
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn uncertainty_is_population_variance_summed_over_dims() {
+        // 2 members, 1 candidate, 2 dims: values (1, 3) and (0, 4): variances 1 and 4.
+        let predictions = [1.0, 0.0, 3.0, 4.0];
+        let mut out = [0.0];
+        uncertainty(&predictions, 2, 1, 2, &mut out).unwrap();
+        assert_eq!(out, [5.0]);
+    }
+
+    #[test]
+    fn uncertainty_checks_lengths() {
+        let mut out = [0.0; 2];
+        let err = uncertainty(&[0.0; 5], 2, 2, 1, &mut out).unwrap_err();
+        assert!(matches!(
+            err,
+            SelectError::Length {
+                what: "predictions",
+                ..
+            }
+        ));
+    }
+
+    #[test]
+    fn gibbs_min_max_maps_extremes_to_zero_and_one_over_t() {
+        let mut p = [0.0; 3];
+        gibbs(&[2.0, 4.0, 3.0], 0.5, Normalisation::MinMax, &mut p).unwrap();
+        let e = libm::expf;
+        let z = e(0.0) + e(2.0) + e(1.0);
+        for (got, want) in p.iter().zip([e(0.0) / z, e(2.0) / z, e(1.0) / z]) {
+            assert!((got - want).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn gibbs_of_equal_uncertainties_is_uniform_under_every_normalisation() {
+        for norm in [
+            Normalisation::MinMax,
+            Normalisation::ZScore,
+            Normalisation::None,
+        ] {
+            let mut p = [0.0; 4];
+            gibbs(&[7.0; 4], 1.0, norm, &mut p).unwrap();
+            assert!(
+                p.iter().all(|&x| (x - 0.25).abs() < 1e-6),
+                "{norm:?}: {p:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn gibbs_survives_huge_raw_uncertainties() {
+        let mut p = [0.0; 2];
+        gibbs(&[1e30, 0.0], 1e-5, Normalisation::MinMax, &mut p).unwrap();
+        assert_eq!(p, [1.0, 0.0]);
+        assert!(gibbs(&[f32::MAX, 0.0], 1e-30, Normalisation::None, &mut p).is_err());
+    }
+
+    #[test]
+    fn non_finite_inputs_are_errors() {
+        let mut p = [0.0; 2];
+        assert!(matches!(
+            gibbs(&[f32::NAN, 0.0], 1.0, Normalisation::MinMax, &mut p),
+            Err(SelectError::NonFinite { .. })
+        ));
+        assert_eq!(
+            gibbs(&[0.0, 0.0], 0.0, Normalisation::MinMax, &mut p),
+            Err(SelectError::Temperature)
+        );
+        assert!(q_uncertainty(&[f32::INFINITY], &[0.0], 1.0).is_err());
+    }
+
+    #[test]
+    fn q_uncertainty_takes_argmax_and_lowest_index_on_ties() {
+        assert_eq!(
+            q_uncertainty(&[1.0, 2.0, 0.0], &[0.0, 0.0, 3.0], 1.0),
+            Ok(2)
+        );
+        assert_eq!(q_uncertainty(&[1.0, 1.0], &[0.0, 0.0], 1.0), Ok(0));
+    }
+
+    #[test]
+    fn bounded_ties_in_distance_go_to_the_lowest_index() {
+        // Two identical candidates, both at the mean: whichever is drawn, index 0 wins if drawn.
+        let candidates = [0.5, 0.5, 0.5];
+        let mut rng = Rng::new(9);
+        let params = SelectionParams {
+            draws: 50,
+            ..SelectionParams::default()
+        };
+        let mut scratch = [0.0; 3];
+        let i = bounded(
+            &candidates,
+            1,
+            &[0.5],
+            &[0.0; 3],
+            &params,
+            &mut rng,
+            &mut scratch,
+        )
+        .unwrap();
+        assert_eq!(i, 0);
+    }
+
+    #[test]
+    fn authors_with_full_mix_on_one_hot_uncertainty_prefers_it() {
+        let mut rng = Rng::new(5);
+        let mut scratch = [0.0; 3];
+        let mut hits = 0;
+        for _ in 0..1000 {
+            if authors(&[0.0; 3], &[0.0, 50.0, 0.0], 1.0, &mut rng, &mut scratch).unwrap() == 1 {
+                hits += 1;
+            }
+        }
+        // softmax(u) is one-hot, so the mixed logits are (0, 1, 0): p_1 = e / (e + 2) ~ 0.576.
+        assert!((hits as f32 / 1000.0 - 0.576).abs() < 0.06, "{hits}");
+    }
+}

@@ -1,0 +1,508 @@
+//! The weights file: its format, and the zero-copy, validating reader [`Model::from_bytes`].
+//!
+//! Owns the byte-level definition of a bex model. The layout is
+//!
+//! | offset | size | field |
+//! |---|---|---|
+//! | 0 | 4 | magic `b"BEXQ"` |
+//! | 4 | 2 | format version, little-endian ([`FORMAT_VERSION`]) |
+//! | 6 | 2 | reserved, zero |
+//! | 8 | 4 | payload length in bytes, little-endian |
+//! | 12 | 4 | CRC-32 (IEEE) of the payload, little-endian |
+//! | 16 | .. | payload: postcard encoding of the model (exactly `payload length` bytes, nothing after) |
+//!
+//! The payload's numeric arrays are postcard byte strings *borrowed* from the input, read with
+//! little-endian accessors: nothing is copied, so a model in flash (`include_bytes!`) stays there
+//! and needs no alignment. Per array: int8 weights as bytes, row-major `[rows][in]`; int32 biases
+//! and Q31 multipliers as 4-byte LE; shifts as int8; floats as 4-byte LE IEEE-754.
+//!
+//! The reader is total: every byte string yields a [`Model`] or a [`FormatError`], never a panic,
+//! and a `Model` that exists has every array of the length its dims imply, every float finite and
+//! every shift in range, so the forward passes can index it without checks failing. This module
+//! must never trust a length it has not checked. The writer is [`crate::export::build`] (feature `std`).
+
+use crate::crc::crc32;
+use crate::quant::{MAX_SHIFT, MIN_SHIFT};
+use crate::select::{SelectError, SelectionParams};
+use core::fmt;
+use serde::{Deserialize, Serialize};
+
+/// The file magic, "BEX Quantized".
+pub const MAGIC: [u8; 4] = *b"BEXQ";
+/// The format version this reader understands (and the writer writes).
+pub const FORMAT_VERSION: u16 = 1;
+/// Bytes before the payload.
+pub const HEADER_LEN: usize = 16;
+/// Most hidden layers in the actor's trunk or in an ensemble member (a format limit; the
+/// design's networks have 2, MBPO's option 4).
+pub const MAX_HIDDEN_LAYERS: usize = 6;
+
+/// Why a byte string is not a bex model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum FormatError {
+    /// The input is shorter than its header or payload length says.
+    Truncated {
+        /// Bytes the header implies.
+        needed: usize,
+        /// Bytes there are.
+        got: usize,
+    },
+    /// The first four bytes are not `b"BEXQ"`: not a bex weights file.
+    BadMagic,
+    /// A bex file of a format version this build does not read.
+    UnsupportedVersion {
+        /// The version in the file.
+        found: u16,
+    },
+    /// The payload's CRC-32 differs from the header's: the file is corrupt.
+    CrcMismatch {
+        /// CRC in the header.
+        stored: u32,
+        /// CRC of the payload.
+        computed: u32,
+    },
+    /// The payload does not decode (bad varint, bad UTF-8 in the task id, more than
+    /// [`MAX_HIDDEN_LAYERS`] hidden layers, ...).
+    Malformed,
+    /// The payload decodes but a size or value disagrees with the dims (or trailing bytes follow).
+    Inconsistent {
+        /// Which field.
+        what: &'static str,
+    },
+    /// The selection parameters are unusable.
+    Selection(SelectError),
+}
+
+impl fmt::Display for FormatError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Truncated { needed, got } => write!(
+                f,
+                "weights file truncated: {got} bytes, header implies {needed}"
+            ),
+            Self::BadMagic => f.write_str("not a bex weights file (bad magic)"),
+            Self::UnsupportedVersion { found } => {
+                write!(
+                    f,
+                    "weights file format version {found}; this build reads version {FORMAT_VERSION}"
+                )
+            }
+            Self::CrcMismatch { stored, computed } => {
+                write!(
+                    f,
+                    "weights file corrupt: CRC {computed:#010x} differs from stored {stored:#010x}"
+                )
+            }
+            Self::Malformed => f.write_str("weights file payload does not decode"),
+            Self::Inconsistent { what } => write!(f, "weights file inconsistent: {what}"),
+            Self::Selection(e) => write!(f, "weights file selection parameters: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for FormatError {}
+
+/// A borrowed array of little-endian `f32`s.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct F32s<'a>(#[serde(borrow)] pub(crate) &'a [u8]);
+
+impl<'a> F32s<'a> {
+    /// Number of values.
+    pub fn len(&self) -> usize {
+        self.0.len() / 4
+    }
+    /// `true` when there are no values.
+    pub fn is_empty(&self) -> bool {
+        self.0.len() < 4
+    }
+    /// The values in order.
+    pub fn iter(&self) -> impl Iterator<Item = f32> + 'a {
+        self.0
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    }
+    /// Value `i`, or `None` past the end.
+    pub fn get(&self, i: usize) -> Option<f32> {
+        self.0
+            .get(4 * i..4 * i + 4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    }
+    fn check(&self, what: &'static str, len: usize) -> Result<(), FormatError> {
+        if self.0.len() != 4 * len {
+            return Err(FormatError::Inconsistent { what });
+        }
+        if !self.iter().all(f32::is_finite) {
+            return Err(FormatError::Inconsistent { what });
+        }
+        Ok(())
+    }
+}
+
+/// A borrowed array of little-endian `i32`s.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct I32s<'a>(#[serde(borrow)] pub(crate) &'a [u8]);
+
+impl<'a> I32s<'a> {
+    /// The values in order.
+    pub fn iter(&self) -> impl Iterator<Item = i32> + 'a {
+        self.0
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    }
+}
+
+/// Input quantisation: `q_k = clamp(round((x_k - offset_k) * gain_k), -127, 127)`, zero point 0.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct InputQuant<'a> {
+    /// Per-dimension offset (calibration centre, or the normaliser's mean).
+    #[serde(borrow)]
+    pub(crate) offset: F32s<'a>,
+    /// Per-dimension gain, `1 / (range * input scale)`.
+    #[serde(borrow)]
+    pub(crate) gain: F32s<'a>,
+}
+
+/// An int8 hidden layer (ReLU folded into the output clamp), possibly holding several members'
+/// weights stacked: `rows = members * out_dim`.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct QLayer<'a> {
+    pub(crate) in_dim: u16,
+    pub(crate) out_dim: u16,
+    /// int8 `[rows][in_dim]`.
+    #[serde(borrow)]
+    pub(crate) weights: &'a [u8],
+    /// int32 `[rows]`, in units of `input scale * row scale`, with the input zero point folded in.
+    #[serde(borrow)]
+    pub(crate) bias: I32s<'a>,
+    /// Q31 `[rows]`: `input scale * row scale / output scale = multiplier * 2^(shift - 31)`.
+    #[serde(borrow)]
+    pub(crate) multiplier: I32s<'a>,
+    /// int8 `[rows]`, in `[MIN_SHIFT, MAX_SHIFT]`.
+    #[serde(borrow)]
+    pub(crate) shift: &'a [u8],
+    /// The output's zero point (real 0, so also the ReLU floor).
+    pub(crate) output_zero_point: i8,
+}
+
+/// An int8 output layer dequantised straight from its int32 accumulators: `y = scale * acc`.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct QHead<'a> {
+    pub(crate) in_dim: u16,
+    pub(crate) out_dim: u16,
+    /// int8 `[rows][in_dim]`.
+    #[serde(borrow)]
+    pub(crate) weights: &'a [u8],
+    /// int32 `[rows]` (zero point folded in).
+    #[serde(borrow)]
+    pub(crate) bias: I32s<'a>,
+    /// f32 `[rows]`: `input scale * row scale`.
+    #[serde(borrow)]
+    pub(crate) scale: F32s<'a>,
+}
+
+/// The quantised actor.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct QActor<'a> {
+    /// Raw observation to int8 (the per-dimension calibration affine, folded out of layer 0).
+    #[serde(borrow)]
+    pub(crate) input: InputQuant<'a>,
+    #[serde(borrow)]
+    pub(crate) trunk: heapless::Vec<QLayer<'a>, MAX_HIDDEN_LAYERS>,
+    #[serde(borrow)]
+    pub(crate) mean: QHead<'a>,
+    #[serde(borrow)]
+    pub(crate) log_std: QHead<'a>,
+}
+
+/// The quantised ensemble; each layer stacks all members' rows.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct QEnsemble<'a> {
+    pub(crate) members: u8,
+    /// `(s, a)` to int8: state dims z-scored by the model's normaliser, action dims as they are.
+    #[serde(borrow)]
+    pub(crate) input: InputQuant<'a>,
+    #[serde(borrow)]
+    pub(crate) hidden: heapless::Vec<QLayer<'a>, MAX_HIDDEN_LAYERS>,
+    #[serde(borrow)]
+    pub(crate) output: QHead<'a>,
+}
+
+/// The postcard payload.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub(crate) struct Payload<'a> {
+    #[serde(borrow)]
+    pub(crate) task: &'a str,
+    pub(crate) obs_dim: u16,
+    pub(crate) action_dim: u16,
+    pub(crate) selection: SelectionParams,
+    #[serde(borrow)]
+    pub(crate) obs_mean: F32s<'a>,
+    #[serde(borrow)]
+    pub(crate) obs_std: F32s<'a>,
+    #[serde(borrow)]
+    pub(crate) delta_mean: F32s<'a>,
+    #[serde(borrow)]
+    pub(crate) delta_std: F32s<'a>,
+    #[serde(borrow)]
+    pub(crate) action_scale: F32s<'a>,
+    #[serde(borrow)]
+    pub(crate) action_bias: F32s<'a>,
+    #[serde(borrow)]
+    pub(crate) actor: QActor<'a>,
+    #[serde(borrow)]
+    pub(crate) ensemble: Option<QEnsemble<'a>>,
+}
+
+/// A validated, zero-copy view of a weights file.
+#[derive(Clone, Debug)]
+pub struct Model<'a> {
+    pub(crate) p: Payload<'a>,
+}
+
+fn inconsistent(what: &'static str) -> FormatError {
+    FormatError::Inconsistent { what }
+}
+
+fn product(a: usize, b: usize, what: &'static str) -> Result<usize, FormatError> {
+    a.checked_mul(b).ok_or(inconsistent(what))
+}
+
+impl QLayer<'_> {
+    fn check(&self, members: usize, in_dim: usize) -> Result<usize, FormatError> {
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        if i != in_dim || o == 0 {
+            return Err(inconsistent("layer widths do not chain"));
+        }
+        let rows = product(members, o, "layer rows")?;
+        if self.weights.len() != product(rows, i, "layer weights")? {
+            return Err(inconsistent("layer weight count"));
+        }
+        if self.bias.0.len() != 4 * rows
+            || self.multiplier.0.len() != 4 * rows
+            || self.shift.len() != rows
+        {
+            return Err(inconsistent("layer requantisation arrays"));
+        }
+        if !self
+            .shift
+            .iter()
+            .all(|&s| (MIN_SHIFT..=MAX_SHIFT).contains(&i32::from(s as i8)))
+        {
+            return Err(inconsistent("layer shift out of range"));
+        }
+        if self.multiplier.iter().any(|m| m < 0) {
+            return Err(inconsistent("negative layer multiplier"));
+        }
+        Ok(o)
+    }
+}
+
+impl QHead<'_> {
+    fn check(&self, members: usize, in_dim: usize, out_dim: usize) -> Result<(), FormatError> {
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        if i != in_dim || o != out_dim {
+            return Err(inconsistent("head widths"));
+        }
+        let rows = product(members, o, "head rows")?;
+        if self.weights.len() != product(rows, i, "head weights")? || self.bias.0.len() != 4 * rows
+        {
+            return Err(inconsistent("head weight count"));
+        }
+        self.scale.check("head scales", rows)
+    }
+}
+
+impl<'a> Model<'a> {
+    /// Reads and validates a weights file without copying it.
+    pub fn from_bytes(bytes: &'a [u8]) -> Result<Self, FormatError> {
+        let magic = bytes.get(..4).ok_or(FormatError::Truncated {
+            needed: HEADER_LEN,
+            got: bytes.len(),
+        })?;
+        if magic != MAGIC {
+            return Err(FormatError::BadMagic);
+        }
+        let header = bytes.get(..HEADER_LEN).ok_or(FormatError::Truncated {
+            needed: HEADER_LEN,
+            got: bytes.len(),
+        })?;
+        let word = |at: usize| {
+            u32::from_le_bytes([header[at], header[at + 1], header[at + 2], header[at + 3]])
+        };
+        let version = u16::from_le_bytes([header[4], header[5]]);
+        if version != FORMAT_VERSION {
+            return Err(FormatError::UnsupportedVersion { found: version });
+        }
+        if header[6] != 0 || header[7] != 0 {
+            return Err(inconsistent("reserved header bytes"));
+        }
+        let payload_len = word(8) as usize;
+        let needed = HEADER_LEN.saturating_add(payload_len);
+        let payload = bytes
+            .get(HEADER_LEN..needed)
+            .ok_or(FormatError::Truncated {
+                needed,
+                got: bytes.len(),
+            })?;
+        if bytes.len() != needed {
+            return Err(inconsistent("bytes after the payload"));
+        }
+        let (stored, computed) = (word(12), crc32(payload));
+        if stored != computed {
+            return Err(FormatError::CrcMismatch { stored, computed });
+        }
+        let (p, rest): (Payload<'a>, _) =
+            postcard::take_from_bytes(payload).map_err(|_| FormatError::Malformed)?;
+        if !rest.is_empty() {
+            return Err(inconsistent("bytes after the postcard payload"));
+        }
+        let model = Self { p };
+        model.validate()?;
+        Ok(model)
+    }
+
+    fn validate(&self) -> Result<(), FormatError> {
+        let p = &self.p;
+        let (d, a) = (usize::from(p.obs_dim), usize::from(p.action_dim));
+        if d == 0 || a == 0 {
+            return Err(inconsistent("zero observation or action dimension"));
+        }
+        p.selection.validate().map_err(FormatError::Selection)?;
+        p.obs_mean.check("obs_mean", d)?;
+        p.obs_std.check("obs_std", d)?;
+        p.delta_mean.check("delta_mean", d)?;
+        p.delta_std.check("delta_std", d)?;
+        p.action_scale.check("action_scale", a)?;
+        p.action_bias.check("action_bias", a)?;
+
+        let actor = &p.actor;
+        actor.input.offset.check("actor input offset", d)?;
+        actor.input.gain.check("actor input gain", d)?;
+        if actor.trunk.is_empty() {
+            return Err(inconsistent("actor without hidden layers"));
+        }
+        let mut width = d;
+        for layer in &actor.trunk {
+            width = layer.check(1, width)?;
+        }
+        actor.mean.check(1, width, a)?;
+        actor.log_std.check(1, width, a)?;
+
+        if let Some(e) = &p.ensemble {
+            let m = usize::from(e.members);
+            if m == 0 {
+                return Err(inconsistent("ensemble without members"));
+            }
+            e.input.offset.check("ensemble input offset", d + a)?;
+            e.input.gain.check("ensemble input gain", d + a)?;
+            if e.hidden.is_empty() {
+                return Err(inconsistent("ensemble without hidden layers"));
+            }
+            let mut width = d + a;
+            for layer in &e.hidden {
+                width = layer.check(m, width)?;
+            }
+            e.output.check(m, width, d)?;
+        }
+        Ok(())
+    }
+
+    /// The task id the model was trained on (e.g. `"Hopper-v5"`).
+    pub fn task(&self) -> &'a str {
+        self.p.task
+    }
+    /// Observation dimension `D`.
+    pub fn obs_dim(&self) -> usize {
+        usize::from(self.p.obs_dim)
+    }
+    /// Action dimension `A`.
+    pub fn action_dim(&self) -> usize {
+        usize::from(self.p.action_dim)
+    }
+    /// Ensemble members `M` (0 without an ensemble).
+    pub fn members(&self) -> usize {
+        self.p
+            .ensemble
+            .as_ref()
+            .map_or(0, |e| usize::from(e.members))
+    }
+    /// The actor's hidden widths, input side first.
+    pub fn actor_hidden(&self) -> impl Iterator<Item = usize> + '_ {
+        self.p.actor.trunk.iter().map(|l| usize::from(l.out_dim))
+    }
+    /// Each ensemble member's hidden widths (empty without an ensemble).
+    pub fn ensemble_hidden(&self) -> impl Iterator<Item = usize> + '_ {
+        self.p
+            .ensemble
+            .iter()
+            .flat_map(|e| e.hidden.iter())
+            .map(|l| usize::from(l.out_dim))
+    }
+    /// Widest hidden layer of actor and ensemble.
+    pub fn max_hidden(&self) -> usize {
+        self.actor_hidden()
+            .chain(self.ensemble_hidden())
+            .max()
+            .unwrap_or(0)
+    }
+    /// The selection parameters (N, S, T, normalisation, rule).
+    pub fn selection(&self) -> SelectionParams {
+        self.p.selection
+    }
+    /// The world model's observation normaliser (mean per dimension).
+    pub fn obs_mean(&self) -> F32s<'a> {
+        self.p.obs_mean
+    }
+    /// The world model's observation normaliser (standard deviation per dimension).
+    pub fn obs_std(&self) -> F32s<'a> {
+        self.p.obs_std
+    }
+    /// The world model's delta normaliser (mean per dimension).
+    pub fn delta_mean(&self) -> F32s<'a> {
+        self.p.delta_mean
+    }
+    /// The world model's delta normaliser (standard deviation per dimension).
+    pub fn delta_std(&self) -> F32s<'a> {
+        self.p.delta_std
+    }
+    /// Env action = `tanh(mu) * action_scale + action_bias`.
+    pub fn action_scale(&self) -> F32s<'a> {
+        self.p.action_scale
+    }
+    /// See [`Model::action_scale`].
+    pub fn action_bias(&self) -> F32s<'a> {
+        self.p.action_bias
+    }
+    /// Multiply-accumulates of one actor forward pass.
+    pub fn actor_macs(&self) -> usize {
+        let actor = &self.p.actor;
+        let trunk: usize = actor
+            .trunk
+            .iter()
+            .map(|l| usize::from(l.in_dim) * usize::from(l.out_dim))
+            .sum();
+        trunk + 2 * usize::from(actor.mean.in_dim) * usize::from(actor.mean.out_dim)
+    }
+    /// Multiply-accumulates of the ensemble for `candidates` candidates, with the state part of
+    /// the first layer computed once.
+    pub fn ensemble_macs(&self, candidates: usize) -> usize {
+        let Some(e) = &self.p.ensemble else { return 0 };
+        let (d, m) = (self.obs_dim(), usize::from(e.members));
+        let mut per_candidate = 0;
+        let mut once = 0;
+        for (i, l) in e.hidden.iter().enumerate() {
+            let (i_dim, o_dim) = (usize::from(l.in_dim), usize::from(l.out_dim));
+            if i == 0 {
+                once += d * o_dim;
+                per_candidate += (i_dim - d) * o_dim;
+            } else {
+                per_candidate += i_dim * o_dim;
+            }
+        }
+        per_candidate += usize::from(e.output.in_dim) * usize::from(e.output.out_dim);
+        m * (once + candidates * per_candidate)
+    }
+}
