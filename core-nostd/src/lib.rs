@@ -48,7 +48,7 @@
 extern crate std;
 
 mod controller;
-mod crc;
+pub mod crc;
 mod math;
 mod mlp;
 pub mod pil;

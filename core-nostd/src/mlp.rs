@@ -3,7 +3,9 @@
 //! Owns the loops over rows; the integer arithmetic itself is in [`crate::quant`]. Layers may
 //! stack several ensemble members' rows, so every pass takes the member index. Slices are taken
 //! with `get`, falling back to empty, so these functions hold no panic path even though the
-//! reader has already checked every length (a model that exists is consistent).
+//! reader has already checked every length (a model that exists is consistent). Biases are
+//! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
+//! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
 use crate::quant::{dot, multiply_by_quantized_multiplier};
 use crate::weights::{InputQuant, QHead, QLayer};
@@ -55,7 +57,7 @@ impl QLayer<'_> {
         let biases = self.bias.iter().skip(member * o);
         let acc = rows(self.weights, i, member, o)
             .zip(biases)
-            .map(|(row, b)| b + dot(row, x));
+            .map(|(row, b)| b.saturating_add(dot(row, x)));
         self.requantise(member, acc, out);
     }
 
@@ -69,7 +71,7 @@ impl QLayer<'_> {
             .zip(rows(self.weights, i, member, o))
             .zip(biases)
         {
-            *a = b + dot(row.get(..x.len()).unwrap_or(&[]), x);
+            *a = b.saturating_add(dot(row.get(..x.len()).unwrap_or(&[]), x));
         }
     }
 
@@ -86,7 +88,7 @@ impl QLayer<'_> {
         let first = i.saturating_sub(x.len());
         let sums = rows(self.weights, i, member, o)
             .zip(acc)
-            .map(|(row, a)| a + dot(row.get(first..).unwrap_or(&[]), x));
+            .map(|(row, a)| a.saturating_add(dot(row.get(first..).unwrap_or(&[]), x)));
         self.requantise(member, sums, out);
     }
 }
@@ -103,7 +105,7 @@ impl QHead<'_> {
             .zip(biases)
             .zip(scales)
         {
-            *y = (b + dot(row, x)) as f32 * s;
+            *y = (b.saturating_add(dot(row, x))) as f32 * s;
         }
     }
 }
