@@ -3,7 +3,11 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "bex", version, about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller")]
+#[command(
+    name = "bex",
+    version,
+    about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -13,10 +17,14 @@ struct Cli {
 enum Command {
     /// Step a task from a given state with given actions and print every step as JSON Lines.
     Rollout(bex::cli::rollout::Args),
+    /// Measure throughput and print it as a table.
+    #[command(subcommand)]
+    Bench(bex::cli::bench::Bench),
 }
 
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Rollout(args) => bex::cli::rollout::run(args),
+        Command::Bench(bench) => bex::cli::bench::run(bench),
     }
 }

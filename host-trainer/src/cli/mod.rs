@@ -1,2 +1,3 @@
 //! One module per `bex` subcommand: argument parsing and user-facing output only.
+pub mod bench;
 pub mod rollout;

@@ -1,9 +1,185 @@
-//! `bex rollout` (being written: see issue 2).
-use anyhow::Result;
+//! `bex rollout`: step a task from a given state with given actions and print every step as JSON
+//! Lines, for checking and debugging tasks against Gymnasium.
+//!
+//! Every input is read and checked before the first step, so a mistake in any line of the
+//! actions file stops the command before anything is written.
+use crate::tasks::{self, Step};
+use anyhow::{Context, Result, anyhow, bail};
+use serde::Deserialize;
+use serde::ser::{Serialize, SerializeMap, SerializeStruct, Serializer};
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Gymnasium id of the task, e.g. HalfCheetah-v4.
+    #[arg(long)]
+    task: String,
+    /// JSON file {"qpos": [...], "qvel": [...]}: the initial state, imposed the way Gymnasium's
+    /// set_state does after a reset. Without it the task resets with --seed.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// CSV file with one action per line, its values separated by commas.
+    #[arg(long)]
+    actions: PathBuf,
+    /// Seed of the reset noise when there is no --init.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write the JSON Lines to this file (atomically) instead of stdout.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
 
-pub fn run(_args: Args) -> Result<()> {
-    anyhow::bail!("bex rollout is not available yet")
+/// The state file: qpos and qvel as Gymnasium's `set_state` takes them.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct State {
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let mut task = tasks::make(&args.task)?;
+    let actions = read_actions(&args.actions, task.info().action_dim, task.info().id)?;
+    match &args.init {
+        Some(path) => {
+            let state = read_state(path)?;
+            task.set_state(&state.qpos, &state.qvel)
+                .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        }
+        None => {
+            task.reset(Some(args.seed));
+        }
+    }
+    let steps = actions
+        .iter()
+        .map(|action| task.step(action))
+        .collect::<Result<Vec<_>, _>>()?;
+    match &args.out {
+        Some(path) => write_atomically(path, |out| write_lines(out, &steps)),
+        None => {
+            let mut out = std::io::stdout().lock();
+            write_lines(&mut out, &steps).context("could not write to stdout")
+        }
+    }
+}
+
+fn read_state(path: &Path) -> Result<State> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow!("could not read the state file {}: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| {
+        anyhow!(
+            "{} is not a state file {{\"qpos\": [...], \"qvel\": [...]}}: {e}",
+            path.display()
+        )
+    })
+}
+
+fn read_actions(path: &Path, width: usize, id: &str) -> Result<Vec<Vec<f32>>> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow!("could not read the actions file {}: {e}", path.display()))?;
+    let mut actions = Vec::new();
+    for (number, line) in text
+        .lines()
+        .enumerate()
+        .map(|(i, line)| (i + 1, line.trim()))
+    {
+        if line.is_empty() {
+            continue;
+        }
+        let action = line
+            .split(',')
+            .map(|value| {
+                let value = value.trim();
+                value
+                    .parse::<f32>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| {
+                        anyhow!(
+                            "{} line {number}: '{value}' is not a finite number",
+                            path.display()
+                        )
+                    })
+            })
+            .collect::<Result<Vec<f32>>>()?;
+        if action.len() != width {
+            bail!(
+                "{} line {number}: {id} takes actions of {width} values, got {}",
+                path.display(),
+                action.len()
+            );
+        }
+        actions.push(action);
+    }
+    Ok(actions)
+}
+
+/// One JSON Lines record. serde_json prints f64 in the shortest form that parses back to the
+/// same value, so every float round-trips exactly.
+struct Line<'a>(&'a Step);
+
+impl Serialize for Line<'_> {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        let mut line = serializer.serialize_struct("Step", 5)?;
+        line.serialize_field("obs", &self.0.obs)?;
+        line.serialize_field("reward", &self.0.reward)?;
+        line.serialize_field("terminated", &self.0.terminated)?;
+        line.serialize_field("truncated", &self.0.truncated)?;
+        line.serialize_field("info", &Info(&self.0.info))?;
+        line.end()
+    }
+}
+
+/// The info breakdown as a JSON object in Gymnasium's key order.
+struct Info<'a>(&'a [(&'static str, f64)]);
+
+impl Serialize for Info<'_> {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        let mut map = serializer.serialize_map(Some(self.0.len()))?;
+        for (key, value) in self.0 {
+            map.serialize_entry(key, value)?;
+        }
+        map.end()
+    }
+}
+
+fn write_lines(out: &mut impl Write, steps: &[Step]) -> Result<()> {
+    let mut out = BufWriter::new(out);
+    for step in steps {
+        serde_json::to_writer(&mut out, &Line(step))?;
+        out.write_all(b"\n")?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+/// Writes `path` through a temporary file in the same folder, synced and then renamed, so the
+/// file is either complete or absent.
+fn write_atomically(path: &Path, write: impl FnOnce(&mut File) -> Result<()>) -> Result<()> {
+    let dir = match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir,
+        _ => Path::new("."),
+    };
+    let name = path
+        .file_name()
+        .ok_or_else(|| anyhow!("{} is not a file name", path.display()))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    let result = (|| {
+        let mut file = File::create(&tmp)?;
+        write(&mut file)?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)?;
+        Ok::<_, anyhow::Error>(())
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        bail!("could not write {}: {e}", path.display());
+    }
+    Ok(())
 }

@@ -1,1 +1,0 @@
-//! MuJoCo tasks (being written: see issue 2).
