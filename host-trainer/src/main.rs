@@ -3,11 +3,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(
-    name = "bex",
-    version,
-    about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller"
-)]
+#[command(name = "bex", version, about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
