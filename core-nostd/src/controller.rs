@@ -98,6 +98,22 @@ impl fmt::Display for Error {
 
 impl core::error::Error for Error {}
 
+impl Model<'_> {
+    /// Multiply-accumulates of one [`Controller::act`] call in `mode` (`N` from the file; the
+    /// ensemble's state part of layer 0 counted once per tick).
+    pub fn macs_per_tick(&self, mode: Mode) -> usize {
+        let actor = &self.p.actor;
+        let head = usize::from(actor.mean.in_dim) * usize::from(actor.mean.out_dim);
+        let trunk = self.actor_macs() - 2 * head;
+        match mode {
+            Mode::Mean => trunk + head,
+            Mode::Bounded => {
+                trunk + 2 * head + self.ensemble_macs(usize::from(self.selection().candidates))
+            }
+        }
+    }
+}
+
 impl From<FormatError> for Error {
     fn from(e: FormatError) -> Self {
         Self::Format(e)

@@ -41,7 +41,9 @@
 //! processor-in-the-loop wire protocol); with feature `std`, [`export`] (float networks, their
 //! reference passes, the quantizer and the writer).
 #![no_std]
-#![forbid(unsafe_code)]
+// The one exception to `unsafe`-freedom is the feature-gated DSP kernel (`dsp.rs`).
+#![cfg_attr(not(all(feature = "dsp", target_arch = "arm")), forbid(unsafe_code))]
+#![cfg_attr(all(feature = "dsp", target_arch = "arm"), deny(unsafe_code))]
 #![warn(missing_docs)]
 
 #[cfg(feature = "std")]
@@ -49,6 +51,8 @@ extern crate std;
 
 mod controller;
 pub mod crc;
+#[cfg(all(feature = "dsp", target_arch = "arm"))]
+mod dsp;
 mod math;
 mod mlp;
 pub mod pil;

@@ -1,78 +1,118 @@
 //! Forward passes of the int8 layers of a validated [`Model`](crate::Model).
 //!
 //! Owns the loops over rows; the integer arithmetic itself is in [`crate::quant`]. Layers may
-//! stack several ensemble members' rows, so every pass takes the member index. Slices are taken
-//! with `get`, falling back to empty, so these functions hold no panic path even though the
+//! stack several ensemble members' rows, so every pass takes the member index. Rows go two at a
+//! time through [`dot2`] so the DSP kernel loads each activation word once per pair. Slices are
+//! taken with `get`, falling back to empty, so these functions hold no panic path even though the
 //! reader has already checked every length (a model that exists is consistent). Biases are
 //! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
 //! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
-use crate::quant::{dot, multiply_by_quantized_multiplier};
+use crate::quant::{dot, dot2, multiply_by_quantized_multiplier};
 use crate::weights::{InputQuant, QHead, QLayer};
+use core::ops::Range;
 
-/// Quantises `x` with the input's per-dimension affine: `clamp(round((x - offset) * gain), -127, 127)`.
+/// Quantises `x` with the input's per-dimension affine, starting at dimension `first`:
+/// `clamp(round((x - offset) * gain), -127, 127)`.
 pub(crate) fn quantise_input(input: &InputQuant<'_>, first: usize, x: &[f32], out: &mut [i8]) {
-    let offsets = input.offset.iter().skip(first);
-    let gains = input.gain.iter().skip(first);
+    let offsets = input
+        .offset
+        .0
+        .get(4 * first..)
+        .unwrap_or(&[])
+        .chunks_exact(4);
+    let gains = input.gain.0.get(4 * first..).unwrap_or(&[]).chunks_exact(4);
     for (((q, &x), offset), gain) in out.iter_mut().zip(x).zip(offsets).zip(gains) {
+        let v = (x - f32_le(offset)) * f32_le(gain);
         // Clamped before the cast, so the saturating `as` never has to act.
-        *q = libm::roundf(((x - offset) * gain).clamp(-127.0, 127.0)) as i8;
+        *q = libm::roundf(v.clamp(-127.0, 127.0)) as i8;
     }
 }
 
-fn rows<'w>(
-    weights: &'w [u8],
+#[inline(always)]
+fn f32_le(b: &[u8]) -> f32 {
+    f32::from_le_bytes([b[0], b[1], b[2], b[3]])
+}
+
+/// Little-endian i32 number `i` of `bytes` (0 past the end, which a valid model never reaches).
+#[inline(always)]
+fn i32_at(bytes: &[u8], i: usize) -> i32 {
+    bytes
+        .get(4 * i..4 * i + 4)
+        .map_or(0, |b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+}
+
+#[inline(always)]
+fn f32_at(bytes: &[u8], i: usize) -> f32 {
+    bytes.get(4 * i..4 * i + 4).map_or(0.0, f32_le)
+}
+
+/// Calls `emit(row, w_row[cols] . x)` for each of `member`'s `out_dim` rows of `in_dim` weights.
+#[inline(always)]
+fn rows_dot(
+    weights: &[u8],
     in_dim: usize,
     member: usize,
     out_dim: usize,
-) -> core::slice::ChunksExact<'w, u8> {
+    cols: Range<usize>,
+    x: &[i8],
+    mut emit: impl FnMut(usize, i32),
+) {
     let start = member * out_dim * in_dim;
-    weights
-        .get(start..start + out_dim * in_dim)
-        .unwrap_or(&[])
-        .chunks_exact(in_dim.max(1))
+    let block = weights.get(start..start + out_dim * in_dim).unwrap_or(&[]);
+    let in_dim = in_dim.max(1);
+    let mut pairs = block.chunks_exact(2 * in_dim);
+    let mut row = 0;
+    for pair in &mut pairs {
+        let (r0, r1) = pair.split_at(in_dim);
+        let (a, b) = dot2(
+            r0.get(cols.clone()).unwrap_or(&[]),
+            r1.get(cols.clone()).unwrap_or(&[]),
+            x,
+        );
+        emit(row, a);
+        emit(row + 1, b);
+        row += 2;
+    }
+    if let Some(last) = pairs.remainder().get(..in_dim) {
+        emit(row, dot(last.get(cols).unwrap_or(&[]), x));
+    }
 }
 
 impl QLayer<'_> {
-    fn dims(&self) -> (usize, usize) {
-        (usize::from(self.in_dim), usize::from(self.out_dim))
-    }
-
-    /// Requantises accumulators of `member`'s rows into int8 outputs, ReLU folded into the clamp.
-    fn requantise(&self, member: usize, acc: impl Iterator<Item = i32>, out: &mut [i8]) {
-        let (_, o) = self.dims();
-        let multipliers = self.multiplier.iter().skip(member * o);
-        let shifts = self.shift.iter().skip(member * o);
+    /// Requantises one accumulator of `member`'s row `row` to int8, ReLU folded into the clamp.
+    #[inline(always)]
+    fn requantise(&self, index: usize, acc: i32) -> i8 {
         let zp = i32::from(self.output_zero_point);
-        for (((q, acc), m), &s) in out.iter_mut().zip(acc).zip(multipliers).zip(shifts) {
-            *q = multiply_by_quantized_multiplier(acc, m, s as i8)
-                .saturating_add(zp)
-                .clamp(zp, 127) as i8;
-        }
+        let multiplier = i32_at(self.multiplier.0, index);
+        let shift = self.shift.get(index).map_or(0, |&s| s as i8);
+        multiply_by_quantized_multiplier(acc, multiplier, shift)
+            .saturating_add(zp)
+            .clamp(zp, 127) as i8
     }
 
     /// `out = relu(W_m x + b_m)` in int8, for member `member`.
     pub(crate) fn forward(&self, member: usize, x: &[i8], out: &mut [i8]) {
-        let (i, o) = self.dims();
-        let biases = self.bias.iter().skip(member * o);
-        let acc = rows(self.weights, i, member, o)
-            .zip(biases)
-            .map(|(row, b)| b.saturating_add(dot(row, x)));
-        self.requantise(member, acc, out);
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        let base = member * o;
+        rows_dot(self.weights, i, member, o, 0..i, x, |row, sum| {
+            let index = base + row;
+            if let Some(q) = out.get_mut(row) {
+                *q = self.requantise(index, i32_at(self.bias.0, index).saturating_add(sum));
+            }
+        });
     }
 
     /// The part of `member`'s accumulators that depends on the first `x.len()` inputs only:
     /// `acc = b_m + W_m[:, ..k] x` (the state part of the ensemble's first layer, once per tick).
     pub(crate) fn accumulate_head_columns(&self, member: usize, x: &[i8], acc: &mut [i32]) {
-        let (i, o) = self.dims();
-        let biases = self.bias.iter().skip(member * o);
-        for ((a, row), b) in acc
-            .iter_mut()
-            .zip(rows(self.weights, i, member, o))
-            .zip(biases)
-        {
-            *a = b.saturating_add(dot(row.get(..x.len()).unwrap_or(&[]), x));
-        }
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        let base = member * o;
+        rows_dot(self.weights, i, member, o, 0..x.len(), x, |row, sum| {
+            if let Some(a) = acc.get_mut(row) {
+                *a = i32_at(self.bias.0, base + row).saturating_add(sum);
+            }
+        });
     }
 
     /// Finishes [`Self::accumulate_head_columns`] with the remaining inputs `x` (the action part,
@@ -84,12 +124,21 @@ impl QLayer<'_> {
         x: &[i8],
         out: &mut [i8],
     ) {
-        let (i, o) = self.dims();
-        let first = i.saturating_sub(x.len());
-        let sums = rows(self.weights, i, member, o)
-            .zip(acc)
-            .map(|(row, a)| a.saturating_add(dot(row.get(first..).unwrap_or(&[]), x)));
-        self.requantise(member, sums, out);
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        let base = member * o;
+        rows_dot(
+            self.weights,
+            i,
+            member,
+            o,
+            i.saturating_sub(x.len())..i,
+            x,
+            |row, sum| {
+                if let (Some(q), Some(a)) = (out.get_mut(row), acc.get(row)) {
+                    *q = self.requantise(base + row, a.saturating_add(sum));
+                }
+            },
+        );
     }
 }
 
@@ -97,15 +146,13 @@ impl QHead<'_> {
     /// `out = scale * (W_m x + b_m)`, dequantised straight from the int32 accumulators.
     pub(crate) fn forward(&self, member: usize, x: &[i8], out: &mut [f32]) {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
-        let biases = self.bias.iter().skip(member * o);
-        let scales = self.scale.iter().skip(member * o);
-        for (((y, row), b), s) in out
-            .iter_mut()
-            .zip(rows(self.weights, i, member, o))
-            .zip(biases)
-            .zip(scales)
-        {
-            *y = (b.saturating_add(dot(row, x))) as f32 * s;
-        }
+        let base = member * o;
+        rows_dot(self.weights, i, member, o, 0..i, x, |row, sum| {
+            let index = base + row;
+            if let Some(y) = out.get_mut(row) {
+                *y = i32_at(self.bias.0, index).saturating_add(sum) as f32
+                    * f32_at(self.scale.0, index);
+            }
+        });
     }
 }

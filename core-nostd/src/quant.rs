@@ -50,13 +50,42 @@ pub const MIN_SHIFT: i32 = -31;
 /// Largest requantisation shift a weights file may hold.
 pub const MAX_SHIFT: i32 = 30;
 
-/// `sum_k w[k] * x[k]` over int8 weights (as stored bytes) and int8 activations, in int32.
+/// `sum_k w[k] * x[k]` over int8 weights (as stored bytes) and int8 activations, in int32,
+/// over the common length of `w` and `x`.
 ///
-/// Written as four independent lanes over chunks of four so LLVM keeps the loads wide and the
-/// multiply-accumulates independent on the Cortex-M4; with at most 65 535 inputs of magnitude
-/// 128 x 128 the sum cannot overflow an i32 (2^30 > 65 535 * 2^14).
+/// With feature `dsp` on an Arm target this is the `SXTB16`/`SMLAD` kernel of `dsp.rs`; otherwise
+/// a portable loop. Both give the same integer: with at most 65 535 inputs of magnitude
+/// 128 x 128 the sum cannot overflow an i32 (65 535 * 2^14 < 2^31).
 #[inline(always)]
 pub fn dot(w: &[u8], x: &[i8]) -> i32 {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    {
+        crate::dsp::dot(w, x)
+    }
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    {
+        portable_dot(w, x)
+    }
+}
+
+/// Two weight rows against one input, `(dot(w0, x), dot(w1, x))`; on the DSP kernel each
+/// activation word is loaded and extended once for both rows.
+#[inline(always)]
+pub fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    {
+        crate::dsp::dot2(w0, w1, x)
+    }
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    {
+        (portable_dot(w0, x), portable_dot(w1, x))
+    }
+}
+
+/// Four independent lanes over chunks of four, so LLVM keeps the multiply-accumulates independent.
+#[inline(always)]
+#[cfg_attr(all(feature = "dsp", target_arch = "arm"), allow(dead_code))]
+fn portable_dot(w: &[u8], x: &[i8]) -> i32 {
     let mut acc = [0i32; 4];
     let mut wc = w.chunks_exact(4);
     let mut xc = x.chunks_exact(4);

@@ -1,0 +1,146 @@
+//! Fixed benchmark: instructions per tick in both modes, the int8 kernel's instructions per MAC,
+//! the stack high-water mark and a checksum of every action, printed over semihosting.
+//!
+//! Observations are `Rng::new(OBS_SEED).normal()` per dimension and the controller is seeded
+//! with `CONTROLLER_SEED`; `cargo run -p bex-core --features std --example bench_host` replays
+//! the same ticks on the host and prints the same checksum when the bits agree.
+#![no_std]
+#![no_main]
+
+use bex_core::{Mode, Model, Rng};
+use bex_firmware::{ACTIONS, Ctl, FNV_OFFSET, HIDDEN, MODEL, OBS, counter, exit, fnv1a, stack};
+use cortex_m_rt::entry;
+use cortex_m_semihosting::hprintln;
+
+/// Ticks measured per mode (after one warm-up tick).
+const TICKS: u32 = 8;
+/// Seed of the observation stream (shared with the host benchmark).
+const OBS_SEED: u64 = 7;
+/// Seed of the controller's PRNG (shared with the host benchmark).
+const CONTROLLER_SEED: u64 = 0;
+/// Repetitions of the kernel measurement.
+const KERNEL_REPS: u32 = 64;
+
+#[entry]
+fn main() -> ! {
+    let Some(peripherals) = cortex_m::Peripherals::take() else {
+        exit(false)
+    };
+    counter::start(peripherals.SYST);
+    let (nops, counts) = counter::sled_counts();
+    let per_count = counter::instructions_per_count();
+    hprintln!(
+        "bex-bench calibration nops={} counts={} instructions_per_count={}",
+        nops,
+        counts,
+        per_count
+    );
+
+    let model = match Model::from_bytes(MODEL) {
+        Ok(m) => m,
+        Err(e) => {
+            hprintln!("bex-bench error: {}", e);
+            exit(false)
+        }
+    };
+    let members = model.members();
+    let n = usize::from(model.selection().candidates);
+    hprintln!(
+        "bex-bench model task={} obs={} actions={} hidden={} members={} candidates={} bytes={}",
+        model.task(),
+        model.obs_dim(),
+        model.action_dim(),
+        model.max_hidden(),
+        members,
+        n,
+        MODEL.len()
+    );
+    let macs = [
+        model.macs_per_tick(Mode::Mean),
+        model.macs_per_tick(Mode::Bounded),
+    ];
+    let controller = cortex_m::singleton!(: Ctl = match Ctl::new(model, CONTROLLER_SEED) {
+        Ok(c) => c,
+        Err(e) => {
+            hprintln!("bex-bench error: {}", e);
+            exit(false)
+        }
+    });
+    let Some(controller) = controller else {
+        exit(false)
+    };
+
+    stack::paint();
+    let modes: &[(Mode, &str, usize)] = if members > 0 {
+        &[
+            (Mode::Mean, "mean", macs[0]),
+            (Mode::Bounded, "bounded", macs[1]),
+        ]
+    } else {
+        &[(Mode::Mean, "mean", macs[0])]
+    };
+    let mut obs_rng = Rng::new(OBS_SEED);
+    let mut obs = [0.0f32; OBS];
+    let d = controller.model().obs_dim();
+    for &(mode, name, macs) in modes {
+        let mut hash = FNV_OFFSET;
+        let (mut min, mut max, mut total) = (u64::MAX, 0u64, 0u64);
+        for tick in 0..=TICKS {
+            obs[..d].iter_mut().for_each(|x| *x = obs_rng.normal());
+            let t0 = counter::now();
+            let result = controller.act(&obs[..d], mode);
+            let t1 = counter::now();
+            match result {
+                Ok(action) => hash = fnv1a(hash, action),
+                Err(e) => {
+                    hprintln!("bex-bench error: {}", e);
+                    exit(false)
+                }
+            }
+            let instructions = (t1 - t0) * per_count;
+            if tick > 0 {
+                min = min.min(instructions);
+                max = max.max(instructions);
+                total += instructions;
+            }
+        }
+        hprintln!(
+            "bex-bench mode={} ticks={} instructions_min={} instructions_mean={} instructions_max={} macs={} checksum={:#010x}",
+            name,
+            TICKS,
+            min,
+            total / u64::from(TICKS),
+            max,
+            macs,
+            hash
+        );
+    }
+    hprintln!("bex-bench stack_high_water={}", stack::high_water());
+
+    // The int8 kernel alone: HIDDEN-long dot products over one weight row per output.
+    let mut weights = [0u8; HIDDEN];
+    let mut activations = [0i8; HIDDEN];
+    let mut fill = Rng::new(3);
+    weights.iter_mut().for_each(|w| *w = fill.next_u32() as u8);
+    activations
+        .iter_mut()
+        .for_each(|x| *x = fill.next_u32() as i8);
+    let t0 = counter::now();
+    let mut sink = 0i32;
+    for _ in 0..KERNEL_REPS {
+        sink = sink.wrapping_add(bex_core::quant::dot(
+            core::hint::black_box(&weights),
+            core::hint::black_box(&activations),
+        ));
+    }
+    let t1 = counter::now();
+    core::hint::black_box(sink);
+    hprintln!(
+        "bex-bench kernel length={} reps={} instructions={} actions={}",
+        HIDDEN,
+        KERNEL_REPS,
+        (t1 - t0) * per_count,
+        ACTIONS
+    );
+    exit(true)
+}

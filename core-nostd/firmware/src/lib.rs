@@ -1,0 +1,239 @@
+//! Example Cortex-M4 firmware for `bex-core`, run under QEMU's `mps2-an386` board.
+//!
+//! Owns what a board support layer would: the embedded model, the instruction counter (SysTick),
+//! stack painting, semihosting file I/O and the panic handler. The core itself stays free of all
+//! of it (and of `unsafe`); the unsafe here is the semihosting calls and the stack scan.
+//!
+//! Binaries:
+//! - `bench`: a fixed benchmark of ticks in both modes, results printed over semihosting
+//!   (parsed by `scripts/bench-core.sh`);
+//! - `pil`: the processor-in-the-loop server of [`bex_core::pil`];
+//! - `mathbench`: libm vs micromath `exp`/`tanh`, accuracy and instructions per call.
+//!
+//! Build and run (from this folder; `BEX_MODEL` is a weights file, relative to this folder or
+//! absolute, e.g. made with `cargo run -p bex-core --features std --example make_model -- out.bexq`):
+//!
+//! ```text
+//! BEX_MODEL=/abs/model.bexq cargo build --release --bin bench
+//! qemu-system-arm -machine mps2-an386 -cpu cortex-m4 -icount shift=0 -nographic \
+//!     -semihosting-config enable=on,target=native -kernel target/thumbv7em-none-eabihf/release/bench
+//! ```
+//!
+//! (`cargo run --release --bin bench` does both: the runner is set in `.cargo/config.toml`.)
+//! The PIL server is the same with `--bin pil`, started in a directory holding the two FIFOs
+//! named in [`bex_core::pil`].
+#![no_std]
+
+use core::sync::atomic::{AtomicU32, Ordering};
+use cortex_m::peripheral::SYST;
+use cortex_m::peripheral::syst::SystClkSource;
+use cortex_m_rt::exception;
+use cortex_m_semihosting::{debug, hprintln};
+
+include!(concat!(env!("OUT_DIR"), "/caps.rs"));
+
+/// The weights file, in flash.
+pub static MODEL: &[u8] = include_bytes!(env!("BEX_MODEL_PATH"));
+
+/// The controller sized exactly for [`MODEL`].
+pub type Ctl = bex_core::Controller<'static, OBS, HIDDEN, MEMBERS, CANDIDATES, ACTIONS>;
+
+/// Leaves QEMU with a success or failure status.
+pub fn exit(success: bool) -> ! {
+    debug::exit(if success {
+        debug::EXIT_SUCCESS
+    } else {
+        debug::EXIT_FAILURE
+    });
+    loop {
+        cortex_m::asm::wfi();
+    }
+}
+
+#[panic_handler]
+fn panic(info: &core::panic::PanicInfo) -> ! {
+    hprintln!("panic: {}", info);
+    exit(false)
+}
+
+/// Instruction counting with SysTick.
+///
+/// Under `-icount shift=0` QEMU advances virtual time by 1 ns per instruction; SysTick counts
+/// the core clock, so a count is a fixed number of instructions, measured once at start-up by
+/// [`instructions_per_count`] against a sled of `nop`s. Wraps of the 24-bit counter are counted
+/// by the SysTick exception.
+pub mod counter {
+    use super::*;
+
+    static WRAPS: AtomicU32 = AtomicU32::new(0);
+
+    /// Starts SysTick free-running on the core clock.
+    pub fn start(mut syst: SYST) {
+        syst.set_clock_source(SystClkSource::Core);
+        syst.set_reload(0x00FF_FFFF);
+        syst.clear_current();
+        syst.enable_interrupt();
+        syst.enable_counter();
+        // Clearing the counter makes it reload on its next clock: wait for that, so the first
+        // reading is not taken across the reload.
+        while SYST::get_current() == 0 {}
+    }
+
+    /// Counts since [`start`].
+    pub fn now() -> u64 {
+        loop {
+            let wraps = WRAPS.load(Ordering::Acquire);
+            let value = SYST::get_current();
+            if WRAPS.load(Ordering::Acquire) == wraps {
+                return (u64::from(wraps) << 24) | u64::from(0x00FF_FFFF - value);
+            }
+        }
+    }
+
+    #[exception]
+    fn SysTick() {
+        WRAPS.fetch_add(1, Ordering::AcqRel);
+    }
+
+    /// Counts taken by `SLED` `nop`s, minus the counts of an empty measurement: the instructions
+    /// one count stands for is `SLED / result`.
+    pub fn sled_counts() -> (u64, u64) {
+        let t0 = now();
+        let t1 = now();
+        // SAFETY: a sequence of `nop`s touches no memory, registers or flags.
+        unsafe {
+            core::arch::asm!(
+                ".rept 8192",
+                "nop",
+                ".endr",
+                options(nomem, nostack, preserves_flags)
+            )
+        };
+        let t2 = now();
+        (8192, (t2 - t1).saturating_sub(t1 - t0))
+    }
+
+    /// Instructions per SysTick count (rounded), from [`sled_counts`].
+    pub fn instructions_per_count() -> u64 {
+        let (nops, counts) = sled_counts();
+        (nops + counts / 2).checked_div(counts).unwrap_or(1)
+    }
+}
+
+/// Stack high-water mark by painting: fill the unused stack with a pattern, run, then find the
+/// lowest word that changed.
+pub mod stack {
+    const PAINT: u32 = 0x5AA5_C33C;
+    /// How far below the current stack pointer to paint (and so the largest usage measured).
+    const DEPTH: usize = 64 * 1024;
+
+    unsafe extern "C" {
+        static _stack_start: u32;
+        static _stack_end: u32;
+    }
+
+    fn bounds() -> (usize, usize) {
+        let top = &raw const _stack_start as usize;
+        let end = &raw const _stack_end as usize;
+        (end.max(top.saturating_sub(DEPTH)), top)
+    }
+
+    /// Paints from the bottom of the measured region up to just below the current frame.
+    #[inline(never)]
+    pub fn paint() {
+        let (bottom, _) = bounds();
+        let sp = cortex_m::register::msp::read() as usize;
+        let mut p = (bottom + 3) & !3;
+        while p + 256 < sp {
+            // SAFETY: [bottom, sp - 256) is stack memory below every live frame.
+            unsafe { core::ptr::write_volatile(p as *mut u32, PAINT) };
+            p += 4;
+        }
+    }
+
+    /// Bytes of stack ever used since [`paint`] (measured from the top of the stack).
+    pub fn high_water() -> usize {
+        let (bottom, top) = bounds();
+        let mut p = (bottom + 3) & !3;
+        // SAFETY: reads of the stack region, which is always mapped.
+        while p < top && unsafe { core::ptr::read_volatile(p as *const u32) } == PAINT {
+            p += 4;
+        }
+        top - p
+    }
+}
+
+/// Host files through ARM semihosting (`SYS_OPEN`, `SYS_READ`, `SYS_WRITE`).
+pub mod host {
+    use cortex_m_semihosting::{nr, syscall};
+
+    /// An open host file.
+    pub struct File(usize);
+
+    /// Open for reading, binary.
+    pub const READ: usize = nr::open::R_BINARY;
+    /// Open for writing (truncating), binary.
+    pub const WRITE: usize = nr::open::W_TRUNC_BINARY;
+
+    impl File {
+        /// Opens `path` (relative to QEMU's working directory) with `mode`.
+        pub fn open(path: &str, mode: usize) -> Option<Self> {
+            let mut name = [0u8; 128];
+            let bytes = path.as_bytes();
+            name.get_mut(..bytes.len())?.copy_from_slice(bytes);
+            if bytes.len() >= name.len() {
+                return None;
+            }
+            // SAFETY: `name` is NUL-terminated and outlives the call; the length excludes the NUL.
+            let fd = unsafe { syscall!(OPEN, name.as_ptr(), mode, bytes.len()) };
+            if fd as isize == -1 {
+                None
+            } else {
+                Some(Self(fd))
+            }
+        }
+
+        /// Fills `buf` completely; `None` on end of file or error.
+        pub fn read_exact(&self, buf: &mut [u8]) -> Option<()> {
+            let mut done = 0;
+            while done < buf.len() {
+                let rest = &mut buf[done..];
+                // SAFETY: the host writes at most `rest.len()` bytes into `rest`.
+                let not_read = unsafe { syscall!(READ, self.0, rest.as_mut_ptr(), rest.len()) };
+                let read = rest.len().checked_sub(not_read)?;
+                if read == 0 {
+                    return None;
+                }
+                done += read;
+            }
+            Some(())
+        }
+
+        /// Writes all of `buf`.
+        pub fn write_all(&self, buf: &[u8]) -> Option<()> {
+            let mut done = 0;
+            while done < buf.len() {
+                let rest = &buf[done..];
+                // SAFETY: the host reads at most `rest.len()` bytes from `rest`.
+                let not_written = unsafe { syscall!(WRITE, self.0, rest.as_ptr(), rest.len()) };
+                let written = rest.len().checked_sub(not_written)?;
+                if written == 0 {
+                    return None;
+                }
+                done += written;
+            }
+            Some(())
+        }
+    }
+}
+
+/// FNV-1a over the bits of every action, so host and target runs compare with one number.
+pub fn fnv1a(hash: u32, values: &[f32]) -> u32 {
+    values
+        .iter()
+        .flat_map(|v| v.to_bits().to_le_bytes())
+        .fold(hash, |h, b| (h ^ u32::from(b)).wrapping_mul(0x0100_0193))
+}
+
+/// FNV-1a's starting value.
+pub const FNV_OFFSET: u32 = 0x811C_9DC5;

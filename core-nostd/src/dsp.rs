@@ -1,0 +1,111 @@
+//! The crate's only `unsafe`: an int8 dot product on the Armv7E-M DSP instructions (feature `dsp`).
+//!
+//! CMSIS-NN's inner loop, in Rust: four int8 weights and four int8 activations are loaded as one
+//! word each, sign-extended in pairs with `SXTB16` (bytes 0 and 2, then bytes 1 and 3 after a
+//! rotate), and multiplied-accumulated two at a time with `SMLAD`. Pairing the same bytes of
+//! weights and activations means no reordering of either is needed, so the weights file is
+//! identical with or without this feature. Rust exposes these instructions only as unstable
+//! intrinsics, hence inline assembly: each `asm!` block is one register-only instruction
+//! (no memory, no stack, no control flow), which is what the `SAFETY` notes rely on.
+//!
+//! Integer results are exactly those of [`crate::quant::dot`]'s portable loop (the sum cannot
+//! overflow for the dims the format allows, so wrapping `SMLAD` never wraps); only the
+//! instruction count differs. Requires a core with the DSP extension (Cortex-M4, M7, M33 with DSP):
+//! enable the feature only for such targets (e.g. `thumbv7em-none-eabihf`).
+#![allow(unsafe_code)]
+
+use core::arch::asm;
+
+/// Bytes 0 and 2 of `x`, sign-extended to two halfwords.
+#[inline(always)]
+fn sxtb16(x: u32) -> u32 {
+    let r: u32;
+    // SAFETY: one ALU instruction on registers; touches no memory, stack or flags.
+    unsafe {
+        asm!("sxtb16 {r}, {x}", r = lateout(reg) r, x = in(reg) x, options(pure, nomem, nostack, preserves_flags))
+    };
+    r
+}
+
+/// Bytes 1 and 3 of `x`, sign-extended to two halfwords.
+#[inline(always)]
+fn sxtb16_ror8(x: u32) -> u32 {
+    let r: u32;
+    // SAFETY: one ALU instruction on registers; touches no memory, stack or flags.
+    unsafe {
+        asm!("sxtb16 {r}, {x}, ror #8", r = lateout(reg) r, x = in(reg) x, options(pure, nomem, nostack, preserves_flags))
+    };
+    r
+}
+
+/// `acc + a.lo * b.lo + a.hi * b.hi` on signed halfwords.
+#[inline(always)]
+fn smlad(a: u32, b: u32, acc: i32) -> i32 {
+    let r: i32;
+    // SAFETY: one ALU instruction on registers; touches no memory or stack. It may set the
+    // sticky Q flag on overflow, which nothing in this crate reads (and which cannot happen).
+    unsafe {
+        asm!("smlad {r}, {a}, {b}, {acc}", r = lateout(reg) r, a = in(reg) a, b = in(reg) b, acc = in(reg) acc, options(pure, nomem, nostack))
+    };
+    r
+}
+
+#[inline(always)]
+fn word(bytes: &[u8]) -> u32 {
+    u32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]])
+}
+
+#[inline(always)]
+fn word_i8(bytes: &[i8]) -> u32 {
+    u32::from_le_bytes([
+        bytes[0] as u8,
+        bytes[1] as u8,
+        bytes[2] as u8,
+        bytes[3] as u8,
+    ])
+}
+
+/// `sum_k w[k] * x[k]` over the common length of `w` and `x`.
+#[inline(always)]
+pub(crate) fn dot(w: &[u8], x: &[i8]) -> i32 {
+    let mut acc = 0i32;
+    let mut wc = w.chunks_exact(4);
+    let mut xc = x.chunks_exact(4);
+    for (w4, x4) in (&mut wc).zip(&mut xc) {
+        let (wv, xv) = (word(w4), word_i8(x4));
+        acc = smlad(sxtb16(wv), sxtb16(xv), acc);
+        acc = smlad(sxtb16_ror8(wv), sxtb16_ror8(xv), acc);
+    }
+    let tail: i32 = wc
+        .remainder()
+        .iter()
+        .zip(xc.remainder())
+        .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
+        .sum();
+    acc + tail
+}
+
+/// Two rows against one input: `(w0 . x, w1 . x)`, sharing each activation load and extension.
+#[inline(always)]
+pub(crate) fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
+    let (mut a0, mut a1) = (0i32, 0i32);
+    let mut c0 = w0.chunks_exact(4);
+    let mut c1 = w1.chunks_exact(4);
+    let mut xc = x.chunks_exact(4);
+    for ((r0, r1), x4) in (&mut c0).zip(&mut c1).zip(&mut xc) {
+        let xv = word_i8(x4);
+        let (x02, x13) = (sxtb16(xv), sxtb16_ror8(xv));
+        let (u, v) = (word(r0), word(r1));
+        a0 = smlad(sxtb16(u), x02, a0);
+        a0 = smlad(sxtb16_ror8(u), x13, a0);
+        a1 = smlad(sxtb16(v), x02, a1);
+        a1 = smlad(sxtb16_ror8(v), x13, a1);
+    }
+    let scalar = |r: &[u8]| -> i32 {
+        r.iter()
+            .zip(xc.remainder())
+            .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
+            .sum()
+    };
+    (a0 + scalar(c0.remainder()), a1 + scalar(c1.remainder()))
+}

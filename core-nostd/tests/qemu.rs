@@ -1,0 +1,209 @@
+//! Host and Cortex-M4 (QEMU mps2-an386) compute the same actions, bit for bit, over the PIL
+//! protocol. Skipped, with a message, when `qemu-system-arm` or the thumbv7em target is missing.
+//!
+//! Builds `core-nostd/firmware` (binary `pil`, release, its own target folder) around a random
+//! model, serves it under QEMU in a temporary folder holding the two FIFOs, and compares every
+//! response with a [`HostController`] given the same seed and observations.
+#![cfg(all(feature = "std", unix))]
+
+mod common;
+
+use bex_core::pil::{self, ACT_PATH, MAX_FRAME, OBS_PATH, Request, Response};
+use bex_core::{HostController, Mode, Model, Rng};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+fn tool_present(name: &str) -> bool {
+    Command::new(name)
+        .arg("--version")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+fn target_installed() -> bool {
+    let Ok(out) = Command::new("rustc").args(["--print", "sysroot"]).output() else {
+        return false;
+    };
+    let sysroot = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    Path::new(&sysroot)
+        .join("lib/rustlib/thumbv7em-none-eabihf")
+        .is_dir()
+}
+
+fn build_firmware(model: &Path) -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware");
+    let status = Command::new(env!("CARGO"))
+        .args(["build", "--release", "--bin", "pil"])
+        .current_dir(&dir)
+        .env("BEX_MODEL", model)
+        .env("CARGO_TARGET_DIR", dir.join("target"))
+        .env_remove("RUSTFLAGS")
+        .env_remove("CARGO_ENCODED_RUSTFLAGS")
+        .status()
+        .expect("cargo runs");
+    assert!(status.success(), "building the firmware failed");
+    dir.join("target/thumbv7em-none-eabihf/release/pil")
+}
+
+fn send(obs: &mut std::fs::File, request: &Request) {
+    let mut frame = [0u8; MAX_FRAME + 4];
+    let n = pil::encode(request, &mut frame).unwrap();
+    obs.write_all(&frame[..n]).unwrap();
+    obs.flush().unwrap();
+}
+
+#[test]
+fn qemu_and_host_actions_are_bit_identical() {
+    if !tool_present("qemu-system-arm") || !target_installed() {
+        eprintln!(
+            "SKIPPED qemu_and_host_actions_are_bit_identical: needs qemu-system-arm and `rustup target add thumbv7em-none-eabihf`"
+        );
+        return;
+    }
+    let fixture = common::hopper_like(31);
+    let bytes = fixture.bytes();
+    let work = std::env::temp_dir().join(format!("bex-qemu-{}", std::process::id()));
+    std::fs::create_dir_all(&work).unwrap();
+    let model_path = work.join("model.bexq");
+    std::fs::write(&model_path, &bytes).unwrap();
+    let elf = build_firmware(&model_path);
+    for fifo in [OBS_PATH, ACT_PATH] {
+        let _ = std::fs::remove_file(work.join(fifo));
+        assert!(
+            Command::new("mkfifo")
+                .arg(work.join(fifo))
+                .status()
+                .unwrap()
+                .success(),
+            "mkfifo failed"
+        );
+    }
+    let mut qemu = Command::new("qemu-system-arm")
+        .args([
+            "-machine",
+            "mps2-an386",
+            "-cpu",
+            "cortex-m4",
+            "-icount",
+            "shift=0",
+            "-nographic",
+        ])
+        .args(["-semihosting-config", "enable=on,target=native", "-kernel"])
+        .arg(&elf)
+        .current_dir(&work)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("qemu-system-arm starts");
+    // Read-write opens of a FIFO do not block, so a QEMU that dies early cannot hang the test;
+    // the reader thread plus a timeout catches a firmware that stops answering.
+    let open = |name: &str| {
+        std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(work.join(name))
+            .unwrap()
+    };
+    let mut obs_fifo = open(OBS_PATH);
+    let mut act_fifo = open(ACT_PATH);
+    let (tx, rx) = mpsc::channel::<Response>();
+    std::thread::spawn(move || {
+        let mut body = vec![0u8; MAX_FRAME];
+        loop {
+            let mut prefix = [0u8; 4];
+            if act_fifo.read_exact(&mut prefix).is_err() {
+                return;
+            }
+            let len = pil::body_len(prefix).unwrap();
+            act_fifo.read_exact(&mut body[..len]).unwrap();
+            if tx.send(pil::decode(&body[..len]).unwrap()).is_err() {
+                return;
+            }
+        }
+    });
+    let receive = |qemu: &mut std::process::Child| match rx.recv_timeout(Duration::from_secs(60)) {
+        Ok(r) => r,
+        Err(_) => {
+            let _ = qemu.kill();
+            panic!("the firmware did not answer within 60 s");
+        }
+    };
+
+    let seed = 5;
+    send(&mut obs_fifo, &Request::Reset { seed });
+    assert_eq!(
+        receive(&mut qemu),
+        Response::Ready {
+            obs_dim: 11,
+            action_dim: 3
+        }
+    );
+    let mut host = Box::new(HostController::new(Model::from_bytes(&bytes).unwrap(), seed).unwrap());
+    let mut rng = Rng::new(32);
+    let mut instructions = Vec::new();
+    for tick in 0..24 {
+        let mode = if tick % 3 == 0 {
+            Mode::Mean
+        } else {
+            Mode::Bounded
+        };
+        let obs = fixture.observation(&mut rng);
+        send(
+            &mut obs_fifo,
+            &Request::Tick {
+                mode,
+                obs: heapless::Vec::from_slice(&obs).unwrap(),
+            },
+        );
+        let expected = host.act(&obs, mode).unwrap();
+        match receive(&mut qemu) {
+            Response::Action {
+                action,
+                instructions: n,
+            } => {
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&action),
+                    bits(expected),
+                    "tick {tick} ({mode:?}): {action:?} vs host {expected:?}"
+                );
+                instructions.push((mode, n));
+            }
+            other => panic!("tick {tick}: {other:?}"),
+        }
+    }
+    // Errors travel as codes, the same ones the host returns.
+    send(
+        &mut obs_fifo,
+        &Request::Tick {
+            mode: Mode::Mean,
+            obs: heapless::Vec::from_slice(&[0.0; 4]).unwrap(),
+        },
+    );
+    assert_eq!(
+        receive(&mut qemu),
+        Response::Error {
+            code: host.act(&[0.0; 4], Mode::Mean).unwrap_err().code()
+        }
+    );
+    let mut nan = [0.0f32; 11];
+    nan[0] = f32::NAN;
+    send(
+        &mut obs_fifo,
+        &Request::Tick {
+            mode: Mode::Bounded,
+            obs: heapless::Vec::from_slice(&nan).unwrap(),
+        },
+    );
+    assert_eq!(receive(&mut qemu), Response::Error { code: 4 });
+    send(&mut obs_fifo, &Request::Stop);
+    let status = qemu.wait().unwrap();
+    assert!(status.success(), "QEMU exited with {status}");
+    assert!(instructions.iter().all(|&(_, n)| n > 0));
+    eprintln!("instructions per tick on the Cortex-M4: {instructions:?}");
+    let _ = std::fs::remove_dir_all(&work);
+}
