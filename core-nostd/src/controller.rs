@@ -150,6 +150,8 @@ pub struct Controller<
     action_input: [i8; ACTIONS],
     ping: [i8; HIDDEN],
     pong: [i8; HIDDEN],
+    /// Raw dot products of the layer being computed, before requantisation.
+    acc: [i32; HIDDEN],
     mu: [f32; ACTIONS],
     sigma: [f32; ACTIONS],
     /// `tanh(mu)`, the point bounded selection stays close to.
@@ -211,6 +213,7 @@ impl<
             action_input: [0; ACTIONS],
             ping: [0; HIDDEN],
             pong: [0; HIDDEN],
+            acc: [0; HIDDEN],
             mu: [0.0; ACTIONS],
             sigma: [0.0; ACTIONS],
             mean_action: [0.0; ACTIONS],
@@ -294,7 +297,7 @@ impl<
             } else {
                 &x[..width]
             };
-            layer.forward(0, input, &mut y[..out]);
+            layer.forward(0, input, &mut self.acc, &mut y[..out]);
             core::mem::swap(&mut x, &mut y);
             width = out;
         }
@@ -366,12 +369,13 @@ impl<
                     member,
                     &acc[..first_width],
                     &self.action_input[..a],
+                    &mut self.acc,
                     &mut x[..first_width],
                 );
                 let mut width = first_width;
                 for layer in ensemble.hidden.iter().skip(1) {
                     let out = usize::from(layer.out_dim);
-                    layer.forward(member, &x[..width], &mut y[..out]);
+                    layer.forward(member, &x[..width], &mut self.acc, &mut y[..out]);
                     core::mem::swap(&mut x, &mut y);
                     width = out;
                 }

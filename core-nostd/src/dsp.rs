@@ -65,34 +65,48 @@ fn word_i8(bytes: &[i8]) -> u32 {
     ])
 }
 
+/// Splits `s` into its whole words (a multiple of 4 bytes, at most `n`) and the rest up to `n`.
+#[inline(always)]
+fn words<T>(s: &[T], n: usize) -> (&[T], &[T]) {
+    let s = s.get(..n).unwrap_or(s);
+    s.split_at(n & !3)
+}
+
+#[inline(always)]
+fn scalar(w: &[u8], x: &[i8]) -> i32 {
+    w.iter()
+        .zip(x)
+        .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
+        .sum()
+}
+
 /// `sum_k w[k] * x[k]` over the common length of `w` and `x`.
+// The iterators are zipped by value (not `&mut`), which lets LLVM drive the loop with a
+// single counter.
 #[inline(always)]
 pub(crate) fn dot(w: &[u8], x: &[i8]) -> i32 {
+    let n = w.len().min(x.len());
+    let ((wq, wt), (xq, xt)) = (words(w, n), words(x, n));
     let mut acc = 0i32;
-    let mut wc = w.chunks_exact(4);
-    let mut xc = x.chunks_exact(4);
-    for (w4, x4) in (&mut wc).zip(&mut xc) {
+    for (w4, x4) in wq.chunks_exact(4).zip(xq.chunks_exact(4)) {
         let (wv, xv) = (word(w4), word_i8(x4));
         acc = smlad(sxtb16(wv), sxtb16(xv), acc);
         acc = smlad(sxtb16_ror8(wv), sxtb16_ror8(xv), acc);
     }
-    let tail: i32 = wc
-        .remainder()
-        .iter()
-        .zip(xc.remainder())
-        .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
-        .sum();
-    acc + tail
+    acc + scalar(wt, xt)
 }
 
 /// Two rows against one input: `(w0 . x, w1 . x)`, sharing each activation load and extension.
 #[inline(always)]
 pub(crate) fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
+    let n = w0.len().min(w1.len()).min(x.len());
+    let ((q0, t0), (q1, t1), (xq, xt)) = (words(w0, n), words(w1, n), words(x, n));
     let (mut a0, mut a1) = (0i32, 0i32);
-    let mut c0 = w0.chunks_exact(4);
-    let mut c1 = w1.chunks_exact(4);
-    let mut xc = x.chunks_exact(4);
-    for ((r0, r1), x4) in (&mut c0).zip(&mut c1).zip(&mut xc) {
+    for ((r0, r1), x4) in q0
+        .chunks_exact(4)
+        .zip(q1.chunks_exact(4))
+        .zip(xq.chunks_exact(4))
+    {
         let xv = word_i8(x4);
         let (x02, x13) = (sxtb16(xv), sxtb16_ror8(xv));
         let (u, v) = (word(r0), word(r1));
@@ -101,11 +115,5 @@ pub(crate) fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
         a1 = smlad(sxtb16(v), x02, a1);
         a1 = smlad(sxtb16_ror8(v), x13, a1);
     }
-    let scalar = |r: &[u8]| -> i32 {
-        r.iter()
-            .zip(xc.remainder())
-            .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
-            .sum()
-    };
-    (a0 + scalar(c0.remainder()), a1 + scalar(c1.remainder()))
+    (a0 + scalar(t0, xt), a1 + scalar(t1, xt))
 }

@@ -79,66 +79,131 @@ fn rows_dot(
     }
 }
 
+/// `acc[row] = w_row[cols] . x` for `member`'s rows, two rows per [`dot2`] call. Kept free of
+/// per-row bias and requantisation work so the loop stays in registers.
+#[inline(always)]
+fn matvec(
+    weights: &[u8],
+    in_dim: usize,
+    member: usize,
+    out_dim: usize,
+    cols: Range<usize>,
+    x: &[i8],
+    acc: &mut [i32],
+) {
+    let start = member * out_dim * in_dim;
+    let block = weights.get(start..start + out_dim * in_dim).unwrap_or(&[]);
+    let in_dim = in_dim.max(1);
+    let acc = acc.get_mut(..out_dim).unwrap_or(&mut []);
+    let mut pairs = block.chunks_exact(2 * in_dim);
+    let mut acc_pairs = acc.chunks_exact_mut(2);
+    for (pair, a) in (&mut pairs).zip(&mut acc_pairs) {
+        let (r0, r1) = pair.split_at(in_dim);
+        let (s0, s1) = dot2(
+            r0.get(cols.clone()).unwrap_or(&[]),
+            r1.get(cols.clone()).unwrap_or(&[]),
+            x,
+        );
+        a[0] = s0;
+        a[1] = s1;
+    }
+    if let (Some(last), [a]) = (pairs.remainder().get(..in_dim), acc_pairs.into_remainder()) {
+        *a = dot(last.get(cols).unwrap_or(&[]), x);
+    }
+}
+
+/// `member`'s `len` entries of a per-row array of `width`-byte values.
+#[inline(always)]
+fn member_rows(
+    bytes: &[u8],
+    width: usize,
+    member: usize,
+    len: usize,
+) -> core::slice::ChunksExact<'_, u8> {
+    let start = member * len * width;
+    bytes
+        .get(start..start + len * width)
+        .unwrap_or(&[])
+        .chunks_exact(width)
+}
+
+#[inline(always)]
+fn le_i32(b: &[u8]) -> i32 {
+    i32::from_le_bytes([b[0], b[1], b[2], b[3]])
+}
+
 impl QLayer<'_> {
-    /// Requantises one accumulator of `member`'s row `row` to int8, ReLU folded into the clamp.
-    #[inline(always)]
-    fn requantise(&self, index: usize, acc: i32) -> i8 {
-        let zp = i32::from(self.output_zero_point);
-        let multiplier = i32_at(self.multiplier.0, index);
-        let shift = self.shift.get(index).map_or(0, |&s| s as i8);
-        multiply_by_quantized_multiplier(acc, multiplier, shift)
-            .saturating_add(zp)
-            .clamp(zp, 127) as i8
+    fn dims(&self) -> (usize, usize) {
+        (usize::from(self.in_dim), usize::from(self.out_dim))
     }
 
-    /// `out = relu(W_m x + b_m)` in int8, for member `member`.
-    pub(crate) fn forward(&self, member: usize, x: &[i8], out: &mut [i8]) {
-        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
-        let base = member * o;
-        rows_dot(self.weights, i, member, o, 0..i, x, |row, sum| {
-            let index = base + row;
-            if let Some(q) = out.get_mut(row) {
-                *q = self.requantise(index, i32_at(self.bias.0, index).saturating_add(sum));
-            }
-        });
+    /// `out = clamp(zp + MBQM(bias + acc), zp, 127)` per row: requantisation with the ReLU folded
+    /// into the lower clamp. `with_bias` is false when `acc` already holds the bias.
+    fn requantise(&self, member: usize, acc: &[i32], with_bias: bool, out: &mut [i8]) {
+        let o = usize::from(self.out_dim);
+        let zp = i32::from(self.output_zero_point);
+        let biases = member_rows(self.bias.0, 4, member, o);
+        let multipliers = member_rows(self.multiplier.0, 4, member, o);
+        let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
+        for ((((q, &a), b), m), &s) in out
+            .iter_mut()
+            .zip(acc)
+            .zip(biases)
+            .zip(multipliers)
+            .zip(shifts)
+        {
+            let sum = if with_bias {
+                le_i32(b).saturating_add(a)
+            } else {
+                a
+            };
+            *q = multiply_by_quantized_multiplier(sum, le_i32(m), s as i8)
+                .saturating_add(zp)
+                .clamp(zp, 127) as i8;
+        }
+    }
+
+    /// `out = relu(W_m x + b_m)` in int8, for member `member`; `acc` is scratch of `out_dim` values.
+    pub(crate) fn forward(&self, member: usize, x: &[i8], acc: &mut [i32], out: &mut [i8]) {
+        let (i, o) = self.dims();
+        matvec(self.weights, i, member, o, 0..i, x, acc);
+        self.requantise(member, acc, true, out);
     }
 
     /// The part of `member`'s accumulators that depends on the first `x.len()` inputs only:
     /// `acc = b_m + W_m[:, ..k] x` (the state part of the ensemble's first layer, once per tick).
     pub(crate) fn accumulate_head_columns(&self, member: usize, x: &[i8], acc: &mut [i32]) {
-        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
-        let base = member * o;
-        rows_dot(self.weights, i, member, o, 0..x.len(), x, |row, sum| {
-            if let Some(a) = acc.get_mut(row) {
-                *a = i32_at(self.bias.0, base + row).saturating_add(sum);
-            }
-        });
+        let (i, o) = self.dims();
+        matvec(self.weights, i, member, o, 0..x.len(), x, acc);
+        for (a, b) in acc.iter_mut().zip(member_rows(self.bias.0, 4, member, o)) {
+            *a = le_i32(b).saturating_add(*a);
+        }
     }
 
     /// Finishes [`Self::accumulate_head_columns`] with the remaining inputs `x` (the action part,
-    /// per candidate) and requantises: `out = relu(acc + W_m[:, k..] x)`.
+    /// per candidate) and requantises: `out = relu(state_acc + W_m[:, k..] x)`; `acc` is scratch.
     pub(crate) fn forward_tail_columns(
         &self,
         member: usize,
-        acc: &[i32],
+        state_acc: &[i32],
         x: &[i8],
+        acc: &mut [i32],
         out: &mut [i8],
     ) {
-        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
-        let base = member * o;
-        rows_dot(
+        let (i, o) = self.dims();
+        matvec(
             self.weights,
             i,
             member,
             o,
             i.saturating_sub(x.len())..i,
             x,
-            |row, sum| {
-                if let (Some(q), Some(a)) = (out.get_mut(row), acc.get(row)) {
-                    *q = self.requantise(base + row, a.saturating_add(sum));
-                }
-            },
+            acc,
         );
+        for (a, s) in acc.iter_mut().zip(state_acc) {
+            *a = s.saturating_add(*a);
+        }
+        self.requantise(member, acc, false, out);
     }
 }
 

@@ -89,14 +89,19 @@ impl Rng {
         ((u64::from(self.next_u32()) * u64::from(n)) >> 32) as u32
     }
 
-    /// Standard normal sample, by the Box-Muller transform (one uniform pair per sample; the
-    /// cosine branch only, so the state holds no cached spare and [`Rng::state`] is complete).
+    /// Standard normal sample, by Marsaglia's polar method: single-precision `ln` and `sqrt`
+    /// only (no trigonometry, whose `libm` kernels run in double precision, which a Cortex-M4F
+    /// emulates in software). One of each accepted pair is returned, so the state holds no
+    /// cached spare and [`Rng::state`] is complete; a pair is accepted with probability pi/4.
     pub fn normal(&mut self) -> f32 {
-        // 1 - u lies in (0, 1], so the logarithm is finite.
-        let u1 = 1.0 - self.uniform();
-        let u2 = self.uniform();
-        let radius = libm::sqrtf(-2.0 * libm::logf(u1));
-        radius * libm::cosf(core::f32::consts::TAU * u2)
+        loop {
+            let u = 2.0 * self.uniform() - 1.0;
+            let v = 2.0 * self.uniform() - 1.0;
+            let s = u * u + v * v;
+            if s > 0.0 && s < 1.0 {
+                return u * libm::sqrtf(-2.0 * libm::logf(s) / s);
+            }
+        }
     }
 
     /// Fills `out` with independent standard normal samples.
