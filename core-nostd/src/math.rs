@@ -1,10 +1,19 @@
 //! The transcendental functions of a control tick, in one place so the library choice is one line.
 //!
-//! `libm` (a port of musl's correctly-rounded-in-practice routines) is used for `exp`, `tanh`,
-//! `ln` and `sqrt`: it is pure Rust, so host and target compute the same bits. `micromath` was
-//! measured against it on the Cortex-M4 (see the crate README's table) and rejected: its
-//! approximations are several orders of magnitude less accurate for `exp`/`tanh` at a speed
-//! advantage that does not matter next to the int8 layers.
+//! `libm` (Rust's port of musl) is used: it is pure Rust, so host and target compute the same
+//! bits, and on the Cortex-M4 it is both more accurate and, for `exp`, faster than `micromath`.
+//! Measured under QEMU mps2-an386 (`core-nostd/firmware`, binary `mathbench`; max error over
+//! 1000 points against libm's f64 routines, instructions per call including the loop):
+//!
+//! | fn | range | libm error | libm instr | micromath error | micromath instr |
+//! |---|---|---|---|---|---|
+//! | exp | [-20, 2] | 6.1e-8 rel | 71 | 2.4e-3 rel | 101 |
+//! | tanh | [-8, 8] | 5.4e-8 abs | 119 | 1.0e-3 abs (via exp) | 108 |
+//! | ln | [1e-6, 1] | 2.2e-7 abs | 69 | 1.2e-1 abs | 54 |
+//! | sqrt | [1e-3, 30] | 5.6e-8 rel | 62 | 6.0e-2 rel | 23 |
+//!
+//! micromath's few saved instructions on `tanh`/`ln`/`sqrt` are noise next to the int8 layers
+//! (thousands of instructions per tick), while its errors are up to a million times larger.
 
 #[inline]
 pub(crate) fn tanh(x: f32) -> f32 {

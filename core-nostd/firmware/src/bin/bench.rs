@@ -1,4 +1,5 @@
-//! Fixed benchmark: instructions per tick in both modes, the int8 kernel's instructions per MAC,
+//! Fixed benchmark: instructions per tick in both modes, the int8 matrix-vector kernel's
+//! instructions per MAC,
 //! the stack high-water mark and a checksum of every action, printed over semihosting.
 //!
 //! Observations are `Rng::new(OBS_SEED).normal()` per dimension and the controller is seeded
@@ -19,7 +20,20 @@ const OBS_SEED: u64 = 7;
 /// Seed of the controller's PRNG (shared with the host benchmark).
 const CONTROLLER_SEED: u64 = 0;
 /// Repetitions of the kernel measurement.
-const KERNEL_REPS: u32 = 64;
+const KERNEL_REPS: u32 = 4;
+
+/// Pseudo-random int8 weights for the kernel measurement, generated at compile time (in flash).
+static KERNEL_WEIGHTS: [u8; HIDDEN * HIDDEN] = {
+    let mut w = [0u8; HIDDEN * HIDDEN];
+    let mut state = 0x1234_5678u32;
+    let mut i = 0;
+    while i < w.len() {
+        state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        w[i] = (state >> 24) as u8;
+        i += 1;
+    }
+    w
+};
 
 #[entry]
 fn main() -> ! {
@@ -117,27 +131,29 @@ fn main() -> ! {
     }
     hprintln!("bex-bench stack_high_water={}", stack::high_water());
 
-    // The int8 kernel alone: HIDDEN-long dot products over one weight row per output.
-    let mut weights = [0u8; HIDDEN];
+    // The int8 kernel alone: a HIDDEN x HIDDEN matrix-vector product from flash, two rows per
+    // `dot2` as in the layers, without bias or requantisation.
     let mut activations = [0i8; HIDDEN];
     let mut fill = Rng::new(3);
-    weights.iter_mut().for_each(|w| *w = fill.next_u32() as u8);
     activations
         .iter_mut()
         .for_each(|x| *x = fill.next_u32() as i8);
+    let weights: &[u8] = &KERNEL_WEIGHTS;
     let t0 = counter::now();
     let mut sink = 0i32;
     for _ in 0..KERNEL_REPS {
-        sink = sink.wrapping_add(bex_core::quant::dot(
-            core::hint::black_box(&weights),
-            core::hint::black_box(&activations),
-        ));
+        let x = core::hint::black_box(&activations);
+        for pair in weights.chunks_exact(2 * HIDDEN) {
+            let (r0, r1) = pair.split_at(HIDDEN);
+            let (a, b) = bex_core::quant::dot2(r0, r1, x);
+            sink = sink.wrapping_add(a ^ b);
+        }
     }
     let t1 = counter::now();
     core::hint::black_box(sink);
     hprintln!(
         "bex-bench kernel length={} reps={} instructions={} actions={}",
-        HIDDEN,
+        HIDDEN * HIDDEN,
         KERNEL_REPS,
         (t1 - t0) * per_count,
         ACTIONS
