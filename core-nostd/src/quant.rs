@@ -37,12 +37,19 @@ pub fn rounding_divide_by_pot(x: i32, exponent: u32) -> i32 {
 #[inline(always)]
 pub fn multiply_by_quantized_multiplier(x: i32, multiplier: i32, shift: i8) -> i32 {
     let shift = i32::from(shift);
-    let left = shift.clamp(0, MAX_SHIFT);
-    let right = (-shift).clamp(0, -MIN_SHIFT) as u32;
-    rounding_divide_by_pot(
-        saturating_rounding_doubling_high_mul(x.saturating_mul(1 << left), multiplier),
-        right,
-    )
+    // The writer only emits left shifts for multipliers above 1 (rare), so keep that path off
+    // the common one.
+    let x = if shift > 0 {
+        x.saturating_mul(1 << shift.min(MAX_SHIFT))
+    } else {
+        x
+    };
+    let right = if shift < 0 {
+        (-shift).min(-MIN_SHIFT) as u32
+    } else {
+        0
+    };
+    rounding_divide_by_pot(saturating_rounding_doubling_high_mul(x, multiplier), right)
 }
 
 /// Smallest requantisation shift a weights file may hold.
@@ -82,25 +89,17 @@ pub fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
     }
 }
 
-/// Four independent lanes over chunks of four, so LLVM keeps the multiply-accumulates independent.
+/// A plain multiply-accumulate loop over the common length, which LLVM vectorises on hosts
+/// (the zipped slices are iterated by value so the loop has one trip count).
 #[inline(always)]
 #[cfg_attr(all(feature = "dsp", target_arch = "arm"), allow(dead_code))]
 fn portable_dot(w: &[u8], x: &[i8]) -> i32 {
-    let mut acc = [0i32; 4];
-    let mut wc = w.chunks_exact(4);
-    let mut xc = x.chunks_exact(4);
-    for (w4, x4) in (&mut wc).zip(&mut xc) {
-        for l in 0..4 {
-            acc[l] += i32::from(w4[l] as i8) * i32::from(x4[l]);
-        }
-    }
-    let tail: i32 = wc
-        .remainder()
-        .iter()
-        .zip(xc.remainder())
+    let n = w.len().min(x.len());
+    let (w, x) = (w.get(..n).unwrap_or(&[]), x.get(..n).unwrap_or(&[]));
+    w.iter()
+        .zip(x)
         .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
-        .sum();
-    acc[0] + acc[1] + acc[2] + acc[3] + tail
+        .sum()
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 //! scales on observations from the replay buffer, quantises the actor and the ensemble (int8
 //! weights per row, TFLite multipliers, folded zero points and input affine), serialises the
 //! payload with postcard, frames it with magic, version and CRC, reads it back with
-//! [`Model::from_bytes`] and measures the quantisation error against the f32 reference passes
+//! [`crate::Model::from_bytes`] and measures the quantisation error against the f32 reference passes
 //! ([`QuantReport`]). It must never write a file the reader rejects: `build` checks its own output.
 
 mod float;
