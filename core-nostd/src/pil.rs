@@ -3,14 +3,24 @@
 //! Owns the wire format only; the firmware (`core-nostd/firmware`, binary `pil`) serves it and
 //! firmware-sim's host side drives it. It must never depend on how bytes are transported.
 //!
-//! **Transport.** The firmware runs under QEMU with semihosting
-//! (`qemu-system-arm -machine mps2-an386 -cpu cortex-m4 -icount shift=0 -nographic
-//! -semihosting-config enable=on,target=native -kernel pil.elf`) and opens two host files relative
-//! to QEMU's working directory: [`OBS_PATH`] (`bex-obs.fifo`) for reading requests and
-//! [`ACT_PATH`] (`bex-act.fifo`) for writing responses. Make both FIFOs (`mkfifo`) in QEMU's
-//! working directory before starting it; the firmware opens the request FIFO first, then the
-//! response FIFO (a FIFO open blocks until both ends are open, so open yours in the same order:
-//! obs for writing, then act for reading).
+//! **Transport.** Build the server around a weights file, then run it under QEMU with
+//! semihosting, in a working directory holding the two FIFOs:
+//!
+//! ```text
+//! cd core-nostd/firmware && BEX_MODEL=/abs/model.bexq cargo build --release --bin pil
+//! mkfifo bex-obs.fifo bex-act.fifo          # in QEMU's working directory
+//! qemu-system-arm -machine mps2-an386 -cpu cortex-m4 -icount shift=0 -nographic \
+//!     -semihosting-config enable=on,target=native \
+//!     -kernel core-nostd/firmware/target/thumbv7em-none-eabihf/release/pil
+//! ```
+//!
+//! The firmware opens [`OBS_PATH`] (`bex-obs.fifo`) for reading requests, then [`ACT_PATH`]
+//! (`bex-act.fifo`) for writing responses, both relative to QEMU's working directory. A FIFO open
+//! blocks until both ends are open, so the host opens them in the same order (obs for writing,
+//! then act for reading), or, as `core-nostd/tests/qemu.rs` does, opens both read-write (which
+//! never blocks on Linux) and reads responses with a timeout, so a QEMU that dies cannot hang it.
+//! QEMU's own stdout carries only diagnostics (`bex-pil error: ...`); its exit status is 0 after
+//! `Stop` and non-zero otherwise.
 //!
 //! **Frames.** Each message is a 4-byte little-endian length `L` (`1 <= L <= MAX_FRAME`)
 //! followed by `L` bytes of postcard encoding of a [`Request`] (host -> firmware) or a
