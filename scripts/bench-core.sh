@@ -62,7 +62,7 @@ for r in rows:
         same = 'yes' if m4['checksum'] == host['checksum'] else 'NO'
         print(f"| {r['hidden']} | {r['n']} | {mode} | {instr:,} | {macs:,} | {instr / macs:.2f} | {float(host['us_per_tick']):.1f} | {same} |")
 print()
-print('| hidden | N | .text | .rodata (weights) | .data | .bss | stack high-water | RAM total | dot kernel instructions/MAC |')
+print('| hidden | N | .text | .rodata (model, tables) | .data | .bss | stack high-water | RAM total | matvec kernel instructions/MAC |')
 print('|---:|---:|---:|---:|---:|---:|---:|---:|---:|')
 for r in rows:
     ram = int(r['data']) + int(r['bss']) + r['stack']

@@ -221,3 +221,52 @@ impl QHead<'_> {
         });
     }
 }
+
+#[cfg(all(test, feature = "std"))]
+mod tests {
+    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build};
+    use crate::{Model, Rng, SelectionParams};
+    use std::vec;
+
+    #[test]
+    fn split_first_layer_equals_the_full_layer() {
+        let (d, a) = (7, 3);
+        let mut rng = Rng::new(41);
+        let actor = FloatActor::random(d, &[16], a, &mut rng);
+        let ensemble = FloatEnsemble::random(3, d, &[16, 16], a, &mut rng);
+        let calibration: vec::Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+        let (zeros, ones) = (vec![0.0; d], vec![1.0; d]);
+        let spec = ModelSpec {
+            task: "t",
+            obs_dim: d,
+            action_dim: a,
+            actor: &actor,
+            ensemble: Some(&ensemble),
+            obs_mean: &zeros,
+            obs_std: &ones,
+            delta_mean: &zeros,
+            delta_std: &ones,
+            action_scale: &[1.0; 3],
+            action_bias: &[0.0; 3],
+            selection: SelectionParams::default(),
+            calibration: &calibration,
+        };
+        let bytes = build(&spec).unwrap().bytes;
+        let model = Model::from_bytes(&bytes).unwrap();
+        let e = model.p.ensemble.as_ref().unwrap();
+        let first = &e.hidden[0];
+        for trial in 0..20 {
+            let raw: vec::Vec<f32> = (0..d + a).map(|_| rng.normal()).collect();
+            let mut x = vec![0i8; d + a];
+            super::quantise_input(&e.input, 0, &raw, &mut x);
+            for member in 0..3 {
+                let (mut full, mut split) = ([0i8; 16], [0i8; 16]);
+                let (mut acc, mut state) = ([0i32; 16], [0i32; 16]);
+                first.forward(member, &x, &mut acc, &mut full);
+                first.accumulate_head_columns(member, &x[..d], &mut state);
+                first.forward_tail_columns(member, &state, &x[d..], &mut acc, &mut split);
+                assert_eq!(full, split, "trial {trial}, member {member}");
+            }
+        }
+    }
+}

@@ -46,6 +46,23 @@ fn build_then_read_then_act_round_trips() {
 }
 
 #[test]
+fn authors_rule_runs_from_the_file() {
+    let mut fixture = hopper_like(13);
+    fixture.selection.rule = bex_core::SelectionRule::Authors;
+    let bytes = fixture.bytes();
+    let model = Model::from_bytes(&bytes).unwrap();
+    assert_eq!(model.selection().rule, bex_core::SelectionRule::Authors);
+    let mut c = Box::new(HostController::new(model, 1).unwrap());
+    let mut rng = Rng::new(14);
+    for _ in 0..10 {
+        let action = c
+            .act(&fixture.observation(&mut rng), Mode::Bounded)
+            .unwrap();
+        assert!(action.iter().all(|a| a.is_finite()));
+    }
+}
+
+#[test]
 fn same_seed_and_observations_give_identical_actions() {
     let bytes = hopper_like(2).bytes();
     let run = || {
