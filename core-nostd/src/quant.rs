@@ -37,12 +37,19 @@ pub fn rounding_divide_by_pot(x: i32, exponent: u32) -> i32 {
 #[inline(always)]
 pub fn multiply_by_quantized_multiplier(x: i32, multiplier: i32, shift: i8) -> i32 {
     let shift = i32::from(shift);
-    let left = shift.clamp(0, MAX_SHIFT);
-    let right = (-shift).clamp(0, -MIN_SHIFT) as u32;
-    rounding_divide_by_pot(
-        saturating_rounding_doubling_high_mul(x.saturating_mul(1 << left), multiplier),
-        right,
-    )
+    // The writer only emits left shifts for multipliers above 1 (rare), so keep that path off
+    // the common one.
+    let x = if shift > 0 {
+        x.saturating_mul(1 << shift.min(MAX_SHIFT))
+    } else {
+        x
+    };
+    let right = if shift < 0 {
+        (-shift).min(-MIN_SHIFT) as u32
+    } else {
+        0
+    };
+    rounding_divide_by_pot(saturating_rounding_doubling_high_mul(x, multiplier), right)
 }
 
 /// Smallest requantisation shift a weights file may hold.
@@ -50,28 +57,49 @@ pub const MIN_SHIFT: i32 = -31;
 /// Largest requantisation shift a weights file may hold.
 pub const MAX_SHIFT: i32 = 30;
 
-/// `sum_k w[k] * x[k]` over int8 weights (as stored bytes) and int8 activations, in int32.
+/// `sum_k w[k] * x[k]` over int8 weights (as stored bytes) and int8 activations, in int32,
+/// over the common length of `w` and `x`.
 ///
-/// Written as four independent lanes over chunks of four so LLVM keeps the loads wide and the
-/// multiply-accumulates independent on the Cortex-M4; with at most 65 535 inputs of magnitude
-/// 128 x 128 the sum cannot overflow an i32 (2^30 > 65 535 * 2^14).
+/// With feature `dsp` on an Arm target this is the `SXTB16`/`SMLAD` kernel of `dsp.rs`; otherwise
+/// a portable loop. Both give the same integer: with at most 65 535 inputs of magnitude
+/// 128 x 128 the sum cannot overflow an i32 (65 535 * 2^14 < 2^31).
 #[inline(always)]
 pub fn dot(w: &[u8], x: &[i8]) -> i32 {
-    let mut acc = [0i32; 4];
-    let mut wc = w.chunks_exact(4);
-    let mut xc = x.chunks_exact(4);
-    for (w4, x4) in (&mut wc).zip(&mut xc) {
-        for l in 0..4 {
-            acc[l] += i32::from(w4[l] as i8) * i32::from(x4[l]);
-        }
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    {
+        crate::dsp::dot(w, x)
     }
-    let tail: i32 = wc
-        .remainder()
-        .iter()
-        .zip(xc.remainder())
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    {
+        portable_dot(w, x)
+    }
+}
+
+/// Two weight rows against one input, `(dot(w0, x), dot(w1, x))`; on the DSP kernel each
+/// activation word is loaded and extended once for both rows.
+#[inline(always)]
+pub fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    {
+        crate::dsp::dot2(w0, w1, x)
+    }
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    {
+        (portable_dot(w0, x), portable_dot(w1, x))
+    }
+}
+
+/// A plain multiply-accumulate loop over the common length, which LLVM vectorises on hosts
+/// (the zipped slices are iterated by value so the loop has one trip count).
+#[inline(always)]
+#[cfg_attr(all(feature = "dsp", target_arch = "arm"), allow(dead_code))]
+fn portable_dot(w: &[u8], x: &[i8]) -> i32 {
+    let n = w.len().min(x.len());
+    let (w, x) = (w.get(..n).unwrap_or(&[]), x.get(..n).unwrap_or(&[]));
+    w.iter()
+        .zip(x)
         .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
-        .sum();
-    acc[0] + acc[1] + acc[2] + acc[3] + tail
+        .sum()
 }
 
 #[cfg(test)]
