@@ -1,0 +1,1117 @@
+//! The world-model ensemble Ω = {p_φ^m(s' | s, a)}, m = 1..M (paper, section 3.2).
+//!
+//! Owns: the M member networks, run together as batched matmuls (weights `[M, in, out]`, one `bmm`
+//! per layer for all members), their training on bootstrap minibatches, the input/target
+//! normalisation statistics, the single-member transitions MVE rolls out with, the float export
+//! handed to the quantizer, and checkpoints of all of it (weights, normaliser, optimiser state).
+//!
+//! Every member maps (z-scored s, a in [-1, 1]) to the z-scored state delta (s' - s) and the reward
+//! (raw units). Probabilistic heads (a mean and a bounded log-variance per output, Gaussian negative
+//! log-likelihood, as in PETS and MBPO) are the default; a deterministic MSE head is an option.
+//!
+//! Must never: choose actions (that is `exploration`), read the replay buffer (the caller passes
+//! tensors, one bootstrap minibatch per member), or know about SAC's networks.
+use std::fs::{self, File};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, TchError, Tensor};
+
+/// Which output head the members have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Head {
+    /// Mean and bounded log-variance per output, trained with the Gaussian NLL (PETS, MBPO).
+    Probabilistic,
+    /// Mean only, trained with the mean squared error.
+    Deterministic,
+}
+
+/// Hyper-parameters of the ensemble and its training schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WorldModelConfig {
+    /// M, the number of members. Paper, section 3.2 (Ω_{M=5}).
+    pub members: usize,
+    /// Hidden layer widths, ReLU between layers. [128, 128]: the authors' library
+    /// (UoA-CARES cares_reinforcement_learning, `hidden_size = 128`, two layers); MBPO uses [200; 4].
+    pub hidden: Vec<usize>,
+    /// Output head. Probabilistic: DESIGN.md, after PETS (Chua et al. 2018) and MBPO.
+    pub head: Head,
+    /// Adam learning rate. 1e-3: the authors' library and MBPO.
+    pub lr: f64,
+    /// Transitions in each member's bootstrap minibatch. 256: SB3's SAC batch, as MBPO's model batch.
+    pub batch_size: usize,
+    /// L2 penalty coefficient on the weights, added to the loss as `wd * sum(w^2) / 2` (MBPO's form).
+    /// 0: the authors' library uses none (MBPO uses 2.5e-5 to 1e-4, growing with depth).
+    pub weight_decay: f64,
+    /// Weight of the soft log-variance bound regulariser `sum(max_logvar) - sum(min_logvar)`.
+    /// 0.01: PETS and MBPO.
+    pub logvar_bound_weight: f64,
+    /// Initial learnt upper log-variance bound (normalised units). 0.5: PETS and MBPO.
+    pub init_max_logvar: f64,
+    /// Initial learnt lower log-variance bound (normalised units). -10: PETS and MBPO.
+    pub init_min_logvar: f64,
+    /// Gradient steps on the ensemble per environment step. 1: one update per step, as SAC
+    /// (DESIGN.md); the `paper` preset sets 10 (paper, section 4: G = 10 for every model).
+    pub updates_per_step: usize,
+    /// Environment steps between refreshes of the normalisation statistics from the replay
+    /// buffer. 1000: our choice; MBPO refits its scaler at every model training, every 250 steps.
+    pub normaliser_refresh_every: usize,
+}
+
+impl Default for WorldModelConfig {
+    fn default() -> Self {
+        Self {
+            members: 5,
+            hidden: vec![128, 128],
+            head: Head::Probabilistic,
+            lr: 1e-3,
+            batch_size: 256,
+            weight_decay: 0.0,
+            logvar_bound_weight: 0.01,
+            init_max_logvar: 0.5,
+            init_min_logvar: -10.0,
+            updates_per_step: 1,
+            normaliser_refresh_every: 1000,
+        }
+    }
+}
+
+impl WorldModelConfig {
+    /// MBPO's member architecture: four hidden layers of 200 (Janner et al. 2019, appendix C).
+    pub fn mbpo() -> Self {
+        Self {
+            hidden: vec![200; 4],
+            ..Self::default()
+        }
+    }
+
+    /// Checks every field; the message names the field and the allowed range.
+    pub fn validate(&self) -> Result<(), WorldModelError> {
+        let bad = |msg: &str| Err(WorldModelError::Config(msg.to_string()));
+        if self.members < 2 {
+            return bad(
+                "world_model.members must be at least 2: the uncertainty is a variance across members",
+            );
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return bad("world_model.hidden must list at least one layer width, each at least 1");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("world_model.lr must be a positive number");
+        }
+        if self.batch_size == 0 {
+            return bad("world_model.batch_size must be at least 1");
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return bad("world_model.weight_decay must be zero or positive");
+        }
+        if !(self.logvar_bound_weight.is_finite() && self.logvar_bound_weight >= 0.0) {
+            return bad("world_model.logvar_bound_weight must be zero or positive");
+        }
+        if !(self.init_min_logvar.is_finite()
+            && self.init_max_logvar.is_finite()
+            && self.init_min_logvar < self.init_max_logvar)
+        {
+            return bad("world_model.init_min_logvar must be below world_model.init_max_logvar");
+        }
+        if self.updates_per_step == 0 {
+            return bad("world_model.updates_per_step must be at least 1");
+        }
+        if self.normaliser_refresh_every == 0 {
+            return bad("world_model.normaliser_refresh_every must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// Everything that can go wrong in the ensemble.
+#[derive(Debug, thiserror::Error)]
+pub enum WorldModelError {
+    #[error("invalid world-model config: {0}")]
+    Config(String),
+    #[error("{what} has shape {got:?}, expected {expected:?}")]
+    Shape {
+        what: &'static str,
+        got: Vec<i64>,
+        expected: Vec<i64>,
+    },
+    #[error("{0} contains NaN or infinite values")]
+    NotFinite(&'static str),
+    #[error("the world-model loss became {0}: training diverged")]
+    Diverged(f64),
+    #[error("member {member} does not exist: the ensemble has {members} members")]
+    NoSuchMember { member: usize, members: usize },
+    #[error("world-model checkpoint {path}: {reason}")]
+    Checkpoint { path: PathBuf, reason: String },
+    #[error("world-model checkpoint {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Torch(#[from] TchError),
+}
+
+/// What one `update` measured, averaged over members (normalised units for the delta).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelStats {
+    /// The minimised loss: NLL (or MSE) summed over members, plus regularisers.
+    pub loss: f64,
+    /// Mean squared error of the predicted normalised delta.
+    pub delta_mse: f64,
+    /// Mean squared error of the predicted reward.
+    pub reward_mse: f64,
+}
+
+/// Prediction error of the mean outputs on transitions the caller supplies ("model error").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelError {
+    /// Mean squared error of the normalised delta, averaged over members, samples and dims.
+    pub delta_mse: f64,
+    /// Mean squared error of the reward, averaged over members and samples.
+    pub reward_mse: f64,
+}
+
+/// The ensemble's float weights and normalisation statistics, as the weights-file builder wants them.
+#[derive(Debug, Clone)]
+pub struct ExportedEnsemble {
+    /// Members sliced to the D delta-mean outputs (no reward, no log-variance).
+    pub ensemble: bex_core::export::FloatEnsemble,
+    pub obs_mean: Vec<f32>,
+    pub obs_std: Vec<f32>,
+    pub delta_mean: Vec<f32>,
+    pub delta_std: Vec<f32>,
+}
+
+/// Z-score statistics of observations and state deltas, from the replay buffer.
+#[derive(Debug)]
+struct Normaliser {
+    obs_mean: Tensor,
+    obs_std: Tensor,
+    delta_mean: Tensor,
+    delta_std: Tensor,
+}
+
+/// Adam (Kingma & Ba 2015) over the ensemble's parameters, written out so that its moments can be
+/// checkpointed with the weights (tch's built-in optimisers cannot save their state).
+#[derive(Debug)]
+struct Adam {
+    first_moment: Vec<Tensor>,
+    second_moment: Vec<Tensor>,
+    steps: i64,
+}
+
+const ADAM_BETA1: f64 = 0.9;
+const ADAM_BETA2: f64 = 0.999;
+const ADAM_EPS: f64 = 1e-8;
+/// A statistic's spread below this is treated as a constant dimension and given std 1, so the
+/// z-score neither divides by zero nor blows measurement noise up (MBPO's StandardScaler does the same).
+const MIN_STD: f64 = 1e-6;
+
+/// M world models, run as one batched network.
+#[derive(Debug)]
+pub struct Ensemble {
+    config: WorldModelConfig,
+    obs_dim: usize,
+    action_dim: usize,
+    device: Device,
+    /// Per layer: weight `[M, in, out]` and bias `[M, 1, out]`.
+    weights: Vec<Tensor>,
+    biases: Vec<Tensor>,
+    /// Learnt soft bounds of the log-variance, `[M, 1, D + 1]` (probabilistic head only).
+    max_logvar: Option<Tensor>,
+    min_logvar: Option<Tensor>,
+    normaliser: Normaliser,
+    adam: Adam,
+}
+
+impl Ensemble {
+    /// Fresh members with PyTorch's default `Linear` initialisation, U(-1/sqrt(in), 1/sqrt(in)),
+    /// drawn from tch's global generator (seed it with `tch::manual_seed`). The normaliser starts as
+    /// the identity until the first `refresh_normaliser`.
+    pub fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        config: &WorldModelConfig,
+        device: Device,
+    ) -> Result<Self, WorldModelError> {
+        config.validate()?;
+        if obs_dim == 0 || action_dim == 0 {
+            return Err(WorldModelError::Config(
+                "the observation and action dimensions must be at least 1".into(),
+            ));
+        }
+        let members = config.members as i64;
+        let outputs = (obs_dim + 1) as i64;
+        let head_width = match config.head {
+            Head::Probabilistic => 2 * outputs,
+            Head::Deterministic => outputs,
+        };
+        let mut widths = vec![(obs_dim + action_dim) as i64];
+        widths.extend(config.hidden.iter().map(|&h| h as i64));
+        widths.push(head_width);
+        let opts = (Kind::Float, device);
+        let (mut weights, mut biases) = (Vec::new(), Vec::new());
+        for pair in widths.windows(2) {
+            let bound = 1.0 / (pair[0] as f64).sqrt();
+            let w = Tensor::empty([members, pair[0], pair[1]], opts).uniform_(-bound, bound);
+            let b = Tensor::empty([members, 1, pair[1]], opts).uniform_(-bound, bound);
+            weights.push(w.set_requires_grad(true));
+            biases.push(b.set_requires_grad(true));
+        }
+        let (max_logvar, min_logvar) = match config.head {
+            Head::Probabilistic => (
+                Some(
+                    Tensor::full([members, 1, outputs], config.init_max_logvar, opts)
+                        .set_requires_grad(true),
+                ),
+                Some(
+                    Tensor::full([members, 1, outputs], config.init_min_logvar, opts)
+                        .set_requires_grad(true),
+                ),
+            ),
+            Head::Deterministic => (None, None),
+        };
+        let d = obs_dim as i64;
+        let normaliser = Normaliser {
+            obs_mean: Tensor::zeros([d], opts),
+            obs_std: Tensor::ones([d], opts),
+            delta_mean: Tensor::zeros([d], opts),
+            delta_std: Tensor::ones([d], opts),
+        };
+        let mut ensemble = Self {
+            config: config.clone(),
+            obs_dim,
+            action_dim,
+            device,
+            weights,
+            biases,
+            max_logvar,
+            min_logvar,
+            normaliser,
+            adam: Adam {
+                first_moment: Vec::new(),
+                second_moment: Vec::new(),
+                steps: 0,
+            },
+        };
+        let zeros = ensemble
+            .parameters()
+            .iter()
+            .map(|p| p.zeros_like())
+            .collect::<Vec<_>>();
+        ensemble.adam.second_moment = zeros.iter().map(Tensor::zeros_like).collect();
+        ensemble.adam.first_moment = zeros;
+        Ok(ensemble)
+    }
+
+    pub fn config(&self) -> &WorldModelConfig {
+        &self.config
+    }
+    pub fn members(&self) -> usize {
+        self.config.members
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// One member index, uniformly at random (paper, section 3.2: "a random model was selected").
+    pub fn random_member(&self, rng: &mut bex_core::Rng) -> usize {
+        // Lemire's multiply-shift: uniform enough for M << 2^32 and free of a division.
+        ((u64::from(rng.next_u32()) * self.config.members as u64) >> 32) as usize
+    }
+
+    /// Recomputes the z-score statistics from replay-buffer transitions `obs[N, D]`, `next_obs[N, D]`.
+    pub fn refresh_normaliser(
+        &mut self,
+        obs: &Tensor,
+        next_obs: &Tensor,
+    ) -> Result<(), WorldModelError> {
+        let d = self.obs_dim as i64;
+        let n = obs.size().first().copied().unwrap_or(0);
+        if n < 2 {
+            return Err(WorldModelError::Config(
+                "the normaliser needs at least 2 transitions".into(),
+            ));
+        }
+        check_shape("obs", obs, &[n, d])?;
+        check_shape("next_obs", next_obs, &[n, d])?;
+        check_finite("obs", obs)?;
+        check_finite("next_obs", next_obs)?;
+        let _guard = tch::no_grad_guard();
+        let obs = obs.to_device(self.device).to_kind(Kind::Float);
+        let delta = next_obs.to_device(self.device).to_kind(Kind::Float) - &obs;
+        let (obs_mean, obs_std) = mean_and_std(&obs);
+        let (delta_mean, delta_std) = mean_and_std(&delta);
+        self.normaliser = Normaliser {
+            obs_mean,
+            obs_std,
+            delta_mean,
+            delta_std,
+        };
+        Ok(())
+    }
+
+    /// One gradient step of all members, member m on its own bootstrap minibatch
+    /// `obs[m]`, `act[m]`, `rew[m]`, `next_obs[m]` (shapes `[M, B, D]`, `[M, B, A]`, `[M, B, 1]`, `[M, B, D]`).
+    pub fn update(
+        &mut self,
+        obs: &Tensor,
+        act: &Tensor,
+        rew: &Tensor,
+        next_obs: &Tensor,
+    ) -> Result<ModelStats, WorldModelError> {
+        let (m, d, a) = (
+            self.config.members as i64,
+            self.obs_dim as i64,
+            self.action_dim as i64,
+        );
+        let b = obs.size().get(1).copied().unwrap_or(0);
+        check_shape("obs", obs, &[m, b, d])?;
+        check_shape("act", act, &[m, b, a])?;
+        check_shape("rew", rew, &[m, b, 1])?;
+        check_shape("next_obs", next_obs, &[m, b, d])?;
+
+        let inputs = self.normalised_inputs(obs, act);
+        let delta = (next_obs.to_device(self.device)
+            - obs.to_device(self.device)
+            - &self.normaliser.delta_mean)
+            / &self.normaliser.delta_std;
+        let targets = Tensor::cat(
+            &[delta, rew.to_device(self.device).to_kind(Kind::Float)],
+            -1,
+        );
+        let (mean, logvar) = self.forward(&inputs);
+        let sq_err = (&mean - &targets).square();
+
+        // Members are independent: sum their per-member mean losses so each member's gradient
+        // does not shrink with M (PETS/MBPO do the same).
+        let fit = match &logvar {
+            Some(logvar) => ((&sq_err * (-logvar).exp()) + logvar).mean_dim(
+                [1i64, 2].as_slice(),
+                false,
+                Kind::Float,
+            ),
+            None => sq_err.mean_dim([1i64, 2].as_slice(), false, Kind::Float),
+        }
+        .sum(Kind::Float);
+        let mut penalties = Vec::new();
+        if let (Some(max), Some(min)) = (&self.max_logvar, &self.min_logvar) {
+            penalties.push(
+                (max.sum(Kind::Float) - min.sum(Kind::Float)) * self.config.logvar_bound_weight,
+            );
+        }
+        if self.config.weight_decay > 0.0 {
+            for w in &self.weights {
+                penalties.push(w.square().sum(Kind::Float) * (0.5 * self.config.weight_decay));
+            }
+        }
+        let loss = penalties.into_iter().fold(fit, |acc, p| acc + p);
+
+        let loss_value = loss.double_value(&[]);
+        if !loss_value.is_finite() {
+            return Err(WorldModelError::Diverged(loss_value));
+        }
+        let params = self.parameters();
+        let grads = Tensor::f_run_backward(&[&loss], &params, false, false)?;
+        self.adam_step(&params, &grads);
+
+        let _guard = tch::no_grad_guard();
+        Ok(ModelStats {
+            loss: loss_value,
+            delta_mse: sq_err.narrow(2, 0, d).mean(Kind::Float).double_value(&[]),
+            reward_mse: sq_err.narrow(2, d, 1).mean(Kind::Float).double_value(&[]),
+        })
+    }
+
+    /// Every member's mean normalised delta for each (obs, act) pair: `obs[B, D]`, `act[B, A]`
+    /// give `[M, B, D]` — the quantity the paper's equation 2 takes the variance of.
+    pub fn predict_delta_normalised(
+        &self,
+        obs: &Tensor,
+        act: &Tensor,
+    ) -> Result<Tensor, WorldModelError> {
+        let (d, a) = (self.obs_dim as i64, self.action_dim as i64);
+        let b = obs.size().first().copied().unwrap_or(0);
+        check_shape("obs", obs, &[b, d])?;
+        check_shape("act", act, &[b, a])?;
+        let _guard = tch::no_grad_guard();
+        let m = self.config.members as i64;
+        let inputs = self
+            .normalised_inputs(&obs.unsqueeze(0), &act.unsqueeze(0))
+            .expand([m, b, d + a], false);
+        let (mean, _) = self.forward(&inputs);
+        Ok(mean.narrow(2, 0, d))
+    }
+
+    /// One model transition in raw units with member `member`: `obs[B, D]`, `act[B, A]` give
+    /// `(next_obs[B, D], reward[B, 1])`. With `sample` the probabilistic head's Gaussian is sampled
+    /// (PETS's trajectory sampling); otherwise, and always for the deterministic head, its mean is used.
+    pub fn step(
+        &self,
+        obs: &Tensor,
+        act: &Tensor,
+        member: usize,
+        sample: bool,
+    ) -> Result<(Tensor, Tensor), WorldModelError> {
+        if member >= self.config.members {
+            return Err(WorldModelError::NoSuchMember {
+                member,
+                members: self.config.members,
+            });
+        }
+        let (d, a) = (self.obs_dim as i64, self.action_dim as i64);
+        let b = obs.size().first().copied().unwrap_or(0);
+        check_shape("obs", obs, &[b, d])?;
+        check_shape("act", act, &[b, a])?;
+        let _guard = tch::no_grad_guard();
+        let obs = obs.to_device(self.device).to_kind(Kind::Float);
+        let inputs = self.normalised_inputs(&obs.unsqueeze(0), &act.unsqueeze(0));
+        let (mean, logvar) = self.forward_member(&inputs, member as i64);
+        let out = match (sample, logvar) {
+            (true, Some(logvar)) => &mean + (logvar * 0.5).exp() * mean.randn_like(),
+            _ => mean,
+        }
+        .squeeze_dim(0);
+        let delta = out.narrow(1, 0, d) * &self.normaliser.delta_std + &self.normaliser.delta_mean;
+        Ok((obs + delta, out.narrow(1, d, 1)))
+    }
+
+    /// The mean over members of their mean transitions, in raw units: `obs[B, D]`, `act[B, A]` to
+    /// `(next_obs[B, D], reward[B, 1])`.
+    pub fn step_mean(
+        &self,
+        obs: &Tensor,
+        act: &Tensor,
+    ) -> Result<(Tensor, Tensor), WorldModelError> {
+        let (d, a) = (self.obs_dim as i64, self.action_dim as i64);
+        let b = obs.size().first().copied().unwrap_or(0);
+        check_shape("obs", obs, &[b, d])?;
+        check_shape("act", act, &[b, a])?;
+        let _guard = tch::no_grad_guard();
+        let m = self.config.members as i64;
+        let obs = obs.to_device(self.device).to_kind(Kind::Float);
+        let inputs = self
+            .normalised_inputs(&obs.unsqueeze(0), &act.unsqueeze(0))
+            .expand([m, b, d + a], false);
+        let (mean, _) = self.forward(&inputs);
+        let out = mean.mean_dim(0, false, Kind::Float);
+        let delta = out.narrow(1, 0, d) * &self.normaliser.delta_std + &self.normaliser.delta_mean;
+        Ok((obs + delta, out.narrow(1, d, 1)))
+    }
+
+    /// Mean squared prediction error of every member's mean outputs on `obs[B, D]`, `act[B, A]`,
+    /// `rew[B, 1]`, `next_obs[B, D]`; a held-out error when the caller passes transitions the
+    /// members have not been trained on (e.g. the latest ones).
+    pub fn model_error(
+        &self,
+        obs: &Tensor,
+        act: &Tensor,
+        rew: &Tensor,
+        next_obs: &Tensor,
+    ) -> Result<ModelError, WorldModelError> {
+        let (d, a) = (self.obs_dim as i64, self.action_dim as i64);
+        let b = obs.size().first().copied().unwrap_or(0);
+        check_shape("obs", obs, &[b, d])?;
+        check_shape("act", act, &[b, a])?;
+        check_shape("rew", rew, &[b, 1])?;
+        check_shape("next_obs", next_obs, &[b, d])?;
+        let _guard = tch::no_grad_guard();
+        let m = self.config.members as i64;
+        let inputs = self
+            .normalised_inputs(&obs.unsqueeze(0), &act.unsqueeze(0))
+            .expand([m, b, d + a], false);
+        let (mean, _) = self.forward(&inputs);
+        let delta = (next_obs.to_device(self.device)
+            - obs.to_device(self.device)
+            - &self.normaliser.delta_mean)
+            / &self.normaliser.delta_std;
+        let delta_err = (mean.narrow(2, 0, d) - delta.unsqueeze(0)).square();
+        let reward_err = (mean.narrow(2, d, 1) - rew.to_device(self.device).unsqueeze(0)).square();
+        Ok(ModelError {
+            delta_mse: delta_err.mean(Kind::Float).double_value(&[]),
+            reward_mse: reward_err.mean(Kind::Float).double_value(&[]),
+        })
+    }
+
+    /// The members as float MLPs for the weights file: each layer's weight row-major `[out][in]`
+    /// (torch `Linear.weight`), the last layer cut to the D delta-mean outputs.
+    pub fn export(&self) -> Result<ExportedEnsemble, WorldModelError> {
+        use bex_core::export::{FloatEnsemble, FloatLayer, FloatMlp};
+        let _guard = tch::no_grad_guard();
+        let last = self.weights.len() - 1;
+        let d = self.obs_dim as i64;
+        let mut members = Vec::with_capacity(self.config.members);
+        for m in 0..self.config.members as i64 {
+            let mut layers = Vec::with_capacity(self.weights.len());
+            for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+                let (mut w, mut b) = (w.get(m), b.get(m).squeeze_dim(0));
+                if i == last {
+                    w = w.narrow(1, 0, d);
+                    b = b.narrow(0, 0, d);
+                }
+                let (in_dim, out_dim) = (w.size()[0] as usize, w.size()[1] as usize);
+                layers.push(FloatLayer {
+                    in_dim,
+                    out_dim,
+                    weights: to_vec(&w.transpose(0, 1))?,
+                    bias: to_vec(&b)?,
+                });
+            }
+            members.push(FloatMlp { layers });
+        }
+        Ok(ExportedEnsemble {
+            ensemble: FloatEnsemble { members },
+            obs_mean: to_vec(&self.normaliser.obs_mean)?,
+            obs_std: to_vec(&self.normaliser.obs_std)?,
+            delta_mean: to_vec(&self.normaliser.delta_mean)?,
+            delta_std: to_vec(&self.normaliser.delta_std)?,
+        })
+    }
+
+    /// Writes weights, normaliser and optimiser state to `path` atomically (temporary file in the
+    /// same folder, fsync, rename), so a crash leaves either the old checkpoint or the new one.
+    pub fn save(&self, path: &Path) -> Result<(), WorldModelError> {
+        let tmp = temporary_sibling(path);
+        let named = self.named_tensors();
+        Tensor::save_multi(&named, &tmp)?;
+        let io = |source| WorldModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
+        fs::rename(&tmp, path).map_err(io)?;
+        if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            File::open(dir).and_then(|f| f.sync_all()).map_err(io)?;
+        }
+        Ok(())
+    }
+
+    /// Restores a checkpoint written by `save` from an ensemble built with the same dimensions and
+    /// config; every tensor is checked for presence and shape before anything is overwritten.
+    pub fn load(&mut self, path: &Path) -> Result<(), WorldModelError> {
+        let fail = |reason: String| WorldModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let loaded = Tensor::load_multi_with_device(path, self.device)
+            .map_err(|e| fail(format!("cannot be read ({e})")))?;
+        let mut restored = Vec::new();
+        for (name, current) in self.named_tensors() {
+            let found = loaded
+                .iter()
+                .find(|(n, _)| *n == name)
+                .ok_or_else(|| fail(format!("has no tensor `{name}`")))?;
+            if found.1.size() != current.size() {
+                return Err(fail(format!(
+                    "tensor `{name}` has shape {:?}, this ensemble expects {:?}: was it saved with another config?",
+                    found.1.size(),
+                    current.size()
+                )));
+            }
+            restored.push(found.1.to_kind(current.kind()));
+        }
+        let _guard = tch::no_grad_guard();
+        for ((_, mut current), saved) in self.named_tensors().into_iter().zip(restored) {
+            current.copy_(&saved);
+        }
+        self.adam.steps = loaded
+            .iter()
+            .find(|(n, _)| n == "adam_steps")
+            .map(|(_, t)| t.int64_value(&[]))
+            .ok_or_else(|| fail("has no tensor `adam_steps`".into()))?;
+        Ok(())
+    }
+
+    fn parameters(&self) -> Vec<Tensor> {
+        let mut params: Vec<Tensor> = Vec::new();
+        for (w, b) in self.weights.iter().zip(&self.biases) {
+            params.push(w.shallow_clone());
+            params.push(b.shallow_clone());
+        }
+        params.extend(self.max_logvar.iter().map(Tensor::shallow_clone));
+        params.extend(self.min_logvar.iter().map(Tensor::shallow_clone));
+        params
+    }
+
+    /// Every tensor of the checkpoint, by name (names avoid '.', which tch's format rewrites).
+    fn named_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut named = Vec::new();
+        for (i, p) in self.parameters().into_iter().enumerate() {
+            named.push((format!("param{i}"), p));
+        }
+        for (i, t) in self.adam.first_moment.iter().enumerate() {
+            named.push((format!("adam_m{i}"), t.shallow_clone()));
+        }
+        for (i, t) in self.adam.second_moment.iter().enumerate() {
+            named.push((format!("adam_v{i}"), t.shallow_clone()));
+        }
+        let n = &self.normaliser;
+        named.push(("obs_mean".into(), n.obs_mean.shallow_clone()));
+        named.push(("obs_std".into(), n.obs_std.shallow_clone()));
+        named.push(("delta_mean".into(), n.delta_mean.shallow_clone()));
+        named.push(("delta_std".into(), n.delta_std.shallow_clone()));
+        named.push(("adam_steps".into(), Tensor::from(self.adam.steps)));
+        named
+    }
+
+    /// Bias-corrected Adam with the L2 penalty already in the loss (MBPO's form, not AdamW).
+    fn adam_step(&mut self, params: &[Tensor], grads: &[Tensor]) {
+        let _guard = tch::no_grad_guard();
+        self.adam.steps += 1;
+        let t = self.adam.steps as f64;
+        let step_size =
+            self.config.lr * (1.0 - ADAM_BETA2.powf(t)).sqrt() / (1.0 - ADAM_BETA1.powf(t));
+        for (((p, g), m), v) in params
+            .iter()
+            .zip(grads)
+            .zip(&mut self.adam.first_moment)
+            .zip(&mut self.adam.second_moment)
+        {
+            let _ = m.lerp_(g, 1.0 - ADAM_BETA1);
+            *v *= ADAM_BETA2;
+            let _ = v.addcmul_(g, &(g * (1.0 - ADAM_BETA2)));
+            let mut p = p.shallow_clone();
+            p -= &*m / (v.sqrt() + ADAM_EPS) * step_size;
+        }
+    }
+
+    /// `cat((s - obs_mean) / obs_std, a)` along the last axis, for any leading shape.
+    fn normalised_inputs(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        let n = &self.normaliser;
+        let obs = (obs.to_device(self.device).to_kind(Kind::Float) - &n.obs_mean) / &n.obs_std;
+        Tensor::cat(&[obs, act.to_device(self.device).to_kind(Kind::Float)], -1)
+    }
+
+    /// All members at once: `inputs[M, B, in]` to means `[M, B, D + 1]` and, for the probabilistic
+    /// head, bounded log-variances of the same shape.
+    fn forward(&self, inputs: &Tensor) -> (Tensor, Option<Tensor>) {
+        let mut x = inputs.shallow_clone();
+        let last = self.weights.len() - 1;
+        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+            x = b.baddbmm(&x, w, 1.0, 1.0);
+            if i < last {
+                x = x.relu();
+            }
+        }
+        self.split_head(x, self.max_logvar.as_ref(), self.min_logvar.as_ref())
+    }
+
+    /// Member `member` alone: `inputs[1, B, in]` to `[1, B, D + 1]` means (and log-variances).
+    fn forward_member(&self, inputs: &Tensor, member: i64) -> (Tensor, Option<Tensor>) {
+        let mut x = inputs.shallow_clone();
+        let last = self.weights.len() - 1;
+        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+            x = b
+                .narrow(0, member, 1)
+                .baddbmm(&x, &w.narrow(0, member, 1), 1.0, 1.0);
+            if i < last {
+                x = x.relu();
+            }
+        }
+        let max = self.max_logvar.as_ref().map(|t| t.narrow(0, member, 1));
+        let min = self.min_logvar.as_ref().map(|t| t.narrow(0, member, 1));
+        self.split_head(x, max.as_ref(), min.as_ref())
+    }
+
+    fn split_head(
+        &self,
+        out: Tensor,
+        max: Option<&Tensor>,
+        min: Option<&Tensor>,
+    ) -> (Tensor, Option<Tensor>) {
+        let outputs = (self.obs_dim + 1) as i64;
+        match (max, min) {
+            (Some(max), Some(min)) => (
+                out.narrow(2, 0, outputs),
+                Some(bounded_logvar(&out.narrow(2, outputs, outputs), max, min)),
+            ),
+            _ => (out, None),
+        }
+    }
+}
+
+/// PETS's soft clamp (Chua et al. 2018, appendix A.1): smooth, so the learnt bounds get gradients;
+/// never below `min`, and above `max` by at most ln(1 + e^(min - max)).
+fn bounded_logvar(raw: &Tensor, max: &Tensor, min: &Tensor) -> Tensor {
+    let upper = max - (max - raw).softplus();
+    min + (upper - min).softplus()
+}
+
+fn mean_and_std(x: &Tensor) -> (Tensor, Tensor) {
+    let mean = x.mean_dim(0, false, Kind::Float);
+    let std = x.std_dim(0, false, false);
+    let constant = std.lt(MIN_STD);
+    let std = std.masked_fill(&constant, 1.0);
+    (mean, std)
+}
+
+fn check_shape(what: &'static str, t: &Tensor, expected: &[i64]) -> Result<(), WorldModelError> {
+    if t.size() == expected && expected.iter().all(|&n| n > 0) {
+        Ok(())
+    } else {
+        Err(WorldModelError::Shape {
+            what,
+            got: t.size(),
+            expected: expected.to_vec(),
+        })
+    }
+}
+
+fn check_finite(what: &'static str, t: &Tensor) -> Result<(), WorldModelError> {
+    if bool::try_from(t.isfinite().all())? {
+        Ok(())
+    } else {
+        Err(WorldModelError::NotFinite(what))
+    }
+}
+
+fn to_vec(t: &Tensor) -> Result<Vec<f32>, WorldModelError> {
+    Ok(Vec::<f32>::try_from(
+        t.contiguous()
+            .view(-1)
+            .to_kind(Kind::Float)
+            .to_device(Device::Cpu),
+    )?)
+}
+
+fn temporary_sibling(path: &Path) -> PathBuf {
+    let mut name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
+    name.push(".tmp");
+    path.with_file_name(name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const D: i64 = 3;
+    const A: i64 = 2;
+
+    fn small_config() -> WorldModelConfig {
+        WorldModelConfig {
+            hidden: vec![32, 32],
+            lr: 3e-3,
+            batch_size: 64,
+            ..WorldModelConfig::default()
+        }
+    }
+
+    /// s' = s + 0.1 (K s + L a), r = c.s + e.a: a known linear system on leading shape `shape`.
+    fn linear_system(obs: &Tensor, act: &Tensor) -> (Tensor, Tensor) {
+        let opts = (Kind::Float, Device::Cpu);
+        let k =
+            Tensor::from_slice(&[0.5f32, -1.0, 0.0, 1.0, 0.2, -0.3, 0.0, 0.7, -0.5]).view([D, D]);
+        let l = Tensor::from_slice(&[1.0f32, 0.0, -0.5, 0.5, 0.0, 1.0]).view([A, D]);
+        let c = Tensor::from_slice(&[1.0f32, -2.0, 0.5]).view([D, 1]);
+        let e = Tensor::from_slice(&[0.3f32, -0.7]).view([A, 1]);
+        let next = obs + (obs.matmul(&k.to_kind(opts.0)) + act.matmul(&l)) * 0.1;
+        let rew = obs.matmul(&c) + act.matmul(&e);
+        (next, rew)
+    }
+
+    fn uniform(shape: &[i64], low: f64, high: f64) -> Tensor {
+        Tensor::empty(shape, (Kind::Float, Device::Cpu)).uniform_(low, high)
+    }
+
+    fn train_on_linear_system(ensemble: &mut Ensemble, steps: usize) -> Option<ModelStats> {
+        let m = ensemble.members() as i64;
+        let obs = uniform(&[4096, D], -1.0, 1.0);
+        let act = uniform(&[4096, A], -1.0, 1.0);
+        let (next, _) = linear_system(&obs, &act);
+        ensemble.refresh_normaliser(&obs, &next).unwrap();
+        let mut stats = None;
+        for _ in 0..steps {
+            // A fresh draw per member stands in for each member's bootstrap minibatch.
+            let obs = uniform(&[m, 64, D], -1.0, 1.0);
+            let act = uniform(&[m, 64, A], -1.0, 1.0);
+            let (next, rew) = linear_system(&obs, &act);
+            stats = Some(ensemble.update(&obs, &act, &rew, &next).unwrap());
+        }
+        stats
+    }
+
+    #[test]
+    fn ensemble_learns_a_linear_system_and_disagrees_more_off_distribution() {
+        tch::manual_seed(0);
+        let mut ensemble =
+            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        let obs = uniform(&[512, D], -1.0, 1.0);
+        let act = uniform(&[512, A], -1.0, 1.0);
+        let (next, rew) = linear_system(&obs, &act);
+        train_on_linear_system(&mut ensemble, 0);
+        let before = ensemble.model_error(&obs, &act, &rew, &next).unwrap();
+        train_on_linear_system(&mut ensemble, 600);
+        let after = ensemble.model_error(&obs, &act, &rew, &next).unwrap();
+        assert!(
+            after.delta_mse < 0.02 && after.delta_mse < before.delta_mse / 20.0,
+            "{before:?} -> {after:?}"
+        );
+        assert!(
+            after.reward_mse < 0.05 && after.reward_mse < before.reward_mse / 20.0,
+            "{before:?} -> {after:?}"
+        );
+
+        let disagreement = |obs: &Tensor| {
+            let pred = ensemble.predict_delta_normalised(obs, &act).unwrap();
+            pred.var_dim(0, false, false)
+                .sum_dim_intlist(1, false, Kind::Float)
+                .mean(Kind::Float)
+                .double_value(&[])
+        };
+        let on = disagreement(&obs);
+        let off = disagreement(&(uniform(&[512, D], -1.0, 1.0) + 6.0));
+        assert!(
+            off > 10.0 * on,
+            "off-distribution uncertainty {off} vs on-distribution {on}"
+        );
+    }
+
+    #[test]
+    fn bounded_logvar_never_leaves_its_learnt_bounds() {
+        let raw = Tensor::from_slice(&[-1e4f32, -20.0, -3.0, 0.0, 3.0, 20.0, 1e4]);
+        let (max, min) = (Tensor::from(0.5f32), Tensor::from(-10.0f32));
+        let bounded = Vec::<f32>::try_from(bounded_logvar(&raw, &max, &min)).unwrap();
+        // The clamp is soft: it can pass max by at most ln(1 + e^(min - max)), here 2.8e-5.
+        let ceiling = 0.5 + (1.0f32 + (-10.5f32).exp()).ln() + 1e-6;
+        assert!(
+            bounded.iter().all(|v| (-10.0..=ceiling).contains(v)),
+            "{bounded:?}"
+        );
+        assert!(
+            bounded.windows(2).all(|w| w[0] <= w[1]),
+            "not monotone: {bounded:?}"
+        );
+        // Well inside the bounds the clamp is close to the identity.
+        assert!((bounded[2] + 3.0).abs() < 0.1, "{bounded:?}");
+    }
+
+    #[test]
+    fn nll_head_learns_the_reward_noise_variance() {
+        tch::manual_seed(1);
+        let config = WorldModelConfig {
+            members: 2,
+            hidden: vec![16],
+            lr: 1e-2,
+            ..WorldModelConfig::default()
+        };
+        let mut ensemble = Ensemble::new(1, 1, &config, Device::Cpu).unwrap();
+        for _ in 0..800 {
+            let obs = uniform(&[2, 256, 1], -1.0, 1.0);
+            let act = uniform(&[2, 256, 1], -1.0, 1.0);
+            // Reward noise of std 0.5 on a zero mean: the NLL optimum is log(0.25).
+            let rew = Tensor::randn([2, 256, 1], (Kind::Float, Device::Cpu)) * 0.5;
+            ensemble.update(&obs, &act, &rew, &obs).unwrap();
+        }
+        let inputs = Tensor::zeros([2, 64, 2], (Kind::Float, Device::Cpu));
+        let (_, logvar) = tch::no_grad(|| ensemble.forward(&inputs));
+        let reward_logvar = logvar
+            .unwrap()
+            .narrow(2, 1, 1)
+            .mean(Kind::Float)
+            .double_value(&[]);
+        assert!(
+            (reward_logvar - 0.25f64.ln()).abs() < 0.25,
+            "learnt log-variance {reward_logvar}"
+        );
+    }
+
+    #[test]
+    fn deterministic_head_trains_with_mse() {
+        tch::manual_seed(2);
+        let config = WorldModelConfig {
+            head: Head::Deterministic,
+            ..small_config()
+        };
+        let mut ensemble = Ensemble::new(D as usize, A as usize, &config, Device::Cpu).unwrap();
+        let first = train_on_linear_system(&mut ensemble, 1).unwrap();
+        let last = train_on_linear_system(&mut ensemble, 300).unwrap();
+        assert!(last.loss < first.loss / 10.0, "{first:?} -> {last:?}");
+        // MSE loss of M members summed = M x the mean squared error over both outputs.
+        let combined = (last.delta_mse * D as f64 + last.reward_mse) / (D + 1) as f64;
+        assert!(
+            (last.loss - 5.0 * combined).abs() < 1e-4 * last.loss.max(1.0),
+            "{last:?}"
+        );
+    }
+
+    #[test]
+    fn normaliser_z_scores_and_gives_constant_dims_unit_std() {
+        let mut ensemble = Ensemble::new(2, 1, &small_config(), Device::Cpu).unwrap();
+        let obs = Tensor::from_slice(&[1.0f32, 7.0, 3.0, 7.0, 5.0, 7.0]).view([3, 2]);
+        let next = &obs + Tensor::from_slice(&[2.0f32, 0.0]);
+        ensemble.refresh_normaliser(&obs, &next).unwrap();
+        let exported = ensemble.export().unwrap();
+        assert_eq!(exported.obs_mean, vec![3.0, 7.0]);
+        let std = (8.0f32 / 3.0).sqrt();
+        assert!(
+            (exported.obs_std[0] - std).abs() < 1e-6 && exported.obs_std[1] == 1.0,
+            "{:?}",
+            exported.obs_std
+        );
+        assert_eq!(exported.delta_mean, vec![2.0, 0.0]);
+        assert_eq!(exported.delta_std, vec![1.0, 1.0]);
+    }
+
+    #[test]
+    fn non_finite_normaliser_input_is_rejected() {
+        let mut ensemble = Ensemble::new(1, 1, &small_config(), Device::Cpu).unwrap();
+        let obs = Tensor::from_slice(&[1.0f32, f32::NAN]).view([2, 1]);
+        let err = ensemble.refresh_normaliser(&obs, &obs).unwrap_err();
+        assert!(matches!(err, WorldModelError::NotFinite("obs")), "{err}");
+    }
+
+    #[test]
+    fn mismatched_shapes_are_rejected() {
+        let mut ensemble =
+            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        let obs = uniform(&[5, 8, D], -1.0, 1.0);
+        let wrong_act = uniform(&[5, 8, A + 1], -1.0, 1.0);
+        let rew = uniform(&[5, 8, 1], -1.0, 1.0);
+        let err = ensemble.update(&obs, &wrong_act, &rew, &obs).unwrap_err();
+        assert!(
+            matches!(err, WorldModelError::Shape { what: "act", .. }),
+            "{err}"
+        );
+        let err = ensemble
+            .step(&obs.get(0), &wrong_act.get(0), 0, false)
+            .unwrap_err();
+        assert!(
+            matches!(err, WorldModelError::Shape { what: "act", .. }),
+            "{err}"
+        );
+        let err = ensemble
+            .step(&obs.get(0), &wrong_act.get(0).narrow(1, 0, A), 5, false)
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                WorldModelError::NoSuchMember {
+                    member: 5,
+                    members: 5
+                }
+            ),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn invalid_config_is_rejected_with_the_field_name() {
+        let config = WorldModelConfig {
+            members: 1,
+            ..WorldModelConfig::default()
+        };
+        let err = Ensemble::new(3, 1, &config, Device::Cpu).unwrap_err();
+        assert!(err.to_string().contains("world_model.members"), "{err}");
+    }
+
+    #[test]
+    fn step_is_the_chosen_members_prediction_in_raw_units() {
+        tch::manual_seed(3);
+        let mut ensemble =
+            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        train_on_linear_system(&mut ensemble, 20);
+        let obs = uniform(&[4, D], -1.0, 1.0);
+        let act = uniform(&[4, A], -1.0, 1.0);
+        let normalised = ensemble.predict_delta_normalised(&obs, &act).unwrap();
+        let n = &ensemble.normaliser;
+        for member in 0..ensemble.members() {
+            let (next, reward) = ensemble.step(&obs, &act, member, false).unwrap();
+            let expected = &obs + normalised.get(member as i64) * &n.delta_std + &n.delta_mean;
+            assert!(
+                next.allclose(&expected, 1e-5, 1e-5, false),
+                "member {member}"
+            );
+            assert_eq!(reward.size(), vec![4, 1]);
+        }
+        let (a, _) = ensemble.step(&obs, &act, 0, false).unwrap();
+        let (b, _) = ensemble.step(&obs, &act, 1, false).unwrap();
+        assert!(!a.allclose(&b, 1e-6, 1e-6, false), "members must differ");
+    }
+
+    #[test]
+    fn export_matches_the_batched_forward_pass() {
+        tch::manual_seed(4);
+        let mut ensemble =
+            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        train_on_linear_system(&mut ensemble, 20);
+        let exported = ensemble.export().unwrap();
+        let obs = [0.3f32, -0.2, 0.9];
+        let act = [0.5f32, -1.0];
+        let input: Vec<f32> = obs
+            .iter()
+            .zip(exported.obs_mean.iter().zip(&exported.obs_std))
+            .map(|(s, (m, sd))| (s - m) / sd)
+            .chain(act)
+            .collect();
+        let float = exported.ensemble.forward(&input);
+        let torch = ensemble
+            .predict_delta_normalised(
+                &Tensor::from_slice(&obs).view([1, D]),
+                &Tensor::from_slice(&act).view([1, A]),
+            )
+            .unwrap();
+        assert_eq!(float.len(), 5);
+        for (m, member) in float.iter().enumerate() {
+            let expected = Vec::<f32>::try_from(torch.get(m as i64).view(-1)).unwrap();
+            assert_eq!(member.len(), D as usize);
+            for (x, y) in member.iter().zip(&expected) {
+                assert!(
+                    (x - y).abs() < 1e-5,
+                    "member {m}: {member:?} vs {expected:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn checkpoint_round_trip_restores_weights_normaliser_and_optimiser() {
+        tch::manual_seed(5);
+        let config = small_config();
+        let mut original = Ensemble::new(D as usize, A as usize, &config, Device::Cpu).unwrap();
+        train_on_linear_system(&mut original, 10);
+        let dir = std::env::temp_dir().join(format!("bex-wm-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("world_model.ot");
+        original.save(&path).unwrap();
+
+        let mut restored = Ensemble::new(D as usize, A as usize, &config, Device::Cpu).unwrap();
+        restored.load(&path).unwrap();
+        let obs = uniform(&[5, 16, D], -1.0, 1.0);
+        let act = uniform(&[5, 16, A], -1.0, 1.0);
+        let (next, rew) = linear_system(&obs, &act);
+        // Identical Adam moments and step counts make the next update identical too.
+        let a = original.update(&obs, &act, &rew, &next).unwrap();
+        let b = restored.update(&obs, &act, &rew, &next).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(
+            original.export().unwrap().ensemble,
+            restored.export().unwrap().ensemble
+        );
+
+        let other = WorldModelConfig {
+            hidden: vec![16, 16],
+            ..config
+        };
+        let mut mismatched = Ensemble::new(D as usize, A as usize, &other, Device::Cpu).unwrap();
+        let err = mismatched.load(&path).unwrap_err();
+        assert!(err.to_string().contains("another config"), "{err}");
+        fs::write(&path, b"not a checkpoint").unwrap();
+        assert!(matches!(
+            restored.load(&path),
+            Err(WorldModelError::Checkpoint { .. })
+        ));
+        fs::remove_dir_all(&dir).unwrap();
+    }
+}
