@@ -138,8 +138,8 @@ impl QLayer<'_> {
     }
 
     /// `out = clamp(zp + MBQM(bias + acc), zp, 127)` per row: requantisation with the ReLU folded
-    /// into the lower clamp. `with_bias` is false when `acc` already holds the bias.
-    fn requantise(&self, member: usize, acc: &[i32], with_bias: bool, out: &mut [i8]) {
+    /// into the lower clamp.
+    fn requantise(&self, member: usize, acc: &[i32], out: &mut [i8]) {
         let o = usize::from(self.out_dim);
         let zp = i32::from(self.output_zero_point);
         let biases = member_rows(self.bias.0, 4, member, o);
@@ -152,12 +152,7 @@ impl QLayer<'_> {
             .zip(multipliers)
             .zip(shifts)
         {
-            let sum = if with_bias {
-                le_i32(b).saturating_add(a)
-            } else {
-                a
-            };
-            *q = multiply_by_quantized_multiplier(sum, le_i32(m), s as i8)
+            *q = multiply_by_quantized_multiplier(le_i32(b).saturating_add(a), le_i32(m), s as i8)
                 .saturating_add(zp)
                 .clamp(zp, 127) as i8;
         }
@@ -167,21 +162,18 @@ impl QLayer<'_> {
     pub(crate) fn forward(&self, member: usize, x: &[i8], acc: &mut [i32], out: &mut [i8]) {
         let (i, o) = self.dims();
         matvec(self.weights, i, member, o, 0..i, x, acc);
-        self.requantise(member, acc, true, out);
+        self.requantise(member, acc, out);
     }
 
-    /// The part of `member`'s accumulators that depends on the first `x.len()` inputs only:
-    /// `acc = b_m + W_m[:, ..k] x` (the state part of the ensemble's first layer, once per tick).
+    /// The part of `member`'s dot products that depends on the first `x.len()` inputs only:
+    /// `acc = W_m[:, ..k] x` (the state part of the ensemble's first layer, once per tick).
     pub(crate) fn accumulate_head_columns(&self, member: usize, x: &[i8], acc: &mut [i32]) {
         let (i, o) = self.dims();
         matvec(self.weights, i, member, o, 0..x.len(), x, acc);
-        for (a, b) in acc.iter_mut().zip(member_rows(self.bias.0, 4, member, o)) {
-            *a = le_i32(b).saturating_add(*a);
-        }
     }
 
     /// Finishes [`Self::accumulate_head_columns`] with the remaining inputs `x` (the action part,
-    /// per candidate) and requantises: `out = relu(state_acc + W_m[:, k..] x)`; `acc` is scratch.
+    /// per candidate) and requantises: `out = relu(b_m + state_acc + W_m[:, k..] x)`; `acc` is scratch.
     pub(crate) fn forward_tail_columns(
         &self,
         member: usize,
@@ -203,7 +195,7 @@ impl QLayer<'_> {
         for (a, s) in acc.iter_mut().zip(state_acc) {
             *a = s.saturating_add(*a);
         }
-        self.requantise(member, acc, false, out);
+        self.requantise(member, acc, out);
     }
 }
 
