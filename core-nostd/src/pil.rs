@@ -74,6 +74,14 @@ pub enum Request {
     },
 }
 
+impl Request {
+    /// A tick request for `obs` (at most [`MAX_VALUES`] values, else [`PilError::TooLong`]).
+    pub fn tick(mode: Mode, obs: &[f32]) -> Result<Self, PilError> {
+        let obs = heapless::Vec::from_slice(obs).map_err(|()| PilError::TooLong)?;
+        Ok(Self::Tick { mode, obs })
+    }
+}
+
 /// Firmware -> host.
 #[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -160,11 +168,7 @@ mod tests {
     #[test]
     fn request_and_response_round_trip_through_frames() {
         let mut buf = [0u8; MAX_FRAME + 4];
-        let obs = heapless::Vec::from_slice(&[1.0, -2.5, 3.25]).unwrap();
-        let request = Request::Tick {
-            mode: Mode::Bounded,
-            obs,
-        };
+        let request = Request::tick(Mode::Bounded, &[1.0, -2.5, 3.25]).unwrap();
         let n = encode(&request, &mut buf).unwrap();
         let len = body_len([buf[0], buf[1], buf[2], buf[3]]).unwrap();
         assert_eq!(len + 4, n);
@@ -189,5 +193,9 @@ mod tests {
         assert_eq!(decode::<Request>(&[1, 0]), Err(PilError::Malformed));
         let mut tiny = [0u8; 3];
         assert_eq!(encode(&Request::Stop, &mut tiny), Err(PilError::TooLong));
+        assert_eq!(
+            Request::tick(Mode::Mean, &[0.0; MAX_VALUES + 1]),
+            Err(PilError::TooLong)
+        );
     }
 }

@@ -152,13 +152,7 @@ fn qemu_and_host_actions_are_bit_identical() {
             Mode::Bounded
         };
         let obs = fixture.observation(&mut rng);
-        send(
-            &mut obs_fifo,
-            &Request::Tick {
-                mode,
-                obs: heapless::Vec::from_slice(&obs).unwrap(),
-            },
-        );
+        send(&mut obs_fifo, &Request::tick(mode, &obs).unwrap());
         let expected = host.act(&obs, mode).unwrap();
         match receive(&mut qemu) {
             Response::Action {
@@ -179,10 +173,7 @@ fn qemu_and_host_actions_are_bit_identical() {
     // Errors travel as codes, the same ones the host returns.
     send(
         &mut obs_fifo,
-        &Request::Tick {
-            mode: Mode::Mean,
-            obs: heapless::Vec::from_slice(&[0.0; 4]).unwrap(),
-        },
+        &Request::tick(Mode::Mean, &[0.0; 4]).unwrap(),
     );
     assert_eq!(
         receive(&mut qemu),
@@ -192,13 +183,7 @@ fn qemu_and_host_actions_are_bit_identical() {
     );
     let mut nan = [0.0f32; 11];
     nan[0] = f32::NAN;
-    send(
-        &mut obs_fifo,
-        &Request::Tick {
-            mode: Mode::Bounded,
-            obs: heapless::Vec::from_slice(&nan).unwrap(),
-        },
-    );
+    send(&mut obs_fifo, &Request::tick(Mode::Bounded, &nan).unwrap());
     assert_eq!(receive(&mut qemu), Response::Error { code: 4 });
     send(&mut obs_fifo, &Request::Stop);
     let status = qemu.wait().unwrap();
