@@ -7,7 +7,8 @@
 //! Everything is pure integer arithmetic with no overflow-dependent behaviour, so the host and
 //! the Cortex-M4 produce identical bits. Nothing here may allocate, panic or use floats.
 
-/// TFLite's `SaturatingRoundingDoublingHighMul`: `round(a * b / 2^31)`, saturating the one
+/// TFLite's `SaturatingRoundingDoublingHighMul`: `a * b / 2^31` rounded to nearest (ties toward
+/// +infinity, as the C++ reference computes it), saturating the one
 /// overflowing case `a = b = i32::MIN`.
 #[inline(always)]
 pub fn saturating_rounding_doubling_high_mul(a: i32, b: i32) -> i32 {
@@ -108,7 +109,8 @@ mod tests {
 
     #[test]
     fn doubling_high_mul_rounds_to_nearest() {
-        // 0.5 (Q31) * 3 = 1.5 -> 2; -1.5 -> -2 (nudge away from zero).
+        // 0.5 (Q31) * 3 = 1.5 -> 2 and -1.5 -> -1: with its +-2^30 nudge and truncating division,
+        // TFLite rounds ties toward +infinity here (and away from zero in RoundingDivideByPOT).
         assert_eq!(saturating_rounding_doubling_high_mul(3, 1 << 30), 2);
         assert_eq!(saturating_rounding_doubling_high_mul(-3, 1 << 30), -1);
         assert_eq!(
