@@ -12,13 +12,12 @@
 /// overflowing case `a = b = i32::MIN`.
 #[inline(always)]
 pub fn saturating_rounding_doubling_high_mul(a: i32, b: i32) -> i32 {
-    if a == i32::MIN && b == i32::MIN {
-        return i32::MAX;
-    }
+    // TFLite computes trunc((ab + nudge) / 2^31) with nudge = 2^30 for ab >= 0 and 1 - 2^30
+    // otherwise; for a negative ab that equals floor((ab + 2^30) / 2^31) too, so one add and an
+    // arithmetic shift give the same value for every input. The only result above i32::MAX is
+    // i32::MIN * i32::MIN's 2^31, which the min saturates as TFLite does.
     let ab = i64::from(a) * i64::from(b);
-    let nudge: i64 = if ab >= 0 { 1 << 30 } else { 1 - (1 << 30) };
-    // i64 division truncates toward zero, as in the C++ reference.
-    ((ab + nudge) / (1i64 << 31)) as i32
+    ((ab + (1 << 30)) >> 31).min(i64::from(i32::MAX)) as i32
 }
 
 /// TFLite's `RoundingDivideByPOT`: `x / 2^exponent` rounded half away from zero, `exponent <= 31`.
@@ -117,6 +116,58 @@ mod tests {
             saturating_rounding_doubling_high_mul(i32::MIN, i32::MIN),
             i32::MAX
         );
+    }
+
+    /// The C++ reference, transcribed literally.
+    fn tflite_srdhm(a: i32, b: i32) -> i32 {
+        if a == i32::MIN && b == i32::MIN {
+            return i32::MAX;
+        }
+        let ab = i64::from(a) * i64::from(b);
+        let nudge: i64 = if ab >= 0 { 1 << 30 } else { 1 - (1 << 30) };
+        ((ab + nudge) / (1i64 << 31)) as i32
+    }
+
+    #[test]
+    fn doubling_high_mul_equals_the_tflite_reference() {
+        let edges = [
+            i32::MIN,
+            i32::MIN + 1,
+            -(1 << 30),
+            -3,
+            -1,
+            0,
+            1,
+            3,
+            1 << 30,
+            i32::MAX - 1,
+            i32::MAX,
+        ];
+        for &a in &edges {
+            for &b in &edges {
+                assert_eq!(
+                    saturating_rounding_doubling_high_mul(a, b),
+                    tflite_srdhm(a, b),
+                    "{a} * {b}"
+                );
+            }
+        }
+        let mut rng = crate::Rng::new(77);
+        for _ in 0..1_000_000 {
+            let (a, b) = (rng.next_u32() as i32, rng.next_u32() as i32);
+            // Also small magnitudes, where exact ties (ab = (2k + 1) 2^30) are common.
+            let (c, d) = (a >> (rng.below(31)), b >> (rng.below(31)));
+            assert_eq!(
+                saturating_rounding_doubling_high_mul(a, b),
+                tflite_srdhm(a, b),
+                "{a} * {b}"
+            );
+            assert_eq!(
+                saturating_rounding_doubling_high_mul(c, d),
+                tflite_srdhm(c, d),
+                "{c} * {d}"
+            );
+        }
     }
 
     #[test]
