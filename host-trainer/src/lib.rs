@@ -1,8 +1,11 @@
 //! bex host side: MuJoCo tasks, SAC with bounded exploration, world-model ensemble, export.
 pub mod cli;
 pub mod config;
-mod float_nets;
+pub mod eval;
+pub mod metrics;
 pub mod nn;
 pub mod replay;
+pub mod run;
 pub mod sac;
 pub mod tasks;
+pub mod train;

@@ -17,6 +17,10 @@ struct Cli {
 enum Command {
     /// Step a task from a given state with given actions and print every step as JSON Lines.
     Rollout(bex::cli::rollout::Args),
+    /// Train one run (SAC, SAC+BE, SAC+QU, SAC+MVE(+BE/+QU)) into runs/<name>.
+    Train(Box<bex::cli::train::Args>),
+    /// Evaluate a trained run's deterministic policy.
+    Eval(bex::cli::eval::Args),
     /// Measure throughput and print it as a table.
     #[command(subcommand)]
     Bench(bex::cli::bench::Bench),
@@ -25,6 +29,8 @@ enum Command {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Rollout(args) => bex::cli::rollout::run(args),
+        Command::Train(args) => bex::cli::train::run(*args),
+        Command::Eval(args) => bex::cli::eval::run(args),
         Command::Bench(bench) => bex::cli::bench::run(bench),
     }
 }

@@ -8,9 +8,9 @@
 use tch::{Device, Kind, Tensor};
 
 use crate::config::Config;
-use crate::float_nets::{FloatActor, FloatLayer, FloatMlp};
 use crate::nn::{self, Adam, Mlp, Rng, ScalarAdam, StackedMlp};
 use crate::replay::Batch;
+use bex_core::export::{FloatActor, FloatLayer, FloatMlp};
 
 /// SB3's `SquashedDiagGaussianDistribution` epsilon inside log(1 - tanh^2 + eps).
 const SQUASH_EPS: f64 = 1e-6;

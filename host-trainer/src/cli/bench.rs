@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 pub enum Bench {
     /// Steps per second of every task next to bare MuJoCo stepping of its model.
     Env(EnvArgs),
+    /// Environment steps per second of each algo's training loop (one update per step).
+    Train(super::bench_train::TrainArgs),
 }
 
 #[derive(clap::Args)]
@@ -31,6 +33,7 @@ pub struct EnvArgs {
 pub fn run(bench: Bench) -> Result<()> {
     match bench {
         Bench::Env(args) => env(args),
+        Bench::Train(args) => super::bench_train::run(args),
     }
 }
 

@@ -1,3 +1,6 @@
 //! One module per `bex` subcommand: argument parsing and user-facing output only.
 pub mod bench;
+pub mod bench_train;
+pub mod eval;
 pub mod rollout;
+pub mod train;

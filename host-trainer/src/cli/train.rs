@@ -1,0 +1,113 @@
+//! `bex train`: resolve the config (defaults < --preset < --config file < flags), open or create
+//! the run directory, train.
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+
+use crate::config::{Config, Overrides, Preset};
+use crate::run::RunDir;
+use crate::train::{self, Options, Outcome, Progress};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Apply a named preset first (`paper`: N = 100, M = 5, H = 2, G = 10 for every model).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
+    /// TOML file with any subset of the config keys (flags override it).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run name; the run lives in <runs-dir>/<name> [default: <task>-<algo>-s<seed>].
+    #[arg(long)]
+    name: Option<String>,
+    /// Folder holding the runs.
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+    /// Continue the run from its last checkpoint (a finished run is left as it is; a missing one
+    /// is started). Config flags, if given, must match the saved config.
+    #[arg(long)]
+    resume: bool,
+    /// Where the networks live: cpu, or cuda where libtorch has CUDA.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Threads for torch's CPU ops.
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+    /// No progress bar; one line per evaluation instead (for logs).
+    #[arg(long)]
+    quiet: bool,
+    /// Exit after this many steps without a final checkpoint, as a kill would (time-boxed jobs;
+    /// start again with --resume).
+    #[arg(long)]
+    stop_after: Option<u64>,
+    #[command(flatten)]
+    overrides: Overrides,
+}
+
+/// The device named on the command line, checked against what libtorch offers.
+pub fn parse_device(name: &str) -> Result<tch::Device> {
+    match name {
+        "cpu" => Ok(tch::Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
+        "cuda" => anyhow::bail!("--device cuda: this libtorch has no usable CUDA device"),
+        other => anyhow::bail!("unknown device `{other}`; use cpu or cuda"),
+    }
+}
+
+/// The effective config of these arguments.
+fn resolve(args: &Args) -> Result<Config> {
+    let mut config = Config::with_preset(args.preset);
+    if let Some(path) = &args.config {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read config file {}", path.display()))?;
+        config = config.merge_toml(&text, &path.display().to_string())?;
+    }
+    args.overrides.clone().apply(&mut config);
+    config.validate()?;
+    crate::tasks::make(&config.task)?;
+    Ok(config)
+}
+
+pub fn run(args: Args) -> Result<()> {
+    anyhow::ensure!(args.threads >= 1, "--threads must be at least 1");
+    let device = parse_device(&args.device)?;
+    train::tune_allocator();
+    tch::set_num_threads(args.threads);
+    tch::set_num_interop_threads(1);
+    let config = resolve(&args)?;
+    let name = args
+        .name
+        .clone()
+        .unwrap_or_else(|| format!("{}-{}-s{}", config.task, config.algo, config.seed));
+    let path = args.runs_dir.join(name);
+    let run = if args.resume && path.exists() {
+        let given = (args.preset.is_some() || args.config.is_some() || !args.overrides.is_empty())
+            .then_some(&config);
+        RunDir::open(&path, given)?
+    } else {
+        RunDir::create(&path, &config)?
+    };
+    let progress = if args.quiet {
+        Progress::Lines
+    } else {
+        Progress::Bar
+    };
+    let options = Options {
+        device,
+        progress,
+        stop_after: args.stop_after,
+    };
+    match train::train(&run, &options)? {
+        Outcome::Finished { step, last_eval } => {
+            let eval = last_eval
+                .map(|r| format!(", last evaluation {r:.1}"))
+                .unwrap_or_default();
+            eprintln!("{}: finished {step} steps{eval}", path.display());
+        }
+        Outcome::Stopped { step } => eprintln!(
+            "{}: stopped at step {step}; continue with --resume",
+            path.display()
+        ),
+        Outcome::AlreadyDone => eprintln!("{}: already finished (DONE exists)", path.display()),
+    }
+    Ok(())
+}

@@ -1,0 +1,217 @@
+//! `metrics.csv`: one row per evaluation, the columns `bex plot` and `bex table` read.
+//!
+//! Training-side columns (episode returns, losses, alpha, model loss) are means over the window
+//! since the previous row, empty when the window had none (e.g. losses before learning starts).
+//! This module owns the file format; it never decides when a row is written.
+use std::fs::{File, OpenOptions};
+use std::io::{self, Seek, SeekFrom, Write};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::sac::Losses;
+
+/// One evaluation and the training window that led to it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    /// Environment steps taken so far.
+    pub step: u64,
+    /// Mean undiscounted return of the deterministic policy tanh(mu) over the evaluation episodes.
+    pub eval_return_mean: f64,
+    /// Population standard deviation of those returns.
+    pub eval_return_std: f64,
+    /// Training episodes finished in the window.
+    pub train_episodes: u64,
+    /// Mean return of those episodes.
+    pub train_return_mean: Option<f64>,
+    /// Mean critic loss over the window's gradient steps.
+    pub critic_loss: Option<f64>,
+    /// Mean actor loss.
+    pub actor_loss: Option<f64>,
+    /// Mean entropy temperature.
+    pub alpha: Option<f64>,
+    /// Mean temperature loss.
+    pub alpha_loss: Option<f64>,
+    /// Mean world-model training loss (model-based algos only).
+    pub model_loss: Option<f64>,
+    /// Environment steps per second of wall time over the window (evaluation excluded).
+    pub steps_per_s: f64,
+}
+
+/// Running sums since the last row; saved in checkpoints so a resumed run writes the same row.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Window {
+    pub episodes: u64,
+    pub return_sum: f64,
+    pub updates: u64,
+    pub critic: f64,
+    pub actor: f64,
+    pub alpha: f64,
+    pub alpha_loss: f64,
+    pub model_updates: u64,
+    pub model_loss: f64,
+}
+
+impl Window {
+    pub fn add_episode(&mut self, episode_return: f64) {
+        self.episodes += 1;
+        self.return_sum += episode_return;
+    }
+
+    pub fn add_update(&mut self, losses: &Losses) {
+        self.updates += 1;
+        self.critic += losses.critic;
+        self.actor += losses.actor;
+        self.alpha += losses.alpha;
+        self.alpha_loss += losses.alpha_loss;
+    }
+
+    pub fn add_model_update(&mut self, loss: f64) {
+        self.model_updates += 1;
+        self.model_loss += loss;
+    }
+
+    /// Closes the window into a row and starts the next one.
+    pub fn take(&mut self, step: u64, eval_returns: &[f64], steps_per_s: f64) -> Row {
+        let (mean, std) = mean_std(eval_returns);
+        let per = |sum: f64, n: u64| (n > 0).then(|| sum / n as f64);
+        let row = Row {
+            step,
+            eval_return_mean: mean,
+            eval_return_std: std,
+            train_episodes: self.episodes,
+            train_return_mean: per(self.return_sum, self.episodes),
+            critic_loss: per(self.critic, self.updates),
+            actor_loss: per(self.actor, self.updates),
+            alpha: per(self.alpha, self.updates),
+            alpha_loss: per(self.alpha_loss, self.updates),
+            model_loss: per(self.model_loss, self.model_updates),
+            steps_per_s,
+        };
+        *self = Window::default();
+        row
+    }
+}
+
+/// Mean and population standard deviation.
+pub fn mean_std(values: &[f64]) -> (f64, f64) {
+    let n = values.len().max(1) as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt())
+}
+
+/// Appends rows to a run's `metrics.csv`, flushing each so a killed run loses none.
+pub struct MetricsWriter {
+    file: File,
+}
+
+impl MetricsWriter {
+    /// Opens (creating with a header if needed) and cuts the file to `keep_bytes` when given: rows
+    /// written after the checkpoint a run resumes from would otherwise appear twice.
+    pub fn open(path: &Path, keep_bytes: Option<u64>) -> io::Result<Self> {
+        let mut file = OpenOptions::new()
+            .create(true)
+            .read(true)
+            .write(true)
+            .truncate(false)
+            .open(path)?;
+        match keep_bytes {
+            Some(len) => file.set_len(len)?,
+            None => file.set_len(0)?,
+        }
+        file.seek(SeekFrom::End(0))?;
+        let mut writer = Self { file };
+        if writer.bytes_written()? == 0 {
+            let mut csv = csv::Writer::from_writer(Vec::new());
+            csv.write_record(HEADER)?;
+            writer.append(&csv.into_inner().map_err(|e| e.into_error())?)?;
+        }
+        Ok(writer)
+    }
+
+    fn append(&mut self, bytes: &[u8]) -> io::Result<()> {
+        self.file.write_all(bytes)?;
+        self.file.flush()?;
+        self.file.sync_data()
+    }
+
+    pub fn write(&mut self, row: &Row) -> io::Result<()> {
+        let mut csv = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(Vec::new());
+        csv.serialize(row).map_err(io::Error::other)?;
+        let bytes = csv.into_inner().map_err(|e| e.into_error())?;
+        self.append(&bytes)
+    }
+
+    /// Bytes written so far (saved in checkpoints).
+    pub fn bytes_written(&self) -> io::Result<u64> {
+        Ok(self.file.metadata()?.len())
+    }
+}
+
+/// The column names, in order.
+pub const HEADER: [&str; 11] = [
+    "step",
+    "eval_return_mean",
+    "eval_return_std",
+    "train_episodes",
+    "train_return_mean",
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "alpha_loss",
+    "model_loss",
+    "steps_per_s",
+];
+
+/// Reads every row of a `metrics.csv`.
+pub fn read(path: &Path) -> Result<Vec<Row>, csv::Error> {
+    csv::Reader::from_path(path)?.deserialize().collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_round_trip_and_empty_windows_stay_empty() {
+        let dir = std::env::temp_dir().join(format!("bex-metrics-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.csv");
+        let mut writer = MetricsWriter::open(&path, None).unwrap();
+        let mut window = Window::default();
+        let first = window.take(100, &[1.0, 3.0], 50.0);
+        writer.write(&first).unwrap();
+        let kept = writer.bytes_written().unwrap();
+        window.add_episode(10.0);
+        window.add_update(&Losses {
+            critic: 2.0,
+            actor: -1.0,
+            alpha: 0.5,
+            alpha_loss: 0.1,
+        });
+        let second = window.take(200, &[4.0], 60.0);
+        writer.write(&second).unwrap();
+        let rows = read(&path).unwrap();
+        assert_eq!(rows, vec![first.clone(), second.clone()]);
+        assert_eq!(
+            (
+                first.eval_return_mean,
+                first.eval_return_std,
+                first.critic_loss
+            ),
+            (2.0, 1.0, None)
+        );
+        assert_eq!(
+            (second.train_return_mean, second.critic_loss),
+            (Some(10.0), Some(2.0))
+        );
+        // Resuming from a checkpoint taken after the first row drops the second.
+        drop(writer);
+        MetricsWriter::open(&path, Some(kept)).unwrap();
+        assert_eq!(read(&path).unwrap(), vec![first]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

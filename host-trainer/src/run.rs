@@ -1,0 +1,335 @@
+//! A run on disk: `runs/<name>/{config.toml, metrics.csv, checkpoints/, DONE, LOCK}`.
+//!
+//! A run is a pure function of its config (task, algo, seed and every hyper-parameter) into its
+//! own directory, so sweeps (Slurm arrays, process pools) need nothing but the directory: `DONE`
+//! appears only when training finished, and starting a run again with `--resume` continues from its
+//! last checkpoint. `LOCK` is held with `flock` while a process trains, so the OS releases it when
+//! the process dies, and two processes can never write one run.
+//!
+//! This module owns the layout, atomic writes and checkpoint files; it never trains.
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, Write};
+use std::os::fd::AsRawFd;
+use std::path::{Path, PathBuf};
+
+use tch::{Device, Tensor};
+
+use crate::config::{Config, ConfigError};
+use crate::sac::Actor;
+
+/// What can go wrong with a run directory, in one sentence each.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error(
+        "run directory {0} already exists; pass --resume to continue it or choose another --name"
+    )]
+    Exists(PathBuf),
+    #[error("{0} is not a run directory (no config.toml)")]
+    NotARun(PathBuf),
+    #[error("run directory {0} is in use by another process (LOCK is held)")]
+    InUse(PathBuf),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: io::Error },
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error("the config given differs from the one saved in {dir}: {}", differences.join("; "))]
+    ConfigMismatch {
+        dir: PathBuf,
+        differences: Vec<String>,
+    },
+    #[error("checkpoint {path} is corrupt or unreadable: {reason}")]
+    CorruptCheckpoint { path: PathBuf, reason: String },
+    #[error("run {0} has no checkpoint yet")]
+    NoCheckpoint(PathBuf),
+}
+
+fn io_at(path: &Path) -> impl FnOnce(io::Error) -> RunError + '_ {
+    move |source| RunError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
+    let tmp = temporary_sibling(path);
+    let mut file = File::create(&tmp).map_err(io_at(&tmp))?;
+    file.write_all(bytes).map_err(io_at(&tmp))?;
+    file.sync_all().map_err(io_at(&tmp))?;
+    commit(&tmp, path)
+}
+
+fn temporary_sibling(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Renames a fully written, fsynced temporary file into place and fsyncs the directory.
+fn commit(tmp: &Path, path: &Path) -> Result<(), RunError> {
+    fs::rename(tmp, path).map_err(io_at(path))?;
+    if let Some(dir) = path.parent() {
+        File::open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(io_at(dir))?;
+    }
+    Ok(())
+}
+
+/// An open run directory whose lock this process holds.
+pub struct RunDir {
+    path: PathBuf,
+    _lock: File,
+}
+
+impl RunDir {
+    /// Creates `path` for a new run with `config`; an existing directory is never reused.
+    pub fn create(path: &Path, config: &Config) -> Result<Self, RunError> {
+        if path.exists() {
+            return Err(RunError::Exists(path.to_path_buf()));
+        }
+        fs::create_dir_all(path.join("checkpoints")).map_err(io_at(path))?;
+        let run = Self::lock(path)?;
+        write_atomic(&run.config_path(), config.to_toml().as_bytes())?;
+        Ok(run)
+    }
+
+    /// Opens an existing run, checking that `expected` (when given) is the config it was started with.
+    pub fn open(path: &Path, expected: Option<&Config>) -> Result<Self, RunError> {
+        if !path.join("config.toml").is_file() {
+            return Err(RunError::NotARun(path.to_path_buf()));
+        }
+        let run = Self::lock(path)?;
+        if let Some(expected) = expected {
+            let saved = run.config()?;
+            let differences = saved.differences(expected);
+            if !differences.is_empty() {
+                return Err(RunError::ConfigMismatch {
+                    dir: path.to_path_buf(),
+                    differences,
+                });
+            }
+        }
+        Ok(run)
+    }
+
+    fn lock(path: &Path) -> Result<Self, RunError> {
+        let lock_path = path.join("LOCK");
+        let lock = OpenOptions::new()
+            .create(true)
+            .write(true)
+            .truncate(false)
+            .open(&lock_path)
+            .map_err(io_at(&lock_path))?;
+        // SAFETY: flock on a file descriptor this function owns; no memory is involved.
+        let held = unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+        if held != 0 {
+            return Err(RunError::InUse(path.to_path_buf()));
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            _lock: lock,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn config_path(&self) -> PathBuf {
+        self.path.join("config.toml")
+    }
+
+    pub fn metrics_path(&self) -> PathBuf {
+        self.path.join("metrics.csv")
+    }
+
+    pub fn config(&self) -> Result<Config, RunError> {
+        read_config(&self.path)
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.path.join("DONE").exists()
+    }
+
+    /// Marks the run finished; written last, after the final checkpoint.
+    pub fn mark_done(&self) -> Result<(), RunError> {
+        write_atomic(&self.path.join("DONE"), b"")
+    }
+
+    /// The path a checkpoint at `step` is written to.
+    pub fn checkpoint_path(&self, step: u64) -> PathBuf {
+        self.path
+            .join("checkpoints")
+            .join(format!("step-{step:010}.pt"))
+    }
+
+    /// The newest checkpoint, if any.
+    pub fn latest_checkpoint(&self) -> Result<Option<PathBuf>, RunError> {
+        latest_checkpoint(&self.path)
+    }
+
+    /// Writes a checkpoint atomically, then removes older ones (each holds the whole replay buffer).
+    pub fn save_checkpoint(
+        &self,
+        step: u64,
+        tensors: &[(String, Tensor)],
+    ) -> Result<PathBuf, RunError> {
+        let path = self.checkpoint_path(step);
+        let tmp = temporary_sibling(&path);
+        Tensor::save_multi(tensors, &tmp).map_err(|e| RunError::Io {
+            path: tmp.clone(),
+            source: io::Error::other(e.to_string()),
+        })?;
+        File::open(&tmp)
+            .and_then(|f| f.sync_all())
+            .map_err(io_at(&tmp))?;
+        commit(&tmp, &path)?;
+        for old in checkpoints(&self.path)? {
+            if old != path {
+                fs::remove_file(&old).map_err(io_at(&old))?;
+            }
+        }
+        Ok(path)
+    }
+}
+
+fn read_config(dir: &Path) -> Result<Config, RunError> {
+    let path = dir.join("config.toml");
+    let text = fs::read_to_string(&path).map_err(|_| RunError::NotARun(dir.to_path_buf()))?;
+    Ok(Config::from_toml(&text, &path.display().to_string())?)
+}
+
+fn checkpoints(dir: &Path) -> Result<Vec<PathBuf>, RunError> {
+    let folder = dir.join("checkpoints");
+    let mut found: Vec<PathBuf> = match fs::read_dir(&folder) {
+        Ok(entries) => entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let name = p
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                name.starts_with("step-") && name.ends_with(".pt")
+            })
+            .collect(),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => {
+            return Err(RunError::Io {
+                path: folder,
+                source: e,
+            });
+        }
+    };
+    found.sort();
+    Ok(found)
+}
+
+fn latest_checkpoint(dir: &Path) -> Result<Option<PathBuf>, RunError> {
+    Ok(checkpoints(dir)?.pop())
+}
+
+/// Named tensors of a checkpoint file.
+pub struct CheckpointFile {
+    path: PathBuf,
+    tensors: Vec<(String, Tensor)>,
+}
+
+impl CheckpointFile {
+    pub fn read(path: &Path, device: Device) -> Result<Self, RunError> {
+        let tensors = Tensor::load_multi_with_device(path, device).map_err(|e| {
+            RunError::CorruptCheckpoint {
+                path: path.to_path_buf(),
+                reason: first_line(&e.to_string()),
+            }
+        })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tensors,
+        })
+    }
+
+    pub fn get(&self, name: &str) -> Option<Tensor> {
+        self.tensors
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, t)| t.shallow_clone())
+    }
+
+    /// A named tensor that must be present.
+    pub fn need(&self, name: &str) -> Result<Tensor, RunError> {
+        self.get(name)
+            .ok_or_else(|| self.corrupt(format!("missing tensor `{name}`")))
+    }
+
+    pub fn corrupt(&self, reason: String) -> RunError {
+        RunError::CorruptCheckpoint {
+            path: self.path.clone(),
+            reason,
+        }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+fn first_line(message: &str) -> String {
+    message.lines().next().unwrap_or("").to_string()
+}
+
+/// Bytes as a tensor, for state that is not a tensor (JSON) inside one checkpoint file.
+pub fn bytes_tensor(bytes: &[u8]) -> Tensor {
+    Tensor::from_slice(bytes)
+}
+
+pub fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>, String> {
+    Vec::<u8>::try_from(t.to_device(Device::Cpu)).map_err(|e| e.to_string())
+}
+
+/// A trained run as `bex eval` and `bex export` need it.
+pub struct LoadedRun {
+    pub config: Config,
+    /// Gymnasium id, e.g. `HalfCheetah-v4`.
+    pub task_id: String,
+    /// Environment steps the checkpoint was taken at.
+    pub step: u64,
+    pub actor: Actor,
+    /// Every observation in the replay buffer, `[len, obs_dim]` (export calibration).
+    pub states: Tensor,
+    /// The checkpoint file, for parts (the world-model ensemble) that restore themselves from it.
+    pub checkpoint: CheckpointFile,
+}
+
+/// Loads the run in `dir` from its latest checkpoint, or from `checkpoint` when given.
+/// Reads only; a run being trained can be loaded (the checkpoint files are written atomically).
+pub fn load_run(dir: &Path, checkpoint: Option<&Path>) -> Result<LoadedRun, RunError> {
+    let config = read_config(dir)?;
+    let path = match checkpoint {
+        Some(p) => p.to_path_buf(),
+        None => latest_checkpoint(dir)?.ok_or_else(|| RunError::NoCheckpoint(dir.to_path_buf()))?,
+    };
+    let file = CheckpointFile::read(&path, Device::Cpu)?;
+    let state = crate::train::CheckpointState::decode(&file)?;
+    let task = crate::tasks::make(&config.task).map_err(|e| file.corrupt(e.to_string()))?;
+    let (obs_dim, action_dim) = (task.info().obs_dim, task.info().action_dim);
+    let mut rng = crate::nn::rng(0, 0);
+    let mut actor = Actor::new(obs_dim, action_dim, &config, &mut rng, Device::Cpu);
+    actor
+        .net
+        .params
+        .load(&file.need("actor")?)
+        .map_err(|e| file.corrupt(format!("`actor`: {e}")))?;
+    let replay = file.need("replay")?;
+    let states = replay.narrow(1, 0, obs_dim as i64);
+    Ok(LoadedRun {
+        task_id: config.task.clone(),
+        step: state.step,
+        config,
+        actor,
+        states,
+        checkpoint: file,
+    })
+}

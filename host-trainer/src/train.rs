@@ -1,0 +1,406 @@
+//! The training loop: act, step the task, store, learn; then the bookkeeping around it.
+//!
+//! [`Trainer::step`] is the algorithm, top to bottom like the paper's loop. [`train`] wraps it with
+//! what a run on disk needs (evaluations into `metrics.csv`, checkpoints, progress, `DONE`) and
+//! keeps those lines out of the algorithm. Checkpoints are taken at the first episode end after
+//! every `checkpoint_every` steps: at an episode boundary the environment holds no state beyond the
+//! next reset, which is seeded from the run's generator, so a resumed run continues exactly.
+use std::time::Instant;
+
+use rand::{Rng as _, RngCore};
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
+
+use crate::config::{Config, Exploration};
+use crate::eval::{self, ActionMap, f32s};
+use crate::metrics::{MetricsWriter, Row, Window};
+use crate::nn::{self, Rng};
+use crate::replay::{ReplayBuffer, Sampler};
+use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor, tensor_bytes};
+use crate::sac::Sac;
+use crate::tasks::{self, Task, TaskError};
+
+/// What can stop training, one sentence each.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Task(#[from] TaskError),
+    #[error(transparent)]
+    Run(#[from] RunError),
+    #[error("{algo} needs the world-model ensemble, which this build does not include yet")]
+    AlgoUnavailable { algo: crate::config::Algo },
+    #[error("non-finite {what} at step {step}: training diverged")]
+    Diverged { what: &'static str, step: u64 },
+}
+
+/// Seeds of independent random streams derived from the run seed.
+mod stream {
+    pub const INIT: u64 = 1;
+    pub const TRAIN: u64 = 2;
+}
+
+/// Everything that evolves during training apart from tensors; saved as JSON in each checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointState {
+    /// Environment steps taken.
+    pub step: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Evaluations written to `metrics.csv`.
+    pub evaluations: u64,
+    /// The step at or after which the next checkpoint is due.
+    pub next_checkpoint: u64,
+    /// The generator behind actions, noise, sampling and resets.
+    pub rng: Rng,
+    pub temperature: crate::sac::Temperature,
+    pub adam_steps: (i64, i64),
+    pub replay_cursor: usize,
+    /// Training metrics since the last row.
+    pub window: Window,
+    /// Length of `metrics.csv` when the checkpoint was taken.
+    pub metrics_bytes: u64,
+}
+
+impl CheckpointState {
+    pub fn decode(file: &CheckpointFile) -> Result<Self, RunError> {
+        let bytes = tensor_bytes(&file.need("state")?).map_err(|e| file.corrupt(e))?;
+        serde_json::from_slice(&bytes).map_err(|e| file.corrupt(format!("state: {e}")))
+    }
+}
+
+/// What one environment step produced, for the bookkeeping.
+pub struct StepOutcome {
+    /// The finished episode's return, when this step ended one.
+    pub episode_return: Option<f64>,
+}
+
+/// The agent, its data and its environment.
+pub struct Trainer {
+    pub config: Config,
+    pub agent: Sac,
+    pub replay: ReplayBuffer,
+    task: Task,
+    action_map: ActionMap,
+    sampler: Sampler,
+    rng: Rng,
+    /// The current observation; `None` between episodes (the next step resets).
+    obs: Option<Vec<f32>>,
+    episode_return: f64,
+    pub step: u64,
+    pub episodes: u64,
+    pub window: Window,
+}
+
+impl Trainer {
+    pub fn new(config: &Config, device: Device) -> Result<Self, TrainError> {
+        if config.algo.uses_model() {
+            return Err(TrainError::AlgoUnavailable { algo: config.algo });
+        }
+        let task = tasks::make(&config.task)?;
+        let info = task.info().clone();
+        let agent = Sac::new(
+            info.obs_dim,
+            info.action_dim,
+            config,
+            &mut nn::rng(config.seed, stream::INIT),
+            device,
+        );
+        // A run never holds more than `steps` transitions: a smaller buffer is the same buffer.
+        let capacity = config.buffer_size.min(config.steps as usize);
+        let replay = ReplayBuffer::new(capacity, info.obs_dim, info.action_dim, device);
+        let sampler = Sampler::new(&replay, config.batch_size);
+        Ok(Self {
+            config: config.clone(),
+            agent,
+            replay,
+            task,
+            action_map: ActionMap::new(&info),
+            sampler,
+            rng: nn::rng(config.seed, stream::TRAIN),
+            obs: None,
+            episode_return: 0.0,
+            step: 0,
+            episodes: 0,
+            window: Window::default(),
+        })
+    }
+
+    /// One environment step and the learning that follows it.
+    pub fn step(&mut self) -> Result<StepOutcome, TrainError> {
+        let config = &self.config;
+        let obs = match self.obs.take() {
+            Some(obs) => obs,
+            None => f32s(&self.task.reset(Some(self.rng.next_u64()))),
+        };
+
+        // 1. Act: uniform random actions until learning starts, then the policy's exploration rule.
+        let action: Vec<f32> = if self.step < config.learning_starts {
+            (0..self.replay.action_dim())
+                .map(|_| self.rng.random_range(-1.0f32..1.0))
+                .collect()
+        } else {
+            match config.algo.exploration() {
+                Exploration::Policy => self.agent.actor.act(&obs, &mut self.rng),
+                Exploration::Bounded | Exploration::QUncertainty => {
+                    return Err(TrainError::AlgoUnavailable { algo: config.algo });
+                }
+            }
+        };
+
+        // 2. Step the task in its own units.
+        let step = self.task.step(&self.action_map.to_env(&action))?;
+        let next_obs = f32s(&step.obs);
+
+        // 3. Store. Only termination cuts the bootstrap; a time-limit truncation is stored as a
+        //    normal transition, so its target still bootstraps from s'.
+        self.replay.push(
+            &obs,
+            &action,
+            step.reward as f32,
+            step.terminated,
+            &next_obs,
+        );
+        self.step += 1;
+        self.episode_return += step.reward;
+
+        // 4. Learn: G gradient steps per environment step once past learning_starts (SB3 trains
+        //    when num_timesteps > learning_starts).
+        if self.step > config.learning_starts {
+            for _ in 0..config.updates_per_step {
+                let batch = self.sampler.sample(&self.replay, &mut self.rng);
+                let losses = self.agent.update(&batch, &mut self.rng);
+                if !losses.critic.is_finite() || !losses.actor.is_finite() {
+                    return Err(TrainError::Diverged {
+                        what: "loss",
+                        step: self.step,
+                    });
+                }
+                self.window.add_update(&losses);
+            }
+        }
+
+        // 5. Episode end: the next step resets.
+        let episode_return = if step.terminated || step.truncated {
+            self.episodes += 1;
+            self.window.add_episode(self.episode_return);
+            Some(std::mem::take(&mut self.episode_return))
+        } else {
+            self.obs = Some(next_obs);
+            None
+        };
+        Ok(StepOutcome { episode_return })
+    }
+
+    /// Whether the trainer sits between episodes (where checkpoints are exact).
+    pub fn between_episodes(&self) -> bool {
+        self.obs.is_none()
+    }
+
+    /// Tensors and state of a checkpoint; only valid between episodes.
+    fn checkpoint(
+        &self,
+        evaluations: u64,
+        next_checkpoint: u64,
+        metrics_bytes: u64,
+    ) -> Vec<(String, Tensor)> {
+        debug_assert!(self.between_episodes());
+        let state = CheckpointState {
+            step: self.step,
+            episodes: self.episodes,
+            evaluations,
+            next_checkpoint,
+            rng: self.rng.clone(),
+            temperature: self.agent.temperature.clone(),
+            adam_steps: self.agent.adam_steps(),
+            replay_cursor: self.replay.cursor(),
+            window: self.window.clone(),
+            metrics_bytes,
+        };
+        let json = serde_json::to_vec(&state).expect("checkpoint state serialises");
+        let mut tensors = self.agent.tensors();
+        tensors.push(("replay".into(), self.replay.rows()));
+        tensors.push(("state".into(), bytes_tensor(&json)));
+        tensors
+    }
+
+    /// Restores a checkpoint written by [`Trainer::checkpoint`] into a freshly made trainer.
+    fn restore(&mut self, file: &CheckpointFile) -> Result<CheckpointState, RunError> {
+        let state = CheckpointState::decode(file)?;
+        let get = |name: &str| file.get(name);
+        self.agent
+            .load(&get, state.adam_steps)
+            .map_err(|e| file.corrupt(e))?;
+        self.agent.temperature = state.temperature.clone();
+        self.replay
+            .restore(&file.need("replay")?, state.replay_cursor)
+            .map_err(|e| file.corrupt(e.to_string()))?;
+        self.rng = state.rng.clone();
+        self.step = state.step;
+        self.episodes = state.episodes;
+        self.window = state.window.clone();
+        self.obs = None;
+        self.episode_return = 0.0;
+        Ok(state)
+    }
+}
+
+/// How `train` reports progress.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Progress {
+    /// An indicatif bar with steps/s, ETA and the latest evaluation.
+    Bar,
+    /// One line per evaluation on stderr (for logs).
+    Lines,
+    /// Nothing (tests).
+    Silent,
+}
+
+/// Options of one training invocation that do not change the result.
+#[derive(Clone, Copy, Debug)]
+pub struct Options {
+    pub device: Device,
+    pub progress: Progress,
+    /// Return after this many steps in this invocation without a final checkpoint, as a kill would.
+    pub stop_after: Option<u64>,
+}
+
+/// How an invocation of [`train`] ended.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Outcome {
+    /// All steps done, `DONE` written; the last evaluation's mean return.
+    Finished { step: u64, last_eval: Option<f64> },
+    /// Stopped by `stop_after` at this step; resume continues from the last checkpoint.
+    Stopped { step: u64 },
+    /// The run had finished before (nothing was done).
+    AlreadyDone,
+}
+
+/// Trains the run in `run` (fresh or resumed from its last checkpoint) to `config.steps`.
+pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
+    if run.is_done() {
+        return Ok(Outcome::AlreadyDone);
+    }
+    let config = run.config()?;
+    let mut trainer = Trainer::new(&config, options.device)?;
+    let mut evaluations = 0;
+    let mut next_checkpoint = config.checkpoint_every;
+    let mut metrics_bytes = None;
+    if let Some(path) = run.latest_checkpoint()? {
+        let file = CheckpointFile::read(&path, options.device)?;
+        let state = trainer.restore(&file)?;
+        evaluations = state.evaluations;
+        next_checkpoint = state.next_checkpoint;
+        metrics_bytes = Some(state.metrics_bytes);
+    }
+    let metrics_path = run.metrics_path();
+    let io = |e| RunError::Io {
+        path: metrics_path.clone(),
+        source: e,
+    };
+    let mut metrics = MetricsWriter::open(&metrics_path, metrics_bytes).map_err(io)?;
+    let mut eval_task = tasks::make(&config.task)?;
+    let bar = progress_bar(options.progress, &config, trainer.step);
+    let mut last_eval = None;
+    let (mut window_start, mut window_step) = (Instant::now(), trainer.step);
+    let started_at = trainer.step;
+
+    while trainer.step < config.steps {
+        if options
+            .stop_after
+            .is_some_and(|n| trainer.step - started_at >= n)
+        {
+            bar.abandon();
+            return Ok(Outcome::Stopped { step: trainer.step });
+        }
+        trainer.step()?;
+        bar.inc(1);
+
+        if trainer.step.is_multiple_of(config.eval_every) {
+            let steps_per_s =
+                (trainer.step - window_step) as f64 / window_start.elapsed().as_secs_f64();
+            let seed = eval::eval_seed(config.seed, evaluations);
+            let returns = eval::evaluate(
+                &trainer.agent.actor,
+                &mut eval_task,
+                config.eval_episodes,
+                seed,
+            )?;
+            let row = trainer.window.take(trainer.step, &returns, steps_per_s);
+            metrics.write(&row).map_err(io)?;
+            evaluations += 1;
+            last_eval = Some(row.eval_return_mean);
+            report(&bar, options.progress, &row);
+            (window_start, window_step) = (Instant::now(), trainer.step);
+        }
+
+        let finished = trainer.step == config.steps;
+        if trainer.between_episodes() && (trainer.step >= next_checkpoint || finished) {
+            next_checkpoint =
+                (trainer.step / config.checkpoint_every + 1) * config.checkpoint_every;
+            let tensors = trainer.checkpoint(
+                evaluations,
+                next_checkpoint,
+                metrics.bytes_written().map_err(io)?,
+            );
+            run.save_checkpoint(trainer.step, &tensors)?;
+        }
+    }
+    if !trainer.between_episodes() {
+        // The last step fell inside an episode; the final checkpoint marks it as ended there.
+        trainer.obs = None;
+        let tensors = trainer.checkpoint(
+            evaluations,
+            next_checkpoint,
+            metrics.bytes_written().map_err(io)?,
+        );
+        run.save_checkpoint(trainer.step, &tensors)?;
+    }
+    run.mark_done()?;
+    bar.finish();
+    Ok(Outcome::Finished {
+        step: trainer.step,
+        last_eval,
+    })
+}
+
+fn progress_bar(progress: Progress, config: &Config, start: u64) -> indicatif::ProgressBar {
+    if progress != Progress::Bar {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(config.steps).with_position(start);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {human_pos}/{human_len} {per_sec} ETA {eta} {msg}",
+        )
+        .expect("the template is valid")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("{} {} s{}", config.task, config.algo, config.seed));
+    bar.reset_eta();
+    bar
+}
+
+fn report(bar: &indicatif::ProgressBar, progress: Progress, row: &Row) {
+    let line = format!(
+        "step {} eval {:.1} ± {:.1}  ({:.0} steps/s)",
+        row.step, row.eval_return_mean, row.eval_return_std, row.steps_per_s
+    );
+    match progress {
+        Progress::Bar => bar.set_message(format!("eval {:.1}", row.eval_return_mean)),
+        Progress::Lines => eprintln!("{line}"),
+        Progress::Silent => {}
+    }
+}
+
+/// Raises glibc's malloc thresholds so the allocator keeps freed tensor buffers instead of
+/// returning them to the OS and faulting fresh pages in on the next update (20-40% of an update
+/// otherwise). Call once at start-up, before threads start.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before other threads allocate.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}

@@ -1,0 +1,130 @@
+//! Runs on disk: a killed and resumed run equals an uninterrupted one; run directories are never
+//! silently reused, never shared, and a corrupt checkpoint is an error, not a panic.
+use std::path::{Path, PathBuf};
+
+use bex::config::{Config, Layers};
+use bex::metrics;
+use bex::run::{RunDir, RunError, load_run};
+use bex::train::{Options, Outcome, Progress, train};
+use tch::Device;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("bex-resume-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn small() -> Config {
+    Config {
+        task: "InvertedPendulum-v4".into(),
+        seed: 11,
+        steps: 1_500,
+        hidden: Layers(vec![32, 32]),
+        batch_size: 64,
+        eval_every: 500,
+        eval_episodes: 2,
+        checkpoint_every: 300,
+        ..Config::default()
+    }
+}
+
+fn options(stop_after: Option<u64>) -> Options {
+    Options {
+        device: Device::Cpu,
+        progress: Progress::Silent,
+        stop_after,
+    }
+}
+
+/// Every metrics column except the wall-clock rate.
+fn curve(dir: &Path) -> Vec<metrics::Row> {
+    metrics::read(&dir.join("metrics.csv"))
+        .unwrap()
+        .into_iter()
+        .map(|row| metrics::Row {
+            steps_per_s: 0.0,
+            ..row
+        })
+        .collect()
+}
+
+#[test]
+fn killed_and_resumed_run_matches_an_uninterrupted_one() {
+    tch::set_num_threads(1);
+    let root = scratch("equal");
+    let config = small();
+
+    let whole = root.join("whole");
+    let run = RunDir::create(&whole, &config).unwrap();
+    assert!(matches!(
+        train(&run, &options(None)).unwrap(),
+        Outcome::Finished { step: 1_500, .. }
+    ));
+    drop(run);
+
+    // Stop mid-way without a final checkpoint (as a kill would), then resume twice over.
+    let killed = root.join("killed");
+    let run = RunDir::create(&killed, &config).unwrap();
+    assert_eq!(
+        train(&run, &options(Some(1_130))).unwrap(),
+        Outcome::Stopped { step: 1_130 }
+    );
+    assert!(!run.is_done());
+    drop(run);
+    let run = RunDir::open(&killed, Some(&config)).unwrap();
+    assert!(matches!(
+        train(&run, &options(None)).unwrap(),
+        Outcome::Finished { step: 1_500, .. }
+    ));
+    assert!(run.is_done());
+    assert_eq!(train(&run, &options(None)).unwrap(), Outcome::AlreadyDone);
+    drop(run);
+
+    let expected = curve(&whole);
+    assert_eq!(expected.len(), 3);
+    assert_eq!(curve(&killed), expected);
+    let (a, b) = (
+        load_run(&whole, None).unwrap(),
+        load_run(&killed, None).unwrap(),
+    );
+    assert_eq!((a.step, b.step), (1_500, 1_500));
+    assert!(a.actor.net.params.flat().equal(b.actor.net.params.flat()));
+    assert_eq!(a.states.size(), [1_500, 4]);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn existing_run_directory_is_never_reused_or_shared() {
+    let root = scratch("guard");
+    let dir = root.join("run");
+    let config = small();
+    let run = RunDir::create(&dir, &config).unwrap();
+    assert!(matches!(
+        RunDir::create(&dir, &config),
+        Err(RunError::Exists(_))
+    ));
+    assert!(matches!(RunDir::open(&dir, None), Err(RunError::InUse(_))));
+    drop(run);
+    let other = Config {
+        gamma: 0.9,
+        ..small()
+    };
+    let err = RunDir::open(&dir, Some(&other)).err().unwrap();
+    assert!(err.to_string().contains("gamma"), "{err}");
+    assert!(RunDir::open(&dir, Some(&config)).is_ok());
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn corrupt_checkpoint_is_a_clear_error() {
+    let root = scratch("corrupt");
+    let dir = root.join("run");
+    let run = RunDir::create(&dir, &small()).unwrap();
+    std::fs::write(run.checkpoint_path(300), b"not a checkpoint").unwrap();
+    let err = train(&run, &options(None)).unwrap_err();
+    assert!(err.to_string().contains("corrupt"), "{err}");
+    assert!(load_run(&dir, None).is_err());
+    assert!(!run.is_done());
+    std::fs::remove_dir_all(&root).unwrap();
+}
