@@ -7,7 +7,7 @@
 use super::TaskError;
 use mujoco_rs::prelude::{MjLogMessage, MjModel, MjtLogLevel, set_log_handler};
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Once;
 
 /// The folder of Gymnasium's XML files: `$BEX_GYM_ASSETS` at run time, else the value baked in at
@@ -19,12 +19,17 @@ fn dir() -> Option<PathBuf> {
 }
 
 pub(super) fn load(file: &str) -> Result<MjModel, TaskError> {
-    let dir = dir().unwrap_or_default();
-    if !dir.join(file).is_file() {
-        return Err(TaskError::MissingAssets { dir });
+    load_from(&dir().unwrap_or_default(), file)
+}
+
+fn load_from(dir: &Path, file: &str) -> Result<MjModel, TaskError> {
+    let path = dir.join(file);
+    if !path.is_file() {
+        return Err(TaskError::MissingAssets {
+            dir: dir.to_owned(),
+        });
     }
     route_mujoco_messages_to_stderr();
-    let path = dir.join(file);
     MjModel::from_xml(&path).map_err(|e| TaskError::Model {
         path,
         reason: e.to_string(),
@@ -57,4 +62,24 @@ fn to_stderr(message: &MjLogMessage) {
         Some(body) if !body.is_empty() => writeln!(stderr, "MuJoCo {level}: {subject}\n{body}"),
         _ => writeln!(stderr, "MuJoCo {level}: {subject}"),
     };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_assets_folder_points_to_the_setup_script() {
+        let error = load_from(Path::new("/nonexistent/gym-assets"), "hopper.xml").unwrap_err();
+        let message = error.to_string();
+        assert!(message.contains("/nonexistent/gym-assets"), "{message}");
+        assert!(message.contains("scripts/setup.sh"), "{message}");
+    }
+
+    #[test]
+    fn loading_half_cheetah_leaves_no_mujoco_log_behind() {
+        // half_cheetah.xml raises MuJoCo's settotalmass deprecation warning on every load.
+        load("half_cheetah.xml").unwrap();
+        assert!(!Path::new("MUJOCO_LOG.TXT").exists());
+    }
 }

@@ -109,9 +109,10 @@ pub(crate) fn clip(x: f64, limit: f64) -> f64 {
     x.clamp(-limit, limit)
 }
 
-/// `np.linalg.norm(xy, ord=2)`, which numpy computes as `sqrt(xy.dot(xy))`.
-pub(crate) fn norm(xy: [f64; 2]) -> f64 {
-    (xy[0] * xy[0] + xy[1] * xy[1]).sqrt()
+/// `np.linalg.norm(xy, ord=2)`: numpy computes `sqrt(xy.dot(xy))`, and OpenBLAS's dot of two
+/// values on an FMA-capable x86-64 is `fma(y, y, x * x)` (verified bit for bit on the fixtures).
+pub(crate) fn norm([x, y]: [f64; 2]) -> f64 {
+    y.mul_add(y, x * x).sqrt()
 }
 
 #[cfg(test)]

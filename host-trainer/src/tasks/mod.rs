@@ -26,6 +26,9 @@ mod inverted_pendulum;
 mod swimmer;
 mod walker2d;
 
+#[cfg(test)]
+mod tests;
+
 use family::{Family, Noise, Version};
 use mujoco_rs::prelude::{MjData, MjModel};
 use rand::SeedableRng;
