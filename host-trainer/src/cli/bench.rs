@@ -3,11 +3,14 @@
 //! `bex bench env` measures every task's steps per second (random actions, resets included, as a
 //! training loop drives it) next to bare MuJoCo stepping (`mj_step` x frame_skip) of the same
 //! model along the same trajectory, so the ratio is the task code's overhead over the physics.
+//! Times are this thread's CPU time, so time the scheduler gives to other processes on a shared
+//! machine does not count; each kind is timed `--repeats` times, alternating, and the fastest
+//! run counts.
 use crate::tasks::{self, BarePhysics, Task};
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[derive(clap::Subcommand)]
 pub enum Bench {
@@ -17,9 +20,12 @@ pub enum Bench {
 
 #[derive(clap::Args)]
 pub struct EnvArgs {
-    /// Task steps to time per task.
-    #[arg(long, default_value_t = 20_000)]
+    /// Task steps per timed run.
+    #[arg(long, default_value_t = 5_000)]
     steps: usize,
+    /// Timed runs of each kind per task; the fastest counts.
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
     /// Only these tasks (Gymnasium ids; repeat the flag); all 14 by default.
     #[arg(long = "task")]
     tasks: Vec<String>,
@@ -44,6 +50,7 @@ struct EnvRow {
 
 fn env(args: EnvArgs) -> Result<()> {
     anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
+    anyhow::ensure!(args.repeats > 0, "--repeats must be at least 1");
     let ids: Vec<String> = if args.tasks.is_empty() {
         tasks::ids().iter().map(|&id| id.to_owned()).collect()
     } else {
@@ -51,7 +58,7 @@ fn env(args: EnvArgs) -> Result<()> {
     };
     let mut rows = Vec::with_capacity(ids.len());
     for id in &ids {
-        rows.push(measure(id, args.steps, args.seed)?);
+        rows.push(measure(id, args.steps, args.repeats, args.seed)?);
         eprint!(".");
     }
     eprintln!();
@@ -79,18 +86,47 @@ struct Episode {
     qvel: Vec<f64>,
 }
 
-fn measure(id: &str, steps: usize, seed: u64) -> Result<EnvRow> {
+fn measure(id: &str, steps: usize, repeats: usize, seed: u64) -> Result<EnvRow> {
     let mut task = tasks::make(id)?;
     let actions = random_actions(&task, steps, seed);
+    let episodes = episodes(&mut task, &actions, seed)?;
+    let mut bare = BarePhysics::new(id)?;
+    let mut task_time = Duration::MAX;
+    let mut bare_time = Duration::MAX;
+    for _ in 0..repeats {
+        task_time = task_time.min(run_task(&mut task, &actions, seed)?);
+        bare_time = bare_time.min(run_bare(&mut bare, &actions, &episodes));
+    }
+    Ok(EnvRow {
+        id: task.info().id,
+        task_rate: steps as f64 / task_time.as_secs_f64(),
+        bare_rate: steps as f64 / bare_time.as_secs_f64(),
+        episodes: episodes.len(),
+    })
+}
 
-    let mut episodes = Vec::new();
-    let start = Instant::now();
+/// Drives the task as a training loop does, resetting when an episode ends; the resets are
+/// seeded, so every run follows the same trajectory.
+fn run_task(task: &mut Task, actions: &[Vec<f32>], seed: u64) -> Result<Duration> {
+    let start = cpu_time();
     task.reset(Some(seed));
-    episodes.push(Episode {
+    for action in actions {
+        let step = task.step(action)?;
+        if step.terminated || step.truncated {
+            task.reset(None);
+        }
+    }
+    Ok(cpu_time() - start)
+}
+
+/// Where and in which state each episode of [`run_task`]'s trajectory starts (untimed).
+fn episodes(task: &mut Task, actions: &[Vec<f32>], seed: u64) -> Result<Vec<Episode>> {
+    task.reset(Some(seed));
+    let mut episodes = vec![Episode {
         first_step: 0,
         qpos: task.qpos().to_vec(),
         qvel: task.qvel().to_vec(),
-    });
+    }];
     for (i, action) in actions.iter().enumerate() {
         let step = task.step(action)?;
         if step.terminated || step.truncated {
@@ -103,26 +139,24 @@ fn measure(id: &str, steps: usize, seed: u64) -> Result<EnvRow> {
             });
         }
     }
-    let task_time = start.elapsed();
+    Ok(episodes)
+}
 
-    // The bare run follows the same trajectory; only its stepping is timed.
-    let mut bare = BarePhysics::new(id)?;
-    let mut bare_time = Duration::ZERO;
+/// Steps the bare physics along the task's trajectory; only the stepping is timed.
+fn run_bare(bare: &mut BarePhysics, actions: &[Vec<f32>], episodes: &[Episode]) -> Duration {
+    let mut time = Duration::ZERO;
     for (k, episode) in episodes.iter().enumerate() {
-        let end = episodes.get(k + 1).map_or(steps, |next| next.first_step);
+        let end = episodes
+            .get(k + 1)
+            .map_or(actions.len(), |next| next.first_step);
         bare.set_state(&episode.qpos, &episode.qvel);
-        let start = Instant::now();
+        let start = cpu_time();
         for action in &actions[episode.first_step..end] {
             bare.step(action);
         }
-        bare_time += start.elapsed();
+        time += cpu_time() - start;
     }
-    Ok(EnvRow {
-        id: task.info().id,
-        task_rate: steps as f64 / task_time.as_secs_f64(),
-        bare_rate: steps as f64 / bare_time.as_secs_f64(),
-        episodes: episodes.len(),
-    })
+    time
 }
 
 /// Uniform random actions within the task's bounds, drawn before timing starts.
@@ -138,4 +172,17 @@ fn random_actions(task: &Task, steps: usize, seed: u64) -> Vec<Vec<f32>> {
                 .collect()
         })
         .collect()
+}
+
+/// CPU time consumed by the calling thread.
+fn cpu_time() -> Duration {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `now` is a valid timespec to write to; CLOCK_THREAD_CPUTIME_ID exists on every
+    // Linux, so the call cannot fail.
+    let status = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) };
+    assert_eq!(status, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID) failed");
+    Duration::new(now.tv_sec as u64, now.tv_nsec as u32)
 }

@@ -227,17 +227,16 @@ impl Task {
             self.rng = Pcg64::seed_from_u64(seed);
         }
         let (qpos_noise, qvel_noise) = self.family.reset_noise();
-        let model = self.data.model();
-        let qpos: Vec<f64> = model
-            .qpos0()
-            .iter()
-            .map(|&q| q + draw(qpos_noise, &mut self.rng))
-            .collect();
-        // Gymnasium's init_qvel is MjData's fresh qvel: zeros.
-        let qvel: Vec<f64> = (0..model.nv())
-            .map(|_| draw(qvel_noise, &mut self.rng))
-            .collect();
-        self.impose(&qpos, &qvel)
+        // mj_resetData leaves qpos at the model's default pose (Gymnasium's init_qpos) and qvel at
+        // zero (init_qvel): the noise is added in place.
+        self.data.reset();
+        for q in self.data.qpos_mut() {
+            *q += draw(qpos_noise, &mut self.rng);
+        }
+        for v in self.data.qvel_mut() {
+            *v += draw(qvel_noise, &mut self.rng);
+        }
+        self.start_episode()
     }
 
     /// Starts an episode from the given state, the way Gymnasium's `set_state` does right after a
@@ -274,6 +273,12 @@ impl Task {
         self.data.reset();
         self.data.qpos_mut().copy_from_slice(qpos);
         self.data.qvel_mut().copy_from_slice(qvel);
+        self.start_episode()
+    }
+
+    /// Completes the state imposed on freshly reset data (Gymnasium's `set_state` ends in
+    /// `mj_forward`) and restarts the episode clock.
+    fn start_episode(&mut self) -> Vec<f64> {
         self.data.forward();
         self.elapsed = 0;
         let mut obs = Vec::with_capacity(self.info.obs_dim);
