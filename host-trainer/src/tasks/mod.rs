@@ -7,9 +7,11 @@
 //! (`tests/parity.rs` replays recorded ones). It must never deviate from Gymnasium silently: a
 //! difference from the Python original is a bug, and every place where Gymnasium's own
 //! arithmetic matters (float32 control cost, lagged body positions, the healthy reward on the
-//! terminating step) is written the way Gymnasium computes it.
+//! terminating step) is written the way Gymnasium computes it. A task never resets itself and
+//! never clips actions: what follows `terminated` or `truncated` is the caller's decision, and
+//! MuJoCo clamps controls to their range as it does under Gymnasium.
 //!
-//! ```no_run
+//! ```
 //! let mut task = bex::tasks::make("Hopper-v4")?;
 //! let obs = task.reset(Some(0));
 //! let step = task.step(&vec![0.0; task.info().action_dim])?;

@@ -174,3 +174,14 @@ fn the_terminating_step_pays_the_healthy_reward_in_v4_but_not_in_v5() {
         assert_eq!(step.reward, forward + survive, "{id}");
     }
 }
+
+#[test]
+fn a_task_can_move_to_another_thread() {
+    fn assert_send<T: Send>() {}
+    assert_send::<Task>();
+    let mut task = make("Swimmer-v5").unwrap();
+    let obs = std::thread::spawn(move || task.reset(Some(1)))
+        .join()
+        .unwrap();
+    assert_eq!(obs.len(), 8);
+}
