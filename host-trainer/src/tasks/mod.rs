@@ -155,11 +155,13 @@ pub struct Task {
 }
 
 /// Makes the task with Gymnasium id `id` (e.g. `HalfCheetah-v4`), loading its model from
-/// `$BEX_GYM_ASSETS`. The task starts in the model's default pose; call [`Task::reset`] first.
+/// `$BEX_GYM_ASSETS`. The task starts at rest in the model's default pose; an episode starts
+/// with [`Task::reset`] or [`Task::set_state`].
 pub fn make(id: &str) -> Result<Task, TaskError> {
     let (id, family) = family_of(id)?;
     let model = assets::load(family.xml())?;
-    let data = MjData::new(Box::new(model));
+    let mut data = MjData::new(Box::new(model));
+    data.forward();
     let frame_skip = family.frame_skip();
     let model = data.model();
     let (action_low, action_high) = model
