@@ -3,7 +3,11 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "bex", version, about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller")]
+#[command(
+    name = "bex",
+    version,
+    about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -13,6 +17,10 @@ struct Cli {
 enum Command {
     /// Step a task from a given state with given actions and print every step as JSON Lines.
     Rollout(bex::cli::rollout::Args),
+    /// Train one run (SAC, SAC+BE, SAC+QU, SAC+MVE(+BE/+QU)) into runs/<name>.
+    Train(Box<bex::cli::train::Args>),
+    /// Evaluate a trained run's deterministic policy.
+    Eval(bex::cli::eval::Args),
     /// Measure throughput and print it as a table.
     #[command(subcommand)]
     Bench(bex::cli::bench::Bench),
@@ -21,6 +29,8 @@ enum Command {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Rollout(args) => bex::cli::rollout::run(args),
+        Command::Train(args) => bex::cli::train::run(*args),
+        Command::Eval(args) => bex::cli::eval::run(args),
         Command::Bench(bench) => bex::cli::bench::run(bench),
     }
 }
