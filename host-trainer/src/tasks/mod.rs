@@ -7,9 +7,11 @@
 //! (`tests/parity.rs` replays recorded ones). It must never deviate from Gymnasium silently: a
 //! difference from the Python original is a bug, and every place where Gymnasium's own
 //! arithmetic matters (float32 control cost, lagged body positions, the healthy reward on the
-//! terminating step) is written the way Gymnasium computes it.
+//! terminating step) is written the way Gymnasium computes it. A task never resets itself and
+//! never clips actions: what follows `terminated` or `truncated` is the caller's decision, and
+//! MuJoCo clamps controls to their range as it does under Gymnasium.
 //!
-//! ```no_run
+//! ```
 //! let mut task = bex::tasks::make("Hopper-v4")?;
 //! let obs = task.reset(Some(0));
 //! let step = task.step(&vec![0.0; task.info().action_dim])?;
@@ -25,6 +27,9 @@ mod inverted_double_pendulum;
 mod inverted_pendulum;
 mod swimmer;
 mod walker2d;
+
+#[cfg(test)]
+mod tests;
 
 use family::{Family, Noise, Version};
 use mujoco_rs::prelude::{MjData, MjModel};
@@ -150,11 +155,13 @@ pub struct Task {
 }
 
 /// Makes the task with Gymnasium id `id` (e.g. `HalfCheetah-v4`), loading its model from
-/// `$BEX_GYM_ASSETS`. The task starts in the model's default pose; call [`Task::reset`] first.
+/// `$BEX_GYM_ASSETS`. The task starts at rest in the model's default pose; an episode starts
+/// with [`Task::reset`] or [`Task::set_state`].
 pub fn make(id: &str) -> Result<Task, TaskError> {
     let (id, family) = family_of(id)?;
     let model = assets::load(family.xml())?;
-    let data = MjData::new(Box::new(model));
+    let mut data = MjData::new(Box::new(model));
+    data.forward();
     let frame_skip = family.frame_skip();
     let model = data.model();
     let (action_low, action_high) = model
@@ -224,17 +231,16 @@ impl Task {
             self.rng = Pcg64::seed_from_u64(seed);
         }
         let (qpos_noise, qvel_noise) = self.family.reset_noise();
-        let model = self.data.model();
-        let qpos: Vec<f64> = model
-            .qpos0()
-            .iter()
-            .map(|&q| q + draw(qpos_noise, &mut self.rng))
-            .collect();
-        // Gymnasium's init_qvel is MjData's fresh qvel: zeros.
-        let qvel: Vec<f64> = (0..model.nv())
-            .map(|_| draw(qvel_noise, &mut self.rng))
-            .collect();
-        self.impose(&qpos, &qvel)
+        // mj_resetData leaves qpos at the model's default pose (Gymnasium's init_qpos) and qvel at
+        // zero (init_qvel): the noise is added in place.
+        self.data.reset();
+        for q in self.data.qpos_mut() {
+            *q += draw(qpos_noise, &mut self.rng);
+        }
+        for v in self.data.qvel_mut() {
+            *v += draw(qvel_noise, &mut self.rng);
+        }
+        self.start_episode()
     }
 
     /// Starts an episode from the given state, the way Gymnasium's `set_state` does right after a
@@ -271,6 +277,12 @@ impl Task {
         self.data.reset();
         self.data.qpos_mut().copy_from_slice(qpos);
         self.data.qvel_mut().copy_from_slice(qvel);
+        self.start_episode()
+    }
+
+    /// Completes the state imposed on freshly reset data (Gymnasium's `set_state` ends in
+    /// `mj_forward`) and restarts the episode clock.
+    fn start_episode(&mut self) -> Vec<f64> {
         self.data.forward();
         self.elapsed = 0;
         let mut obs = Vec::with_capacity(self.info.obs_dim);
