@@ -2,5 +2,7 @@
 pub mod cli;
 pub mod exploration;
 pub mod mve;
+pub mod plot;
+pub mod table;
 pub mod tasks;
 pub mod world_model;

@@ -20,11 +20,17 @@ enum Command {
     /// Measure throughput and print it as a table.
     #[command(subcommand)]
     Bench(bex::cli::bench::Bench),
+    /// Plot learning curves of runs (mean and spread over seeds) as PNG or SVG.
+    Plot(bex::cli::plot::Args),
+    /// Tabulate runs as the paper's Table 1 (Markdown, optionally CSV).
+    Table(bex::cli::table::Args),
 }
 
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Rollout(args) => bex::cli::rollout::run(args),
         Command::Bench(bench) => bex::cli::bench::run(bench),
+        Command::Plot(args) => bex::cli::plot::run(args),
+        Command::Table(args) => bex::cli::table::run(args),
     }
 }

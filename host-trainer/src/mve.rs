@@ -254,6 +254,28 @@ pub fn value_expansion_target(
     Ok(ValueExpansion { target, imagined })
 }
 
+/// A task's per-observation termination function (e.g. `Task::terminated_from_obs`) over a batch:
+/// `obs[B, D]` to `[B, 1]` of 0.0 / 1.0 on `obs`'s device, the shape `value_expansion_target` wants.
+pub fn terminated_batch(obs: &Tensor, terminated: impl Fn(&[f32]) -> bool) -> Tensor {
+    let size = obs.size();
+    let (batch, dim) = (size[0], size.get(1).copied().unwrap_or(1).max(1) as usize);
+    let flat = obs
+        .to_device(tch::Device::Cpu)
+        .to_kind(Kind::Float)
+        .contiguous()
+        .view(-1);
+    let mut values = vec![0f32; flat.numel()];
+    let numel = values.len();
+    flat.copy_data(&mut values, numel);
+    let done: Vec<f32> = values
+        .chunks(dim)
+        .map(|row| f32::from(u8::from(terminated(row))))
+        .collect();
+    Tensor::from_slice(&done)
+        .view([batch, 1])
+        .to_device(obs.device())
+}
+
 /// The TD-k part of the critic loss: mean over the imagined pairs and both critics of the masked
 /// squared error, `q(obs, act) -> (q1[B, 1], q2[B, 1])` with gradients. Zero when `imagined` is empty.
 pub fn td_k_loss(
@@ -494,6 +516,14 @@ mod tests {
         // s_1 = 0 + 1 + 100 * 2; y = 1 + 0.5 * (0 + 0.1 + 0.5 * (10 * 201 + 1 + 0.1)).
         let expected = 1.0 + 0.5 * (0.1 + 0.5 * (2011.1));
         assert_close(&values(&out.target), &[expected, expected]);
+    }
+
+    #[test]
+    fn per_observation_termination_is_lifted_to_a_batch_column() {
+        let obs = Tensor::from_slice(&[0.0f32, 1.0, 2.0, 3.0, 4.0, 5.0]).view([3, 2]);
+        let done = terminated_batch(&obs, |row| row[1] > 2.0);
+        assert_eq!(done.size(), vec![3, 1]);
+        assert_eq!(values(&done), vec![0.0, 1.0, 1.0]);
     }
 
     #[test]

@@ -145,7 +145,7 @@ pub enum WorldModelError {
     NoSuchMember { member: usize, members: usize },
     #[error("world-model checkpoint {path}: {reason}")]
     Checkpoint { path: PathBuf, reason: String },
-    #[error("world-model checkpoint {path}: {source}")]
+    #[error("cannot write world-model checkpoint {path}")]
     Io {
         path: PathBuf,
         source: std::io::Error,

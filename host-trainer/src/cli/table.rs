@@ -1,0 +1,34 @@
+//! `bex table`: the paper's Table 1 (mean ± std over the last evaluations, per task and method)
+//! as Markdown on stdout and, optionally, CSV.
+use crate::{plot, table};
+use anyhow::{Result, bail};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Run directories, or folders of run directories (each with config.toml and metrics.csv).
+    #[arg(long, num_args = 1.., required = true)]
+    runs: Vec<PathBuf>,
+    /// Also write the table as CSV to this file (atomically).
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// Evaluations at the end of each run to average (the paper: the last 10).
+    #[arg(long, default_value_t = 10)]
+    last: usize,
+    /// Which axis lists the methods: methods as rows (the paper's Table 1) or tasks as rows.
+    #[arg(long, value_enum, default_value_t = table::Layout::Methods)]
+    rows: table::Layout,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    if args.last == 0 {
+        bail!("--last must be at least 1 evaluation");
+    }
+    let runs = plot::load_runs(&args.runs)?;
+    let cells = table::cells(&runs, args.last)?;
+    print!("{}", table::markdown(&cells, args.rows));
+    if let Some(path) = &args.csv {
+        table::write_csv(&cells, path)?;
+    }
+    Ok(())
+}
