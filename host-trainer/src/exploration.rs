@@ -40,18 +40,12 @@ pub enum ExplorationError {
         got: Vec<i64>,
         expected: Vec<i64>,
     },
-    #[error("the selection rule rejected its input: {0:?}")]
-    Select(SelectError),
+    #[error("the selection rule rejected its input: {0}")]
+    Select(#[from] SelectError),
     #[error(transparent)]
     WorldModel(#[from] WorldModelError),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
-}
-
-impl From<SelectError> for ExplorationError {
-    fn from(e: SelectError) -> Self {
-        Self::Select(e)
-    }
 }
 
 /// The executed candidate and what the ensemble thought of the candidates (for the metrics).

@@ -27,7 +27,8 @@ pub enum Head {
     Deterministic,
 }
 
-/// Hyper-parameters of the ensemble and its training schedule.
+/// Hyper-parameters of the ensemble. Its schedule (updates per env step, normaliser refreshes) is
+/// the training loop's, in its config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct WorldModelConfig {
@@ -52,12 +53,6 @@ pub struct WorldModelConfig {
     pub init_max_logvar: f64,
     /// Initial learnt lower log-variance bound (normalised units). -10: PETS and MBPO.
     pub init_min_logvar: f64,
-    /// Gradient steps on the ensemble per environment step. 1: one update per step, as SAC
-    /// (DESIGN.md); the `paper` preset sets 10 (paper, section 4: G = 10 for every model).
-    pub updates_per_step: usize,
-    /// Environment steps between refreshes of the normalisation statistics from the replay
-    /// buffer. 1000: our choice; MBPO refits its scaler at every model training, every 250 steps.
-    pub normaliser_refresh_every: usize,
 }
 
 impl Default for WorldModelConfig {
@@ -72,8 +67,6 @@ impl Default for WorldModelConfig {
             logvar_bound_weight: 0.01,
             init_max_logvar: 0.5,
             init_min_logvar: -10.0,
-            updates_per_step: 1,
-            normaliser_refresh_every: 1000,
         }
     }
 }
@@ -115,12 +108,6 @@ impl WorldModelConfig {
             && self.init_min_logvar < self.init_max_logvar)
         {
             return bad("world_model.init_min_logvar must be below world_model.init_max_logvar");
-        }
-        if self.updates_per_step == 0 {
-            return bad("world_model.updates_per_step must be at least 1");
-        }
-        if self.normaliser_refresh_every == 0 {
-            return bad("world_model.normaliser_refresh_every must be at least 1");
         }
         Ok(())
     }
