@@ -1,8 +1,16 @@
 //! bex host side: MuJoCo tasks, SAC with bounded exploration, world-model ensemble, export.
 pub mod cli;
+pub mod config;
+pub mod eval;
 pub mod exploration;
+pub mod metrics;
 pub mod mve;
+pub mod nn;
 pub mod plot;
+pub mod replay;
+pub mod run;
+pub mod sac;
 pub mod table;
 pub mod tasks;
+pub mod train;
 pub mod world_model;

@@ -1,5 +1,8 @@
 //! One module per `bex` subcommand: argument parsing and user-facing output only.
 pub mod bench;
+pub mod bench_train;
+pub mod eval;
 pub mod plot;
 pub mod rollout;
 pub mod table;
+pub mod train;
