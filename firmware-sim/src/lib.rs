@@ -21,6 +21,7 @@ pub mod error;
 pub mod pil;
 pub mod report;
 pub mod stats;
+pub mod synthetic;
 
 pub use error::{ExitCode, SimError};
 pub use report::{Report, Verdict};

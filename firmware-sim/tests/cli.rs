@@ -1,0 +1,175 @@
+//! firmware-sim as a user runs it: the binary, its exit codes, its messages and its report.
+//! Models are synthetic (random weights of small shapes): these tests are about the tool, not
+//! about a trained policy (tests/e2e.rs at the workspace root covers that).
+
+use firmware_sim::synthetic::{Shape, model};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const TASK: &str = "InvertedPendulum-v4";
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("firmware-sim-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn small_shape(task: &str) -> Shape {
+    let info = bex::tasks::make(task).unwrap().info().clone();
+    let mut shape = Shape::for_task(&info);
+    shape.actor_hidden = vec![16, 16];
+    shape.ensemble = Some((3, vec![16]));
+    shape.selection.candidates = 8;
+    shape
+}
+
+fn write_model(dir: &Path, task: &str) -> PathBuf {
+    let path = dir.join("model.bex");
+    std::fs::write(&path, model(&small_shape(task), 7).unwrap()).unwrap();
+    path
+}
+
+fn sim(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_firmware-sim")).args(args).output().unwrap()
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn native_run_prints_the_table_and_writes_the_report() {
+    let dir = scratch("native");
+    let model = write_model(&dir, TASK);
+    let report = dir.join("report.json");
+    let out = sim(&[
+        "--model", model.to_str().unwrap(), "--episodes", "2", "--max-steps", "30", "--mode", "bounded",
+        "--report", report.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(table.contains("native, us (this host)"), "{table}");
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let episodes = json["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 2);
+    let ticks: u64 = episodes.iter().map(|e| e["steps"].as_u64().unwrap()).sum();
+    assert!(ticks >= 2);
+    assert_eq!(json["native"]["latency_us"]["count"].as_u64(), Some(ticks));
+    assert_eq!(json["task"]["id"], TASK);
+    assert_eq!(json["mode"], "bounded");
+    // The default deadline is the task's control period (InvertedPendulum: 2 x 0.02 s).
+    assert!((json["deadline_us"].as_f64().unwrap() - 40_000.0).abs() < 1e-6);
+}
+
+#[test]
+fn truncated_model_is_rejected_as_invalid() {
+    let dir = scratch("truncated");
+    let model = write_model(&dir, TASK);
+    let bytes = std::fs::read(&model).unwrap();
+    std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
+    let out = sim(&["--model", model.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(3));
+    assert!(stderr(&out).contains("truncated"), "{}", stderr(&out));
+}
+
+#[test]
+fn bit_flipped_model_is_rejected_as_corrupt() {
+    let dir = scratch("flipped");
+    let model = write_model(&dir, TASK);
+    let mut bytes = std::fs::read(&model).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x10;
+    std::fs::write(&model, &bytes).unwrap();
+    let out = sim(&["--model", model.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(3));
+    assert!(stderr(&out).contains("CRC"), "{}", stderr(&out));
+}
+
+#[test]
+fn wrong_version_model_is_rejected_with_its_version() {
+    let dir = scratch("version");
+    let model = write_model(&dir, TASK);
+    let mut bytes = std::fs::read(&model).unwrap();
+    bytes[4..6].copy_from_slice(&99u16.to_le_bytes());
+    std::fs::write(&model, &bytes).unwrap();
+    let out = sim(&["--model", model.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(3));
+    assert!(stderr(&out).contains("version 99"), "{}", stderr(&out));
+}
+
+#[test]
+fn model_for_another_tasks_dims_is_rejected() {
+    let dir = scratch("dims");
+    let model = write_model(&dir, "Hopper-v4");
+    let out = sim(&["--model", model.to_str().unwrap(), "--task", TASK]);
+    assert_eq!(out.status.code(), Some(4));
+    let message = stderr(&out);
+    assert!(message.contains("does not fit InvertedPendulum-v4") && message.contains("Hopper-v4"), "{message}");
+}
+
+#[test]
+fn missed_deadline_exits_with_its_code_and_keeps_the_report() {
+    let dir = scratch("deadline");
+    let model = write_model(&dir, TASK);
+    let report = dir.join("report.json");
+    let out = sim(&[
+        "--model", model.to_str().unwrap(), "--max-steps", "5", "--deadline-us", "0.001",
+        "--report", report.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(5));
+    assert!(stderr(&out).contains("missed the"), "{}", stderr(&out));
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert!(json["native"]["missed_ticks"].as_u64().unwrap() >= 1);
+}
+
+#[test]
+fn bounded_mode_needs_the_ensemble() {
+    let dir = scratch("actor-only");
+    let mut shape = small_shape(TASK);
+    shape.ensemble = None;
+    let path = dir.join("actor.bex");
+    std::fs::write(&path, model(&shape, 1).unwrap()).unwrap();
+    let out = sim(&["--model", path.to_str().unwrap(), "--mode", "bounded"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("ensemble"), "{}", stderr(&out));
+}
+
+#[test]
+fn missing_model_file_is_one_clear_sentence() {
+    let out = sim(&["--model", "/nonexistent/model.bex"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("cannot read the model file /nonexistent/model.bex"), "{}", stderr(&out));
+}
+
+#[test]
+fn pil_without_qemu_says_how_to_install_it() {
+    let dir = scratch("no-qemu");
+    let model = write_model(&dir, TASK);
+    let empty = dir.join("empty-path");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_firmware-sim"))
+        .args(["--model", model.to_str().unwrap(), "--max-steps", "3", "--pil"])
+        .env("PATH", &empty)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(6));
+    assert!(stderr(&out).contains("apt-get install qemu-system-arm"), "{}", stderr(&out));
+}
+
+#[test]
+fn same_seed_gives_the_same_bounded_returns() {
+    let dir = scratch("seed");
+    let model = write_model(&dir, TASK);
+    let run = |name: &str| {
+        let report = dir.join(name);
+        let out = sim(&[
+            "--model", model.to_str().unwrap(), "--mode", "bounded", "--episodes", "2", "--seed", "11",
+            "--max-steps", "40", "--report", report.to_str().unwrap(),
+        ]);
+        assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+        let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        json["episodes"].clone()
+    };
+    assert_eq!(run("a.json"), run("b.json"));
+}
