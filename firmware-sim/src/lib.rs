@@ -155,14 +155,11 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
     if mode == Mode::Bounded && model.members() == 0 {
         return Err(SimError::NoEnsemble { path: args.model.clone() });
     }
-    let controller = |model: Model<'_>| -> Result<HostController<'_>, SimError> {
-        HostController::new(model, args.seed).map_err(|source| SimError::Capacity { path: args.model.clone(), source })
-    };
     let max_steps = args.max_steps.map_or(info.max_episode_steps, |m| m as usize);
     let deadline_us = args.deadline_us.unwrap_or(info.dt * 1e6);
     let seeds: Vec<u64> = (0..args.episodes).map(|k| args.seed.wrapping_add(k)).collect();
 
-    let mut native = Native::new(controller(model.clone())?, mode);
+    let mut native = Native::new(host_controller(model.clone(), args)?, mode);
     let episodes = seeds
         .iter()
         .enumerate()
@@ -189,7 +186,7 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
     };
 
     let float = float
-        .map(|(actor, source)| compare_float(&mut task, actor, source, &model, &episodes, &seeds, max_steps, &controller))
+        .map(|(actor, source)| compare_float(&mut task, actor, source, &model, &episodes, &seeds, max_steps, args))
         .transpose()?;
 
     let missed = |us: &[f64]| us.iter().filter(|&&t| t > deadline_us).count();
@@ -241,6 +238,11 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
     })
 }
 
+/// A host controller for `model`, or why the model cannot run on one.
+fn host_controller<'m>(model: Model<'m>, args: &Args) -> Result<HostController<'m>, SimError> {
+    HostController::new(model, args.seed).map_err(|source| SimError::Capacity { path: args.model.clone(), source })
+}
+
 /// Every tick's cost across `episodes`, multiplied by `unit`.
 fn tick_costs(episodes: &[Episode], unit: f64) -> Vec<f64> {
     episodes.iter().flat_map(|e| e.costs.iter().map(|&c| c as f64 * unit)).collect()
@@ -268,7 +270,7 @@ fn compare_float<'m>(
     episodes: &[Episode],
     seeds: &[u64],
     max_steps: usize,
-    controller: &dyn Fn(Model<'m>) -> Result<HostController<'m>, SimError>,
+    args: &Args,
 ) -> Result<(Vec<f64>, FloatSummary), SimError> {
     if actor.obs_dim() != model.obs_dim() || actor.mean.out_dim != model.action_dim() {
         return Err(SimError::Compare {
@@ -289,7 +291,7 @@ fn compare_float<'m>(
         .map(|(i, &seed)| run_episode(task, &mut float, i, seed, max_steps).map(|e| e.ret))
         .collect::<Result<Vec<f64>, _>>()?;
 
-    let mut quantised = controller(model.clone())?;
+    let mut quantised = host_controller(model.clone(), args)?;
     let (d, mut float_action) = (model.obs_dim(), Vec::new());
     let (mut max, mut sum_sq, mut count, mut ticks) = (0.0f64, 0.0f64, 0usize, 0usize);
     for (i, episode) in episodes.iter().enumerate() {
