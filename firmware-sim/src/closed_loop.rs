@@ -72,10 +72,16 @@ pub fn run_episode(
         if crate::interrupted() {
             return Err(SimError::Interrupted);
         }
-        let cost = policy.act(&obs, &mut action).map_err(|failure| match failure {
-            TickFailure::Core(source) => SimError::Tick { episode: index, tick: episode.steps, source },
-            TickFailure::Sim(error) => error,
-        })?;
+        let cost = policy
+            .act(&obs, &mut action)
+            .map_err(|failure| match failure {
+                TickFailure::Core(source) => SimError::Tick {
+                    episode: index,
+                    tick: episode.steps,
+                    source,
+                },
+                TickFailure::Sim(error) => error,
+            })?;
         episode.costs.push(cost);
         episode.observations.extend_from_slice(&obs);
         episode.actions.extend_from_slice(&action);
@@ -101,7 +107,10 @@ pub struct Native<'m> {
 impl<'m> Native<'m> {
     /// Wraps a controller; `mode` is used on every tick.
     pub fn new(controller: HostController<'m>, mode: Mode) -> Self {
-        Self { controller: Box::new(controller), mode }
+        Self {
+            controller: Box::new(controller),
+            mode,
+        }
     }
 }
 
@@ -140,7 +149,12 @@ impl<'a> Float<'a> {
     pub fn action(&self, obs: &[f32], action: &mut Vec<f32>) {
         let (mean, _log_std) = self.actor.forward(obs);
         action.clear();
-        action.extend(mean.iter().zip(&self.scale).zip(&self.bias).map(|((m, s), b)| m.tanh() * s + b));
+        action.extend(
+            mean.iter()
+                .zip(&self.scale)
+                .zip(&self.bias)
+                .map(|((m, s), b)| m.tanh() * s + b),
+        );
     }
 }
 

@@ -155,8 +155,17 @@ mod tests {
 
     #[test]
     fn exit_codes_are_distinct() {
-        let codes: [ExitCode; 9] =
-            [Ok, Failure, Usage, InvalidModel, TaskMismatch, DeadlineMissed, PilUnavailable, PilMismatch, Interrupted];
+        let codes: [ExitCode; 9] = [
+            Ok,
+            Failure,
+            Usage,
+            InvalidModel,
+            TaskMismatch,
+            DeadlineMissed,
+            PilUnavailable,
+            PilMismatch,
+            Interrupted,
+        ];
         let mut numbers: Vec<u8> = codes.iter().map(|c| c.code()).collect();
         numbers.sort_unstable();
         numbers.dedup();

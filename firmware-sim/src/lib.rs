@@ -125,17 +125,27 @@ pub fn run(args: &Args) -> Result<Report, SimError> {
 
 /// The float actor of a training run (its latest checkpoint).
 fn load_float_actor(dir: &Path) -> Result<FloatActor, SimError> {
-    let run = bex::run::load_run(dir)
-        .map_err(|e| SimError::Compare { path: dir.to_path_buf(), message: format!("{e:#}") })?;
+    let run = bex::run::load_run(dir).map_err(|e| SimError::Compare {
+        path: dir.to_path_buf(),
+        message: format!("{e:#}"),
+    })?;
     Ok(run.actor.export())
 }
 
 /// Runs the simulation with `float` (an actor and a label for the report) as the comparison.
 pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Report, SimError> {
-    let bytes =
-        std::fs::read(&args.model).map_err(|source| SimError::ReadModel { path: args.model.clone(), source })?;
-    let model = Model::from_bytes(&bytes).map_err(|source| SimError::InvalidModel { path: args.model.clone(), source })?;
-    let task_id = args.task.clone().unwrap_or_else(|| model.task().to_string());
+    let bytes = std::fs::read(&args.model).map_err(|source| SimError::ReadModel {
+        path: args.model.clone(),
+        source,
+    })?;
+    let model = Model::from_bytes(&bytes).map_err(|source| SimError::InvalidModel {
+        path: args.model.clone(),
+        source,
+    })?;
+    let task_id = args
+        .task
+        .clone()
+        .unwrap_or_else(|| model.task().to_string());
     let mut task = bex::tasks::make(&task_id)?;
     let info = task.info().clone();
     if model.obs_dim() != info.obs_dim || model.action_dim() != info.action_dim {
@@ -149,15 +159,24 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
         });
     }
     if model.task() != task_id {
-        eprintln!("firmware-sim: warning: the model was exported for {}, running it on {task_id}", model.task());
+        eprintln!(
+            "firmware-sim: warning: the model was exported for {}, running it on {task_id}",
+            model.task()
+        );
     }
     let mode = Mode::from(args.mode);
     if mode == Mode::Bounded && model.members() == 0 {
-        return Err(SimError::NoEnsemble { path: args.model.clone() });
+        return Err(SimError::NoEnsemble {
+            path: args.model.clone(),
+        });
     }
-    let max_steps = args.max_steps.map_or(info.max_episode_steps, |m| m as usize);
+    let max_steps = args
+        .max_steps
+        .map_or(info.max_episode_steps, |m| m as usize);
     let deadline_us = args.deadline_us.unwrap_or(info.dt * 1e6);
-    let seeds: Vec<u64> = (0..args.episodes).map(|k| args.seed.wrapping_add(k)).collect();
+    let seeds: Vec<u64> = (0..args.episodes)
+        .map(|k| args.seed.wrapping_add(k))
+        .collect();
 
     let mut native = Native::new(host_controller(model.clone(), args)?, mode);
     let episodes = seeds
@@ -186,7 +205,11 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
     };
 
     let float = float
-        .map(|(actor, source)| compare_float(&mut task, actor, source, &model, &episodes, &seeds, max_steps, args))
+        .map(|(actor, source)| {
+            compare_float(
+                &mut task, actor, source, &model, &episodes, &seeds, max_steps, args,
+            )
+        })
         .transpose()?;
 
     let missed = |us: &[f64]| us.iter().filter(|&&t| t > deadline_us).count();
@@ -198,8 +221,15 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
             implied_us: instructions.scaled(1.0 / args.mcu_mhz),
             instructions,
             missed_ticks: missed(&tick_costs(runs, 1.0 / args.mcu_mhz)),
-            action_mismatches: episodes.iter().zip(runs).map(|(a, b)| mismatches(&a.actions, &b.actions)).sum(),
-            returns_equal: episodes.iter().zip(runs).all(|(a, b)| a.ret == b.ret && a.steps == b.steps),
+            action_mismatches: episodes
+                .iter()
+                .zip(runs)
+                .map(|(a, b)| mismatches(&a.actions, &b.actions))
+                .sum(),
+            returns_equal: episodes
+                .iter()
+                .zip(runs)
+                .all(|(a, b)| a.ret == b.ret && a.steps == b.steps),
         }
     });
     let rows = episodes
@@ -227,12 +257,19 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
             candidates: model.selection().candidates,
             draws: model.selection().draws,
         },
-        task: TaskSummary { id: task_id, dt_s: info.dt, max_episode_steps: max_steps },
+        task: TaskSummary {
+            id: task_id,
+            dt_s: info.dt,
+            max_episode_steps: max_steps,
+        },
         mode,
         seed: args.seed,
         deadline_us,
         episodes: rows,
-        native: NativeSummary { missed_ticks: missed(&native_us), latency_us: summary(&native_us) },
+        native: NativeSummary {
+            missed_ticks: missed(&native_us),
+            latency_us: summary(&native_us),
+        },
         pil: pil_summary,
         float: float.map(|(_, summary)| summary),
     })
@@ -240,22 +277,38 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
 
 /// A host controller for `model`, or why the model cannot run on one.
 fn host_controller<'m>(model: Model<'m>, args: &Args) -> Result<HostController<'m>, SimError> {
-    HostController::new(model, args.seed).map_err(|source| SimError::Capacity { path: args.model.clone(), source })
+    HostController::new(model, args.seed).map_err(|source| SimError::Capacity {
+        path: args.model.clone(),
+        source,
+    })
 }
 
 /// Every tick's cost across `episodes`, multiplied by `unit`.
 fn tick_costs(episodes: &[Episode], unit: f64) -> Vec<f64> {
-    episodes.iter().flat_map(|e| e.costs.iter().map(|&c| c as f64 * unit)).collect()
+    episodes
+        .iter()
+        .flat_map(|e| e.costs.iter().map(|&c| c as f64 * unit))
+        .collect()
 }
 
 /// The summary of `samples` (every episode runs at least one tick, so there is one).
 fn summary(samples: &[f64]) -> Summary {
-    Summary::of(samples).unwrap_or(Summary { p50: 0.0, p99: 0.0, max: 0.0, mean: 0.0, count: 0 })
+    Summary::of(samples).unwrap_or(Summary {
+        p50: 0.0,
+        p99: 0.0,
+        max: 0.0,
+        mean: 0.0,
+        count: 0,
+    })
 }
 
 /// Ticks whose actions differ in any bit, over the common prefix of two action traces.
 fn mismatches(a: &[f32], b: &[f32]) -> usize {
-    let differing = a.iter().zip(b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+    let differing = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| x.to_bits() != y.to_bits())
+        .count();
     differing + a.len().abs_diff(b.len())
 }
 
@@ -284,7 +337,11 @@ fn compare_float<'m>(
             ),
         });
     }
-    let mut float = Float::new(actor, model.action_scale().iter().collect(), model.action_bias().iter().collect());
+    let mut float = Float::new(
+        actor,
+        model.action_scale().iter().collect(),
+        model.action_bias().iter().collect(),
+    );
     let returns = seeds
         .iter()
         .enumerate()
@@ -298,7 +355,11 @@ fn compare_float<'m>(
         for (tick, obs) in episode.observations.chunks_exact(d).enumerate() {
             let q = quantised
                 .act(obs, Mode::Mean)
-                .map_err(|source| SimError::Tick { episode: i, tick, source })?;
+                .map_err(|source| SimError::Tick {
+                    episode: i,
+                    tick,
+                    source,
+                })?;
             float.action(obs, &mut float_action);
             for (a, b) in q.iter().zip(&float_action) {
                 let diff = f64::from((a - b).abs());
@@ -325,5 +386,8 @@ pub fn write_report(report: &Report, path: &Path) -> Result<(), SimError> {
         path: path.to_path_buf(),
         source: std::io::Error::other(e),
     })?;
-    bex::export::write_atomic(path, &json).map_err(|source| SimError::WriteReport { path: path.to_path_buf(), source })
+    bex::export::write_atomic(path, &json).map_err(|source| SimError::WriteReport {
+        path: path.to_path_buf(),
+        source,
+    })
 }

@@ -11,7 +11,11 @@ fn main() -> std::process::ExitCode {
     let code = match firmware_sim::run(&args) {
         Ok(report) => {
             print!("{report}");
-            let written = args.report.as_ref().map(|path| firmware_sim::write_report(&report, path)).transpose();
+            let written = args
+                .report
+                .as_ref()
+                .map(|path| firmware_sim::write_report(&report, path))
+                .transpose();
             match written {
                 Ok(_) => {
                     let verdict = report.verdict();
@@ -33,4 +37,3 @@ fn main() -> std::process::ExitCode {
     };
     std::process::ExitCode::from(code.code())
 }
-

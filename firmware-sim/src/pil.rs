@@ -33,7 +33,8 @@ pub const FIRMWARE_CRATE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../core-n
 /// The firmware crate's PIL binary.
 pub const FIRMWARE_BIN: &str = "pil";
 /// How to install what is missing.
-const INSTALL_HINT: &str = "install it with `apt-get install qemu-system-arm` (or run scripts/setup.sh)";
+const INSTALL_HINT: &str =
+    "install it with `apt-get install qemu-system-arm` (or run scripts/setup.sh)";
 
 /// Longest wait for QEMU to boot the firmware and open its end of the FIFOs.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(30);
@@ -67,13 +68,17 @@ pub fn qemu_args(kernel: &Path) -> Vec<std::ffi::OsString> {
 
 /// The path of `program` on `PATH`, if it is there.
 fn find_on_path(program: &str) -> Option<PathBuf> {
-    std::env::split_paths(&std::env::var_os("PATH")?).map(|dir| dir.join(program)).find(|p| p.is_file())
+    std::env::split_paths(&std::env::var_os("PATH")?)
+        .map(|dir| dir.join(program))
+        .find(|p| p.is_file())
 }
 
 /// Fails with install instructions when QEMU is not installed.
 pub fn check_qemu() -> Result<PathBuf, SimError> {
     find_on_path(QEMU).ok_or_else(|| {
-        SimError::PilUnavailable(format!("--pil needs {QEMU}, which is not on PATH: {INSTALL_HINT}"))
+        SimError::PilUnavailable(format!(
+            "--pil needs {QEMU}, which is not on PATH: {INSTALL_HINT}"
+        ))
     })
 }
 
@@ -87,16 +92,31 @@ pub fn build_firmware(model: &Path) -> Result<PathBuf, SimError> {
             crate_dir.display()
         )));
     }
-    let model = model
-        .canonicalize()
-        .map_err(|e| SimError::Pil(format!("cannot resolve the model path {}: {e}", model.display())))?;
+    let model = model.canonicalize().map_err(|e| {
+        SimError::Pil(format!(
+            "cannot resolve the model path {}: {e}",
+            model.display()
+        ))
+    })?;
     let target_dir = crate_dir.join("../../target/firmware");
     let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-    eprintln!("firmware-sim: building the {TARGET} firmware for {}", model.display());
+    eprintln!(
+        "firmware-sim: building the {TARGET} firmware for {}",
+        model.display()
+    );
     let output = Command::new(cargo)
         // The firmware's .cargo/config.toml (linker script, runner) applies only from its folder.
         .current_dir(crate_dir)
-        .args(["build", "--release", "--quiet", "--target", TARGET, "--bin", FIRMWARE_BIN, "--target-dir"])
+        .args([
+            "build",
+            "--release",
+            "--quiet",
+            "--target",
+            TARGET,
+            "--bin",
+            FIRMWARE_BIN,
+            "--target-dir",
+        ])
         .arg(&target_dir)
         .env("BEX_MODEL", &model)
         // Host flags (e.g. -C target-cpu=native) must not leak into the Cortex-M build.
@@ -110,18 +130,26 @@ pub fn build_firmware(model: &Path) -> Result<PathBuf, SimError> {
         .map_err(|e| SimError::Pil(format!("cannot run cargo to build the firmware: {e}")))?;
     if !output.status.success() {
         let stderr = String::from_utf8_lossy(&output.stderr);
-        if stderr.contains("target may not be installed") || stderr.contains("can't find crate for `core`") {
+        if stderr.contains("target may not be installed")
+            || stderr.contains("can't find crate for `core`")
+        {
             return Err(SimError::PilUnavailable(format!(
                 "the Rust target {TARGET} is not installed: run `rustup target add {TARGET}` (or scripts/setup.sh)"
             )));
         }
-        return Err(SimError::Pil(format!("building the firmware failed:\n{}", tail(&stderr, 30))));
+        return Err(SimError::Pil(format!(
+            "building the firmware failed:\n{}",
+            tail(&stderr, 30)
+        )));
     }
     let image = target_dir.join(TARGET).join("release").join(FIRMWARE_BIN);
     if image.is_file() {
         Ok(image)
     } else {
-        Err(SimError::Pil(format!("cargo built the firmware but {} is missing", image.display())))
+        Err(SimError::Pil(format!(
+            "cargo built the firmware but {} is missing",
+            image.display()
+        )))
     }
 }
 
@@ -162,7 +190,13 @@ pub struct Session {
 impl Session {
     /// Starts `image` under QEMU in a fresh private folder holding the FIFOs, and waits until
     /// the firmware has opened them. Its ticks use `mode`.
-    pub fn start(qemu: &Path, image: &Path, mode: Mode, obs_dim: usize, action_dim: usize) -> Result<Self, SimError> {
+    pub fn start(
+        qemu: &Path,
+        image: &Path,
+        mode: Mode,
+        obs_dim: usize,
+        action_dim: usize,
+    ) -> Result<Self, SimError> {
         static SESSIONS: AtomicU32 = AtomicU32::new(0);
         let dir = std::env::temp_dir().join(format!(
             "bex-pil-{}-{}",
@@ -170,19 +204,24 @@ impl Session {
             SESSIONS.fetch_add(1, Ordering::Relaxed)
         ));
         let io = |what: &str, e: &dyn std::fmt::Display| SimError::Pil(format!("{what}: {e}"));
-        std::fs::create_dir(&dir).map_err(|e| io(&format!("cannot create {}", dir.display()), &e))?;
+        std::fs::create_dir(&dir)
+            .map_err(|e| io(&format!("cannot create {}", dir.display()), &e))?;
         // From here on the folder is removed on every path, by `Cleanup` or by `Session::drop`.
         let cleanup = Cleanup(Some(dir));
         let dir = cleanup.path().to_path_buf();
         // A private copy: a concurrent build for another model cannot swap the image under us.
         let kernel = dir.join("pil.elf");
-        std::fs::copy(image, &kernel).map_err(|e| io(&format!("cannot read the firmware {}", image.display()), &e))?;
+        std::fs::copy(image, &kernel)
+            .map_err(|e| io(&format!("cannot read the firmware {}", image.display()), &e))?;
         for name in [wire::OBS_PATH, wire::ACT_PATH] {
             nix::unistd::mkfifo(&dir.join(name), Permissions::S_IRUSR | Permissions::S_IWUSR)
                 .map_err(|e| io(&format!("cannot create the FIFO {name}"), &e))?;
         }
-        let log = File::create(dir.join("qemu.log")).map_err(|e| io("cannot create the QEMU log", &e))?;
-        let log_err = log.try_clone().map_err(|e| io("cannot create the QEMU log", &e))?;
+        let log =
+            File::create(dir.join("qemu.log")).map_err(|e| io("cannot create the QEMU log", &e))?;
+        let log_err = log
+            .try_clone()
+            .map_err(|e| io("cannot create the QEMU log", &e))?;
         let mut child = Command::new(qemu)
             .args(qemu_args(&kernel))
             .current_dir(&dir)
@@ -201,7 +240,10 @@ impl Session {
             }
         };
         // Non-blocking, so every read can be bounded by a deadline; opening it cannot block.
-        let responses = OpenOptions::new().read(true).custom_flags(libc::O_NONBLOCK).open(dir.join(wire::ACT_PATH));
+        let responses = OpenOptions::new()
+            .read(true)
+            .custom_flags(libc::O_NONBLOCK)
+            .open(dir.join(wire::ACT_PATH));
         let responses = match responses {
             Ok(file) => file,
             Err(e) => {
@@ -226,14 +268,16 @@ impl Session {
 
     /// Sends one request and, unless it is `Stop`, returns the firmware's response.
     fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
-        let len = wire::encode(request, &mut self.frame).map_err(|e| SimError::Pil(format!("cannot encode: {e}")))?;
+        let len = wire::encode(request, &mut self.frame)
+            .map_err(|e| SimError::Pil(format!("cannot encode: {e}")))?;
         if let Err(e) = self.requests.write_all(&self.frame[..len]) {
             return Err(self.failure(&format!("cannot send to the firmware ({e})")));
         }
         let deadline = Instant::now() + RESPONSE_TIMEOUT;
         let mut prefix = [0u8; 4];
         self.read_exact(&mut prefix, deadline)?;
-        let body = wire::body_len(prefix).map_err(|e| self.failure(&format!("bad frame from the firmware: {e}")))?;
+        let body = wire::body_len(prefix)
+            .map_err(|e| self.failure(&format!("bad frame from the firmware: {e}")))?;
         let mut buf = vec![0u8; body];
         self.read_exact(&mut buf, deadline)?;
         wire::decode(&buf).map_err(|e| self.failure(&format!("bad frame from the firmware: {e}")))
@@ -243,7 +287,9 @@ impl Session {
         let mut filled = 0;
         while filled < buf.len() {
             match self.responses.read(&mut buf[filled..]) {
-                Ok(0) if self.connected => return Err(self.failure("the firmware closed its response FIFO")),
+                Ok(0) if self.connected => {
+                    return Err(self.failure("the firmware closed its response FIFO"));
+                }
                 // No writer yet: the firmware has not opened its end.
                 Ok(0) => self.wait(deadline, Some(Duration::from_millis(1)))?,
                 Ok(n) => {
@@ -299,25 +345,46 @@ impl Session {
 impl Policy for Session {
     fn reset(&mut self, seed: u64) -> Result<(), SimError> {
         match self.exchange(&Request::Reset { seed })? {
-            Response::Ready { obs_dim, action_dim }
-                if usize::from(obs_dim) == self.obs_dim && usize::from(action_dim) == self.action_dim =>
+            Response::Ready {
+                obs_dim,
+                action_dim,
+            } if usize::from(obs_dim) == self.obs_dim
+                && usize::from(action_dim) == self.action_dim =>
             {
                 Ok(())
             }
-            Response::Ready { obs_dim, action_dim } => Err(SimError::Pil(format!(
+            Response::Ready {
+                obs_dim,
+                action_dim,
+            } => Err(SimError::Pil(format!(
                 "the firmware embeds a model with {obs_dim} observations and {action_dim} actions, \
                  not {} and {}: it was built for another model",
                 self.obs_dim, self.action_dim
             ))),
-            other => Err(SimError::Pil(format!("unexpected answer to Reset: {other:?}"))),
+            other => Err(SimError::Pil(format!(
+                "unexpected answer to Reset: {other:?}"
+            ))),
         }
     }
 
     fn act(&mut self, obs: &[f32], action: &mut Vec<f32>) -> Result<u64, TickFailure> {
-        let obs = heapless::Vec::from_slice(obs)
-            .map_err(|()| TickFailure::Sim(SimError::Pil(format!("{} observations exceed a frame", obs.len()))))?;
-        match self.exchange(&Request::Tick { mode: self.mode, obs }).map_err(TickFailure::Sim)? {
-            Response::Action { action: chosen, instructions } => {
+        let obs = heapless::Vec::from_slice(obs).map_err(|()| {
+            TickFailure::Sim(SimError::Pil(format!(
+                "{} observations exceed a frame",
+                obs.len()
+            )))
+        })?;
+        match self
+            .exchange(&Request::Tick {
+                mode: self.mode,
+                obs,
+            })
+            .map_err(TickFailure::Sim)?
+        {
+            Response::Action {
+                action: chosen,
+                instructions,
+            } => {
                 action.clear();
                 action.extend_from_slice(&chosen);
                 Ok(instructions)
@@ -326,7 +393,9 @@ impl Policy for Session {
                 "the firmware rejected the tick: error {code} ({})",
                 describe_firmware_error(code)
             )))),
-            other => Err(TickFailure::Sim(SimError::Pil(format!("unexpected answer to Tick: {other:?}")))),
+            other => Err(TickFailure::Sim(SimError::Pil(format!(
+                "unexpected answer to Tick: {other:?}"
+            )))),
         }
     }
 }
@@ -385,10 +454,15 @@ fn open_requests(child: &mut Child, dir: &Path) -> Result<File, SimError> {
     let path = dir.join(wire::OBS_PATH);
     let deadline = Instant::now() + CONNECT_TIMEOUT;
     loop {
-        match OpenOptions::new().write(true).custom_flags(libc::O_NONBLOCK).open(&path) {
+        match OpenOptions::new()
+            .write(true)
+            .custom_flags(libc::O_NONBLOCK)
+            .open(&path)
+        {
             Ok(file) => {
-                fcntl(&file, FcntlArg::F_SETFL(OFlag::empty()))
-                    .map_err(|e| SimError::Pil(format!("cannot configure the request FIFO: {e}")))?;
+                fcntl(&file, FcntlArg::F_SETFL(OFlag::empty())).map_err(|e| {
+                    SimError::Pil(format!("cannot configure the request FIFO: {e}"))
+                })?;
                 return Ok(file);
             }
             Err(e) if e.raw_os_error() == Some(libc::ENXIO) => {}

@@ -157,7 +157,11 @@ impl Report {
                         "the emulated firmware disagrees with the native controller: {} ticks with different \
                          actions, returns {}",
                         pil.action_mismatches,
-                        if pil.returns_equal { "equal" } else { "different" }
+                        if pil.returns_equal {
+                            "equal"
+                        } else {
+                            "different"
+                        }
                     )),
                 };
             }
@@ -166,7 +170,11 @@ impl Report {
                     code: ExitCode::DeadlineMissed,
                     message: Some(format!(
                         "missed the {:.0} us deadline on {} of {} ticks at {} MHz (max {:.0} us)",
-                        self.deadline_us, pil.missed_ticks, pil.implied_us.count, pil.mcu_mhz, pil.implied_us.max
+                        self.deadline_us,
+                        pil.missed_ticks,
+                        pil.implied_us.count,
+                        pil.mcu_mhz,
+                        pil.implied_us.max
                     )),
                 };
             }
@@ -175,11 +183,17 @@ impl Report {
                 code: ExitCode::DeadlineMissed,
                 message: Some(format!(
                     "missed the {:.0} us deadline on {} of {} ticks on this host (max {:.1} us)",
-                    self.deadline_us, self.native.missed_ticks, self.native.latency_us.count, self.native.latency_us.max
+                    self.deadline_us,
+                    self.native.missed_ticks,
+                    self.native.latency_us.count,
+                    self.native.latency_us.max
                 )),
             };
         }
-        Verdict { code: ExitCode::Ok, message: None }
+        Verdict {
+            code: ExitCode::Ok,
+            message: None,
+        }
     }
 }
 
@@ -189,7 +203,10 @@ fn mean(values: impl Iterator<Item = f64>) -> f64 {
 }
 
 fn widths(w: &[usize]) -> String {
-    w.iter().map(ToString::to_string).collect::<Vec<_>>().join("-")
+    w.iter()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join("-")
 }
 
 impl fmt::Display for Report {
@@ -199,15 +216,39 @@ impl fmt::Display for Report {
             Mode::Mean => "mean",
             Mode::Bounded => "bounded",
         };
-        writeln!(f, "firmware-sim: {} ({} ticks of {:.1} ms), mode {mode}", self.task.id, self.task.max_episode_steps, self.task.dt_s * 1e3)?;
-        write!(f, "model {} ({} bytes, {}): actor {}", m.path, m.bytes, m.task, widths(&m.actor_hidden))?;
+        writeln!(
+            f,
+            "firmware-sim: {} ({} ticks of {:.1} ms), mode {mode}",
+            self.task.id,
+            self.task.max_episode_steps,
+            self.task.dt_s * 1e3
+        )?;
+        write!(
+            f,
+            "model {} ({} bytes, {}): actor {}",
+            m.path,
+            m.bytes,
+            m.task,
+            widths(&m.actor_hidden)
+        )?;
         if m.members > 0 {
-            write!(f, ", ensemble {} x {}, N = {}, S = {}", m.members, widths(&m.ensemble_hidden), m.candidates, m.draws)?;
+            write!(
+                f,
+                ", ensemble {} x {}, N = {}, S = {}",
+                m.members,
+                widths(&m.ensemble_hidden),
+                m.candidates,
+                m.draws
+            )?;
         }
         writeln!(f)?;
         writeln!(f)?;
 
-        write!(f, "{:>7} {:>6} {:>6} {:>12}", "episode", "seed", "steps", "return")?;
+        write!(
+            f,
+            "{:>7} {:>6} {:>6} {:>12}",
+            "episode", "seed", "steps", "return"
+        )?;
         if self.pil.is_some() {
             write!(f, " {:>12}", "pil return")?;
         }
@@ -217,7 +258,11 @@ impl fmt::Display for Report {
         writeln!(f)?;
         for (i, e) in self.episodes.iter().enumerate() {
             let end = if e.terminated { "T" } else { " " };
-            write!(f, "{i:>7} {:>6} {:>5}{end} {:>12.2}", e.seed, e.steps, e.ret)?;
+            write!(
+                f,
+                "{i:>7} {:>6} {:>5}{end} {:>12.2}",
+                e.seed, e.steps, e.ret
+            )?;
             if let Some(r) = e.pil_return {
                 write!(f, " {r:>12.2}")?;
             }
@@ -226,9 +271,20 @@ impl fmt::Display for Report {
             }
             writeln!(f)?;
         }
-        write!(f, "{:>7} {:>6} {:>6} {:>12.2}", "mean", "", "", self.mean_return())?;
+        write!(
+            f,
+            "{:>7} {:>6} {:>6} {:>12.2}",
+            "mean",
+            "",
+            "",
+            self.mean_return()
+        )?;
         if self.pil.is_some() {
-            write!(f, " {:>12.2}", mean(self.episodes.iter().filter_map(|e| e.pil_return)))?;
+            write!(
+                f,
+                " {:>12.2}",
+                mean(self.episodes.iter().filter_map(|e| e.pil_return))
+            )?;
         }
         if let Some(float) = &self.float {
             write!(f, " {:>12.2}", float.mean_return)?;
@@ -239,7 +295,11 @@ impl fmt::Display for Report {
         }
         writeln!(f)?;
 
-        writeln!(f, "{:<26} {:>10} {:>10} {:>10} {:>10} {:>14}", "per tick", "p50", "p99", "max", "deadline", "missed")?;
+        writeln!(
+            f,
+            "{:<26} {:>10} {:>10} {:>10} {:>10} {:>14}",
+            "per tick", "p50", "p99", "max", "deadline", "missed"
+        )?;
         let n = &self.native.latency_us;
         writeln!(
             f,
@@ -253,7 +313,11 @@ impl fmt::Display for Report {
         )?;
         if let Some(p) = &self.pil {
             let i = &p.instructions;
-            writeln!(f, "{:<26} {:>10.0} {:>10.0} {:>10.0}", "PIL, instructions", i.p50, i.p99, i.max)?;
+            writeln!(
+                f,
+                "{:<26} {:>10.0} {:>10.0} {:>10.0}",
+                "PIL, instructions", i.p50, i.p99, i.max
+            )?;
             let t = &p.implied_us;
             writeln!(
                 f,
@@ -268,7 +332,11 @@ impl fmt::Display for Report {
             writeln!(
                 f,
                 "PIL vs native: {} ({} ticks with different actions)",
-                if p.returns_equal && p.action_mismatches == 0 { "identical" } else { "DIFFERENT" },
+                if p.returns_equal && p.action_mismatches == 0 {
+                    "identical"
+                } else {
+                    "DIFFERENT"
+                },
                 p.action_mismatches
             )?;
         }

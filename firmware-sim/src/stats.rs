@@ -28,7 +28,8 @@ impl Summary {
         }
         let mut sorted = samples.to_vec();
         sorted.sort_by(f64::total_cmp);
-        let rank = |p: f64| sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1];
+        let rank =
+            |p: f64| sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1];
         Some(Self {
             p50: rank(0.50),
             p99: rank(0.99),
@@ -40,7 +41,13 @@ impl Summary {
 
     /// The same summary with every statistic multiplied by `factor` (unit conversion).
     pub fn scaled(&self, factor: f64) -> Self {
-        Self { p50: self.p50 * factor, p99: self.p99 * factor, max: self.max * factor, mean: self.mean * factor, ..*self }
+        Self {
+            p50: self.p50 * factor,
+            p99: self.p99 * factor,
+            max: self.max * factor,
+            mean: self.mean * factor,
+            ..*self
+        }
     }
 }
 

@@ -52,12 +52,23 @@ pub fn model(shape: &Shape, seed: u64) -> Result<Vec<u8>, BuildError> {
     let mut rng = Rng::new(seed);
     let (d, a) = (shape.obs_dim, shape.action_dim);
     let actor = FloatActor::random(d, &shape.actor_hidden, a, &mut rng);
-    let ensemble = shape.ensemble.as_ref().map(|(m, hidden)| FloatEnsemble::random(*m, d, hidden, a, &mut rng));
+    let ensemble = shape
+        .ensemble
+        .as_ref()
+        .map(|(m, hidden)| FloatEnsemble::random(*m, d, hidden, a, &mut rng));
     let calibration: Vec<f32> = (0..256 * d).map(|_| rng.normal()).collect();
-    let scale: Vec<f32> =
-        shape.action_low.iter().zip(&shape.action_high).map(|(lo, hi)| ((hi - lo) / 2.0) as f32).collect();
-    let bias: Vec<f32> =
-        shape.action_low.iter().zip(&shape.action_high).map(|(lo, hi)| ((hi + lo) / 2.0) as f32).collect();
+    let scale: Vec<f32> = shape
+        .action_low
+        .iter()
+        .zip(&shape.action_high)
+        .map(|(lo, hi)| ((hi - lo) / 2.0) as f32)
+        .collect();
+    let bias: Vec<f32> = shape
+        .action_low
+        .iter()
+        .zip(&shape.action_high)
+        .map(|(lo, hi)| ((hi + lo) / 2.0) as f32)
+        .collect();
     let (zeros, ones) = (vec![0.0; d], vec![1.0; d]);
     let spec = ModelSpec {
         task: &shape.task,

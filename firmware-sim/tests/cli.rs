@@ -8,11 +8,30 @@ use std::process::{Command, Output};
 
 const TASK: &str = "InvertedPendulum-v4";
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("firmware-sim-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A private folder for one test, removed when the test ends.
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(name: &str) -> Self {
+        let dir =
+            std::env::temp_dir().join(format!("firmware-sim-cli-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        Self(dir)
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 fn small_shape(task: &str) -> Shape {
@@ -31,7 +50,10 @@ fn write_model(dir: &Path, task: &str) -> PathBuf {
 }
 
 fn sim(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_firmware-sim")).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_firmware-sim"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 fn stderr(out: &Output) -> String {
@@ -40,12 +62,20 @@ fn stderr(out: &Output) -> String {
 
 #[test]
 fn native_run_prints_the_table_and_writes_the_report() {
-    let dir = scratch("native");
+    let dir = Scratch::new("native");
     let model = write_model(&dir, TASK);
     let report = dir.join("report.json");
     let out = sim(&[
-        "--model", model.to_str().unwrap(), "--episodes", "2", "--max-steps", "30", "--mode", "bounded",
-        "--report", report.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--max-steps",
+        "30",
+        "--mode",
+        "bounded",
+        "--report",
+        report.to_str().unwrap(),
     ]);
     assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
     let table = String::from_utf8_lossy(&out.stdout);
@@ -64,7 +94,7 @@ fn native_run_prints_the_table_and_writes_the_report() {
 
 #[test]
 fn truncated_model_is_rejected_as_invalid() {
-    let dir = scratch("truncated");
+    let dir = Scratch::new("truncated");
     let model = write_model(&dir, TASK);
     let bytes = std::fs::read(&model).unwrap();
     std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
@@ -75,7 +105,7 @@ fn truncated_model_is_rejected_as_invalid() {
 
 #[test]
 fn bit_flipped_model_is_rejected_as_corrupt() {
-    let dir = scratch("flipped");
+    let dir = Scratch::new("flipped");
     let model = write_model(&dir, TASK);
     let mut bytes = std::fs::read(&model).unwrap();
     let middle = bytes.len() / 2;
@@ -88,7 +118,7 @@ fn bit_flipped_model_is_rejected_as_corrupt() {
 
 #[test]
 fn wrong_version_model_is_rejected_with_its_version() {
-    let dir = scratch("version");
+    let dir = Scratch::new("version");
     let model = write_model(&dir, TASK);
     let mut bytes = std::fs::read(&model).unwrap();
     bytes[4..6].copy_from_slice(&99u16.to_le_bytes());
@@ -100,22 +130,31 @@ fn wrong_version_model_is_rejected_with_its_version() {
 
 #[test]
 fn model_for_another_tasks_dims_is_rejected() {
-    let dir = scratch("dims");
+    let dir = Scratch::new("dims");
     let model = write_model(&dir, "Hopper-v4");
     let out = sim(&["--model", model.to_str().unwrap(), "--task", TASK]);
     assert_eq!(out.status.code(), Some(4));
     let message = stderr(&out);
-    assert!(message.contains("does not fit InvertedPendulum-v4") && message.contains("Hopper-v4"), "{message}");
+    assert!(
+        message.contains("does not fit InvertedPendulum-v4") && message.contains("Hopper-v4"),
+        "{message}"
+    );
 }
 
 #[test]
 fn missed_deadline_exits_with_its_code_and_keeps_the_report() {
-    let dir = scratch("deadline");
+    let dir = Scratch::new("deadline");
     let model = write_model(&dir, TASK);
     let report = dir.join("report.json");
     let out = sim(&[
-        "--model", model.to_str().unwrap(), "--max-steps", "5", "--deadline-us", "0.001",
-        "--report", report.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--max-steps",
+        "5",
+        "--deadline-us",
+        "0.001",
+        "--report",
+        report.to_str().unwrap(),
     ]);
     assert_eq!(out.status.code(), Some(5));
     assert!(stderr(&out).contains("missed the"), "{}", stderr(&out));
@@ -125,7 +164,7 @@ fn missed_deadline_exits_with_its_code_and_keeps_the_report() {
 
 #[test]
 fn bounded_mode_needs_the_ensemble() {
-    let dir = scratch("actor-only");
+    let dir = Scratch::new("actor-only");
     let mut shape = small_shape(TASK);
     shape.ensemble = None;
     let path = dir.join("actor.bex");
@@ -139,37 +178,97 @@ fn bounded_mode_needs_the_ensemble() {
 fn missing_model_file_is_one_clear_sentence() {
     let out = sim(&["--model", "/nonexistent/model.bex"]);
     assert_eq!(out.status.code(), Some(1));
-    assert!(stderr(&out).contains("cannot read the model file /nonexistent/model.bex"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("cannot read the model file /nonexistent/model.bex"),
+        "{}",
+        stderr(&out)
+    );
 }
 
 #[test]
 fn pil_without_qemu_says_how_to_install_it() {
-    let dir = scratch("no-qemu");
+    let dir = Scratch::new("no-qemu");
     let model = write_model(&dir, TASK);
     let empty = dir.join("empty-path");
     std::fs::create_dir_all(&empty).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_firmware-sim"))
-        .args(["--model", model.to_str().unwrap(), "--max-steps", "3", "--pil"])
+        .args([
+            "--model",
+            model.to_str().unwrap(),
+            "--max-steps",
+            "3",
+            "--pil",
+        ])
         .env("PATH", &empty)
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(6));
-    assert!(stderr(&out).contains("apt-get install qemu-system-arm"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("apt-get install qemu-system-arm"),
+        "{}",
+        stderr(&out)
+    );
 }
 
 #[test]
 fn same_seed_gives_the_same_bounded_returns() {
-    let dir = scratch("seed");
+    let dir = Scratch::new("seed");
     let model = write_model(&dir, TASK);
     let run = |name: &str| {
         let report = dir.join(name);
         let out = sim(&[
-            "--model", model.to_str().unwrap(), "--mode", "bounded", "--episodes", "2", "--seed", "11",
-            "--max-steps", "40", "--report", report.to_str().unwrap(),
+            "--model",
+            model.to_str().unwrap(),
+            "--mode",
+            "bounded",
+            "--episodes",
+            "2",
+            "--seed",
+            "11",
+            "--max-steps",
+            "40",
+            "--report",
+            report.to_str().unwrap(),
         ]);
         assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
-        let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
         json["episodes"].clone()
     };
     assert_eq!(run("a.json"), run("b.json"));
+}
+
+#[test]
+fn pil_returns_equal_native_and_instructions_are_counted() {
+    let dir = Scratch::new("pil");
+    let model = write_model(&dir, TASK);
+    let report = dir.join("report.json");
+    let out = sim(&[
+        "--model",
+        model.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--max-steps",
+        "25",
+        "--mode",
+        "bounded",
+        "--pil",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    for episode in json["episodes"].as_array().unwrap() {
+        assert_eq!(episode["pil_return"], episode["return"]);
+    }
+    let pil = &json["pil"];
+    assert_eq!(pil["action_mismatches"], 0);
+    assert_eq!(pil["returns_equal"], true);
+    // A bounded tick runs the actor and N x M ensemble passes: thousands of instructions at least.
+    assert!(
+        pil["instructions"]["p50"].as_f64().unwrap() > 1000.0,
+        "{pil}"
+    );
+    let implied = pil["implied_us"]["p50"].as_f64().unwrap() * 168.0;
+    assert!((implied - pil["instructions"]["p50"].as_f64().unwrap()).abs() < 1e-6);
 }
