@@ -17,10 +17,14 @@ struct Cli {
 enum Command {
     /// Step a task from a given state with given actions and print every step as JSON Lines.
     Rollout(bex::cli::rollout::Args),
+    /// Measure throughput and print it as a table.
+    #[command(subcommand)]
+    Bench(bex::cli::bench::Bench),
 }
 
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Rollout(args) => bex::cli::rollout::run(args),
+        Command::Bench(bench) => bex::cli::bench::run(bench),
     }
 }
