@@ -1,11 +1,521 @@
 //! Export: a trained run becomes one weights file for the robot.
 //!
-//! Owns the host side of deployment: gathering the run's float networks and statistics into a
-//! [`bex_core::export::ModelSpec`], and writing files so that a crash never leaves a torn one.
-//! The quantizer and the format live in `bex_core`; this module must never encode bytes itself.
+//! Owns the host side of deployment: gathering a run's float actor, its world-model ensemble and
+//! their statistics into a [`ModelSpec`], choosing calibration and held-out states, the action
+//! scale and bias from the task's bounds, the selection parameters (the run's, with overrides),
+//! checking the result against the target's capacities, and measuring the quantised actor
+//! against the float one on states the calibration never saw. The quantizer and the format live
+//! in `bex_core`; this module must never encode weights itself, and it never writes a torn file
+//! ([`write_atomic`]).
 
+use bex_core::export::{BuildError, FloatActor, FloatEnsemble, ModelSpec, QuantReport, build};
+use bex_core::{HostController, Mode, Model, Normalisation, Rng, SelectionParams, SelectionRule};
+use serde::Serialize;
+use std::fmt;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// Held-out states at most (they are only measured on, so a thousand is plenty).
+pub const MAX_HELD_OUT: usize = 1024;
+/// Fewest replay states an export accepts (calibrating on fewer says nothing about the robot).
+pub const MIN_STATES: usize = 10;
+/// Seed of the shuffle that splits replay states into calibration and held-out sets.
+const SPLIT_SEED: u64 = 0x5EED_CA11;
+
+/// Why a run could not be exported.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    /// The run could not be loaded.
+    #[error("cannot load the run {}: {message}", dir.display())]
+    Run { dir: PathBuf, message: String },
+    /// The run's task is unknown to this build.
+    #[error(transparent)]
+    Task(#[from] crate::tasks::TaskError),
+    /// Bounded mode was configured but the run has no world model.
+    #[error("the run {} has no world-model ensemble (algo {algo}); export it with --actor-only", dir.display())]
+    NoEnsemble { dir: PathBuf, algo: String },
+    /// Too few states to calibrate on.
+    #[error("only {got} states to calibrate on; an export needs at least {MIN_STATES}")]
+    TooFewStates { got: usize },
+    /// The calibration file could not be read or parsed.
+    #[error("calibration file {}: {message}", path.display())]
+    Calibration { path: PathBuf, message: String },
+    /// A selection parameter does not fit the file format.
+    #[error("{what} = {value} does not fit the weights file (at most {max})")]
+    SelectionRange {
+        what: &'static str,
+        value: usize,
+        max: usize,
+    },
+    /// The quantizer refused the networks.
+    #[error("cannot quantise the model: {0}")]
+    Build(#[from] BuildError),
+    /// The model does not fit the requested capacities or flash budget.
+    #[error("the model does not fit the target: {0}")]
+    Capacity(String),
+    /// The output file could not be written.
+    #[error("cannot write {}: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// The selection parameters an export stores: the run's, each overridable.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SelectionOverrides {
+    /// `N`, candidates per tick.
+    pub candidates: Option<u16>,
+    /// `S`, Gibbs draws.
+    pub draws: Option<u16>,
+    /// `T`, Gibbs temperature.
+    pub temperature: Option<f32>,
+    /// Normalisation of the uncertainties over the candidates.
+    pub normalisation: Option<Normalisation>,
+    /// Paper or authors' rule.
+    pub rule: Option<SelectionRule>,
+    /// `b` of the authors' rule.
+    pub mix: Option<f32>,
+}
+
+impl SelectionOverrides {
+    /// `base` with every given override applied.
+    pub fn apply(&self, base: SelectionParams) -> SelectionParams {
+        SelectionParams {
+            candidates: self.candidates.unwrap_or(base.candidates),
+            draws: self.draws.unwrap_or(base.draws),
+            temperature: self.temperature.unwrap_or(base.temperature),
+            normalisation: self.normalisation.unwrap_or(base.normalisation),
+            rule: self.rule.unwrap_or(base.rule),
+            mix: self.mix.unwrap_or(base.mix),
+        }
+    }
+}
+
+/// A target's const-generic capacities (`bex_core::Controller<'_, OBS, HIDDEN, MEMBERS,
+/// CANDIDATES, ACTIONS>`) and flash budget; `None` fields are not checked.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Capacities {
+    /// Largest observation dimension.
+    pub obs: Option<usize>,
+    /// Widest hidden layer.
+    pub hidden: Option<usize>,
+    /// Most ensemble members.
+    pub members: Option<usize>,
+    /// Most candidates N.
+    pub candidates: Option<usize>,
+    /// Largest action dimension.
+    pub actions: Option<usize>,
+    /// Largest file, bytes.
+    pub bytes: Option<usize>,
+}
+
+impl Capacities {
+    /// Every capacity the model exceeds, as one sentence; `Ok` when it fits.
+    pub fn check(&self, model: &Model<'_>, file_bytes: usize) -> Result<(), String> {
+        let candidates = if model.members() > 0 {
+            usize::from(model.selection().candidates)
+        } else {
+            0
+        };
+        let needs = [
+            ("OBS", self.obs, model.obs_dim()),
+            ("HIDDEN", self.hidden, model.max_hidden()),
+            ("MEMBERS", self.members, model.members()),
+            ("CANDIDATES", self.candidates, candidates),
+            ("ACTIONS", self.actions, model.action_dim()),
+            ("bytes", self.bytes, file_bytes),
+        ];
+        let over: Vec<String> = needs
+            .iter()
+            .filter_map(|&(what, cap, need)| match cap {
+                Some(cap) if need > cap => {
+                    Some(format!("{what} needs {need}, the target holds {cap}"))
+                }
+                _ => None,
+            })
+            .collect();
+        if over.is_empty() {
+            Ok(())
+        } else {
+            Err(over.join("; "))
+        }
+    }
+}
+
+/// The world model as the weights file stores it.
+#[derive(Clone, Debug)]
+pub struct EnsembleParts {
+    /// The members, outputs cut to the D normalised delta means.
+    pub ensemble: FloatEnsemble,
+    /// Observation z-score mean, D values.
+    pub obs_mean: Vec<f32>,
+    /// Observation z-score std, D positive values.
+    pub obs_std: Vec<f32>,
+    /// Delta z-score mean, D values.
+    pub delta_mean: Vec<f32>,
+    /// Delta z-score std, D positive values.
+    pub delta_std: Vec<f32>,
+}
+
+/// Everything an export needs, however it was obtained (a run directory, or a test).
+#[derive(Clone, Debug)]
+pub struct Parts {
+    /// Gymnasium id of the task.
+    pub task: String,
+    /// The trained actor.
+    pub actor: FloatActor,
+    /// The world model, `None` for an actor-only file.
+    pub ensemble: Option<EnsembleParts>,
+    /// Observations to calibrate on and measure with, `K x D` row-major (the replay buffer).
+    pub states: Vec<f32>,
+    /// The run's selection parameters (before overrides).
+    pub selection: SelectionParams,
+}
+
+/// Quantised vs float actor on states the calibration did not see.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct HeldOut {
+    /// Held-out states measured.
+    pub samples: usize,
+    /// Largest |quantised - float| deterministic action, env units.
+    pub action_max_abs_error: f32,
+    /// RMS of the same.
+    pub action_rms_error: f32,
+}
+
+/// A written-to-memory weights file and what was measured about it.
+#[derive(Clone, Debug, Serialize)]
+pub struct Exported {
+    /// The file's bytes.
+    #[serde(skip)]
+    pub bytes: Vec<u8>,
+    /// The task stored.
+    pub task: String,
+    /// File size, bytes.
+    pub file_bytes: usize,
+    /// Observation dimension.
+    pub obs_dim: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// Actor hidden widths.
+    pub actor_hidden: Vec<usize>,
+    /// Ensemble members (0: actor only).
+    pub members: usize,
+    /// Each member's hidden widths.
+    pub ensemble_hidden: Vec<usize>,
+    /// Selection parameters stored.
+    pub selection: SelectionSummary,
+    /// Per-layer and action error on the calibration states (from the quantizer).
+    pub calibration: QuantReport,
+    /// Action error on held-out states.
+    pub held_out: HeldOut,
+}
+
+/// The selection parameters, as the report shows them.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct SelectionSummary {
+    /// N.
+    pub candidates: u16,
+    /// S.
+    pub draws: u16,
+    /// T.
+    pub temperature: f32,
+    /// Normalisation.
+    pub normalisation: &'static str,
+    /// Rule.
+    pub rule: &'static str,
+}
+
+impl From<SelectionParams> for SelectionSummary {
+    fn from(p: SelectionParams) -> Self {
+        Self {
+            candidates: p.candidates,
+            draws: p.draws,
+            temperature: p.temperature,
+            normalisation: match p.normalisation {
+                Normalisation::MinMax => "min-max",
+                Normalisation::ZScore => "z-score",
+                Normalisation::None => "none",
+            },
+            rule: match p.rule {
+                SelectionRule::Paper => "paper",
+                SelectionRule::Authors => "authors",
+            },
+        }
+    }
+}
+
+/// Options of one export.
+#[derive(Clone, Debug, Default)]
+pub struct ExportOptions {
+    /// Calibrate on these `K x D` observations instead of the replay states (which then serve
+    /// only as held-out states).
+    pub calibration: Option<Vec<f32>>,
+    /// Leave the ensemble out (deterministic deployment, `Mode::Mean` only).
+    pub actor_only: bool,
+    /// Overrides of the run's selection parameters.
+    pub selection: SelectionOverrides,
+    /// The target's capacities to check.
+    pub capacities: Capacities,
+}
+
+/// Quantises `parts` into a weights file and measures it.
+pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, ExportError> {
+    let task = crate::tasks::make(&parts.task)?;
+    let info = task.info();
+    let (d, a) = (info.obs_dim, info.action_dim);
+    let states = parts.states.len() / d.max(1);
+    if states < MIN_STATES {
+        return Err(ExportError::TooFewStates { got: states });
+    }
+    let (calibration, held_out) = match &options.calibration {
+        Some(rows) => (rows.clone(), sample_rows(&parts.states, d, MAX_HELD_OUT)),
+        None => split(&parts.states, d),
+    };
+    let scale: Vec<f32> = info
+        .action_low
+        .iter()
+        .zip(&info.action_high)
+        .map(|(lo, hi)| ((hi - lo) / 2.0) as f32)
+        .collect();
+    let bias: Vec<f32> = info
+        .action_low
+        .iter()
+        .zip(&info.action_high)
+        .map(|(lo, hi)| ((hi + lo) / 2.0) as f32)
+        .collect();
+    let ensemble = if options.actor_only {
+        None
+    } else {
+        parts.ensemble.as_ref()
+    };
+    // An actor-only file still stores statistics (the format has them); the replay states' own
+    // z-score is the honest value, and zero/one deltas say "no model".
+    let (obs_mean, obs_std) = match ensemble {
+        Some(e) => (e.obs_mean.clone(), e.obs_std.clone()),
+        None => zscore(&parts.states, d),
+    };
+    let (delta_mean, delta_std) = match ensemble {
+        Some(e) => (e.delta_mean.clone(), e.delta_std.clone()),
+        None => (vec![0.0; d], vec![1.0; d]),
+    };
+    let selection = options.selection.apply(parts.selection);
+    let spec = ModelSpec {
+        task: info.id,
+        obs_dim: d,
+        action_dim: a,
+        actor: &parts.actor,
+        ensemble: ensemble.map(|e| &e.ensemble),
+        obs_mean: &obs_mean,
+        obs_std: &obs_std,
+        delta_mean: &delta_mean,
+        delta_std: &delta_std,
+        action_scale: &scale,
+        action_bias: &bias,
+        selection,
+        calibration: &calibration,
+    };
+    let built = build(&spec)?;
+    let model =
+        Model::from_bytes(&built.bytes).map_err(|e| ExportError::Build(BuildError::ReadBack(e)))?;
+    options
+        .capacities
+        .check(&model, built.bytes.len())
+        .map_err(ExportError::Capacity)?;
+    let held_out = measure_held_out(&model, &parts.actor, &scale, &bias, &held_out, d)
+        .map_err(|e| ExportError::Capacity(format!("the host controller cannot run it: {e}")))?;
+    let (actor_hidden, members, ensemble_hidden) = (
+        model.actor_hidden().collect(),
+        model.members(),
+        model.ensemble_hidden().collect(),
+    );
+    // The view borrows the bytes, which move into the result.
+    drop(model);
+    Ok(Exported {
+        task: info.id.to_string(),
+        file_bytes: built.bytes.len(),
+        obs_dim: d,
+        action_dim: a,
+        actor_hidden,
+        members,
+        ensemble_hidden,
+        selection: selection.into(),
+        calibration: built.report,
+        held_out,
+        bytes: built.bytes,
+    })
+}
+
+/// The deterministic action of the quantised controller against the float actor's.
+fn measure_held_out(
+    model: &Model<'_>,
+    actor: &FloatActor,
+    scale: &[f32],
+    bias: &[f32],
+    states: &[f32],
+    d: usize,
+) -> Result<HeldOut, bex_core::Error> {
+    let mut controller = Box::new(HostController::new(model.clone(), 0)?);
+    let (mut max, mut sum_sq, mut count) = (0.0f32, 0.0f64, 0usize);
+    for obs in states.chunks_exact(d) {
+        let quantised = controller.act(obs, Mode::Mean)?;
+        let (mean, _) = actor.forward(obs);
+        for (((q, m), s), b) in quantised.iter().zip(&mean).zip(scale).zip(bias) {
+            let e = (q - (m.tanh() * s + b)).abs();
+            max = max.max(e);
+            sum_sq += f64::from(e) * f64::from(e);
+            count += 1;
+        }
+    }
+    Ok(HeldOut {
+        samples: states.len() / d,
+        action_max_abs_error: max,
+        action_rms_error: (sum_sq / count.max(1) as f64).sqrt() as f32,
+    })
+}
+
+/// Shuffles the rows of `states` (deterministically) into calibration and held-out sets: a
+/// fifth, at most [`MAX_HELD_OUT`] rows, is held out.
+fn split(states: &[f32], d: usize) -> (Vec<f32>, Vec<f32>) {
+    let rows = shuffled_rows(states.len() / d);
+    let held = (rows.len() / 5).clamp(1, MAX_HELD_OUT);
+    let gather = |idx: &[usize]| {
+        idx.iter()
+            .flat_map(|&r| states[r * d..(r + 1) * d].iter().copied())
+            .collect()
+    };
+    (gather(&rows[held..]), gather(&rows[..held]))
+}
+
+/// Up to `max` rows of `states`, chosen by the same deterministic shuffle.
+fn sample_rows(states: &[f32], d: usize, max: usize) -> Vec<f32> {
+    let rows = shuffled_rows(states.len() / d);
+    rows.iter()
+        .take(max)
+        .flat_map(|&r| states[r * d..(r + 1) * d].iter().copied())
+        .collect()
+}
+
+fn shuffled_rows(n: usize) -> Vec<usize> {
+    let mut rng = Rng::new(SPLIT_SEED);
+    let mut rows: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        let j = rng.below(u32::try_from(i + 1).unwrap_or(u32::MAX)) as usize;
+        rows.swap(i, j);
+    }
+    rows
+}
+
+/// Per-dimension mean and standard deviation (a constant dimension gets std 1).
+fn zscore(states: &[f32], d: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (states.len() / d).max(1) as f64;
+    let mut mean = vec![0.0f64; d];
+    let mut sq = vec![0.0f64; d];
+    for row in states.chunks_exact(d) {
+        for ((m, s), &x) in mean.iter_mut().zip(&mut sq).zip(row) {
+            *m += f64::from(x);
+            *s += f64::from(x) * f64::from(x);
+        }
+    }
+    let mean: Vec<f64> = mean.iter().map(|m| m / n).collect();
+    let std = sq.iter().zip(&mean).map(|(s, m)| {
+        let var = (s / n - m * m).max(0.0);
+        if var.sqrt() < 1e-6 {
+            1.0
+        } else {
+            var.sqrt() as f32
+        }
+    });
+    (mean.iter().map(|&m| m as f32).collect(), std.collect())
+}
+
+/// Reads a calibration file: one observation per line, `obs_dim` comma-separated numbers;
+/// blank lines and lines starting with `#` are skipped.
+pub fn read_calibration(path: &Path, obs_dim: usize) -> Result<Vec<f32>, ExportError> {
+    let fail = |message: String| ExportError::Calibration {
+        path: path.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))?;
+    let mut rows = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let values: Vec<f32> = line
+            .split(',')
+            .map(|v| {
+                v.trim()
+                    .parse::<f32>()
+                    .map_err(|e| fail(format!("line {}: {v:?}: {e}", i + 1)))
+            })
+            .collect::<Result<_, _>>()?;
+        if values.len() != obs_dim {
+            return Err(fail(format!(
+                "line {} has {} values, the task's observations have {obs_dim}",
+                i + 1,
+                values.len()
+            )));
+        }
+        if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+            return Err(fail(format!(
+                "line {} holds a non-finite value ({v})",
+                i + 1
+            )));
+        }
+        rows.extend(values);
+    }
+    if rows.is_empty() {
+        return Err(fail("holds no observations".into()));
+    }
+    Ok(rows)
+}
+
+impl fmt::Display for Exported {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let widths = |w: &[usize]| {
+            w.iter()
+                .map(ToString::to_string)
+                .collect::<Vec<_>>()
+                .join("-")
+        };
+        writeln!(
+            f,
+            "{}: {} bytes, obs {} -> actions {}, actor {}",
+            self.task,
+            self.file_bytes,
+            self.obs_dim,
+            self.action_dim,
+            widths(&self.actor_hidden)
+        )?;
+        if self.members > 0 {
+            let s = &self.selection;
+            writeln!(
+                f,
+                "ensemble {} x {}; selection N = {}, S = {}, T = {}, {} normalisation, {} rule",
+                self.members,
+                widths(&self.ensemble_hidden),
+                s.candidates,
+                s.draws,
+                s.temperature,
+                s.normalisation,
+                s.rule
+            )?;
+        } else {
+            writeln!(f, "actor only (Mode::Mean)")?;
+        }
+        writeln!(f)?;
+        writeln!(f, "{}", self.calibration)?;
+        let h = &self.held_out;
+        write!(
+            f,
+            "action (env units): max |err| {:.5}, rms {:.5}, over {} held-out states",
+            h.action_max_abs_error, h.action_rms_error, h.samples
+        )
+    }
+}
 
 /// Writes `bytes` to `path` atomically: a temp file in the same folder, fsync, rename, fsync of
 /// the folder. Readers see the old file or the new one, never a part.
@@ -14,8 +524,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
-    let name = path.file_name().ok_or_else(|| std::io::Error::other("the path names no file"))?;
-    let tmp = dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
+    let name = path
+        .file_name()
+        .ok_or_else(|| std::io::Error::other("the path names no file"))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
     let result = (|| {
         let mut file = std::fs::File::create(&tmp)?;
         file.write_all(bytes)?;
@@ -27,4 +543,144 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bex_core::export::{FloatActor, FloatEnsemble};
+
+    const TASK: &str = "InvertedPendulum-v4";
+
+    fn parts(states: usize) -> Parts {
+        let mut rng = Rng::new(3);
+        let actor = FloatActor::random(4, &[32, 32], 1, &mut rng);
+        let ensemble = FloatEnsemble::random(3, 4, &[16, 16], 1, &mut rng);
+        Parts {
+            task: TASK.into(),
+            actor,
+            ensemble: Some(EnsembleParts {
+                ensemble,
+                obs_mean: vec![0.0; 4],
+                obs_std: vec![1.0; 4],
+                delta_mean: vec![0.0; 4],
+                delta_std: vec![1.0; 4],
+            }),
+            states: (0..states * 4).map(|_| 0.3 * rng.normal()).collect(),
+            selection: SelectionParams {
+                candidates: 16,
+                ..SelectionParams::default()
+            },
+        }
+    }
+
+    #[test]
+    fn exported_file_reads_back_with_the_tasks_bounds_and_overrides() {
+        let options = ExportOptions {
+            selection: SelectionOverrides {
+                draws: Some(9),
+                ..SelectionOverrides::default()
+            },
+            ..ExportOptions::default()
+        };
+        let exported = export(&parts(200), &options).unwrap();
+        let model = Model::from_bytes(&exported.bytes).unwrap();
+        assert_eq!(
+            (
+                model.task(),
+                model.obs_dim(),
+                model.action_dim(),
+                model.members()
+            ),
+            (TASK, 4, 1, 3)
+        );
+        // InvertedPendulum's actuator range is [-3, 3].
+        assert_eq!(model.action_scale().get(0), Some(3.0));
+        assert_eq!(model.action_bias().get(0), Some(0.0));
+        assert_eq!(
+            (model.selection().candidates, model.selection().draws),
+            (16, 9)
+        );
+        assert_eq!(exported.held_out.samples, 40);
+        // Int8 on a random 32-32 actor: far below the action range of 6.
+        assert!(
+            exported.held_out.action_max_abs_error < 0.1,
+            "{}",
+            exported.held_out.action_max_abs_error
+        );
+    }
+
+    #[test]
+    fn actor_only_export_has_no_ensemble() {
+        let options = ExportOptions {
+            actor_only: true,
+            ..ExportOptions::default()
+        };
+        let exported = export(&parts(50), &options).unwrap();
+        assert_eq!(Model::from_bytes(&exported.bytes).unwrap().members(), 0);
+        assert!(
+            exported.bytes.len()
+                < export(&parts(50), &ExportOptions::default())
+                    .unwrap()
+                    .bytes
+                    .len()
+        );
+    }
+
+    #[test]
+    fn exceeded_capacities_are_named() {
+        let options = ExportOptions {
+            capacities: Capacities {
+                hidden: Some(16),
+                bytes: Some(100),
+                ..Capacities::default()
+            },
+            ..ExportOptions::default()
+        };
+        let message = export(&parts(50), &options).unwrap_err().to_string();
+        assert!(
+            message.contains("HIDDEN needs 32, the target holds 16")
+                && message.contains("bytes needs"),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn too_few_states_are_refused() {
+        assert!(matches!(
+            export(&parts(3), &ExportOptions::default()),
+            Err(ExportError::TooFewStates { got: 3 })
+        ));
+    }
+
+    #[test]
+    fn calibration_file_with_a_short_row_is_rejected_with_its_line() {
+        let path = std::env::temp_dir().join(format!("bex-calibration-{}.csv", std::process::id()));
+        std::fs::write(&path, "# obs\n0.1, 0.2, 0.3, 0.4\n\n0.5, 0.6, 0.7\n").unwrap();
+        let message = read_calibration(&path, 4).unwrap_err().to_string();
+        std::fs::remove_file(&path).unwrap();
+        assert!(message.contains("line 4 has 3 values"), "{message}");
+    }
+
+    #[test]
+    fn split_holds_out_a_fifth_and_keeps_every_row_once() {
+        let states: Vec<f32> = (0..100).map(|i| i as f32).collect();
+        let (calibration, held_out) = split(&states, 2);
+        assert_eq!((calibration.len(), held_out.len()), (80, 20));
+        let mut all: Vec<f32> = calibration.iter().chain(&held_out).copied().collect();
+        all.sort_by(f32::total_cmp);
+        assert_eq!(all, states);
+    }
+
+    #[test]
+    fn atomic_write_replaces_the_file_and_leaves_no_temp() {
+        let dir = std::env::temp_dir().join(format!("bex-atomic-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("model.bex");
+        write_atomic(&path, b"old").unwrap();
+        write_atomic(&path, b"new").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"new");
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
