@@ -8,10 +8,10 @@
 //! ```
 //!
 //! Each grid point is a synthetic model (random weights: a tick's cost depends on shapes, not
-//! values) with its own firmware build (fat LTO, some seconds to a minute each; the
-//! host build's profile does not matter, only instructions on the target are counted). A bounded tick costs the
-//! actor plus N candidates through M members, so instructions are affine in N; the last table
-//! solves that line for the largest N that fits the period at each width.
+//! values) with its own firmware build (fat LTO, seconds to a minute each; the host build's
+//! profile does not matter, only instructions on the target are counted). A bounded tick costs
+//! the actor plus N candidates through M members, so instructions are affine in N; the last
+//! table solves that line for the largest N that fits the period at each width.
 
 use anyhow::{Context, Result, bail};
 use bex_core::Mode;
