@@ -125,9 +125,9 @@ pub fn run(args: &Args) -> Result<Report, SimError> {
 
 /// The float actor of a training run (its latest checkpoint).
 fn load_float_actor(dir: &Path) -> Result<FloatActor, SimError> {
-    let run = bex::run::load_run(dir).map_err(|e| SimError::Compare {
+    let run = bex::run::load_run(dir, None).map_err(|e| SimError::Compare {
         path: dir.to_path_buf(),
-        message: format!("{e:#}"),
+        message: e.to_string(),
     })?;
     Ok(run.actor.export())
 }

@@ -250,10 +250,10 @@ impl fmt::Display for Report {
             "episode", "seed", "steps", "return"
         )?;
         if self.pil.is_some() {
-            write!(f, " {:>12}", "pil return")?;
+            write!(f, " {:>13}", "pil return")?;
         }
         if self.float.is_some() {
-            write!(f, " {:>12}", "float return")?;
+            write!(f, " {:>13}", "float return")?;
         }
         writeln!(f)?;
         for (i, e) in self.episodes.iter().enumerate() {
@@ -264,10 +264,10 @@ impl fmt::Display for Report {
                 e.seed, e.steps, e.ret
             )?;
             if let Some(r) = e.pil_return {
-                write!(f, " {r:>12.2}")?;
+                write!(f, " {r:>13.2}")?;
             }
             if let Some(r) = e.float_return {
-                write!(f, " {r:>12.2}")?;
+                write!(f, " {r:>13.2}")?;
             }
             writeln!(f)?;
         }
@@ -282,12 +282,12 @@ impl fmt::Display for Report {
         if self.pil.is_some() {
             write!(
                 f,
-                " {:>12.2}",
+                " {:>13.2}",
                 mean(self.episodes.iter().filter_map(|e| e.pil_return))
             )?;
         }
         if let Some(float) = &self.float {
-            write!(f, " {:>12.2}", float.mean_return)?;
+            write!(f, " {:>13.2}", float.mean_return)?;
         }
         writeln!(f)?;
         if self.episodes.iter().any(|e| e.terminated) {

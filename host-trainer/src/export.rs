@@ -26,14 +26,18 @@ const SPLIT_SEED: u64 = 0x5EED_CA11;
 #[derive(Debug, thiserror::Error)]
 pub enum ExportError {
     /// The run could not be loaded.
-    #[error("cannot load the run {}: {message}", dir.display())]
-    Run { dir: PathBuf, message: String },
+    #[error(transparent)]
+    Run(#[from] crate::run::RunError),
     /// The run's task is unknown to this build.
     #[error(transparent)]
     Task(#[from] crate::tasks::TaskError),
-    /// Bounded mode was configured but the run has no world model.
-    #[error("the run {} has no world-model ensemble (algo {algo}); export it with --actor-only", dir.display())]
-    NoEnsemble { dir: PathBuf, algo: String },
+    /// The run trained a world model but its checkpoint does not hold one this build can read.
+    #[error(
+        "the checkpoint {} of this {algo} run holds no world-model ensemble this build can read; \
+         export the actor alone with --actor-only",
+        path.display()
+    )]
+    NoEnsemble { path: PathBuf, algo: String },
     /// Too few states to calibrate on.
     #[error("only {got} states to calibrate on; an export needs at least {MIN_STATES}")]
     TooFewStates { got: usize },
@@ -258,6 +262,67 @@ pub struct ExportOptions {
     pub selection: SelectionOverrides,
     /// The target's capacities to check.
     pub capacities: Capacities,
+}
+
+/// The parts of the run in `dir` (its latest checkpoint, or `checkpoint`): the actor, the
+/// replay buffer's observations, the run's selection parameters and, unless `actor_only` or the
+/// run trained no world model, the ensemble.
+pub fn parts_from_run(
+    dir: &Path,
+    checkpoint: Option<&Path>,
+    actor_only: bool,
+) -> Result<Parts, ExportError> {
+    let run = crate::run::load_run(dir, checkpoint)?;
+    let config = &run.config;
+    if !actor_only && config.algo.uses_model() {
+        return Err(ExportError::NoEnsemble {
+            path: run.checkpoint.path().to_path_buf(),
+            algo: config.algo.to_string(),
+        });
+    }
+    Ok(Parts {
+        task: run.task_id.clone(),
+        actor: run.actor.export(),
+        ensemble: None,
+        states: crate::nn::to_vec(&run.states),
+        selection: selection_of(config)?,
+    })
+}
+
+/// The run's bounded-exploration parameters as the weights file stores them.
+fn selection_of(config: &crate::config::Config) -> Result<SelectionParams, ExportError> {
+    let narrow = |what: &'static str, value: usize| {
+        u16::try_from(value).map_err(|_| ExportError::SelectionRange {
+            what,
+            value,
+            max: usize::from(u16::MAX),
+        })
+    };
+    Ok(SelectionParams {
+        candidates: narrow("candidates", config.candidates)?,
+        draws: narrow("draws", config.draws)?,
+        temperature: config.gibbs_temperature as f32,
+        normalisation: normalisation(config.normalisation),
+        rule: rule(config.selection),
+        mix: config.mix as f32,
+    })
+}
+
+/// The trainer's spelling of the normalisation, as the core names it.
+pub fn normalisation(n: crate::config::Normalisation) -> Normalisation {
+    match n {
+        crate::config::Normalisation::MinMax => Normalisation::MinMax,
+        crate::config::Normalisation::ZScore => Normalisation::ZScore,
+        crate::config::Normalisation::None => Normalisation::None,
+    }
+}
+
+/// The trainer's spelling of the selection rule, as the core names it.
+pub fn rule(s: crate::config::Selection) -> SelectionRule {
+    match s {
+        crate::config::Selection::Paper => SelectionRule::Paper,
+        crate::config::Selection::Authors => SelectionRule::Authors,
+    }
 }
 
 /// Quantises `parts` into a weights file and measures it.

@@ -21,6 +21,8 @@ enum Command {
     Train(Box<bex::cli::train::Args>),
     /// Evaluate a trained run's deterministic policy.
     Eval(bex::cli::eval::Args),
+    /// Quantise a trained run into one int8 weights file for the robot, and report its error.
+    Export(Box<bex::cli::export::Args>),
     /// Measure throughput and print it as a table.
     #[command(subcommand)]
     Bench(bex::cli::bench::Bench),
@@ -31,6 +33,7 @@ fn main() -> Result<()> {
         Command::Rollout(args) => bex::cli::rollout::run(args),
         Command::Train(args) => bex::cli::train::run(*args),
         Command::Eval(args) => bex::cli::eval::run(args),
+        Command::Export(args) => bex::cli::export::run(*args),
         Command::Bench(bench) => bex::cli::bench::run(bench),
     }
 }

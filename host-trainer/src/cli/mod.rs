@@ -2,5 +2,6 @@
 pub mod bench;
 pub mod bench_train;
 pub mod eval;
+pub mod export;
 pub mod rollout;
 pub mod train;

@@ -1,0 +1,105 @@
+//! `bex export`: a trained run -> one int8 weights file for the robot, and its quantisation report.
+use crate::config::{Normalisation, Selection};
+use crate::export::{
+    Capacities, ExportOptions, SelectionOverrides, export, read_calibration, write_atomic,
+};
+use anyhow::{Context, Result};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The training run's directory (runs/<name>).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// A checkpoint of the run to export (default: its latest).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// The weights file to write (atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Calibrate activation scales on these observations (CSV: one observation per line)
+    /// instead of the run's replay buffer, which then only provides held-out states.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// Export only the actor: deterministic deployment (Mode::Mean), the smallest file.
+    #[arg(long)]
+    pub actor_only: bool,
+    /// N, candidates per tick in bounded mode (default: the run's).
+    #[arg(long)]
+    pub candidates: Option<u16>,
+    /// S, Gibbs draws (default: the run's).
+    #[arg(long)]
+    pub draws: Option<u16>,
+    /// T, Gibbs temperature (default: the run's).
+    #[arg(long)]
+    pub temperature: Option<f32>,
+    /// Normalisation of the uncertainties over candidates (default: the run's).
+    #[arg(long, value_enum)]
+    pub normalisation: Option<Normalisation>,
+    /// Selection rule (default: the run's).
+    #[arg(long, value_enum)]
+    pub selection: Option<Selection>,
+    /// b of the authors' rule (default: the run's).
+    #[arg(long)]
+    pub mix: Option<f32>,
+    /// Fail unless the model fits a controller with this observation capacity (const generic OBS).
+    #[arg(long)]
+    pub max_obs: Option<usize>,
+    /// ... and this hidden-width capacity (HIDDEN).
+    #[arg(long)]
+    pub max_hidden: Option<usize>,
+    /// ... and this many members (MEMBERS).
+    #[arg(long)]
+    pub max_members: Option<usize>,
+    /// ... and this many candidates (CANDIDATES).
+    #[arg(long)]
+    pub max_candidates: Option<usize>,
+    /// ... and this action capacity (ACTIONS).
+    #[arg(long)]
+    pub max_actions: Option<usize>,
+    /// ... and a file of at most this many bytes (the flash you can spare).
+    #[arg(long)]
+    pub max_bytes: Option<usize>,
+    /// Also write the report as JSON (atomically).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let parts =
+        crate::export::parts_from_run(&args.run, args.checkpoint.as_deref(), args.actor_only)?;
+    let calibration = match &args.calibration {
+        Some(path) => Some(read_calibration(path, parts.actor.obs_dim())?),
+        None => None,
+    };
+    let options = ExportOptions {
+        calibration,
+        actor_only: args.actor_only,
+        selection: SelectionOverrides {
+            candidates: args.candidates,
+            draws: args.draws,
+            temperature: args.temperature,
+            normalisation: args.normalisation.map(crate::export::normalisation),
+            rule: args.selection.map(crate::export::rule),
+            mix: args.mix,
+        },
+        capacities: Capacities {
+            obs: args.max_obs,
+            hidden: args.max_hidden,
+            members: args.max_members,
+            candidates: args.max_candidates,
+            actions: args.max_actions,
+            bytes: args.max_bytes,
+        },
+    };
+    let exported = export(&parts, &options)?;
+    write_atomic(&args.out, &exported.bytes)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    if let Some(path) = &args.report {
+        let json = serde_json::to_vec_pretty(&exported)?;
+        write_atomic(path, &json).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    println!("{exported}");
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
