@@ -3,6 +3,7 @@ pub mod cli;
 pub mod config;
 pub mod eval;
 pub mod exploration;
+pub mod export;
 pub mod metrics;
 pub mod mve;
 pub mod nn;
