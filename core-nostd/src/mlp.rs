@@ -8,7 +8,7 @@
 //! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
 //! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
-use crate::quant::{dot, dot2, multiply_by_quantized_multiplier};
+use crate::quant::{dot, dot2, requantise};
 use crate::weights::{InputQuant, QHead, QLayer};
 use core::ops::Range;
 
@@ -152,7 +152,7 @@ impl QLayer<'_> {
             .zip(multipliers)
             .zip(shifts)
         {
-            *q = multiply_by_quantized_multiplier(le_i32(b).saturating_add(a), le_i32(m), s as i8)
+            *q = requantise(le_i32(b).saturating_add(a), le_i32(m), s as i8)
                 .saturating_add(zp)
                 .clamp(zp, 127) as i8;
         }

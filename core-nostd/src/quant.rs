@@ -52,6 +52,26 @@ pub fn multiply_by_quantized_multiplier(x: i32, multiplier: i32, shift: i8) -> i
     rounding_divide_by_pot(saturating_rounding_doubling_high_mul(x, multiplier), right)
 }
 
+/// [`multiply_by_quantized_multiplier`] for the layers' case, a non-negative multiplier and a
+/// shift in `[MIN_SHIFT, MAX_SHIFT]` (the reader rejects anything else), in fewer instructions:
+/// with `0 <= multiplier < 2^31` the doubling high product lies in `[-2^31 + 1, 2^31 - 2]`, so
+/// TFLite's saturation can never act and is skipped, and the shift needs no clamping. Any other
+/// input takes the general function, so the result equals it for every input.
+#[inline(always)]
+pub fn requantise(x: i32, multiplier: i32, shift: i8) -> i32 {
+    let shift = i32::from(shift);
+    if multiplier < 0 || !(MIN_SHIFT..=MAX_SHIFT).contains(&shift) {
+        return multiply_by_quantized_multiplier(x, multiplier, shift as i8);
+    }
+    let x = if shift > 0 {
+        x.saturating_mul(1 << shift)
+    } else {
+        x
+    };
+    let high = ((i64::from(x) * i64::from(multiplier) + (1 << 30)) >> 31) as i32;
+    rounding_divide_by_pot(high, (-shift).max(0) as u32)
+}
+
 /// Smallest requantisation shift a weights file may hold.
 pub const MIN_SHIFT: i32 = -31;
 /// Largest requantisation shift a weights file may hold.
@@ -166,6 +186,45 @@ mod tests {
                 saturating_rounding_doubling_high_mul(c, d),
                 tflite_srdhm(c, d),
                 "{c} * {d}"
+            );
+        }
+    }
+
+    #[test]
+    fn requantise_equals_the_general_multiplier_for_every_input() {
+        let edges = [
+            i32::MIN,
+            i32::MIN + 1,
+            -(1 << 30),
+            -3,
+            -1,
+            0,
+            1,
+            3,
+            1 << 30,
+            i32::MAX,
+        ];
+        let shifts = [-128i8, -32, -31, -30, -17, -1, 0, 1, 7, 30, 31, 127];
+        for &x in &edges {
+            for &m in &edges {
+                for &s in &shifts {
+                    assert_eq!(
+                        requantise(x, m, s),
+                        multiply_by_quantized_multiplier(x, m, s),
+                        "{x} * {m} >> {s}"
+                    );
+                }
+            }
+        }
+        let mut rng = crate::Rng::new(78);
+        for _ in 0..1_000_000 {
+            let x = (rng.next_u32() as i32) >> rng.below(31);
+            let m = (rng.next_u32() >> 1) as i32 | (1 << 30);
+            let s = rng.below(62) as i8 - 31;
+            assert_eq!(
+                requantise(x, m, s),
+                multiply_by_quantized_multiplier(x, m, s),
+                "{x} * {m} >> {s}"
             );
         }
     }
