@@ -7,6 +7,7 @@
 
 use crate::math;
 use crate::mlp::quantise_input;
+use crate::quant::widen_pair;
 use crate::rng::Rng;
 use crate::select::{self, SelectError, SelectionRule};
 use crate::weights::{FormatError, Model};
@@ -148,10 +149,16 @@ pub struct Controller<
     rng: Rng,
     /// Quantised network input (observation, or the ensemble's normalised state).
     input: [i8; OBS],
-    /// Quantised candidate action (the ensemble's action input).
-    action_input: [i8; ACTIONS],
-    ping: [i8; HIDDEN],
-    pong: [i8; HIDDEN],
+    /// Quantised candidate actions (the ensemble's action inputs), a pair of candidates at a time.
+    action_input: [[i8; ACTIONS]; 2],
+    /// `action_input` widened for the pair kernel ([`widen_pair`]).
+    action_ext: [u32; ACTIONS],
+    /// Activations of the layer being read and written; the actor uses the first of each pair,
+    /// the ensemble both (two candidates per pass).
+    ping: [[i8; HIDDEN]; 2],
+    pong: [[i8; HIDDEN]; 2],
+    /// The ensemble layer input's pair widened for the pair kernel ([`widen_pair`]).
+    ext: [u32; HIDDEN],
     /// Raw dot products of the layer being computed, before requantisation.
     acc: [i32; HIDDEN],
     mu: [f32; ACTIONS],
@@ -165,8 +172,8 @@ pub struct Controller<
     scratch: [f32; CANDIDATES],
     /// Each member's first-layer accumulators for the state part, once per tick.
     state_acc: [[i32; HIDDEN]; MEMBERS],
-    /// One candidate's predicted normalised deltas, member-major (`[M][D]` flattened).
-    predictions: [[f32; OBS]; MEMBERS],
+    /// A pair of candidates' predicted normalised deltas, each member-major (`[M][D]` flattened).
+    predictions: [[[f32; OBS]; MEMBERS]; 2],
     action: [f32; ACTIONS],
 }
 
@@ -212,9 +219,11 @@ impl<
             model,
             rng: Rng::new(seed),
             input: [0; OBS],
-            action_input: [0; ACTIONS],
-            ping: [0; HIDDEN],
-            pong: [0; HIDDEN],
+            action_input: [[0; ACTIONS]; 2],
+            action_ext: [0; ACTIONS],
+            ping: [[0; HIDDEN]; 2],
+            pong: [[0; HIDDEN]; 2],
+            ext: [0; HIDDEN],
             acc: [0; HIDDEN],
             mu: [0.0; ACTIONS],
             sigma: [0.0; ACTIONS],
@@ -224,7 +233,7 @@ impl<
             uncertainty: [0.0; CANDIDATES],
             scratch: [0.0; CANDIDATES],
             state_acc: [[0; HIDDEN]; MEMBERS],
-            predictions: [[0.0; OBS]; MEMBERS],
+            predictions: [[[0.0; OBS]; MEMBERS]; 2],
             action: [0.0; ACTIONS],
         })
     }
@@ -290,7 +299,7 @@ impl<
         let actor = &self.model.p.actor;
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         quantise_input(&actor.input, 0, obs, &mut self.input[..d]);
-        let (mut x, mut y) = (&mut self.ping, &mut self.pong);
+        let (mut x, mut y) = (&mut self.ping[0], &mut self.pong[0]);
         let mut width = d;
         for (i, layer) in actor.trunk.iter().enumerate() {
             let out = usize::from(layer.out_dim);
@@ -346,8 +355,10 @@ impl<
     }
 
     /// Step 2: every member's prediction for every candidate, reduced to `u_n` candidate by
-    /// candidate, so only one candidate's `M x D` predictions are ever held. The state part of
-    /// each member's first layer is accumulated once per tick; only the action part is per candidate.
+    /// candidate, so only two candidates' `M x D` predictions are ever held. Candidates go through
+    /// the ensemble in pairs (an odd `N`'s last one paired with itself), so each weight is read
+    /// once per pair. The state part of each member's first layer is accumulated once per tick;
+    /// only the action part is per candidate.
     fn candidate_uncertainty(&mut self, obs: &[f32], n: usize) -> Result<(), Error> {
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         let ensemble = self.model.p.ensemble.as_ref().ok_or(Error::NoEnsemble)?;
@@ -358,33 +369,56 @@ impl<
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
             first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width]);
         }
-        let candidates = self.candidates.as_flattened().chunks_exact(a);
-        for (candidate, u) in candidates.zip(self.uncertainty.iter_mut()).take(n) {
-            quantise_input(&ensemble.input, d, candidate, &mut self.action_input[..a]);
+        let n = n.min(CANDIDATES);
+        let candidates = self.candidates.as_flattened();
+        for c0 in (0..n).step_by(2) {
+            let c1 = (c0 + 1).min(n - 1);
+            let [in0, in1] = &mut self.action_input;
+            for (c, input) in [(c0, &mut *in0), (c1, &mut *in1)] {
+                let candidate = candidates.get(c * a..(c + 1) * a).unwrap_or(&[]);
+                quantise_input(&ensemble.input, d, candidate, &mut input[..a]);
+            }
+            let actions = [&in0[..a], &in1[..a]];
+            widen_pair(actions[0], actions[1], &mut self.action_ext);
+            let [p0, p1] = &mut self.predictions;
             // Member-major, D values each: the layout `select::uncertainty` reads.
-            let predictions = self.predictions.as_flattened_mut().chunks_exact_mut(d);
-            for ((member, acc), prediction) in
+            let predictions = p0
+                .as_flattened_mut()
+                .chunks_exact_mut(d)
+                .zip(p1.as_flattened_mut().chunks_exact_mut(d));
+            for ((member, acc), (pred0, pred1)) in
                 self.state_acc.iter().enumerate().take(m).zip(predictions)
             {
                 let (mut x, mut y) = (&mut self.ping, &mut self.pong);
-                first.forward_tail_columns(
+                let [x0, x1] = &mut *x;
+                first.forward_tail_columns_pair(
                     member,
                     &acc[..first_width],
-                    &self.action_input[..a],
-                    &mut self.acc,
-                    &mut x[..first_width],
+                    actions,
+                    &self.action_ext,
+                    [&mut x0[..first_width], &mut x1[..first_width]],
                 );
                 let mut width = first_width;
                 for layer in ensemble.hidden.iter().skip(1) {
                     let out = usize::from(layer.out_dim);
-                    layer.forward(member, &x[..width], &mut self.acc, &mut y[..out]);
+                    let input = [&x[0][..width], &x[1][..width]];
+                    widen_pair(input[0], input[1], &mut self.ext);
+                    let [y0, y1] = &mut *y;
+                    layer.forward_pair(member, input, &self.ext, [&mut y0[..out], &mut y1[..out]]);
                     core::mem::swap(&mut x, &mut y);
                     width = out;
                 }
-                ensemble.output.forward(member, &x[..width], prediction);
+                let input = [&x[0][..width], &x[1][..width]];
+                widen_pair(input[0], input[1], &mut self.ext);
+                ensemble
+                    .output
+                    .forward_pair(member, input, &self.ext, [pred0, pred1]);
             }
-            let predictions = self.predictions.as_flattened().get(..m * d).unwrap_or(&[]);
-            select::uncertainty(predictions, m, 1, d, core::slice::from_mut(u))?;
+            for (c, predictions) in [(c0, &self.predictions[0]), (c1, &self.predictions[1])] {
+                let predictions = predictions.as_flattened().get(..m * d).unwrap_or(&[]);
+                let u = self.uncertainty.get_mut(c..=c).unwrap_or(&mut []);
+                select::uncertainty(predictions, m, 1, d, u)?;
+            }
         }
         Ok(())
     }

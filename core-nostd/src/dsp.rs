@@ -117,3 +117,43 @@ pub(crate) fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
     }
     (a0 + scalar(t0, xt), a1 + scalar(t1, xt))
 }
+
+/// [`crate::quant::widen_pair`] on the DSP: per four columns, `SXTB16` and `SXTB16 ROR 8` of
+/// each candidate's activation word.
+#[inline(always)]
+pub(crate) fn widen_pair(x0: &[i8], x1: &[i8], ext: &mut [u32]) {
+    let n = x0.len().min(x1.len());
+    let ((q0, _), (q1, _)) = (words(x0, n), words(x1, n));
+    for ((e, u4), v4) in ext
+        .chunks_exact_mut(4)
+        .zip(q0.chunks_exact(4))
+        .zip(q1.chunks_exact(4))
+    {
+        let (u, v) = (word_i8(u4), word_i8(v4));
+        e[0] = sxtb16(u);
+        e[1] = sxtb16_ror8(u);
+        e[2] = sxtb16(v);
+        e[3] = sxtb16_ror8(v);
+    }
+}
+
+/// One row against two pre-extended candidates (`ext` from [`widen_pair`]); the columns past the
+/// last whole word come from the bytes.
+#[inline(always)]
+pub(crate) fn dot_pair(w: &[u8], x0: &[i8], x1: &[i8], ext: &[u32]) -> (i32, i32) {
+    let n = w.len().min(x0.len()).min(x1.len());
+    // Whole words as far as `ext` covers them (all of them when it comes from `widen_pair`),
+    // the rest from the bytes, so a short `ext` costs speed, never correctness.
+    let split = (n & !3).min(ext.len() & !3);
+    let (wq, wt) = w.get(..n).unwrap_or(&[]).split_at(split);
+    let t0 = x0.get(split..n).unwrap_or(&[]);
+    let t1 = x1.get(split..n).unwrap_or(&[]);
+    let (mut a0, mut a1) = (0i32, 0i32);
+    for (w4, e) in wq.chunks_exact(4).zip(ext.chunks_exact(4)) {
+        let wv = word(w4);
+        let (w02, w13) = (sxtb16(wv), sxtb16_ror8(wv));
+        a0 = smlad(w13, e[1], smlad(w02, e[0], a0));
+        a1 = smlad(w13, e[3], smlad(w02, e[2], a1));
+    }
+    (a0 + scalar(wt, t0), a1 + scalar(wt, t1))
+}

@@ -2,13 +2,16 @@
 //!
 //! Owns the loops over rows; the integer arithmetic itself is in [`crate::quant`]. Layers may
 //! stack several ensemble members' rows, so every pass takes the member index. Rows go two at a
-//! time through [`dot2`] so the DSP kernel loads each activation word once per pair. Slices are
+//! time through [`dot2`] so the DSP kernel loads each activation word once per pair. The
+//! ensemble's passes (`*_pair`) take two candidates at once through [`dot_pair`], so each weight
+//! word is loaded once per two candidates and each row's requantisation constants are read once
+//! for both. Slices are
 //! taken with `get`, falling back to empty, so these functions hold no panic path even though the
 //! reader has already checked every length (a model that exists is consistent). Biases are
 //! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
 //! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
-use crate::quant::{dot, dot2, requantise};
+use crate::quant::{RowRequant, dot, dot_pair, dot2};
 use crate::weights::{InputQuant, QHead, QLayer};
 use core::ops::Range;
 
@@ -152,7 +155,8 @@ impl QLayer<'_> {
             .zip(multipliers)
             .zip(shifts)
         {
-            *q = requantise(le_i32(b).saturating_add(a), le_i32(m), s as i8)
+            *q = RowRequant::new(le_i32(m), s as i8)
+                .apply(le_i32(b).saturating_add(a))
                 .saturating_add(zp)
                 .clamp(zp, 127) as i8;
         }
@@ -172,30 +176,78 @@ impl QLayer<'_> {
         matvec(self.weights, i, member, o, 0..x.len(), x, acc);
     }
 
-    /// Finishes [`Self::accumulate_head_columns`] with the remaining inputs `x` (the action part,
-    /// per candidate) and requantises: `out = relu(b_m + state_acc + W_m[:, k..] x)`; `acc` is scratch.
-    pub(crate) fn forward_tail_columns(
+    /// Two candidates through `member`'s rows: `out_c = relu(b_m + (offset + W_m[:, cols] x_c))`,
+    /// `offsets` giving each row's state-part accumulator (all 0 makes it [`Self::forward`]: the
+    /// adds saturate in this order). `ext` is the inputs' [`widen_pair`](crate::quant::widen_pair).
+    /// Generic over the offsets so the plain layer's zeros cost nothing.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn forward_pair_cols(
+        &self,
+        member: usize,
+        cols: Range<usize>,
+        offsets: impl Iterator<Item = i32>,
+        x: [&[i8]; 2],
+        ext: &[u32],
+        out0: &mut [i8],
+        out1: &mut [i8],
+    ) {
+        let (i, o) = self.dims();
+        let zp = i32::from(self.output_zero_point);
+        let start = member * o * i;
+        let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
+        let biases = member_rows(self.bias.0, 4, member, o);
+        let multipliers = member_rows(self.multiplier.0, 4, member, o);
+        let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
+        let rows = block.chunks_exact(i.max(1)).zip(biases).zip(multipliers);
+        for (((((row, b), m), &s), offset), (y0, y1)) in rows
+            .zip(shifts)
+            .zip(offsets)
+            .zip(out0.iter_mut().zip(out1.iter_mut()))
+        {
+            let (a0, a1) = dot_pair(row.get(cols.clone()).unwrap_or(&[]), x[0], x[1], ext);
+            let (bias, requant) = (le_i32(b), RowRequant::new(le_i32(m), s as i8));
+            let finish = |a: i32| {
+                requant
+                    .apply(bias.saturating_add(offset.saturating_add(a)))
+                    .saturating_add(zp)
+                    .clamp(zp, 127) as i8
+            };
+            (*y0, *y1) = (finish(a0), finish(a1));
+        }
+    }
+
+    /// [`Self::forward`] for two candidates at once (`ext`: their
+    /// [`widen_pair`](crate::quant::widen_pair)).
+    pub(crate) fn forward_pair(
+        &self,
+        member: usize,
+        x: [&[i8]; 2],
+        ext: &[u32],
+        out: [&mut [i8]; 2],
+    ) {
+        let i = usize::from(self.in_dim);
+        let [out0, out1] = out;
+        let zeros = core::iter::repeat(0);
+        self.forward_pair_cols(member, 0..i, zeros, x, ext, out0, out1);
+    }
+
+    /// Finishes [`Self::accumulate_head_columns`] for two candidates with the remaining inputs
+    /// `x` (their action parts; `ext` their [`widen_pair`](crate::quant::widen_pair)) and
+    /// requantises: `out_c = relu(b_m + (state_acc + W_m[:, k..] x_c))`.
+    pub(crate) fn forward_tail_columns_pair(
         &self,
         member: usize,
         state_acc: &[i32],
-        x: &[i8],
-        acc: &mut [i32],
-        out: &mut [i8],
+        x: [&[i8]; 2],
+        ext: &[u32],
+        out: [&mut [i8]; 2],
     ) {
-        let (i, o) = self.dims();
-        matvec(
-            self.weights,
-            i,
-            member,
-            o,
-            i.saturating_sub(x.len())..i,
-            x,
-            acc,
-        );
-        for (a, s) in acc.iter_mut().zip(state_acc) {
-            *a = s.saturating_add(*a);
-        }
-        self.requantise(member, acc, out);
+        let i = usize::from(self.in_dim);
+        let cols = i.saturating_sub(x[0].len().min(x[1].len()))..i;
+        let [out0, out1] = out;
+        let offsets = state_acc.iter().copied();
+        self.forward_pair_cols(member, cols, offsets, x, ext, out0, out1);
     }
 }
 
@@ -211,6 +263,33 @@ impl QHead<'_> {
                     * f32_at(self.scale.0, index);
             }
         });
+    }
+}
+
+impl QHead<'_> {
+    /// [`Self::forward`] for two candidates at once (`ext`: their
+    /// [`widen_pair`](crate::quant::widen_pair)).
+    pub(crate) fn forward_pair(
+        &self,
+        member: usize,
+        x: [&[i8]; 2],
+        ext: &[u32],
+        out: [&mut [f32]; 2],
+    ) {
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        let start = member * o * i;
+        let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
+        let rows = block
+            .chunks_exact(i.max(1))
+            .zip(member_rows(self.bias.0, 4, member, o))
+            .zip(member_rows(self.scale.0, 4, member, o));
+        let [out0, out1] = out;
+        for (((row, b), scale), (y0, y1)) in rows.zip(out0.iter_mut().zip(out1.iter_mut())) {
+            let (a0, a1) = dot_pair(row, x[0], x[1], ext);
+            let (bias, scale) = (le_i32(b), f32_le(scale));
+            *y0 = bias.saturating_add(a0) as f32 * scale;
+            *y1 = bias.saturating_add(a1) as f32 * scale;
+        }
     }
 }
 
@@ -252,12 +331,25 @@ mod tests {
             let mut x = vec![0i8; d + a];
             super::quantise_input(&e.input, 0, &raw, &mut x);
             for member in 0..3 {
-                let (mut full, mut split) = ([0i8; 16], [0i8; 16]);
+                let (mut full, mut split, mut other) = ([0i8; 16], [0i8; 16], [0i8; 16]);
                 let (mut acc, mut state) = ([0i32; 16], [0i32; 16]);
+                let zeros = [0i8; 3];
+                let mut ext = [0u32; 16];
+                crate::quant::widen_pair(&x[d..], &zeros, &mut ext);
                 first.forward(member, &x, &mut acc, &mut full);
                 first.accumulate_head_columns(member, &x[..d], &mut state);
-                first.forward_tail_columns(member, &state, &x[d..], &mut acc, &mut split);
+                first.forward_tail_columns_pair(
+                    member,
+                    &state,
+                    [&x[d..], &zeros],
+                    &ext,
+                    [&mut split, &mut other],
+                );
                 assert_eq!(full, split, "trial {trial}, member {member}");
+                let mut with_zeros = x.clone();
+                with_zeros[d..].fill(0);
+                first.forward(member, &with_zeros, &mut acc, &mut full);
+                assert_eq!(full, other, "trial {trial}, member {member}");
             }
         }
     }

@@ -52,24 +52,51 @@ pub fn multiply_by_quantized_multiplier(x: i32, multiplier: i32, shift: i8) -> i
     rounding_divide_by_pot(saturating_rounding_doubling_high_mul(x, multiplier), right)
 }
 
-/// [`multiply_by_quantized_multiplier`] for the layers' case, a non-negative multiplier and a
-/// shift in `[MIN_SHIFT, MAX_SHIFT]` (the reader rejects anything else), in fewer instructions:
-/// with `0 <= multiplier < 2^31` the doubling high product lies in `[-2^31 + 1, 2^31 - 2]`, so
-/// TFLite's saturation can never act and is skipped, and the shift needs no clamping. Any other
-/// input takes the general function, so the result equals it for every input.
-#[inline(always)]
-pub fn requantise(x: i32, multiplier: i32, shift: i8) -> i32 {
-    let shift = i32::from(shift);
-    if multiplier < 0 || !(MIN_SHIFT..=MAX_SHIFT).contains(&shift) {
-        return multiply_by_quantized_multiplier(x, multiplier, shift as i8);
+/// One output row's requantisation, [`multiply_by_quantized_multiplier`] with everything that
+/// depends only on the row (shift split, rounding mask) worked out once, for every candidate.
+///
+/// Built from a layer row the reader accepted: a non-negative Q31 multiplier and a shift in
+/// `[MIN_SHIFT, MAX_SHIFT]`. There the doubling high product of any `x` lies in
+/// `[-2^31 + 1, 2^31 - 2]`, so TFLite's saturation can never act and is left out; other inputs
+/// are clamped into that domain first, so `apply` stays total.
+#[derive(Clone, Copy, Debug)]
+pub struct RowRequant {
+    multiplier: i32,
+    left: u32,
+    right: u32,
+    mask: i32,
+    threshold: i32,
+}
+
+impl RowRequant {
+    /// The row with Q31 `multiplier >= 0` and `shift` in `[MIN_SHIFT, MAX_SHIFT]`.
+    #[inline(always)]
+    pub fn new(multiplier: i32, shift: i8) -> Self {
+        let shift = i32::from(shift).clamp(MIN_SHIFT, MAX_SHIFT);
+        let right = (-shift).max(0) as u32;
+        let mask = ((1u32 << right) - 1) as i32;
+        Self {
+            multiplier: multiplier.max(0),
+            left: shift.max(0) as u32,
+            right,
+            mask,
+            threshold: mask >> 1,
+        }
     }
-    let x = if shift > 0 {
-        x.saturating_mul(1 << shift)
-    } else {
-        x
-    };
-    let high = ((i64::from(x) * i64::from(multiplier) + (1 << 30)) >> 31) as i32;
-    rounding_divide_by_pot(high, (-shift).max(0) as u32)
+
+    /// `multiply_by_quantized_multiplier(x, multiplier, shift)`, bit for bit.
+    #[inline(always)]
+    pub fn apply(&self, x: i32) -> i32 {
+        let x = if self.left > 0 {
+            x.saturating_mul(1 << self.left)
+        } else {
+            x
+        };
+        let high = ((i64::from(x) * i64::from(self.multiplier) + (1 << 30)) >> 31) as i32;
+        // TFLite's RoundingDivideByPOT with the row's mask and half-mask precomputed.
+        let threshold = self.threshold + i32::from(high < 0);
+        (high >> self.right) + i32::from(high & self.mask > threshold)
+    }
 }
 
 /// Smallest requantisation shift a weights file may hold.
@@ -107,6 +134,59 @@ pub fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
     {
         (portable_dot(w0, x), portable_dot(w1, x))
     }
+}
+
+/// Two candidates' int8 activations widened for the DSP pair kernel: per four columns `k..k + 4`,
+/// the words `[x0[k], x0[k + 2]]`, `[x0[k + 1], x0[k + 3]]`, then the same for `x1` (each word
+/// two sign-extended halfwords, `SXTB16`'s order), so [`dot_pair`] extends only the weights. Done
+/// once per layer output and read by every row; `ext` needs `common length & !3` words. On other
+/// targets the kernel reads the bytes and this does nothing.
+#[inline(always)]
+pub fn widen_pair(x0: &[i8], x1: &[i8], ext: &mut [u32]) {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    {
+        crate::dsp::widen_pair(x0, x1, ext)
+    }
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    {
+        let _ = (x0, x1, ext);
+    }
+}
+
+/// One weight row against two candidates, `(dot(w, x0), dot(w, x1))`; `ext` is
+/// [`widen_pair`]`(x0, x1)`. On the DSP kernel each weight word is loaded and extended once for
+/// both candidates and the activations come pre-extended: 1 load, 2 extensions, 2 doubleword
+/// loads and 4 `SMLAD`s per 8 MACs. Elsewhere one pass over the bytes.
+#[inline(always)]
+pub fn dot_pair(w: &[u8], x0: &[i8], x1: &[i8], ext: &[u32]) -> (i32, i32) {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    {
+        crate::dsp::dot_pair(w, x0, x1, ext)
+    }
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    {
+        let _ = ext;
+        portable_dot_pair(w, x0, x1)
+    }
+}
+
+/// Both sums in one pass over the weights, so a host loads each weight vector once.
+#[inline(always)]
+#[cfg_attr(all(feature = "dsp", target_arch = "arm"), allow(dead_code))]
+fn portable_dot_pair(w: &[u8], x0: &[i8], x1: &[i8]) -> (i32, i32) {
+    let n = w.len().min(x0.len()).min(x1.len());
+    let (w, x0, x1) = (
+        w.get(..n).unwrap_or(&[]),
+        x0.get(..n).unwrap_or(&[]),
+        x1.get(..n).unwrap_or(&[]),
+    );
+    w.iter()
+        .zip(x0)
+        .zip(x1)
+        .fold((0i32, 0i32), |(a, b), ((&w, &x0), &x1)| {
+            let w = i32::from(w as i8);
+            (a + w * i32::from(x0), b + w * i32::from(x1))
+        })
 }
 
 /// A plain multiply-accumulate loop over the common length, which LLVM vectorises on hosts
@@ -222,7 +302,7 @@ mod tests {
             let m = (rng.next_u32() >> 1) as i32 | (1 << 30);
             let s = rng.below(62) as i8 - 31;
             assert_eq!(
-                requantise(x, m, s),
+                RowRequant::new(m, s).apply(x),
                 multiply_by_quantized_multiplier(x, m, s),
                 "{x} * {m} >> {s}"
             );
@@ -252,6 +332,23 @@ mod tests {
             multiply_by_quantized_multiplier(i32::MAX, m, 30),
             saturating_rounding_doubling_high_mul(i32::MAX, m)
         );
+    }
+
+    #[test]
+    fn pair_dot_equals_two_dots_for_all_lengths() {
+        let w: [u8; 11] = [0x80, 0x7F, 3, 0xFD, 9, 0, 1, 2, 0xFF, 4, 5];
+        let x0: [i8; 11] = [-128, 127, -3, 4, 5, 6, -7, 8, 9, -10, 11];
+        let x1: [i8; 11] = [127, -128, -128, 127, -1, 3, -128, 2, -9, 127, -128];
+        for n in 0..=11 {
+            let (w, x0, x1) = (&w[..n], &x0[..n], &x1[..n]);
+            let mut ext = [0u32; 8];
+            widen_pair(x0, x1, &mut ext);
+            assert_eq!(
+                dot_pair(w, x0, x1, &ext),
+                (dot(w, x0), dot(w, x1)),
+                "n = {n}"
+            );
+        }
     }
 
     #[test]
