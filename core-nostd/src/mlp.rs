@@ -192,8 +192,33 @@ impl QLayer<'_> {
         out0: &mut [i8],
         out1: &mut [i8],
     ) {
-        let (i, o) = self.dims();
         let zp = i32::from(self.output_zero_point);
+        // Post-ReLU activations calibrated onto [-128, 127] (every layer the exporter writes)
+        // clamp to the full int8 range: one SSAT instead of two compare-and-selects.
+        if zp == -128 {
+            let activation = |y: i32| y.saturating_add(-128).clamp(-128, 127) as i8;
+            self.rows_pair(member, cols, offsets, x, ext, out0, out1, activation);
+        } else {
+            let activation = |y: i32| y.saturating_add(zp).clamp(zp, 127) as i8;
+            self.rows_pair(member, cols, offsets, x, ext, out0, out1, activation);
+        }
+    }
+
+    /// [`Self::forward_pair_cols`]'s row loop, `activation` adding the zero point and clamping.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn rows_pair(
+        &self,
+        member: usize,
+        cols: Range<usize>,
+        offsets: impl Iterator<Item = i32>,
+        x: [&[i8]; 2],
+        ext: &[u32],
+        out0: &mut [i8],
+        out1: &mut [i8],
+        activation: impl Fn(i32) -> i8,
+    ) {
+        let (i, o) = self.dims();
         let start = member * o * i;
         let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
         let biases = member_rows(self.bias.0, 4, member, o);
@@ -207,12 +232,8 @@ impl QLayer<'_> {
         {
             let (a0, a1) = dot_pair(row.get(cols.clone()).unwrap_or(&[]), x[0], x[1], ext);
             let (bias, requant) = (le_i32(b), RowRequant::new(le_i32(m), s as i8));
-            let finish = |a: i32| {
-                requant
-                    .apply(bias.saturating_add(offset.saturating_add(a)))
-                    .saturating_add(zp)
-                    .clamp(zp, 127) as i8
-            };
+            let finish =
+                |a: i32| activation(requant.apply(bias.saturating_add(offset.saturating_add(a))));
             (*y0, *y1) = (finish(a0), finish(a1));
         }
     }
