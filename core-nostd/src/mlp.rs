@@ -143,8 +143,27 @@ impl QLayer<'_> {
     /// `out = clamp(zp + MBQM(bias + acc), zp, 127)` per row: requantisation with the ReLU folded
     /// into the lower clamp.
     fn requantise(&self, member: usize, acc: &[i32], out: &mut [i8]) {
-        let o = usize::from(self.out_dim);
         let zp = i32::from(self.output_zero_point);
+        // As in `forward_pair_cols`: one SSAT for the exporter's zero point.
+        if zp == -128 {
+            let activation = |y: i32| y.saturating_add(-128).clamp(-128, 127) as i8;
+            self.requantise_with(member, acc, out, activation);
+        } else {
+            let activation = |y: i32| y.saturating_add(zp).clamp(zp, 127) as i8;
+            self.requantise_with(member, acc, out, activation);
+        }
+    }
+
+    /// [`Self::requantise`]'s row loop, `activation` adding the zero point and clamping.
+    #[inline(always)]
+    fn requantise_with(
+        &self,
+        member: usize,
+        acc: &[i32],
+        out: &mut [i8],
+        activation: impl Fn(i32) -> i8,
+    ) {
+        let o = usize::from(self.out_dim);
         let biases = member_rows(self.bias.0, 4, member, o);
         let multipliers = member_rows(self.multiplier.0, 4, member, o);
         let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
@@ -155,10 +174,7 @@ impl QLayer<'_> {
             .zip(multipliers)
             .zip(shifts)
         {
-            *q = RowRequant::new(le_i32(m), s as i8)
-                .apply(le_i32(b).saturating_add(a))
-                .saturating_add(zp)
-                .clamp(zp, 127) as i8;
+            *q = activation(RowRequant::new(le_i32(m), s as i8).apply(le_i32(b).saturating_add(a)));
         }
     }
 
