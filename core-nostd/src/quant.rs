@@ -271,7 +271,7 @@ mod tests {
     }
 
     #[test]
-    fn requantise_equals_the_general_multiplier_for_every_input() {
+    fn row_requant_equals_the_general_multiplier_on_valid_rows() {
         let edges = [
             i32::MIN,
             i32::MIN + 1,
@@ -284,12 +284,13 @@ mod tests {
             1 << 30,
             i32::MAX,
         ];
-        let shifts = [-128i8, -32, -31, -30, -17, -1, 0, 1, 7, 30, 31, 127];
+        let multipliers = [0, 1, 3, 1 << 30, (1 << 30) + 1, i32::MAX - 1, i32::MAX];
         for &x in &edges {
-            for &m in &edges {
-                for &s in &shifts {
+            for &m in &multipliers {
+                for s in MIN_SHIFT..=MAX_SHIFT {
+                    let s = s as i8;
                     assert_eq!(
-                        requantise(x, m, s),
+                        RowRequant::new(m, s).apply(x),
                         multiply_by_quantized_multiplier(x, m, s),
                         "{x} * {m} >> {s}"
                     );
