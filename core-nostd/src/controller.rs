@@ -134,9 +134,9 @@ const HALF_LN_TAU: f32 = 0.918_938_5;
 ///
 /// Capacities: `OBS` >= observation dim `D`; `HIDDEN` >= every hidden width; `MEMBERS` >= `M`;
 /// `CANDIDATES` >= `N`; `ACTIONS` >= action dim `A`. Memory is about
-/// `4 (N A + 3 N + M HIDDEN + M D + HIDDEN + 4 A) + 2 HIDDEN + D + A` bytes (with the capacities
-/// in place of the dims) plus the [`Model`] view; e.g. 3.2 KiB for D = 17, A = 6, hidden 64,
-/// M = 5, N = 32.
+/// `4 (N A + 3 N + M HIDDEN + 2 M D + 2 HIDDEN + 5 A) + 4 HIDDEN + D + 2 A` bytes (with the
+/// capacities in place of the dims) plus the [`Model`] view; e.g. 3.9 KiB for D = 17, A = 6,
+/// hidden 64, M = 5, N = 32.
 pub struct Controller<
     'm,
     const OBS: usize,

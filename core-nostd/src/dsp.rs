@@ -8,6 +8,12 @@
 //! intrinsics, hence inline assembly: each `asm!` block is one register-only instruction
 //! (no memory, no stack, no control flow), which is what the `SAFETY` notes rely on.
 //!
+//! The ensemble's pair kernel (`widen_pair`, `dot_pair`) runs two candidates through one row:
+//! their activations are widened once per layer output into `SXTB16`-ordered halfword pairs, so
+//! the row loop loads and extends each weight word once and feeds it to four `SMLAD`s (12
+//! instructions per 8 MACs in the compiled loop against `dot2`'s 16). A single-pass 2 rows x 2
+//! candidates loop was tried and is slower: its live values exceed the core's registers.
+//!
 //! Integer results are exactly those of [`crate::quant::dot`]'s portable loop (the sum cannot
 //! overflow for the dims the format allows, so wrapping `SMLAD` never wraps); only the
 //! instruction count differs. Requires a core with the DSP extension (Cortex-M4, M7, M33 with DSP):
