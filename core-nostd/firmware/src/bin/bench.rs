@@ -1,5 +1,5 @@
-//! Fixed benchmark: instructions per tick in both modes, the int8 matrix-vector kernel's
-//! instructions per MAC,
+//! Fixed benchmark: instructions per tick in both modes, the int8 matrix-vector kernel's and
+//! the ensemble's two-candidate pair kernel's instructions per MAC,
 //! the stack high-water mark and a checksum of every action, printed over semihosting.
 //!
 //! Observations are `Rng::new(OBS_SEED).normal()` per dimension and the controller is seeded
@@ -157,6 +157,29 @@ fn main() -> ! {
         KERNEL_REPS,
         (t1 - t0) * per_count,
         ACTIONS
+    );
+
+    // The ensemble's pair kernel alone: the same matrix against two candidates, one `dot_pair`
+    // per row after one `widen_pair`, as in the ensemble's layers.
+    let mut second = [0i8; HIDDEN];
+    second.iter_mut().for_each(|x| *x = fill.next_u32() as i8);
+    let mut ext = [0u32; HIDDEN];
+    let t0 = counter::now();
+    for _ in 0..KERNEL_REPS {
+        let (x0, x1) = core::hint::black_box((&activations, &second));
+        bex_core::quant::widen_pair(x0, x1, &mut ext);
+        for row in weights.chunks_exact(HIDDEN) {
+            let (a, b) = bex_core::quant::dot_pair(row, x0, x1, &ext);
+            sink = sink.wrapping_add(a ^ b);
+        }
+    }
+    let t1 = counter::now();
+    core::hint::black_box(sink);
+    hprintln!(
+        "bex-bench pair_kernel macs={} reps={} instructions={}",
+        2 * HIDDEN * HIDDEN,
+        KERNEL_REPS,
+        (t1 - t0) * per_count
     );
     exit(true)
 }
