@@ -38,7 +38,7 @@
 //!
 //! Modules: [`weights`] (the file format and its reader), [`quant`] (integer arithmetic),
 //! [`select`] (the selection rule, shared with the trainer), [`rng`] (the PRNG), [`pil`] (the
-//! processor-in-the-loop wire protocol); with feature `std`, [`export`] (float networks, their
+//! processor-in-the-loop wire protocol); with feature `std`, `export` (float networks, their
 //! reference passes, the quantizer and the writer).
 #![no_std]
 // The one exception to `unsafe`-freedom is the feature-gated DSP kernel (`dsp.rs`).
