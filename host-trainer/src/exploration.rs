@@ -111,7 +111,7 @@ impl Explorer {
         &self.uncertainty
     }
 
-    /// Bounded exploration: `obs[D]`, `candidates[N, A]` in [-1, 1], `mean[A]` = tanh(mu) and
+    /// Bounded exploration: `obs[D]` (or `[1, D]`), `candidates[N, A]` in [-1, 1], `mean[A]` = tanh(mu) and
     /// `log_pi[N]` (read by the authors' rule only) to the index of the candidate to execute, by
     /// `params.rule`.
     pub fn bounded(
@@ -179,7 +179,13 @@ impl Explorer {
     ) -> Result<(), ExplorationError> {
         let (d, a) = (self.obs_dim as i64, self.action_dim as i64);
         let n = i64::from(self.params.candidates);
-        check_shape("obs", obs, &[d])?;
+        // One observation, as `[D]` or as a batch of one `[1, D]`.
+        let obs = if obs.size() == [1, d] {
+            obs.view([d])
+        } else {
+            obs.shallow_clone()
+        };
+        check_shape("obs", &obs, &[d])?;
         copy_into("candidates", candidates, &[n, a], &mut self.candidates)?;
         let predictions = ensemble
             .predict_delta_normalised(&obs.view([1, d]).expand([n, d], false), candidates)?;

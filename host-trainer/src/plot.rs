@@ -29,6 +29,8 @@ pub enum CurvesError {
     },
     #[error("{path}: {reason}")]
     Malformed { path: PathBuf, reason: String },
+    #[error("nothing to plot: no runs were given")]
+    Empty,
     #[error("{0}: no evaluation rows yet (column eval_return_mean is empty)")]
     NoEvaluations(PathBuf),
     #[error("cannot tell the image format of {0}: name it .png or .svg")]
@@ -264,6 +266,9 @@ pub fn plot(runs: &[RunCurve], out: &Path) -> Result<(), CurvesError> {
         .map(str::to_ascii_lowercase);
     if !matches!(format.as_deref(), Some("png" | "svg")) {
         return Err(CurvesError::UnknownFormat(out.to_path_buf()));
+    }
+    if runs.is_empty() {
+        return Err(CurvesError::Empty);
     }
     if let Some(empty) = runs.iter().find(|r| r.evaluations.is_empty()) {
         return Err(CurvesError::NoEvaluations(empty.dir.clone()));
@@ -579,6 +584,7 @@ pub(crate) mod tests {
             plot(&runs, &root.join("curves.jpg")),
             Err(CurvesError::UnknownFormat(_))
         ));
+        assert!(matches!(plot(&[], &svg), Err(CurvesError::Empty)));
         fs::remove_dir_all(&root).unwrap();
     }
 
