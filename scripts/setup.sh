@@ -5,6 +5,7 @@
 #   task XMLs  <- PyPI gymnasium==1.4.0 (data only; the Python code is never run)
 #   the Cortex-M4F Rust target (thumbv7em-none-eabihf), via rustup
 #   qemu-system-arm (Debian), for the processor-in-the-loop and on-target checks
+#   fonts-dejavu-core (Debian), the font bex plot draws its labels with
 # Wheels are cached per user in ~/.cache/bex/wheels (override with BEX_CACHE); unpacked files live
 # in the ignored project folder .deps/. A step that is already done is skipped.
 set -euo pipefail
@@ -90,6 +91,13 @@ fi
 if ! rustup target list --installed 2>/dev/null | grep -qx thumbv7em-none-eabihf; then
   say "adding the Rust target thumbv7em-none-eabihf"
   rustup target add thumbv7em-none-eabihf >&2 || die "rustup could not add thumbv7em-none-eabihf"
+fi
+
+# bex plot renders its labels with a TrueType font (BEX_FONT may name another file).
+if [[ -z ${BEX_FONT:-} && ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ]]; then
+  say "installing fonts-dejavu-core (Debian), for bex plot"
+  { apt-get update -qq && apt-get install -y -qq --no-install-recommends fonts-dejavu-core; } >/dev/null 2>&1 \
+    || die "could not install fonts-dejavu-core with apt-get (or set BEX_FONT to a .ttf file)"
 fi
 
 if [[ ${BEX_SKIP_QEMU:-0} != 1 ]] && ! command -v qemu-system-arm >/dev/null; then
