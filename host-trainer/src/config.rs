@@ -124,6 +124,16 @@ pub enum Selection {
     Authors,
 }
 
+/// Which model predicts MVE's imagined transitions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RolloutModel {
+    /// One member drawn uniformly at random for each step of the rollout (the paper, section 3.2).
+    RandomMember,
+    /// The mean of all members' predictions (an ablation).
+    EnsembleMean,
+}
+
 /// Named bundles of values applied before the config file and the flags.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Preset {
@@ -310,6 +320,12 @@ config_fields! {
     qu_beta: f64 = 1.0,
     /// Model steps of value expansion, H (the paper: 2, after MBPO).
     horizon: usize = 2,
+    /// Which model drives MVE's rollouts: random-member (one per step, the paper) or ensemble-mean.
+    rollout_model: RolloutModel = RolloutModel::RandomMember,
+    /// Sample MVE's model transitions from the member's Gaussian instead of its mean (Feinberg: mean).
+    sample_transitions: bool = false,
+    /// Stop value expansion at states the task's termination function marks terminal (MBPO, Feinberg).
+    mask_termination: bool = true,
 }
 
 impl Config {
@@ -437,6 +453,12 @@ impl Config {
             ">= batch_size",
         )?;
         check(
+            self.learning_starts >= 1 || !self.algo.uses_model(),
+            "learning_starts",
+            self.learning_starts,
+            "at least 1 for model-based algos (the normaliser needs data)",
+        )?;
+        check(
             self.updates_per_step > 0,
             "updates_per_step",
             self.updates_per_step,
@@ -522,7 +544,12 @@ impl Config {
             self.candidates,
             "in [1, 1024]",
         )?;
-        check(self.draws >= 1, "draws", self.draws, "at least 1")?;
+        check(
+            (1..=u16::MAX as usize).contains(&self.draws),
+            "draws",
+            self.draws,
+            "in [1, 65535]",
+        )?;
         check(
             self.gibbs_temperature > 0.0 && self.gibbs_temperature.is_finite(),
             "gibbs_temperature",
@@ -538,6 +565,67 @@ impl Config {
         check(self.qu_beta.is_finite(), "qu_beta", self.qu_beta, "finite")?;
         check(self.horizon >= 1, "horizon", self.horizon, "at least 1")?;
         Ok(())
+    }
+}
+
+/// The parts' own configs, from the one `Config`.
+impl Config {
+    /// The world-model ensemble's hyper-parameters (its regularisers keep their defaults).
+    pub fn world_model(&self) -> crate::world_model::WorldModelConfig {
+        use crate::world_model::{Head, WorldModelConfig};
+        WorldModelConfig {
+            members: self.members,
+            hidden: self.model_hidden.0.clone(),
+            head: if self.model_probabilistic {
+                Head::Probabilistic
+            } else {
+                Head::Deterministic
+            },
+            lr: self.model_learning_rate,
+            batch_size: self.model_batch_size,
+            ..WorldModelConfig::default()
+        }
+    }
+
+    /// Bounded exploration's selection parameters, as core-nostd (and the weights file) take them.
+    pub fn selection_params(&self) -> bex_core::SelectionParams {
+        bex_core::SelectionParams {
+            candidates: self.candidates as u16,
+            draws: self.draws as u16,
+            temperature: self.gibbs_temperature as f32,
+            normalisation: match self.normalisation {
+                Normalisation::MinMax => bex_core::Normalisation::MinMax,
+                Normalisation::ZScore => bex_core::Normalisation::ZScore,
+                Normalisation::None => bex_core::Normalisation::None,
+            },
+            rule: match self.selection {
+                Selection::Paper => bex_core::SelectionRule::Paper,
+                Selection::Authors => bex_core::SelectionRule::Authors,
+            },
+            mix: self.mix as f32,
+        }
+    }
+
+    /// QU's weight of the uncertainty.
+    pub fn qu(&self) -> crate::exploration::QuConfig {
+        crate::exploration::QuConfig {
+            beta: self.qu_beta as f32,
+        }
+    }
+
+    /// Value expansion's choices. TD-k (regressing Q on imagined pairs too) stays off: the paper
+    /// describes expanded targets for real transitions only.
+    pub fn mve(&self) -> crate::mve::MveConfig {
+        crate::mve::MveConfig {
+            horizon: self.horizon,
+            rollout_model: match self.rollout_model {
+                RolloutModel::RandomMember => crate::mve::RolloutModel::RandomMemberPerStep,
+                RolloutModel::EnsembleMean => crate::mve::RolloutModel::EnsembleMean,
+            },
+            sample_transitions: self.sample_transitions,
+            td_k: false,
+            mask_termination: self.mask_termination,
+        }
     }
 }
 

@@ -122,6 +122,14 @@ impl ReplayBuffer {
             .narrow(1, 0, self.obs_dim as i64)
     }
 
+    /// The successor of every stored observation, `[len, D]`, row for row with [`Self::states`].
+    pub fn next_states(&self) -> Tensor {
+        let d = self.obs_dim as i64;
+        self.data
+            .narrow(0, 0, self.len as i64)
+            .narrow(1, d + self.action_dim as i64 + 2, d)
+    }
+
     /// Every stored row, `[len, width]`, for checkpoints.
     pub fn rows(&self) -> Tensor {
         self.data.narrow(0, 0, self.len as i64)

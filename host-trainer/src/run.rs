@@ -16,6 +16,7 @@ use tch::{Device, Tensor};
 
 use crate::config::{Config, ConfigError};
 use crate::sac::Actor;
+use crate::world_model::Ensemble;
 
 /// What can go wrong with a run directory, in one sentence each.
 #[derive(Debug, thiserror::Error)]
@@ -166,6 +167,11 @@ impl RunDir {
             .join(format!("step-{step:010}.pt"))
     }
 
+    /// The world-model ensemble's file belonging to the checkpoint at `step` (written before it).
+    pub fn model_checkpoint_path(&self, step: u64) -> PathBuf {
+        model_checkpoint_path(&self.path, step)
+    }
+
     /// The newest checkpoint, if any.
     pub fn latest_checkpoint(&self) -> Result<Option<PathBuf>, RunError> {
         latest_checkpoint(&self.path)
@@ -187,13 +193,26 @@ impl RunDir {
             .and_then(|f| f.sync_all())
             .map_err(io_at(&tmp))?;
         commit(&tmp, &path)?;
-        for old in checkpoints(&self.path)? {
-            if old != path {
+        // Older checkpoints and their ensemble files; the new pair stays.
+        let keep = [path.clone(), self.model_checkpoint_path(step)];
+        let folder = self.path.join("checkpoints");
+        for entry in fs::read_dir(&folder).map_err(io_at(&folder))? {
+            let old = entry.map_err(io_at(&folder))?.path();
+            if !keep.contains(&old) && !is_temporary(&old) {
                 fs::remove_file(&old).map_err(io_at(&old))?;
             }
         }
         Ok(path)
     }
+}
+
+fn model_checkpoint_path(dir: &Path, step: u64) -> PathBuf {
+    dir.join("checkpoints").join(format!("model-{step:010}.pt"))
+}
+
+fn is_temporary(path: &Path) -> bool {
+    path.file_name()
+        .is_some_and(|n| n.to_string_lossy().starts_with('.'))
 }
 
 fn read_config(dir: &Path) -> Result<Config, RunError> {
@@ -299,7 +318,9 @@ pub struct LoadedRun {
     pub actor: Actor,
     /// Every observation in the replay buffer, `[len, obs_dim]` (export calibration).
     pub states: Tensor,
-    /// The checkpoint file, for parts (the world-model ensemble) that restore themselves from it.
+    /// The world-model ensemble, for the model-based algos.
+    pub ensemble: Option<Ensemble>,
+    /// The checkpoint file it was loaded from.
     pub checkpoint: CheckpointFile,
 }
 
@@ -323,13 +344,32 @@ pub fn load_run(dir: &Path, checkpoint: Option<&Path>) -> Result<LoadedRun, RunE
         .load(&file.need("actor")?)
         .map_err(|e| file.corrupt(format!("`actor`: {e}")))?;
     let replay = file.need("replay")?;
+    if replay.dim() != 2 || replay.size()[1] != (2 * obs_dim + action_dim + 2) as i64 {
+        let shape = replay.size();
+        return Err(file.corrupt(format!(
+            "replay rows of shape {shape:?} do not fit {}",
+            config.task
+        )));
+    }
     let states = replay.narrow(1, 0, obs_dim as i64);
+    let ensemble = if config.algo.uses_model() {
+        let mut ensemble = Ensemble::new(obs_dim, action_dim, &config.world_model(), Device::Cpu)
+            .map_err(|e| file.corrupt(e.to_string()))?;
+        let model_path = model_checkpoint_path(dir, state.step);
+        ensemble
+            .load(&model_path)
+            .map_err(|e| file.corrupt(e.to_string()))?;
+        Some(ensemble)
+    } else {
+        None
+    };
     Ok(LoadedRun {
         task_id: config.task.clone(),
         step: state.step,
         config,
         actor,
         states,
+        ensemble,
         checkpoint: file,
     })
 }

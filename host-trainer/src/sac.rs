@@ -331,9 +331,13 @@ impl Sac {
 
     /// One gradient step with the one-step soft Bellman target.
     pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Losses {
-        self.update_with_target(batch, rng, |sac, alpha, rng| {
-            sac.one_step_target(batch, alpha, rng)
-        })
+        let one_step = |sac: &Sac, alpha, rng: &mut Rng| {
+            Ok::<_, std::convert::Infallible>(sac.one_step_target(batch, alpha, rng))
+        };
+        match self.update_with_target(batch, rng, one_step) {
+            Ok(losses) => losses,
+            Err(never) => match never {},
+        }
     }
 
     /// The one-step critic target for `batch` (a' drawn from the current policy at s').
@@ -356,12 +360,12 @@ impl Sac {
 
     /// One gradient step whose critic target comes from `target(agent, alpha, rng)`, evaluated
     /// under no_grad (MVE plugs its value expansion in here).
-    pub fn update_with_target(
+    pub fn update_with_target<E>(
         &mut self,
         batch: &Batch,
         rng: &mut Rng,
-        target: impl FnOnce(&Sac, f64, &mut Rng) -> Tensor,
-    ) -> Losses {
+        target: impl FnOnce(&Sac, f64, &mut Rng) -> Result<Tensor, E>,
+    ) -> Result<Losses, E> {
         let rows = batch.obs.size()[0] as usize;
         // 1. Fresh actions at s, kept on the graph for the actor loss below.
         let eps = nn::normal(rng, rows, self.actor.action_dim, self.device);
@@ -374,7 +378,7 @@ impl Sac {
             .update(pi.log_prob.detach().mean(Kind::Float).double_value(&[]));
 
         // 3. Critics regress on the target.
-        let target_q = tch::no_grad(|| target(self, alpha, rng));
+        let target_q = tch::no_grad(|| target(self, alpha, rng))?;
         let q = self.critics.q(&batch.obs_actions);
         let critic_loss = (q - target_q.unsqueeze(0)).square().mean(Kind::Float);
         self.critics.online.params.gradient(&critic_loss);
@@ -396,12 +400,12 @@ impl Sac {
             .params
             .polyak_towards(&self.critics.online.params, self.tau);
 
-        Losses {
+        Ok(Losses {
             critic: critic_loss.double_value(&[]),
             actor: actor_loss.double_value(&[]),
             alpha,
             alpha_loss,
-        }
+        })
     }
 
     /// Every tensor of the agent's state, named, for checkpoints.

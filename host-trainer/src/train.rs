@@ -13,12 +13,15 @@ use tch::{Device, Tensor};
 
 use crate::config::{Config, Exploration};
 use crate::eval::{self, ActionMap, f32s};
+use crate::exploration::{ExplorationError, Explorer};
 use crate::metrics::{MetricsWriter, Row, Window};
+use crate::mve::{self, MveError, RealTransitions};
 use crate::nn::{self, Rng};
 use crate::replay::{ReplayBuffer, Sampler};
 use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor, tensor_bytes};
 use crate::sac::Sac;
 use crate::tasks::{self, Task, TaskError};
+use crate::world_model::{Ensemble, WorldModelError};
 
 /// What can stop training, one sentence each.
 #[derive(Debug, thiserror::Error)]
@@ -27,8 +30,12 @@ pub enum TrainError {
     Task(#[from] TaskError),
     #[error(transparent)]
     Run(#[from] RunError),
-    #[error("{algo} needs the world-model ensemble, which this build does not include yet")]
-    AlgoUnavailable { algo: crate::config::Algo },
+    #[error(transparent)]
+    WorldModel(#[from] WorldModelError),
+    #[error(transparent)]
+    Exploration(#[from] ExplorationError),
+    #[error(transparent)]
+    ValueExpansion(#[from] MveError),
     #[error("non-finite {what} at step {step}: training diverged")]
     Diverged { what: &'static str, step: u64 },
 }
@@ -37,6 +44,7 @@ pub enum TrainError {
 mod stream {
     pub const INIT: u64 = 1;
     pub const TRAIN: u64 = 2;
+    pub const SELECT: u64 = 3;
 }
 
 /// Everything that evolves during training apart from tensors; saved as JSON in each checkpoint.
@@ -52,6 +60,8 @@ pub struct CheckpointState {
     pub next_checkpoint: u64,
     /// The generator behind actions, noise, sampling and resets.
     pub rng: Rng,
+    /// core-nostd's generator behind the Gibbs draws and MVE's member choice.
+    pub select_rng: [u64; 2],
     pub temperature: crate::sac::Temperature,
     pub adam_steps: (i64, i64),
     pub replay_cursor: usize,
@@ -74,15 +84,26 @@ pub struct StepOutcome {
     pub episode_return: Option<f64>,
 }
 
+/// The world model and what drives it: bootstrap minibatches, the selection buffers, core-nostd's
+/// generator.
+struct ModelParts {
+    ensemble: Ensemble,
+    sampler: Sampler,
+    /// Candidate selection, for the algos that explore with the model (BE, QU).
+    explorer: Option<Explorer>,
+}
+
 /// The agent, its data and its environment.
 pub struct Trainer {
     pub config: Config,
     pub agent: Sac,
     pub replay: ReplayBuffer,
+    model: Option<ModelParts>,
     task: Task,
     action_map: ActionMap,
     sampler: Sampler,
     rng: Rng,
+    select_rng: bex_core::Rng,
     /// The current observation; `None` between episodes (the next step resets).
     obs: Option<Vec<f32>>,
     episode_return: f64,
@@ -93,9 +114,6 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(config: &Config, device: Device) -> Result<Self, TrainError> {
-        if config.algo.uses_model() {
-            return Err(TrainError::AlgoUnavailable { algo: config.algo });
-        }
         let task = tasks::make(&config.task)?;
         let info = task.info().clone();
         let agent = Sac::new(
@@ -109,14 +127,34 @@ impl Trainer {
         let capacity = config.buffer_size.min(config.steps as usize);
         let replay = ReplayBuffer::new(capacity, info.obs_dim, info.action_dim, device);
         let sampler = Sampler::new(&replay, config.batch_size);
+        let model = if config.algo.uses_model() {
+            // The ensemble initialises from torch's generator.
+            tch::manual_seed(config.seed as i64);
+            let ensemble =
+                Ensemble::new(info.obs_dim, info.action_dim, &config.world_model(), device)?;
+            let sampler = Sampler::stacked(&replay, config.members, config.model_batch_size);
+            let explorer = match config.algo.exploration() {
+                Exploration::Policy => None,
+                _ => Some(Explorer::new(config.selection_params(), &ensemble)?),
+            };
+            Some(ModelParts {
+                ensemble,
+                sampler,
+                explorer,
+            })
+        } else {
+            None
+        };
         Ok(Self {
             config: config.clone(),
             agent,
             replay,
+            model,
             task,
             action_map: ActionMap::new(&info),
             sampler,
             rng: nn::rng(config.seed, stream::TRAIN),
+            select_rng: bex_core::Rng::new(config.seed ^ stream::SELECT),
             obs: None,
             episode_return: 0.0,
             step: 0,
@@ -133,18 +171,13 @@ impl Trainer {
             None => f32s(&self.task.reset(Some(self.rng.next_u64()))),
         };
 
-        // 1. Act: uniform random actions until learning starts, then the policy's exploration rule.
+        // 1. Act: uniform random actions until learning starts, then the exploration rule.
         let action: Vec<f32> = if self.step < config.learning_starts {
             (0..self.replay.action_dim())
                 .map(|_| self.rng.random_range(-1.0f32..1.0))
                 .collect()
         } else {
-            match config.algo.exploration() {
-                Exploration::Policy => self.agent.actor.act(&obs, &mut self.rng),
-                Exploration::Bounded | Exploration::QUncertainty => {
-                    return Err(TrainError::AlgoUnavailable { algo: config.algo });
-                }
-            }
+            self.explore(&obs)?
         };
 
         // 2. Step the task in its own units.
@@ -163,12 +196,12 @@ impl Trainer {
         self.step += 1;
         self.episode_return += step.reward;
 
-        // 4. Learn: G gradient steps per environment step once past learning_starts (SB3 trains
-        //    when num_timesteps > learning_starts).
-        if self.step > config.learning_starts {
-            for _ in 0..config.updates_per_step {
-                let batch = self.sampler.sample(&self.replay, &mut self.rng);
-                let losses = self.agent.update(&batch, &mut self.rng);
+        // 4. Learn once past learning_starts (SB3 trains when num_timesteps > learning_starts):
+        //    the world model on its own bootstrap minibatches, then G SAC gradient steps.
+        if self.step > self.config.learning_starts {
+            self.learn_model()?;
+            for _ in 0..self.config.updates_per_step {
+                let losses = self.learn_agent()?;
                 if !losses.critic.is_finite() || !losses.actor.is_finite() {
                     return Err(TrainError::Diverged {
                         what: "loss",
@@ -191,25 +224,148 @@ impl Trainer {
         Ok(StepOutcome { episode_return })
     }
 
+    /// The training action for `obs`: a policy sample (SAC, MVE), or one of N candidates chosen by
+    /// world-model uncertainty (BE: Gibbs draws, closest to the mean; QU: argmax min Q + beta u).
+    fn explore(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
+        let Some(ModelParts {
+            ensemble,
+            explorer: Some(explorer),
+            ..
+        }) = self.model.as_mut()
+        else {
+            return Ok(self.agent.actor.act(obs, &mut self.rng));
+        };
+        let candidates = self
+            .agent
+            .actor
+            .candidates(obs, self.config.candidates, &mut self.rng);
+        let state = Tensor::from_slice(obs).to_device(self.agent.device());
+        let choice = if self.config.algo.exploration() == Exploration::Bounded {
+            explorer.bounded(
+                ensemble,
+                &state,
+                &candidates.actions,
+                &candidates.mean,
+                &candidates.log_pi,
+                &mut self.select_rng,
+            )?
+        } else {
+            let n = self.config.candidates as i64;
+            let pairs = Tensor::cat(
+                &[
+                    &state.view([1, -1]).expand([n, -1], false),
+                    &candidates.actions,
+                ],
+                -1,
+            );
+            let min_q = tch::no_grad(|| self.agent.critics.min_q(&pairs)).view(-1);
+            explorer.q_uncertainty(
+                ensemble,
+                &state,
+                &candidates.actions,
+                &min_q,
+                &self.config.qu(),
+            )?
+        };
+        Ok(nn::to_vec(&candidates.actions.get(choice.index as i64)))
+    }
+
+    /// The ensemble's gradient steps for this environment step, with its normaliser refreshed from
+    /// the replay buffer when learning starts and every `normaliser_refresh_every` steps after.
+    fn learn_model(&mut self) -> Result<(), TrainError> {
+        let Some(model) = self.model.as_mut() else {
+            return Ok(());
+        };
+        let since_start = self.step - self.config.learning_starts - 1;
+        if since_start.is_multiple_of(self.config.normaliser_refresh_every) {
+            model
+                .ensemble
+                .refresh_normaliser(&self.replay.states(), &self.replay.next_states())?;
+        }
+        for _ in 0..self.config.model_updates_per_step {
+            let batch = model.sampler.sample(&self.replay, &mut self.rng);
+            let stats = model.ensemble.update(
+                &batch.obs,
+                &batch.actions,
+                &batch.rewards,
+                &batch.next_obs,
+            )?;
+            self.window.add_model_update(stats.loss);
+        }
+        Ok(())
+    }
+
+    /// One SAC gradient step; with MVE the critic target is the value expansion through the model.
+    fn learn_agent(&mut self) -> Result<crate::sac::Losses, TrainError> {
+        let batch = self.sampler.sample(&self.replay, &mut self.rng);
+        let model = match &self.model {
+            Some(model) if self.config.algo.uses_value_expansion() => &model.ensemble,
+            _ => return Ok(self.agent.update(&batch, &mut self.rng)),
+        };
+        let (mve, task, select_rng) = (self.config.mve(), &self.task, &mut self.select_rng);
+        let expanded = |sac: &Sac, alpha: f64, rng: &mut Rng| {
+            let real = RealTransitions {
+                rewards: &batch.rewards,
+                next_obs: &batch.next_obs,
+                terminated: &batch.terminated,
+                gamma: sac.gamma(),
+                alpha,
+            };
+            let policy = |obs: &Tensor| {
+                let eps = nn::normal(
+                    rng,
+                    obs.size()[0] as usize,
+                    sac.actor.action_dim(),
+                    sac.device(),
+                );
+                let sample = sac.actor.sample(obs, &eps);
+                (sample.action, sample.log_prob)
+            };
+            let target_min_q = |obs: &Tensor, act: &Tensor| {
+                sac.critics.target_min_q(&Tensor::cat(&[obs, act], -1))
+            };
+            let terminated = |obs: &Tensor| terminated_rows(task, obs);
+            mve::value_expansion_target(
+                &mve,
+                model,
+                &real,
+                policy,
+                target_min_q,
+                terminated,
+                select_rng,
+            )
+            .map(|expansion| expansion.target)
+        };
+        Ok(self
+            .agent
+            .update_with_target(&batch, &mut self.rng, expanded)?)
+    }
+
     /// Whether the trainer sits between episodes (where checkpoints are exact).
     pub fn between_episodes(&self) -> bool {
         self.obs.is_none()
     }
 
-    /// Tensors and state of a checkpoint; only valid between episodes.
+    /// Tensors and state of a checkpoint, the ensemble's own file written first; only valid
+    /// between episodes.
     fn checkpoint(
         &self,
+        run: &RunDir,
         evaluations: u64,
         next_checkpoint: u64,
         metrics_bytes: u64,
-    ) -> Vec<(String, Tensor)> {
+    ) -> Result<Vec<(String, Tensor)>, TrainError> {
         debug_assert!(self.between_episodes());
+        if let Some(model) = &self.model {
+            model.ensemble.save(&run.model_checkpoint_path(self.step))?;
+        }
         let state = CheckpointState {
             step: self.step,
             episodes: self.episodes,
             evaluations,
             next_checkpoint,
             rng: self.rng.clone(),
+            select_rng: self.select_rng.state(),
             temperature: self.agent.temperature.clone(),
             adam_steps: self.agent.adam_steps(),
             replay_cursor: self.replay.cursor(),
@@ -220,11 +376,15 @@ impl Trainer {
         let mut tensors = self.agent.tensors();
         tensors.push(("replay".into(), self.replay.rows()));
         tensors.push(("state".into(), bytes_tensor(&json)));
-        tensors
+        Ok(tensors)
     }
 
     /// Restores a checkpoint written by [`Trainer::checkpoint`] into a freshly made trainer.
-    fn restore(&mut self, file: &CheckpointFile) -> Result<CheckpointState, RunError> {
+    fn restore(
+        &mut self,
+        run: &RunDir,
+        file: &CheckpointFile,
+    ) -> Result<CheckpointState, TrainError> {
         let state = CheckpointState::decode(file)?;
         let get = |name: &str| file.get(name);
         self.agent
@@ -234,7 +394,15 @@ impl Trainer {
         self.replay
             .restore(&file.need("replay")?, state.replay_cursor)
             .map_err(|e| file.corrupt(e.to_string()))?;
+        if let Some(model) = self.model.as_mut() {
+            model
+                .ensemble
+                .load(&run.model_checkpoint_path(state.step))?;
+        }
         self.rng = state.rng.clone();
+        self.select_rng = bex_core::Rng::from_state(state.select_rng).ok_or_else(|| {
+            file.corrupt("select_rng: the all-zero state is not a generator state".into())
+        })?;
         self.step = state.step;
         self.episodes = state.episodes;
         self.window = state.window.clone();
@@ -242,6 +410,21 @@ impl Trainer {
         self.episode_return = 0.0;
         Ok(state)
     }
+}
+
+/// The task's termination function over a batch of (model-predicted) observations: `[B, D]` to
+/// `[B, 1]`, 1 where terminal.
+fn terminated_rows(task: &Task, obs: &Tensor) -> Tensor {
+    let rows = obs.size()[0] as usize;
+    let values = nn::to_vec(obs);
+    let dim = values.len() / rows.max(1);
+    let done: Vec<f32> = values
+        .chunks(dim.max(1))
+        .map(|row| f32::from(u8::from(task.terminated_from_obs(row))))
+        .collect();
+    Tensor::from_slice(&done)
+        .view([rows as i64, 1])
+        .to_device(obs.device())
 }
 
 /// How `train` reports progress.
@@ -287,7 +470,7 @@ pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
     let mut metrics_bytes = None;
     if let Some(path) = run.latest_checkpoint()? {
         let file = CheckpointFile::read(&path, options.device)?;
-        let state = trainer.restore(&file)?;
+        let state = trainer.restore(run, &file)?;
         evaluations = state.evaluations;
         next_checkpoint = state.next_checkpoint;
         metrics_bytes = Some(state.metrics_bytes);
@@ -338,10 +521,11 @@ pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
             next_checkpoint =
                 (trainer.step / config.checkpoint_every + 1) * config.checkpoint_every;
             let tensors = trainer.checkpoint(
+                run,
                 evaluations,
                 next_checkpoint,
                 metrics.bytes_written().map_err(io)?,
-            );
+            )?;
             run.save_checkpoint(trainer.step, &tensors)?;
         }
     }
@@ -349,10 +533,11 @@ pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
         // The last step fell inside an episode; the final checkpoint marks it as ended there.
         trainer.obs = None;
         let tensors = trainer.checkpoint(
+            run,
             evaluations,
             next_checkpoint,
             metrics.bytes_written().map_err(io)?,
-        );
+        )?;
         run.save_checkpoint(trainer.step, &tensors)?;
     }
     run.mark_done()?;

@@ -2,7 +2,7 @@
 //! silently reused, never shared, and a corrupt checkpoint is an error, not a panic.
 use std::path::{Path, PathBuf};
 
-use bex::config::{Config, Layers};
+use bex::config::{Algo, Config, Layers};
 use bex::metrics;
 use bex::run::{RunDir, RunError, load_run};
 use bex::train::{Options, Outcome, Progress, train};
@@ -49,49 +49,70 @@ fn curve(dir: &Path) -> Vec<metrics::Row> {
         .collect()
 }
 
-#[test]
-fn killed_and_resumed_run_matches_an_uninterrupted_one() {
+/// Trains `config` once straight through and once killed at `kill_at` and resumed; both must
+/// write the same curve and end with the same actor.
+fn assert_resume_is_exact(name: &str, config: &Config, kill_at: u64) {
     tch::set_num_threads(1);
-    let root = scratch("equal");
-    let config = small();
-
+    let root = scratch(name);
     let whole = root.join("whole");
-    let run = RunDir::create(&whole, &config).unwrap();
+    let run = RunDir::create(&whole, config).unwrap();
     assert!(matches!(
         train(&run, &options(None)).unwrap(),
-        Outcome::Finished { step: 1_500, .. }
+        Outcome::Finished { .. }
     ));
     drop(run);
 
-    // Stop mid-way without a final checkpoint (as a kill would), then resume twice over.
+    // Stop mid-way without a final checkpoint (as a kill would), then resume.
     let killed = root.join("killed");
-    let run = RunDir::create(&killed, &config).unwrap();
+    let run = RunDir::create(&killed, config).unwrap();
     assert_eq!(
-        train(&run, &options(Some(1_130))).unwrap(),
-        Outcome::Stopped { step: 1_130 }
+        train(&run, &options(Some(kill_at))).unwrap(),
+        Outcome::Stopped { step: kill_at }
     );
     assert!(!run.is_done());
     drop(run);
-    let run = RunDir::open(&killed, Some(&config)).unwrap();
+    let run = RunDir::open(&killed, Some(config)).unwrap();
     assert!(matches!(
         train(&run, &options(None)).unwrap(),
-        Outcome::Finished { step: 1_500, .. }
+        Outcome::Finished { .. }
     ));
     assert!(run.is_done());
     assert_eq!(train(&run, &options(None)).unwrap(), Outcome::AlreadyDone);
     drop(run);
 
     let expected = curve(&whole);
-    assert_eq!(expected.len(), 3);
+    assert_eq!(expected.len() as u64, config.steps / config.eval_every);
     assert_eq!(curve(&killed), expected);
     let (a, b) = (
         load_run(&whole, None).unwrap(),
         load_run(&killed, None).unwrap(),
     );
-    assert_eq!((a.step, b.step), (1_500, 1_500));
+    assert_eq!((a.step, b.step), (config.steps, config.steps));
     assert!(a.actor.net.params.flat().equal(b.actor.net.params.flat()));
-    assert_eq!(a.states.size(), [1_500, 4]);
+    assert_eq!(a.states.size()[0] as u64, config.steps);
+    assert_eq!(a.ensemble.is_some(), config.algo.uses_model());
     std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn killed_and_resumed_run_matches_an_uninterrupted_one() {
+    assert_resume_is_exact("sac", &small(), 1_130);
+}
+
+#[test]
+fn killed_and_resumed_model_based_run_matches_an_uninterrupted_one() {
+    let config = Config {
+        algo: Algo::SacMveBe,
+        steps: 900,
+        eval_every: 300,
+        members: 3,
+        model_hidden: Layers(vec![16, 16]),
+        model_batch_size: 32,
+        candidates: 8,
+        normaliser_refresh_every: 200,
+        ..small()
+    };
+    assert_resume_is_exact("mve-be", &config, 640);
 }
 
 #[test]

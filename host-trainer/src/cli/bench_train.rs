@@ -14,7 +14,7 @@ pub struct TrainArgs {
     /// Task to train on.
     #[arg(long, default_value = "HalfCheetah-v4")]
     task: String,
-    /// Algos to measure (repeat the flag) [default: every algo this build can train].
+    /// Algos to measure (repeat the flag) [default: all six].
     #[arg(long = "algo", value_enum)]
     algos: Vec<Algo>,
     /// Environment steps before timing starts (learning starts at 100).
@@ -41,7 +41,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     tch::set_num_threads(args.threads);
     tch::set_num_interop_threads(1);
     let algos = if args.algos.is_empty() {
-        vec![Algo::Sac]
+        Algo::ALL.to_vec()
     } else {
         args.algos.clone()
     };
