@@ -3,5 +3,7 @@ pub mod bench;
 pub mod bench_train;
 pub mod eval;
 pub mod export;
+pub mod plot;
 pub mod rollout;
+pub mod table;
 pub mod train;
