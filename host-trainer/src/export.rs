@@ -8,7 +8,8 @@
 //! in `bex_core`; this module must never encode weights itself, and it never writes a torn file
 //! ([`write_atomic`]).
 
-use bex_core::export::{BuildError, FloatActor, FloatEnsemble, ModelSpec, QuantReport, build};
+use crate::world_model::ExportedEnsemble;
+use bex_core::export::{BuildError, FloatActor, ModelSpec, QuantReport, build};
 use bex_core::{HostController, Mode, Model, Normalisation, Rng, SelectionParams, SelectionRule};
 use serde::Serialize;
 use std::fmt;
@@ -147,21 +148,6 @@ impl Capacities {
     }
 }
 
-/// The world model as the weights file stores it.
-#[derive(Clone, Debug)]
-pub struct EnsembleParts {
-    /// The members, outputs cut to the D normalised delta means.
-    pub ensemble: FloatEnsemble,
-    /// Observation z-score mean, D values.
-    pub obs_mean: Vec<f32>,
-    /// Observation z-score std, D positive values.
-    pub obs_std: Vec<f32>,
-    /// Delta z-score mean, D values.
-    pub delta_mean: Vec<f32>,
-    /// Delta z-score std, D positive values.
-    pub delta_std: Vec<f32>,
-}
-
 /// Everything an export needs, however it was obtained (a run directory, or a test).
 #[derive(Clone, Debug)]
 pub struct Parts {
@@ -170,7 +156,7 @@ pub struct Parts {
     /// The trained actor.
     pub actor: FloatActor,
     /// The world model, `None` for an actor-only file.
-    pub ensemble: Option<EnsembleParts>,
+    pub ensemble: Option<ExportedEnsemble>,
     /// Observations to calibrate on and measure with, `K x D` row-major (the replay buffer).
     pub states: Vec<f32>,
     /// The run's selection parameters (before overrides).
@@ -624,7 +610,7 @@ mod tests {
         Parts {
             task: TASK.into(),
             actor,
-            ensemble: Some(EnsembleParts {
+            ensemble: Some(ExportedEnsemble {
                 ensemble,
                 obs_mean: vec![0.0; 4],
                 obs_std: vec![1.0; 4],
