@@ -2,10 +2,11 @@
 //! loop with MuJoCo, natively and on the emulated Cortex-M4 (processor in the loop, which needs
 //! `qemu-system-arm` and the thumbv7em-none-eabihf target: `scripts/setup.sh` installs both).
 //!
-//! One run is trained per test binary (InvertedPendulum-v4, 300 steps, 32-32 networks, a couple
-//! of seconds) and shared by the tests; what they check is the pipeline, not the policy's skill.
+//! One SAC+BE run is trained per test binary (InvertedPendulum-v4, 300 steps, a 32-32 actor and
+//! two 16-16 world models, seconds) and shared by the tests; what they check is the pipeline,
+//! not the policy's skill.
 
-use bex::config::{Config, Layers};
+use bex::config::{Algo, Config, Layers};
 use bex::export::{ExportOptions, Exported, export, parts_from_run, write_atomic};
 use bex::run::RunDir;
 use bex::train::{Options, Outcome, Progress, train};
@@ -37,6 +38,7 @@ fn trained() -> &'static Trained {
         std::fs::create_dir_all(&root).unwrap();
         let config = Config {
             task: TASK.into(),
+            algo: Algo::SacBe,
             seed: 0,
             steps: 300,
             hidden: Layers(vec![32, 32]),
@@ -44,6 +46,10 @@ fn trained() -> &'static Trained {
             eval_every: 300,
             eval_episodes: 1,
             checkpoint_every: 300,
+            members: 2,
+            model_hidden: Layers(vec![16, 16]),
+            model_batch_size: 32,
+            candidates: 8,
             ..Config::default()
         };
         let run = root.join("run");
@@ -129,8 +135,27 @@ fn quantised_actions_stay_within_one_percent_of_the_action_range_of_the_float_ac
 }
 
 #[test]
+fn export_keeps_the_ensemble_and_the_runs_selection() {
+    let e = &trained().exported;
+    assert_eq!(
+        (e.members, e.ensemble_hidden.as_slice()),
+        (2, &[16, 16][..])
+    );
+    assert_eq!((e.selection.candidates, e.selection.draws), (8, 5));
+}
+
+#[test]
+fn bounded_mode_runs_in_closed_loop() {
+    let report = firmware_sim::run(&args(&["--mode", "bounded", "--episodes", "2"])).unwrap();
+    assert_eq!(report.model.members, 2);
+    assert!(report.episodes.iter().all(|e| e.steps >= 1));
+    assert_eq!(report.verdict().code, ExitCode::Ok);
+}
+
+#[test]
 fn emulated_firmware_returns_equal_the_native_ones() {
-    let report = firmware_sim::run(&args(&["--episodes", "2", "--pil"])).unwrap();
+    let report =
+        firmware_sim::run(&args(&["--episodes", "2", "--mode", "bounded", "--pil"])).unwrap();
     let pil = report.pil.as_ref().unwrap();
     assert!(pil.returns_equal && pil.action_mismatches == 0, "{pil:?}");
     for episode in &report.episodes {

@@ -32,26 +32,15 @@ pub enum ExportError {
     /// The run's task is unknown to this build.
     #[error(transparent)]
     Task(#[from] crate::tasks::TaskError),
-    /// The run trained a world model but its checkpoint does not hold one this build can read.
-    #[error(
-        "the checkpoint {} of this {algo} run holds no world-model ensemble this build can read; \
-         export the actor alone with --actor-only",
-        path.display()
-    )]
-    NoEnsemble { path: PathBuf, algo: String },
+    /// The run's world model could not be exported.
+    #[error(transparent)]
+    WorldModel(#[from] crate::world_model::WorldModelError),
     /// Too few states to calibrate on.
     #[error("only {got} states to calibrate on; an export needs at least {MIN_STATES}")]
     TooFewStates { got: usize },
     /// The calibration file could not be read or parsed.
     #[error("calibration file {}: {message}", path.display())]
     Calibration { path: PathBuf, message: String },
-    /// A selection parameter does not fit the file format.
-    #[error("{what} = {value} does not fit the weights file (at most {max})")]
-    SelectionRange {
-        what: &'static str,
-        value: usize,
-        max: usize,
-    },
     /// The quantizer refused the networks.
     #[error("cannot quantise the model: {0}")]
     Build(#[from] BuildError),
@@ -252,45 +241,23 @@ pub struct ExportOptions {
 
 /// The parts of the run in `dir` (its latest checkpoint, or `checkpoint`): the actor, the
 /// replay buffer's observations, the run's selection parameters and, unless `actor_only` or the
-/// run trained no world model, the ensemble.
+/// run trained no world model, the ensemble with its normalisers.
 pub fn parts_from_run(
     dir: &Path,
     checkpoint: Option<&Path>,
     actor_only: bool,
 ) -> Result<Parts, ExportError> {
     let run = crate::run::load_run(dir, checkpoint)?;
-    let config = &run.config;
-    if !actor_only && config.algo.uses_model() {
-        return Err(ExportError::NoEnsemble {
-            path: run.checkpoint.path().to_path_buf(),
-            algo: config.algo.to_string(),
-        });
-    }
+    let ensemble = match (&run.ensemble, actor_only) {
+        (Some(ensemble), false) => Some(ensemble.export()?),
+        _ => None,
+    };
     Ok(Parts {
         task: run.task_id.clone(),
         actor: run.actor.export(),
-        ensemble: None,
+        ensemble,
         states: crate::nn::to_vec(&run.states),
-        selection: selection_of(config)?,
-    })
-}
-
-/// The run's bounded-exploration parameters as the weights file stores them.
-fn selection_of(config: &crate::config::Config) -> Result<SelectionParams, ExportError> {
-    let narrow = |what: &'static str, value: usize| {
-        u16::try_from(value).map_err(|_| ExportError::SelectionRange {
-            what,
-            value,
-            max: usize::from(u16::MAX),
-        })
-    };
-    Ok(SelectionParams {
-        candidates: narrow("candidates", config.candidates)?,
-        draws: narrow("draws", config.draws)?,
-        temperature: config.gibbs_temperature as f32,
-        normalisation: normalisation(config.normalisation),
-        rule: rule(config.selection),
-        mix: config.mix as f32,
+        selection: run.config.selection_params(),
     })
 }
 
