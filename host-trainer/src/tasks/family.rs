@@ -146,3 +146,41 @@ mod tests {
         assert_eq!(numpy_sum(&a).to_bits(), expected.to_bits());
     }
 }
+
+/// Hopper and Walker2d share their reward and info (`hopper_v*.py`, `walker2d_v*.py`): forward
+/// velocity of qpos[0] plus the healthy reward minus the f32 control cost (weights 1, 1, 1e-3),
+/// with v4 paying the healthy reward on the terminating step too and v5 not.
+pub(crate) fn planar_walker_outcome(version: Version, step: &Transition, healthy: bool) -> Outcome {
+    const FORWARD_REWARD_WEIGHT: f64 = 1.0;
+    const CTRL_COST_WEIGHT: f64 = 1e-3;
+    const HEALTHY_REWARD: f64 = 1.0;
+    let qpos = step.data.qpos();
+    let x_position = qpos[0];
+    let x_velocity = (x_position - step.before[0]) / step.dt;
+    let ctrl_cost = control_cost(CTRL_COST_WEIGHT, step.action);
+    let forward_reward = FORWARD_REWARD_WEIGHT * x_velocity;
+    let healthy_reward = match version {
+        Version::V4 => HEALTHY_REWARD,
+        Version::V5 => f64::from(u8::from(healthy)) * HEALTHY_REWARD,
+    };
+    let reward = (forward_reward + healthy_reward) - f64::from(ctrl_cost);
+    let info = match version {
+        Version::V4 => vec![("x_position", x_position), ("x_velocity", x_velocity)],
+        Version::V5 => vec![
+            ("x_position", x_position),
+            (
+                "z_distance_from_origin",
+                qpos[1] - step.data.model().qpos0()[1],
+            ),
+            ("x_velocity", x_velocity),
+            ("reward_forward", forward_reward),
+            ("reward_ctrl", f64::from(-ctrl_cost)),
+            ("reward_survive", healthy_reward),
+        ],
+    };
+    Outcome {
+        reward,
+        terminated: !healthy,
+        info,
+    }
+}

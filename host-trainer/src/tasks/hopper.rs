@@ -5,11 +5,8 @@
 //! terminating step too (`float(is_healthy or terminate_when_unhealthy)`), v5 does not; v5 adds
 //! the reward breakdown to info.
 use super::Data;
-use super::family::{Family, Noise, Outcome, Transition, Version, clip, control_cost};
+use super::family::{Family, Noise, Outcome, Transition, Version, clip, planar_walker_outcome};
 
-const FORWARD_REWARD_WEIGHT: f64 = 1.0;
-const CTRL_COST_WEIGHT: f64 = 1e-3;
-const HEALTHY_REWARD: f64 = 1.0;
 const HEALTHY_STATE: (f64, f64) = (-100.0, 100.0);
 const HEALTHY_Z: (f64, f64) = (0.7, f64::INFINITY);
 const HEALTHY_ANGLE: (f64, f64) = (-0.2, 0.2);
@@ -64,36 +61,11 @@ impl Family for Hopper {
         obs.extend(data.qvel().iter().map(|&v| clip(v, VELOCITY_CLIP)));
     }
     fn outcome(&self, step: &Transition) -> Outcome {
-        let (qpos, qvel) = (step.data.qpos(), step.data.qvel());
-        let x_position = qpos[0];
-        let x_velocity = (x_position - step.before[0]) / step.dt;
-        let ctrl_cost = control_cost(CTRL_COST_WEIGHT, step.action);
-        let forward_reward = FORWARD_REWARD_WEIGHT * x_velocity;
-        let healthy = is_healthy(qpos, qvel);
-        let healthy_reward = match self.version {
-            Version::V4 => HEALTHY_REWARD,
-            Version::V5 => f64::from(u8::from(healthy)) * HEALTHY_REWARD,
-        };
-        let reward = (forward_reward + healthy_reward) - f64::from(ctrl_cost);
-        let info = match self.version {
-            Version::V4 => vec![("x_position", x_position), ("x_velocity", x_velocity)],
-            Version::V5 => vec![
-                ("x_position", x_position),
-                (
-                    "z_distance_from_origin",
-                    qpos[1] - step.data.model().qpos0()[1],
-                ),
-                ("x_velocity", x_velocity),
-                ("reward_forward", forward_reward),
-                ("reward_ctrl", f64::from(-ctrl_cost)),
-                ("reward_survive", healthy_reward),
-            ],
-        };
-        Outcome {
-            reward,
-            terminated: !healthy,
-            info,
-        }
+        planar_walker_outcome(
+            self.version,
+            step,
+            is_healthy(step.data.qpos(), step.data.qvel()),
+        )
     }
     /// The observation holds z, the angle and qpos[2:], but its velocities are clipped to ±10, so
     /// the rule's |qvel| < 100 bound can never fire here: only a state that breaks that bound

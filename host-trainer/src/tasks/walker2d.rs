@@ -5,11 +5,8 @@
 //! own model (`walker2d_v5.xml`: the left foot's friction is 1.9, not 0.9) and adds the reward
 //! breakdown to info.
 use super::Data;
-use super::family::{Family, Noise, Outcome, Transition, Version, clip, control_cost};
+use super::family::{Family, Noise, Outcome, Transition, Version, clip, planar_walker_outcome};
 
-const FORWARD_REWARD_WEIGHT: f64 = 1.0;
-const CTRL_COST_WEIGHT: f64 = 1e-3;
-const HEALTHY_REWARD: f64 = 1.0;
 const HEALTHY_Z: (f64, f64) = (0.8, 2.0);
 const HEALTHY_ANGLE: (f64, f64) = (-1.0, 1.0);
 const RESET_NOISE_SCALE: f64 = 5e-3;
@@ -59,36 +56,11 @@ impl Family for Walker2d {
         obs.extend(data.qvel().iter().map(|&v| clip(v, VELOCITY_CLIP)));
     }
     fn outcome(&self, step: &Transition) -> Outcome {
-        let qpos = step.data.qpos();
-        let x_position = qpos[0];
-        let x_velocity = (x_position - step.before[0]) / step.dt;
-        let ctrl_cost = control_cost(CTRL_COST_WEIGHT, step.action);
-        let forward_reward = FORWARD_REWARD_WEIGHT * x_velocity;
-        let healthy = is_healthy(qpos[1], qpos[2]);
-        let healthy_reward = match self.version {
-            Version::V4 => HEALTHY_REWARD,
-            Version::V5 => f64::from(u8::from(healthy)) * HEALTHY_REWARD,
-        };
-        let reward = (forward_reward + healthy_reward) - f64::from(ctrl_cost);
-        let info = match self.version {
-            Version::V4 => vec![("x_position", x_position), ("x_velocity", x_velocity)],
-            Version::V5 => vec![
-                ("x_position", x_position),
-                (
-                    "z_distance_from_origin",
-                    qpos[1] - step.data.model().qpos0()[1],
-                ),
-                ("x_velocity", x_velocity),
-                ("reward_forward", forward_reward),
-                ("reward_ctrl", f64::from(-ctrl_cost)),
-                ("reward_survive", healthy_reward),
-            ],
-        };
-        Outcome {
-            reward,
-            terminated: !healthy,
-            info,
-        }
+        planar_walker_outcome(
+            self.version,
+            step,
+            is_healthy(step.data.qpos()[1], step.data.qpos()[2]),
+        )
     }
     /// Exact: the observation starts with z and the angle.
     fn terminated_from_obs(&self, obs: &[f32]) -> bool {
