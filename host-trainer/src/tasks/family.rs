@@ -115,38 +115,6 @@ pub(crate) fn norm([x, y]: [f64; 2]) -> f64 {
     y.mul_add(y, x * x).sqrt()
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn numpy_sum_of_eight_uses_the_pairwise_tree() {
-        let a = [1e8f32, 1.0, -1e8, 1.0, 0.5, 0.25, 0.125, 0.0625];
-        let tree = ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
-        let sequential = a.iter().fold(0.0f32, |s, &x| s + x);
-        assert_ne!(
-            tree, sequential,
-            "the example must tell the two orders apart"
-        );
-        assert_eq!(numpy_sum(&a), tree);
-    }
-
-    #[test]
-    fn numpy_sum_adds_the_tail_after_the_tree() {
-        let a: Vec<f64> = (0..84).map(|i| 1.0 / f64::from(i + 1)).collect();
-        let mut r = [0.0; 8];
-        r.copy_from_slice(&a[..8]);
-        for chunk in a[8..80].chunks_exact(8) {
-            for (r, x) in r.iter_mut().zip(chunk) {
-                *r += x;
-            }
-        }
-        let tree = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        let expected = a[80..].iter().fold(tree, |s, x| s + x);
-        assert_eq!(numpy_sum(&a).to_bits(), expected.to_bits());
-    }
-}
-
 /// Hopper and Walker2d share their reward and info (`hopper_v*.py`, `walker2d_v*.py`): forward
 /// velocity of qpos[0] plus the healthy reward minus the f32 control cost (weights 1, 1, 1e-3),
 /// with v4 paying the healthy reward on the terminating step too and v5 not.
@@ -182,5 +150,37 @@ pub(crate) fn planar_walker_outcome(version: Version, step: &Transition, healthy
         reward,
         terminated: !healthy,
         info,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn numpy_sum_of_eight_uses_the_pairwise_tree() {
+        let a = [1e8f32, 1.0, -1e8, 1.0, 0.5, 0.25, 0.125, 0.0625];
+        let tree = ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
+        let sequential = a.iter().fold(0.0f32, |s, &x| s + x);
+        assert_ne!(
+            tree, sequential,
+            "the example must tell the two orders apart"
+        );
+        assert_eq!(numpy_sum(&a), tree);
+    }
+
+    #[test]
+    fn numpy_sum_adds_the_tail_after_the_tree() {
+        let a: Vec<f64> = (0..84).map(|i| 1.0 / f64::from(i + 1)).collect();
+        let mut r = [0.0; 8];
+        r.copy_from_slice(&a[..8]);
+        for chunk in a[8..80].chunks_exact(8) {
+            for (r, x) in r.iter_mut().zip(chunk) {
+                *r += x;
+            }
+        }
+        let tree = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        let expected = a[80..].iter().fold(tree, |s, x| s + x);
+        assert_eq!(numpy_sum(&a).to_bits(), expected.to_bits());
     }
 }
