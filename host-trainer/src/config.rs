@@ -114,6 +114,27 @@ pub enum Normalisation {
     None,
 }
 
+// The command line's spelling of the core's selection types (bex-core cannot derive clap's
+// ValueEnum); every trainer and exporter path converts through these two impls.
+impl From<Normalisation> for bex_core::Normalisation {
+    fn from(n: Normalisation) -> Self {
+        match n {
+            Normalisation::MinMax => bex_core::Normalisation::MinMax,
+            Normalisation::ZScore => bex_core::Normalisation::ZScore,
+            Normalisation::None => bex_core::Normalisation::None,
+        }
+    }
+}
+
+impl From<Selection> for bex_core::SelectionRule {
+    fn from(s: Selection) -> Self {
+        match s {
+            Selection::Paper => bex_core::SelectionRule::Paper,
+            Selection::Authors => bex_core::SelectionRule::Authors,
+        }
+    }
+}
+
 /// Which selection rule bounded exploration uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -593,15 +614,8 @@ impl Config {
             candidates: self.candidates as u16,
             draws: self.draws as u16,
             temperature: self.gibbs_temperature as f32,
-            normalisation: match self.normalisation {
-                Normalisation::MinMax => bex_core::Normalisation::MinMax,
-                Normalisation::ZScore => bex_core::Normalisation::ZScore,
-                Normalisation::None => bex_core::Normalisation::None,
-            },
-            rule: match self.selection {
-                Selection::Paper => bex_core::SelectionRule::Paper,
-                Selection::Authors => bex_core::SelectionRule::Authors,
-            },
+            normalisation: self.normalisation.into(),
+            rule: self.selection.into(),
             mix: self.mix as f32,
         }
     }

@@ -261,23 +261,6 @@ pub fn parts_from_run(
     })
 }
 
-/// The trainer's spelling of the normalisation, as the core names it.
-pub fn normalisation(n: crate::config::Normalisation) -> Normalisation {
-    match n {
-        crate::config::Normalisation::MinMax => Normalisation::MinMax,
-        crate::config::Normalisation::ZScore => Normalisation::ZScore,
-        crate::config::Normalisation::None => Normalisation::None,
-    }
-}
-
-/// The trainer's spelling of the selection rule, as the core names it.
-pub fn rule(s: crate::config::Selection) -> SelectionRule {
-    match s {
-        crate::config::Selection::Paper => SelectionRule::Paper,
-        crate::config::Selection::Authors => SelectionRule::Authors,
-    }
-}
-
 /// Quantises `parts` into a weights file and measures it.
 pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, ExportError> {
     let task = crate::tasks::make(&parts.task)?;

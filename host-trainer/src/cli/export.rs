@@ -79,8 +79,8 @@ pub fn run(args: Args) -> Result<()> {
             candidates: args.candidates,
             draws: args.draws,
             temperature: args.temperature,
-            normalisation: args.normalisation.map(crate::export::normalisation),
-            rule: args.selection.map(crate::export::rule),
+            normalisation: args.normalisation.map(Into::into),
+            rule: args.selection.map(Into::into),
             mix: args.mix,
         },
         capacities: Capacities {
