@@ -57,13 +57,16 @@ pub enum SelectionRule {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct SelectionParams {
-    /// `N`, candidates drawn from the policy per step (paper default 100).
+    /// `N`, candidates drawn from the policy per step (the paper's example: 100).
     pub candidates: u16,
-    /// `S`, Gibbs draws per step, with replacement (paper default 5; large `S` stays near SAC).
+    /// `S`, Gibbs draws per step, with replacement. The paper names the knob ("if S is high, the
+    /// agent chooses actions close to the original SAC actions") but gives no value; the default
+    /// is ours, and the trainer's docs say how it was chosen. Large `S` stays near SAC.
     pub draws: u16,
-    /// `T`, Gibbs temperature (paper default 1).
+    /// `T`, Gibbs temperature of `exp(u~ / T)`. The paper's equation has none, i.e. `T = 1`.
     pub temperature: f32,
-    /// Normalisation of `u` over the candidates (design default min-max).
+    /// Normalisation of `u` over the candidates. The paper applies "a normalization" without
+    /// naming it; the default is ours (the trainer's docs say how it was chosen).
     pub normalisation: Normalisation,
     /// Selection rule (default the paper's).
     pub rule: SelectionRule,
@@ -256,34 +259,33 @@ pub fn gibbs(
     check_temperature(temperature)?;
     check_finite("uncertainty", uncertainty)?;
     // Affine map u~ = (u - shift) * gain, then the logits u~ / T.
-    let (shift, gain) = match norm {
-        Normalisation::MinMax => {
-            let lo = uncertainty.iter().copied().fold(f32::INFINITY, f32::min);
-            let hi = uncertainty
-                .iter()
-                .copied()
-                .fold(f32::NEG_INFINITY, f32::max);
-            let range = hi - lo;
-            (lo, if range > 0.0 { 1.0 / range } else { 0.0 })
-        }
-        Normalisation::ZScore => {
-            let mean = uncertainty.iter().sum::<f32>() / n as f32;
-            let var = uncertainty
-                .iter()
-                .map(|u| (u - mean) * (u - mean))
-                .sum::<f32>()
-                / n as f32;
-            let std = libm::sqrtf(var);
-            (mean, if std > 0.0 { 1.0 / std } else { 0.0 })
-        }
-        Normalisation::None => (0.0, 1.0),
-    };
+    let (shift, gain) = affine(uncertainty, norm);
     for (p, u) in probs.iter_mut().zip(uncertainty) {
         *p = (u - shift) * gain / temperature;
     }
     check_finite("uncertainty / temperature", probs)?;
     softmax_in_place(probs);
     Ok(())
+}
+
+/// The `(shift, gain)` with which `(x - shift) * gain` is `norm` of the non-empty, finite `xs`.
+fn affine(xs: &[f32], norm: Normalisation) -> (f32, f32) {
+    match norm {
+        Normalisation::MinMax => {
+            let lo = xs.iter().copied().fold(f32::INFINITY, f32::min);
+            let hi = xs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let range = hi - lo;
+            (lo, if range > 0.0 { 1.0 / range } else { 0.0 })
+        }
+        Normalisation::ZScore => {
+            let n = xs.len() as f32;
+            let mean = xs.iter().sum::<f32>() / n;
+            let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / n;
+            let std = libm::sqrtf(var);
+            (mean, if std > 0.0 { 1.0 / std } else { 0.0 })
+        }
+        Normalisation::None => (0.0, 1.0),
+    }
 }
 
 /// Steps 3-5, the paper's rule: Gibbs probabilities over `uncertainty`, `params.draws` draws with
@@ -377,10 +379,19 @@ pub fn authors(
     Ok(draw(mixed, rng))
 }
 
-/// QU: `argmax_n [q[n] + beta * uncertainty[n]]`, lowest index on ties.
+/// QU: `argmax_n [q~[n] + beta * u~[n]]`, lowest index on ties, where `q~` and `u~` are `q` and
+/// `uncertainty` each normalised over the `N` candidates by `norm`.
 ///
-/// `q[n]` is `min(Q1, Q2)(s, a_n)`.
-pub fn q_uncertainty(q: &[f32], uncertainty: &[f32], beta: f32) -> Result<usize, SelectError> {
+/// `q[n]` is `min(Q1, Q2)(s, a_n)`. Q is in return units (hundreds to thousands) and u in squared
+/// normalised-delta units (around 1e-3 to 1), so with [`Normalisation::None`] any `beta` near 1
+/// makes QU argmax Q; normalising both (z-score: one standard deviation of Q across the candidates
+/// weighs as much as one of u when `beta = 1`) makes `beta` a scale-free trade-off.
+pub fn q_uncertainty(
+    q: &[f32],
+    uncertainty: &[f32],
+    beta: f32,
+    norm: Normalisation,
+) -> Result<usize, SelectError> {
     let n = uncertainty.len();
     if n == 0 {
         return Err(SelectError::NoCandidates);
@@ -391,9 +402,11 @@ pub fn q_uncertainty(q: &[f32], uncertainty: &[f32], beta: f32) -> Result<usize,
     if !beta.is_finite() {
         return Err(SelectError::NonFinite { what: "beta" });
     }
+    let (q_shift, q_gain) = affine(q, norm);
+    let (u_shift, u_gain) = affine(uncertainty, norm);
     let mut best = (f32::NEG_INFINITY, 0);
     for (i, (q, u)) in q.iter().zip(uncertainty).enumerate() {
-        let score = q + beta * u;
+        let score = (q - q_shift) * q_gain + beta * ((u - u_shift) * u_gain);
         if !score.is_finite() {
             return Err(SelectError::NonFinite {
                 what: "q + beta * uncertainty",
@@ -514,16 +527,41 @@ mod tests {
             gibbs(&[0.0, 0.0], 0.0, Normalisation::MinMax, &mut p),
             Err(SelectError::Temperature)
         );
-        assert!(q_uncertainty(&[f32::INFINITY], &[0.0], 1.0).is_err());
+        assert!(q_uncertainty(&[f32::INFINITY], &[0.0], 1.0, Normalisation::None).is_err());
     }
 
     #[test]
     fn q_uncertainty_takes_argmax_and_lowest_index_on_ties() {
-        assert_eq!(
-            q_uncertainty(&[1.0, 2.0, 0.0], &[0.0, 0.0, 3.0], 1.0),
-            Ok(2)
-        );
-        assert_eq!(q_uncertainty(&[1.0, 1.0], &[0.0, 0.0], 1.0), Ok(0));
+        for norm in [
+            Normalisation::None,
+            Normalisation::MinMax,
+            Normalisation::ZScore,
+        ] {
+            assert_eq!(
+                q_uncertainty(&[1.0, 2.0, 0.0], &[0.0, 0.0, 3.0], 1.0, norm),
+                Ok(2),
+                "{norm:?}"
+            );
+            assert_eq!(q_uncertainty(&[1.0, 1.0], &[0.0, 0.0], 1.0, norm), Ok(0));
+        }
+    }
+
+    #[test]
+    fn normalised_q_uncertainty_is_scale_free_and_raw_is_not() {
+        // Q in return units dwarfs u unless both are normalised over the candidates.
+        let q = [1000.0, 1010.0, 1005.0];
+        let u = [0.01, 0.02, 0.08];
+        assert_eq!(q_uncertainty(&q, &u, 1.0, Normalisation::None), Ok(1));
+        assert_eq!(q_uncertainty(&q, &u, 1.0, Normalisation::ZScore), Ok(2));
+        // Rescaling Q or u does not change a normalised choice.
+        let q_scaled = q.map(|x| x * 1e-3);
+        let u_scaled = u.map(|x| x * 1e3);
+        for norm in [Normalisation::MinMax, Normalisation::ZScore] {
+            assert_eq!(
+                q_uncertainty(&q, &u, 1.0, norm),
+                q_uncertainty(&q_scaled, &u_scaled, 1.0, norm)
+            );
+        }
     }
 
     #[test]

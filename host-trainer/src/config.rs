@@ -159,7 +159,8 @@ pub enum RolloutModel {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Preset {
     /// The paper's section 5: N = 100 candidates, M = 5 members, H = 2, G = 10 updates per env step
-    /// for every model.
+    /// for every model, and its budget: 2e6 steps model-free, 1.2e6 model-based (unless `steps` is
+    /// given in the config file or as a flag).
     Paper,
 }
 
@@ -327,18 +328,20 @@ config_fields! {
     normaliser_refresh_every: u64 = 1_000,
     /// Action candidates sampled from the policy per step, N (the paper: 100).
     candidates: usize = 100,
-    /// Draws from the Gibbs distribution, S (the paper's knob; large S stays near SAC).
+    /// Draws from the Gibbs distribution, S (the paper names it, gives no value; ours, see docs/results.md; large S stays near SAC).
     draws: usize = 5,
-    /// Temperature T of the Gibbs distribution over normalised uncertainties (the paper: 1).
+    /// Temperature T of the Gibbs distribution over normalised uncertainties (the paper's equation: 1).
     gibbs_temperature: f64 = 1.0,
-    /// Normalisation of uncertainties over candidates: min-max, z-score, none (default min-max).
+    /// Normalisation of uncertainties over candidates: min-max, z-score, none (the paper: unnamed; ours, see docs/results.md).
     normalisation: Normalisation = Normalisation::MinMax,
     /// Bounded-exploration rule: paper (S draws, closest to mean) or authors (mixed softmax).
     selection: Selection = Selection::Paper,
     /// Weight b of the uncertainty softmax in the authors' rule.
     mix: f64 = 0.5,
-    /// Weight beta of the uncertainty in QU's argmax of min Q + beta * u.
+    /// Weight beta of the uncertainty in QU's argmax of Q~ + beta * u~ (no published value).
     qu_beta: f64 = 1.0,
+    /// Normalisation of Q and of u over the candidates before QU adds them (ours: z-score; none = raw Q + beta u, which is argmax Q).
+    qu_normalisation: Normalisation = Normalisation::ZScore,
     /// Model steps of value expansion, H (the paper: 2, after MBPO).
     horizon: usize = 2,
     /// Which model drives MVE's rollouts: random-member (one per step, the paper) or ensemble-mean.
@@ -347,10 +350,22 @@ config_fields! {
     sample_transitions: bool = false,
     /// Stop value expansion at states the task's termination function marks terminal (MBPO, Feinberg).
     mask_termination: bool = true,
+    /// MVE's TD-k: also fit the critics on the imagined pairs, mean over the H + 1 pairs (Feinberg; the paper: off).
+    mve_td_k: bool = false,
 }
 
 impl Config {
-    /// The defaults with `preset` applied.
+    /// The paper's training budget for `algo`: 2e6 steps model-free, 1.2e6 with MVE (section 5).
+    pub fn paper_steps(algo: Algo) -> u64 {
+        if algo.uses_value_expansion() {
+            1_200_000
+        } else {
+            2_000_000
+        }
+    }
+
+    /// The defaults with `preset` applied. The paper preset's step budget depends on the algo,
+    /// which may come later (file or flag): [`Config::finish_preset`] sets it once all is known.
     pub fn with_preset(preset: Option<Preset>) -> Self {
         let mut config = Config::default();
         if let Some(Preset::Paper) = preset {
@@ -361,6 +376,14 @@ impl Config {
             config.model_updates_per_step = 10;
         }
         config
+    }
+
+    /// The part of `preset` that depends on the final algo: with the paper preset and no explicit
+    /// `steps`, the paper's budget for this algo.
+    pub fn finish_preset(&mut self, preset: Option<Preset>, steps_given: bool) {
+        if preset == Some(Preset::Paper) && !steps_given {
+            self.steps = Self::paper_steps(self.algo);
+        }
     }
 
     /// Parses a complete config (a saved `config.toml`): every key must be present and known.
@@ -624,11 +647,11 @@ impl Config {
     pub fn qu(&self) -> crate::exploration::QuConfig {
         crate::exploration::QuConfig {
             beta: self.qu_beta as f32,
+            normalisation: self.qu_normalisation.into(),
         }
     }
 
-    /// Value expansion's choices. TD-k (regressing Q on imagined pairs too) stays off: the paper
-    /// describes expanded targets for real transitions only.
+    /// Value expansion's choices.
     pub fn mve(&self) -> crate::mve::MveConfig {
         crate::mve::MveConfig {
             horizon: self.horizon,
@@ -637,7 +660,7 @@ impl Config {
                 RolloutModel::EnsembleMean => crate::mve::RolloutModel::EnsembleMean,
             },
             sample_transitions: self.sample_transitions,
-            td_k: false,
+            td_k: self.mve_td_k,
             mask_termination: self.mask_termination,
         }
     }
@@ -676,6 +699,35 @@ mod tests {
         let c = Config::with_preset(Some(Preset::Paper));
         assert_eq!((c.updates_per_step, c.model_updates_per_step), (10, 10));
         assert_eq!((c.candidates, c.members, c.horizon), (100, 5, 2));
+    }
+
+    #[test]
+    fn paper_preset_trains_the_papers_budget_unless_steps_are_given() {
+        for (algo, steps) in [
+            (Algo::Sac, 2_000_000),
+            (Algo::SacBe, 2_000_000),
+            (Algo::SacQu, 2_000_000),
+            (Algo::SacMve, 1_200_000),
+            (Algo::SacMveBe, 1_200_000),
+            (Algo::SacMveQu, 1_200_000),
+        ] {
+            let mut c = Config {
+                algo,
+                ..Config::with_preset(Some(Preset::Paper))
+            };
+            c.finish_preset(Some(Preset::Paper), false);
+            assert_eq!(c.steps, steps, "{algo}");
+            let mut given = Config {
+                algo,
+                steps: 5_000,
+                ..Config::with_preset(Some(Preset::Paper))
+            };
+            given.finish_preset(Some(Preset::Paper), true);
+            assert_eq!(given.steps, 5_000);
+        }
+        let mut plain = Config::default();
+        plain.finish_preset(None, false);
+        assert_eq!(plain.steps, Config::default().steps);
     }
 
     #[test]

@@ -8,8 +8,13 @@
 //! any part of the selection rule itself: that exists once, in core-nostd, so the robot and the
 //! trainer cannot disagree. It never draws candidates either (the actor does) and is not used in
 //! evaluation, which executes tanh(mu).
-use bex_core::Rng;
+//!
+//! Each choice also reports what tells a reader whether the uncertainty acted at all ([`Choice`]):
+//! the executed candidate's rank in u, whether the decision differs from the same rule with the
+//! uncertainty taken away (the same S draws under uniform probabilities for BE, argmax Q for QU),
+//! and the executed action's distance to tanh(mu) next to a plain policy sample's.
 use bex_core::select::{self, SelectError, SelectionParams, SelectionRule};
+use bex_core::{Normalisation, Rng};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
@@ -19,15 +24,21 @@ use crate::world_model::{Ensemble, WorldModelError};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct QuConfig {
-    /// beta, the weight of the uncertainty in argmax_n [min(Q1, Q2)(s, a_n) + beta u_n]. 1: neither
-    /// the paper nor the authors' library (`threshold`, a required argument there) publishes a value;
-    /// 1 adds the uncertainty in its own units.
+    /// beta, the weight of the uncertainty in argmax_n [Q~_n + beta u~_n]. 1: neither the paper
+    /// nor the authors' library (`threshold`, a required argument there) publishes a value.
     pub beta: f32,
+    /// How Q and u are each normalised over the candidates before they are added. z-score: ours.
+    /// Raw Q (return units) against raw u (squared normalised-delta units) makes any beta near 1
+    /// argmax Q; z-scored, beta = 1 weighs one standard deviation of each alike.
+    pub normalisation: Normalisation,
 }
 
 impl Default for QuConfig {
     fn default() -> Self {
-        Self { beta: 1.0 }
+        Self {
+            beta: 1.0,
+            normalisation: Normalisation::ZScore,
+        }
     }
 }
 
@@ -55,10 +66,21 @@ pub struct Choice {
     pub index: usize,
     /// u of the executed candidate.
     pub chosen_uncertainty: f32,
-    /// Mean of u over the N candidates.
+    /// Mean of u over the N candidates: the ensemble's disagreement at the visited state.
     pub mean_uncertainty: f32,
     /// Largest u over the N candidates.
     pub max_uncertainty: f32,
+    /// Fraction of the other candidates whose u is below the executed one's (ties count half):
+    /// 0.5 on average when u plays no part, 1 when the most uncertain is always executed.
+    pub percentile: f32,
+    /// Whether the uncertainty changed the decision: the executed candidate differs from the one
+    /// the same rule picks with u constant (BE: the same S draws under uniform probabilities;
+    /// the authors' rule: the same draw without the u term; QU: argmax Q).
+    pub changed: bool,
+    /// Euclidean distance of the executed action to tanh(mu), in the [-1, 1] action space.
+    pub executed_distance: f32,
+    /// The same distance for a plain policy sample (candidate 0: the candidates are i.i.d. draws).
+    pub policy_distance: f32,
 }
 
 /// Preallocated slices for one selection per environment step.
@@ -75,6 +97,8 @@ pub struct Explorer {
     log_pi: Vec<f32>,
     q: Vec<f32>,
     scratch: Vec<f32>,
+    /// All zeros: the uncertainty of the counterfactual "u plays no part" choice.
+    constant: Vec<f32>,
 }
 
 impl Explorer {
@@ -99,6 +123,7 @@ impl Explorer {
             log_pi: vec![0.0; n],
             q: vec![0.0; n],
             scratch: vec![0.0; n],
+            constant: vec![0.0; n],
         })
     }
 
@@ -124,49 +149,60 @@ impl Explorer {
         rng: &mut Rng,
     ) -> Result<Choice, ExplorationError> {
         self.compute_uncertainty(ensemble, obs, candidates)?;
-        let index = match self.params.rule {
-            SelectionRule::Paper => {
-                copy_into("mean", mean, &[self.action_dim as i64], &mut self.mean)?;
-                select::bounded(
-                    &self.candidates,
-                    self.action_dim,
-                    &self.mean,
-                    &self.uncertainty,
-                    &self.params,
-                    rng,
-                    &mut self.scratch,
-                )?
-            }
-            SelectionRule::Authors => {
-                let n = self.uncertainty.len() as i64;
-                copy_into("log_pi", log_pi, &[n], &mut self.log_pi)?;
-                select::authors(
-                    &self.log_pi,
-                    &self.uncertainty,
-                    self.params.mix,
-                    rng,
-                    &mut self.scratch,
-                )?
-            }
-        };
-        Ok(self.choice(index))
+        copy_into("mean", mean, &[self.action_dim as i64], &mut self.mean)?;
+        if self.params.rule == SelectionRule::Authors {
+            let n = self.uncertainty.len() as i64;
+            copy_into("log_pi", log_pi, &[n], &mut self.log_pi)?;
+        }
+        // The counterfactual runs on a copy of the generator, so it sees the very draws the real
+        // choice consumes next (each draw takes one uniform whatever the probabilities).
+        let without_u = self.select_bounded(false, &mut rng.clone())?;
+        let index = self.select_bounded(true, rng)?;
+        Ok(self.choice(index, without_u))
     }
 
-    /// QU: `obs[D]`, `candidates[N, A]` and the critics' `min_q[N]` = min(Q1, Q2)(s, a_n) to
-    /// argmax_n [min_q_n + beta u_n].
+    /// The configured bounded rule on the latest uncertainties, or on constant ones.
+    fn select_bounded(&mut self, with_u: bool, rng: &mut Rng) -> Result<usize, SelectError> {
+        let u = if with_u {
+            &self.uncertainty
+        } else {
+            &self.constant
+        };
+        match self.params.rule {
+            SelectionRule::Paper => select::bounded(
+                &self.candidates,
+                self.action_dim,
+                &self.mean,
+                u,
+                &self.params,
+                rng,
+                &mut self.scratch,
+            ),
+            SelectionRule::Authors => {
+                select::authors(&self.log_pi, u, self.params.mix, rng, &mut self.scratch)
+            }
+        }
+    }
+
+    /// QU: `obs[D]`, `candidates[N, A]`, `mean[A]` = tanh(mu) (for the diagnostics) and the
+    /// critics' `min_q[N]` = min(Q1, Q2)(s, a_n) to argmax_n [Q~_n + beta u~_n].
     pub fn q_uncertainty(
         &mut self,
         ensemble: &Ensemble,
         obs: &Tensor,
         candidates: &Tensor,
+        mean: &Tensor,
         min_q: &Tensor,
         config: &QuConfig,
     ) -> Result<Choice, ExplorationError> {
         self.compute_uncertainty(ensemble, obs, candidates)?;
+        copy_into("mean", mean, &[self.action_dim as i64], &mut self.mean)?;
         let n = self.uncertainty.len() as i64;
         copy_into("min_q", min_q, &[n], &mut self.q)?;
-        let index = select::q_uncertainty(&self.q, &self.uncertainty, config.beta)?;
-        Ok(self.choice(index))
+        let norm = config.normalisation;
+        let index = select::q_uncertainty(&self.q, &self.uncertainty, config.beta, norm)?;
+        let argmax_q = select::q_uncertainty(&self.q, &self.uncertainty, 0.0, norm)?;
+        Ok(self.choice(index, argmax_q))
     }
 
     /// Steps 1-2 of Figure 3: every member's normalised delta for (s, a_n), `[M, N, D]` in one
@@ -205,13 +241,38 @@ impl Explorer {
         Ok(())
     }
 
-    fn choice(&self, index: usize) -> Choice {
+    /// The executed `index` and its diagnostics; `without_u` is the choice with u taken away.
+    fn choice(&self, index: usize, without_u: usize) -> Choice {
         let u = &self.uncertainty;
+        let chosen = u[index];
+        let (below, ties) = u.iter().enumerate().filter(|&(i, _)| i != index).fold(
+            (0usize, 0usize),
+            |(below, ties), (_, &x)| {
+                (
+                    below + usize::from(x < chosen),
+                    ties + usize::from(x == chosen),
+                )
+            },
+        );
+        let others = (u.len() - 1).max(1) as f32;
+        let a = self.action_dim;
+        let distance = |n: usize| {
+            self.candidates[n * a..][..a]
+                .iter()
+                .zip(&self.mean)
+                .map(|(x, m)| (x - m) * (x - m))
+                .sum::<f32>()
+                .sqrt()
+        };
         Choice {
             index,
-            chosen_uncertainty: u[index],
+            chosen_uncertainty: chosen,
             mean_uncertainty: u.iter().sum::<f32>() / u.len() as f32,
             max_uncertainty: u.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+            percentile: (below as f32 + 0.5 * ties as f32) / others,
+            changed: index != without_u,
+            executed_distance: distance(index),
+            policy_distance: distance(0),
         }
     }
 }
@@ -257,7 +318,14 @@ mod tests {
             hidden: vec![16, 16],
             ..WorldModelConfig::default()
         };
-        let ensemble = Ensemble::new(D as usize, A as usize, &config, Device::Cpu).unwrap();
+        let ensemble = Ensemble::new(
+            D as usize,
+            A as usize,
+            &config,
+            &mut crate::nn::rng(seed as u64, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         let opts = (Kind::Float, Device::Cpu);
         let obs = Tensor::randn([D], opts);
         let mu = Tensor::randn([A], opts) * 0.3;
@@ -339,11 +407,16 @@ mod tests {
                     &ensemble,
                     &obs,
                     &candidates,
+                    &mean,
                     &min_q,
-                    &QuConfig { beta: 0.7 },
+                    &QuConfig {
+                        beta: 0.7,
+                        ..QuConfig::default()
+                    },
                 )
                 .unwrap();
-            let direct = select::q_uncertainty(&flat(&min_q), &u, 0.7).unwrap();
+            let direct =
+                select::q_uncertainty(&flat(&min_q), &u, 0.7, Normalisation::ZScore).unwrap();
             assert_eq!(choice.index, direct, "seed {seed}, QU");
         }
     }
@@ -386,7 +459,7 @@ mod tests {
 
     #[test]
     fn qu_trades_q_against_uncertainty_by_beta() {
-        let (ensemble, obs, candidates, _, _) = setup(13);
+        let (ensemble, obs, candidates, mean, _) = setup(13);
         let mut explorer = Explorer::new(params(5, 1.0, SelectionRule::Paper), &ensemble).unwrap();
         let min_q = Tensor::randn([N], (Kind::Float, Device::Cpu));
         let best_q = min_q.argmax(0, false).int64_value(&[]) as usize;
@@ -395,21 +468,84 @@ mod tests {
                 &ensemble,
                 &obs,
                 &candidates,
+                &mean,
                 &min_q,
-                &QuConfig { beta: 0.0 },
+                &QuConfig {
+                    beta: 0.0,
+                    ..QuConfig::default()
+                },
             )
             .unwrap();
         assert_eq!(greedy.index, best_q);
+        assert!(!greedy.changed, "beta 0 is argmax Q: nothing changed");
         let curious = explorer
             .q_uncertainty(
                 &ensemble,
                 &obs,
                 &candidates,
+                &mean,
                 &min_q,
-                &QuConfig { beta: 1e9 },
+                &QuConfig {
+                    beta: 1e9,
+                    ..QuConfig::default()
+                },
             )
             .unwrap();
         assert_eq!(curious.chosen_uncertainty, curious.max_uncertainty);
+        assert_eq!(curious.percentile, 1.0);
+        assert_eq!(curious.changed, curious.index != best_q);
+    }
+
+    #[test]
+    fn diagnostics_say_when_the_uncertainty_acted() {
+        let (ensemble, obs, candidates, mean, log_pi) = setup(15);
+        // Near-zero T: the most uncertain candidate always; its percentile is 1.
+        let mut greedy = Explorer::new(params(1, 1e-4, SelectionRule::Paper), &ensemble).unwrap();
+        // S = N^2: every draw set holds the closest candidate with or without u, so u never acts.
+        let mut inert = Explorer::new(params(4000, 1.0, SelectionRule::Paper), &ensemble).unwrap();
+        let mut rng = Rng::new(8);
+        let (mut changed, mut inert_changed) = (0, 0);
+        for _ in 0..50 {
+            let c = greedy
+                .bounded(&ensemble, &obs, &candidates, &mean, &log_pi, &mut rng)
+                .unwrap();
+            assert_eq!(c.percentile, 1.0);
+            changed += usize::from(c.changed);
+            let i = inert
+                .bounded(&ensemble, &obs, &candidates, &mean, &log_pi, &mut rng)
+                .unwrap();
+            inert_changed += usize::from(i.changed);
+            assert!(i.executed_distance <= i.policy_distance + 1e-6);
+        }
+        // Without u one of the 16 is drawn uniformly: the most uncertain only about 1/16 of the time.
+        assert!(changed >= 40, "{changed} of 50");
+        assert_eq!(inert_changed, 0);
+    }
+
+    #[test]
+    fn counterfactual_consumes_the_same_draws_as_the_choice() {
+        // "Changed" compares with the core's rule on uniform probabilities, run from the generator
+        // state the real choice starts from.
+        let (ensemble, obs, candidates, mean, log_pi) = setup(16);
+        let mut explorer = Explorer::new(params(3, 1.0, SelectionRule::Paper), &ensemble).unwrap();
+        let mut rng = Rng::new(21);
+        let mut copy = rng.clone();
+        let choice = explorer
+            .bounded(&ensemble, &obs, &candidates, &mean, &log_pi, &mut rng)
+            .unwrap();
+        let zeros = vec![0.0; N as usize];
+        let mut scratch = vec![0.0; N as usize];
+        let uniform = select::bounded(
+            &flat(&candidates),
+            A as usize,
+            &flat(&mean),
+            &zeros,
+            &params(3, 1.0, SelectionRule::Paper),
+            &mut copy,
+            &mut scratch,
+        )
+        .unwrap();
+        assert_eq!(choice.changed, choice.index != uniform);
     }
 
     #[test]

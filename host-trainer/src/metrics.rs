@@ -2,6 +2,14 @@
 //!
 //! Training-side columns (episode returns, losses, alpha, model loss) are means over the window
 //! since the previous row, empty when the window had none (e.g. losses before learning starts).
+//!
+//! The exploration columns (BE and QU runs; empty for the others) say whether the uncertainty
+//! acted, as means over the window's model-chosen steps (see `exploration::Choice`):
+//! `u_percentile` (0.5 = u played no part), `u_changed_decision` (fraction of steps whose executed
+//! candidate differs from the rule's choice with u taken away; for QU, from argmax Q),
+//! `executed_distance` next to `policy_distance` (a plain policy sample's distance to tanh(mu)),
+//! `u_visited` (the ensemble's disagreement at visited states, mean u over the candidates) and
+//! `u_executed` (u of the executed candidate).
 //! This module owns the file format; it never decides when a row is written.
 use std::fs::{File, OpenOptions};
 use std::io::{self, Seek, SeekFrom, Write};
@@ -34,7 +42,26 @@ pub struct Row {
     pub alpha_loss: Option<f64>,
     /// Mean world-model training loss (model-based algos only).
     pub model_loss: Option<f64>,
-    /// Environment steps per second of wall time over the window (evaluation excluded).
+    /// Mean percentile of the executed candidate's u among the N (BE and QU only).
+    #[serde(default)]
+    pub u_percentile: Option<f64>,
+    /// Fraction of model-chosen steps where the uncertainty changed the executed candidate.
+    #[serde(default)]
+    pub u_changed_decision: Option<f64>,
+    /// Mean distance of the executed action to tanh(mu).
+    #[serde(default)]
+    pub executed_distance: Option<f64>,
+    /// Mean distance of a plain policy sample to tanh(mu), for comparison.
+    #[serde(default)]
+    pub policy_distance: Option<f64>,
+    /// Mean over visited states of the mean u over the candidates.
+    #[serde(default)]
+    pub u_visited: Option<f64>,
+    /// Mean u of the executed candidates.
+    #[serde(default)]
+    pub u_executed: Option<f64>,
+    /// Environment steps per second of wall time over the window (evaluation excluded); the one
+    /// column that depends on the machine rather than on the config.
     pub steps_per_s: f64,
 }
 
@@ -50,6 +77,14 @@ pub struct Window {
     pub alpha_loss: f64,
     pub model_updates: u64,
     pub model_loss: f64,
+    /// Steps whose action the ensemble chose (BE, QU), and the sums behind the exploration columns.
+    pub choices: u64,
+    pub percentile: f64,
+    pub changed: u64,
+    pub executed_distance: f64,
+    pub policy_distance: f64,
+    pub u_visited: f64,
+    pub u_executed: f64,
 }
 
 impl Window {
@@ -64,6 +99,16 @@ impl Window {
         self.actor += losses.actor;
         self.alpha += losses.alpha;
         self.alpha_loss += losses.alpha_loss;
+    }
+
+    pub fn add_choice(&mut self, choice: &crate::exploration::Choice) {
+        self.choices += 1;
+        self.percentile += f64::from(choice.percentile);
+        self.changed += u64::from(choice.changed);
+        self.executed_distance += f64::from(choice.executed_distance);
+        self.policy_distance += f64::from(choice.policy_distance);
+        self.u_visited += f64::from(choice.mean_uncertainty);
+        self.u_executed += f64::from(choice.chosen_uncertainty);
     }
 
     pub fn add_model_update(&mut self, loss: f64) {
@@ -86,6 +131,12 @@ impl Window {
             alpha: per(self.alpha, self.updates),
             alpha_loss: per(self.alpha_loss, self.updates),
             model_loss: per(self.model_loss, self.model_updates),
+            u_percentile: per(self.percentile, self.choices),
+            u_changed_decision: per(self.changed as f64, self.choices),
+            executed_distance: per(self.executed_distance, self.choices),
+            policy_distance: per(self.policy_distance, self.choices),
+            u_visited: per(self.u_visited, self.choices),
+            u_executed: per(self.u_executed, self.choices),
             steps_per_s,
         };
         *self = Window::default();
@@ -152,7 +203,7 @@ impl MetricsWriter {
 }
 
 /// The column names, in order.
-pub const HEADER: [&str; 11] = [
+pub const HEADER: [&str; 17] = [
     "step",
     "eval_return_mean",
     "eval_return_std",
@@ -163,6 +214,12 @@ pub const HEADER: [&str; 11] = [
     "alpha",
     "alpha_loss",
     "model_loss",
+    "u_percentile",
+    "u_changed_decision",
+    "executed_distance",
+    "policy_distance",
+    "u_visited",
+    "u_executed",
     "steps_per_s",
 ];
 

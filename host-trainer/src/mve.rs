@@ -4,9 +4,11 @@
 //! Owns the target computation only: from each real transition (s, a, r, s') it imagines H model
 //! steps from s' with policy actions, predicted rewards and the task's known termination function,
 //! and returns the soft (entropy-regularised) target for Q(s, a) — plus, with TD-k, the imagined
-//! pairs and their own targets. It takes closures for the policy and the target critics, and the
-//! model through the [`Dynamics`] trait, so it depends on none of SAC's types; it must never update
-//! a network itself (the critic loss and its optimiser belong to SAC).
+//! pairs and their own targets, which SAC's critic loss then also regresses on
+//! ([`crate::sac::Sac::update_with_target`]). It takes closures for the policy and the target
+//! critics, and the model through the [`Dynamics`] trait, so it depends on none of SAC's types; it
+//! must never update a network itself (the critic loss and its optimiser belong to SAC). Its random
+//! draws (the rollout member, the transition noise) come from the caller's seeded generator.
 //!
 //! The soft value the expansion unrolls is SAC's: V(s) = Q(s, a) - alpha log pi(a|s) with a ~ pi,
 //! and Q(s_k, a_k) = r_k + gamma (1 - done_{k+1}) V(s_{k+1}). So with s_0 = s':
@@ -23,9 +25,11 @@
 //! termination function masks the expansion. Discounting is SAC's gamma per step, model steps
 //! included (Feinberg, eq. 3); the entropy bonus is taken at every imagined state, as the soft
 //! value requires.
-use bex_core::Rng;
+use rand::Rng as _;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
+
+use crate::nn::Rng;
 
 use crate::world_model::{Ensemble, WorldModelError};
 
@@ -53,8 +57,9 @@ pub struct MveConfig {
     /// Feinberg et al. roll out a deterministic model; the paper does not say.
     pub sample_transitions: bool,
     /// Also regress Q on the imagined pairs (s_k, a_k), k < H, towards their own expanded targets
-    /// (Feinberg's TD-k trick, section 3.1). false: the paper describes only expanded targets for
-    /// the real transitions; the training loop adds these terms to the critic loss when true.
+    /// (Feinberg's TD-k trick, section 3.1): SAC's critic loss becomes the mean over the real pair
+    /// and the H imagined ones. false: the paper describes only expanded targets for the real
+    /// transitions (`--mve-td-k` turns it on; docs/results.md has the comparison).
     pub td_k: bool,
     /// Stop the expansion at states the task's termination function marks as terminal. true:
     /// MBPO and Feinberg et al. use the known termination function; without it a fallen Hopper
@@ -78,13 +83,14 @@ impl Default for MveConfig {
 pub trait Dynamics {
     /// M.
     fn members(&self) -> usize;
-    /// Member `member`'s transition: `obs[B, D]`, `act[B, A]` to `(next_obs[B, D], reward[B, 1])`.
+    /// Member `member`'s transition: `obs[B, D]`, `act[B, A]` to `(next_obs[B, D], reward[B, 1])`;
+    /// with `sample`, drawn from the member's predictive Gaussian with noise from that generator.
     fn step(
         &self,
         obs: &Tensor,
         act: &Tensor,
         member: usize,
-        sample: bool,
+        sample: Option<&mut Rng>,
     ) -> Result<(Tensor, Tensor), WorldModelError>;
     /// The mean over members of their mean transitions.
     fn step_mean(&self, obs: &Tensor, act: &Tensor) -> Result<(Tensor, Tensor), WorldModelError>;
@@ -99,7 +105,7 @@ impl Dynamics for Ensemble {
         obs: &Tensor,
         act: &Tensor,
         member: usize,
-        sample: bool,
+        sample: Option<&mut Rng>,
     ) -> Result<(Tensor, Tensor), WorldModelError> {
         Ensemble::step(self, obs, act, member, sample)
     }
@@ -175,7 +181,8 @@ pub struct RealTransitions<'a> {
 ///
 /// `policy(obs[B, D]) -> (action[B, A], log_pi[B, 1])` samples the current actor,
 /// `target_min_q(obs, act) -> [B, 1]` is min of the target critics, and
-/// `terminated_fn(obs[B, D]) -> [B, 1]` is the task's known termination function (nonzero = done).
+/// `terminated_fn(obs[B, D]) -> [B, 1]` is the task's known termination function (nonzero = done),
+/// and `rng` draws the rollout members and, with `sample_transitions`, the transition noise.
 #[allow(clippy::too_many_arguments)]
 pub fn value_expansion_target(
     config: &MveConfig,
@@ -207,8 +214,9 @@ pub fn value_expansion_target(
         check_shape("the policy's log_pi", &log_pi, &column)?;
         let (next, reward) = match config.rollout_model {
             RolloutModel::RandomMemberPerStep => {
-                let member = rng.below(model.members() as u32) as usize;
-                model.step(&states[k], &action, member, config.sample_transitions)?
+                let member = rng.random_range(0..model.members());
+                let noise = config.sample_transitions.then_some(&mut *rng);
+                model.step(&states[k], &action, member, noise)?
             }
             RolloutModel::EnsembleMean => model.step_mean(&states[k], &action)?,
         };
@@ -276,26 +284,6 @@ pub fn terminated_batch(obs: &Tensor, terminated: impl Fn(&[f32]) -> bool) -> Te
         .to_device(obs.device())
 }
 
-/// The TD-k part of the critic loss: mean over the imagined pairs and both critics of the masked
-/// squared error, `q(obs, act) -> (q1[B, 1], q2[B, 1])` with gradients. Zero when `imagined` is empty.
-pub fn td_k_loss(
-    imagined: &[ImaginedPair],
-    mut q: impl FnMut(&Tensor, &Tensor) -> (Tensor, Tensor),
-) -> Option<Tensor> {
-    let mut total: Option<Tensor> = None;
-    for pair in imagined {
-        let (q1, q2) = q(&pair.obs, &pair.act);
-        let weight = pair.mask.sum(Kind::Float).clamp_min(1.0);
-        let err = ((q1 - &pair.target).square() + (q2 - &pair.target).square()) * &pair.mask;
-        let term = err.sum(Kind::Float) / weight;
-        total = Some(match total {
-            Some(t) => t + term,
-            None => term,
-        });
-    }
-    total.map(|t| t / imagined.len() as f64)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -319,7 +307,7 @@ mod tests {
             obs: &Tensor,
             act: &Tensor,
             member: usize,
-            _sample: bool,
+            _sample: Option<&mut Rng>,
         ) -> Result<(Tensor, Tensor), WorldModelError> {
             self.calls.borrow_mut().push(member);
             Ok((
@@ -379,7 +367,7 @@ mod tests {
             gamma: 0.5,
             alpha: 0.2,
         };
-        let mut rng = Rng::new(7);
+        let mut rng = crate::nn::rng(7, 0);
         value_expansion_target(config, model, &real, policy, target_q, done, &mut rng).unwrap()
     }
 
@@ -446,24 +434,6 @@ mod tests {
         // The real-terminal row imagines from a terminal state: masked out.
         assert_close(&values(&out.imagined[0].mask), &[1.0, 0.0]);
         assert_close(&values(&out.imagined[1].mask), &[1.0, 0.0]);
-
-        // A critic that is already exact on the unmasked row has zero TD-k loss.
-        let exact = |obs: &Tensor, _: &Tensor| {
-            let q =
-                obs.eq(0.0).to_kind(Kind::Float) * 5.825 + obs.eq(1.0).to_kind(Kind::Float) * 11.55;
-            (q.shallow_clone(), q)
-        };
-        let loss = td_k_loss(&out.imagined, exact).unwrap().double_value(&[]);
-        assert!(loss.abs() < 1e-9, "{loss}");
-        let off_by_one = |obs: &Tensor, a: &Tensor| {
-            let (q1, q2) = exact(obs, a);
-            (q1 + 1.0, q2 + 1.0)
-        };
-        let loss = td_k_loss(&out.imagined, off_by_one)
-            .unwrap()
-            .double_value(&[]);
-        assert!((loss - 2.0).abs() < 1e-6, "{loss}");
-        assert!(td_k_loss(&[], exact).is_none());
     }
 
     #[test]
@@ -486,7 +456,7 @@ mod tests {
                 gamma: 1.0,
                 alpha: 0.0,
             };
-            let mut rng = Rng::new(seed);
+            let mut rng = crate::nn::rng(seed, 0);
             let out =
                 value_expansion_target(&config, &model, &real, policy, target_q, never, &mut rng)
                     .unwrap();
@@ -528,7 +498,6 @@ mod tests {
 
     #[test]
     fn real_ensemble_expansion_has_the_batch_shape() {
-        tch::manual_seed(0);
         let ensemble = Ensemble::new(
             3,
             2,
@@ -536,6 +505,7 @@ mod tests {
                 hidden: vec![8],
                 ..Default::default()
             },
+            &mut crate::nn::rng(0, 0),
             Device::Cpu,
         )
         .unwrap();
@@ -557,7 +527,7 @@ mod tests {
             policy,
             q,
             never,
-            &mut Rng::new(1),
+            &mut crate::nn::rng(1, 0),
         )
         .unwrap();
         assert_eq!(out.target.size(), vec![4, 1]);
@@ -572,7 +542,7 @@ mod tests {
             policy,
             q,
             wide,
-            &mut Rng::new(1),
+            &mut crate::nn::rng(1, 0),
         )
         .unwrap_err();
         assert!(err.to_string().contains("termination function"), "{err}");

@@ -127,10 +127,20 @@ impl Params {
 
     /// Computes d loss / d params into the flat gradient buffer and returns it.
     pub fn gradient(&mut self, loss: &Tensor) -> &Tensor {
-        let grads = Tensor::run_backward(&[loss], &self.leaves, false, false);
-        let flat: Vec<Tensor> = grads.iter().map(|g| g.view(-1)).collect();
-        let _ = Tensor::cat_out(&self.grad, &flat, 0);
+        gradients(loss, &mut [&mut *self]);
         &self.grad
+    }
+
+    /// Tensors of the given shapes, each filled with one constant (e.g. learnt bounds that start at
+    /// a prior value), laid out like [`Params::uniform`].
+    pub fn filled(shapes: &[(Vec<i64>, f64)], device: Device) -> Self {
+        let mut values = Vec::new();
+        for (shape, value) in shapes {
+            let n: i64 = shape.iter().product();
+            values.extend(std::iter::repeat_n(*value as f32, n as usize));
+        }
+        let flat = Tensor::from_slice(&values).to_device(device);
+        Self::from_flat(flat, shapes.iter().map(|(s, _)| s.clone()).collect())
     }
 
     /// Moves every value a fraction `tau` towards `online`: target <- (1 - tau) target + tau online.
@@ -138,6 +148,25 @@ impl Params {
         tch::no_grad(|| {
             let _ = self.flat.lerp_(&online.flat, tau);
         });
+    }
+}
+
+/// d loss / d params for several parameter sets in one backward pass, each into its own flat
+/// gradient buffer (one loss over a network and its auxiliary parameters, e.g. the world model's
+/// learnt log-variance bounds).
+pub fn gradients(loss: &Tensor, params: &mut [&mut Params]) {
+    let leaves: Vec<Tensor> = params
+        .iter()
+        .flat_map(|p| p.leaves.iter().map(Tensor::shallow_clone))
+        .collect();
+    let mut grads = Tensor::run_backward(&[loss], &leaves, false, false).into_iter();
+    for p in params.iter_mut() {
+        let flat: Vec<Tensor> = grads
+            .by_ref()
+            .take(p.leaves.len())
+            .map(|g| g.view(-1))
+            .collect();
+        let _ = Tensor::cat_out(&p.grad, &flat, 0);
     }
 }
 
@@ -194,6 +223,12 @@ impl Adam {
     /// Moment buffers and step count, for checkpoints.
     pub fn state(&self) -> (Tensor, Tensor, i64) {
         (self.m.shallow_clone(), self.v.shallow_clone(), self.step)
+    }
+
+    /// Sets the step count (bias correction) after the moments were restored in place through the
+    /// tensors [`Adam::state`] returned, which share their storage.
+    pub fn set_steps(&mut self, step: i64) {
+        self.step = step;
     }
 
     pub fn load_state(&mut self, m: &Tensor, v: &Tensor, step: i64) -> Result<(), String> {
@@ -347,6 +382,34 @@ impl StackedMlp {
             }
         }
         h
+    }
+
+    /// Member `k` alone: `x[1, B, in]` -> `[1, B, out]`, the same arithmetic as its slice of
+    /// [`StackedMlp::forward`].
+    pub fn forward_member(&self, x: &Tensor, k: usize) -> Tensor {
+        let leaves = self.params.leaves();
+        let layers = leaves.len() / 2;
+        let k = k as i64;
+        let mut h = x.shallow_clone();
+        for i in 0..layers {
+            h = leaves[2 * i + 1]
+                .narrow(0, k, 1)
+                .baddbmm(&h, &leaves[2 * i].narrow(0, k, 1), 1, 1);
+            if i + 1 < layers {
+                h = h.relu();
+            }
+        }
+        h
+    }
+
+    /// The members' layer weights `[K, in, out]`, first layer first (biases excluded).
+    pub fn weights(&self) -> impl Iterator<Item = &Tensor> {
+        self.params.leaves().iter().step_by(2)
+    }
+
+    /// The members' layer biases `[K, 1, out]`, first layer first.
+    pub fn biases(&self) -> impl Iterator<Item = &Tensor> {
+        self.params.leaves().iter().skip(1).step_by(2)
     }
 
     pub fn dims(&self) -> &[usize] {

@@ -353,8 +353,14 @@ pub fn load_run(dir: &Path, checkpoint: Option<&Path>) -> Result<LoadedRun, RunE
     }
     let states = replay.narrow(1, 0, obs_dim as i64);
     let ensemble = if config.algo.uses_model() {
-        let mut ensemble = Ensemble::new(obs_dim, action_dim, &config.world_model(), Device::Cpu)
-            .map_err(|e| file.corrupt(e.to_string()))?;
+        let mut ensemble = Ensemble::new(
+            obs_dim,
+            action_dim,
+            &config.world_model(),
+            &mut rng,
+            Device::Cpu,
+        )
+        .map_err(|e| file.corrupt(e.to_string()))?;
         let model_path = model_checkpoint_path(dir, state.step);
         ensemble
             .load(&model_path)

@@ -8,6 +8,7 @@
 use tch::{Device, Kind, Tensor};
 
 use crate::config::Config;
+use crate::mve::ImaginedPair;
 use crate::nn::{self, Adam, Mlp, Rng, ScalarAdam, StackedMlp};
 use crate::replay::Batch;
 use bex_core::export::{FloatActor, FloatLayer, FloatMlp};
@@ -270,6 +271,62 @@ pub fn soft_target(
     rewards + (1.0 - terminated) * soft_value * gamma
 }
 
+/// What the critics regress on in one update: the target of the batch's real pairs and, with MVE's
+/// TD-k, imagined pairs with their own targets.
+#[derive(Debug)]
+pub struct CriticTarget {
+    /// Target for Q(s, a) of the real pairs, `[B, 1]`.
+    pub real: Tensor,
+    /// Imagined pairs (empty without TD-k).
+    pub imagined: Vec<ImaginedPair>,
+}
+
+impl From<Tensor> for CriticTarget {
+    fn from(real: Tensor) -> Self {
+        Self {
+            real,
+            imagined: Vec::new(),
+        }
+    }
+}
+
+/// The critic loss: the mean squared error of both critics against the target on the real pairs
+/// (SB3's `0.5 * sum_i mse(Q_i, y)`), and with imagined pairs the mean of that term and each
+/// imagined pair's masked mean squared error (Feinberg et al.'s TD-k, averaged over the H + 1
+/// pairs of a rollout). `q` maps `[R, D + A]` to `[2, R, 1]`; one call evaluates every pair.
+pub fn critic_loss(
+    obs_actions: &Tensor,
+    target: &CriticTarget,
+    q: impl FnOnce(&Tensor) -> Tensor,
+) -> Tensor {
+    if target.imagined.is_empty() {
+        return (q(obs_actions) - target.real.unsqueeze(0))
+            .square()
+            .mean(Kind::Float);
+    }
+    let rows = obs_actions.size()[0];
+    let mut inputs = vec![obs_actions.shallow_clone()];
+    inputs.extend(
+        target
+            .imagined
+            .iter()
+            .map(|p| Tensor::cat(&[&p.obs, &p.act], -1)),
+    );
+    let q_all = q(&Tensor::cat(&inputs, 0));
+    let real = (q_all.narrow(1, 0, rows) - target.real.unsqueeze(0))
+        .square()
+        .mean(Kind::Float);
+    let mut total = real;
+    for (k, pair) in target.imagined.iter().enumerate() {
+        let q_k = q_all.narrow(1, rows * (k as i64 + 1), rows);
+        let err = (q_k - pair.target.unsqueeze(0)).square() * pair.mask.unsqueeze(0);
+        // Mean over both critics and the reachable rows; no reachable row contributes nothing.
+        let reachable = pair.mask.sum(Kind::Float).clamp_min(1.0) * 2.0;
+        total += err.sum(Kind::Float) / reachable;
+    }
+    total / (target.imagined.len() + 1) as f64
+}
+
 /// Scalars of one update, for the metrics.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Losses {
@@ -332,7 +389,7 @@ impl Sac {
     /// One gradient step with the one-step soft Bellman target.
     pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Losses {
         let one_step = |sac: &Sac, alpha, rng: &mut Rng| {
-            Ok::<_, std::convert::Infallible>(sac.one_step_target(batch, alpha, rng))
+            Ok::<_, std::convert::Infallible>(sac.one_step_target(batch, alpha, rng).into())
         };
         match self.update_with_target(batch, rng, one_step) {
             Ok(losses) => losses,
@@ -359,12 +416,12 @@ impl Sac {
     }
 
     /// One gradient step whose critic target comes from `target(agent, alpha, rng)`, evaluated
-    /// under no_grad (MVE plugs its value expansion in here).
+    /// under no_grad (MVE plugs its value expansion, and TD-k its imagined pairs, in here).
     pub fn update_with_target<E>(
         &mut self,
         batch: &Batch,
         rng: &mut Rng,
-        target: impl FnOnce(&Sac, f64, &mut Rng) -> Result<Tensor, E>,
+        target: impl FnOnce(&Sac, f64, &mut Rng) -> Result<CriticTarget, E>,
     ) -> Result<Losses, E> {
         let rows = batch.obs.size()[0] as usize;
         // 1. Fresh actions at s, kept on the graph for the actor loss below.
@@ -378,9 +435,8 @@ impl Sac {
             .update(pi.log_prob.detach().mean(Kind::Float).double_value(&[]));
 
         // 3. Critics regress on the target.
-        let target_q = tch::no_grad(|| target(self, alpha, rng))?;
-        let q = self.critics.q(&batch.obs_actions);
-        let critic_loss = (q - target_q.unsqueeze(0)).square().mean(Kind::Float);
+        let target = tch::no_grad(|| target(self, alpha, rng))?;
+        let critic_loss = critic_loss(&batch.obs_actions, &target, |x| self.critics.q(x));
         self.critics.online.params.gradient(&critic_loss);
         self.critic_adam.step(&mut self.critics.online.params);
 
@@ -646,5 +702,30 @@ mod tests {
         );
         assert_eq!(first.alpha, 1.0);
         assert!(last.alpha != 1.0);
+    }
+
+    #[test]
+    fn td_k_critic_loss_averages_the_real_and_the_masked_imagined_pairs() {
+        // Q1 = Q2 = the first input column, so the errors are known by hand.
+        let q = |x: &Tensor| x.narrow(1, 0, 1).unsqueeze(0).expand([2, -1, -1], false);
+        let col = |v: &[f32]| Tensor::from_slice(v).view([v.len() as i64, 1]);
+        let real_inputs = Tensor::from_slice(&[1.0f32, 0.0, 2.0, 0.0]).view([2, 2]);
+        // Real pairs: errors 1 - 0 and 2 - 0: mse 2.5.
+        let plain = CriticTarget::from(col(&[0.0, 0.0]));
+        let loss = critic_loss(&real_inputs, &plain, q).double_value(&[]);
+        assert!((loss - 2.5).abs() < 1e-6, "{loss}");
+        // One imagined pair: errors 3 and 10, the second row unreachable: 9 on one row.
+        let imagined = ImaginedPair {
+            obs: col(&[3.0, 10.0]),
+            act: col(&[0.0, 0.0]),
+            target: col(&[0.0, 0.0]),
+            mask: col(&[1.0, 0.0]),
+        };
+        let td_k = CriticTarget {
+            real: col(&[0.0, 0.0]),
+            imagined: vec![imagined],
+        };
+        let loss = critic_loss(&real_inputs, &td_k, q).double_value(&[]);
+        assert!((loss - (2.5 + 9.0) / 2.0).abs() < 1e-6, "{loss}");
     }
 }

@@ -19,7 +19,7 @@ use crate::mve::{self, MveError, RealTransitions};
 use crate::nn::{self, Rng};
 use crate::replay::{ReplayBuffer, Sampler};
 use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor, tensor_bytes};
-use crate::sac::Sac;
+use crate::sac::{CriticTarget, Sac};
 use crate::tasks::{self, Task, TaskError};
 use crate::world_model::{Ensemble, WorldModelError};
 
@@ -40,11 +40,20 @@ pub enum TrainError {
     Diverged { what: &'static str, step: u64 },
 }
 
-/// Seeds of independent random streams derived from the run seed.
+/// Seeds of independent random streams derived from the run seed. Every random number of a run
+/// comes from one of these (never from torch's global generator), and the evolving ones are saved
+/// in every checkpoint, so a run is a function of its config on any device and resumes exactly.
 mod stream {
+    /// The agent's initial weights.
     pub const INIT: u64 = 1;
+    /// Random actions before learning, policy noise, replay sampling, resets.
     pub const TRAIN: u64 = 2;
+    /// core-nostd's generator behind the Gibbs draws.
     pub const SELECT: u64 = 3;
+    /// The ensemble's initial weights.
+    pub const MODEL_INIT: u64 = 4;
+    /// MVE's rollout members and sampled transitions.
+    pub const MODEL: u64 = 5;
 }
 
 /// Everything that evolves during training apart from tensors; saved as JSON in each checkpoint.
@@ -60,8 +69,10 @@ pub struct CheckpointState {
     pub next_checkpoint: u64,
     /// The generator behind actions, noise, sampling and resets.
     pub rng: Rng,
-    /// core-nostd's generator behind the Gibbs draws and MVE's member choice.
+    /// core-nostd's generator behind the Gibbs draws.
     pub select_rng: [u64; 2],
+    /// The generator behind MVE's rollout members and sampled transitions.
+    pub model_rng: Rng,
     pub temperature: crate::sac::Temperature,
     pub adam_steps: (i64, i64),
     pub replay_cursor: usize,
@@ -104,6 +115,7 @@ pub struct Trainer {
     sampler: Sampler,
     rng: Rng,
     select_rng: bex_core::Rng,
+    model_rng: Rng,
     /// The current observation; `None` between episodes (the next step resets).
     obs: Option<Vec<f32>>,
     episode_return: f64,
@@ -128,10 +140,13 @@ impl Trainer {
         let replay = ReplayBuffer::new(capacity, info.obs_dim, info.action_dim, device);
         let sampler = Sampler::new(&replay, config.batch_size);
         let model = if config.algo.uses_model() {
-            // The ensemble initialises from torch's generator.
-            tch::manual_seed(config.seed as i64);
-            let ensemble =
-                Ensemble::new(info.obs_dim, info.action_dim, &config.world_model(), device)?;
+            let ensemble = Ensemble::new(
+                info.obs_dim,
+                info.action_dim,
+                &config.world_model(),
+                &mut nn::rng(config.seed, stream::MODEL_INIT),
+                device,
+            )?;
             let sampler = Sampler::stacked(&replay, config.members, config.model_batch_size);
             let explorer = match config.algo.exploration() {
                 Exploration::Policy => None,
@@ -155,6 +170,7 @@ impl Trainer {
             sampler,
             rng: nn::rng(config.seed, stream::TRAIN),
             select_rng: bex_core::Rng::new(config.seed ^ stream::SELECT),
+            model_rng: nn::rng(config.seed, stream::MODEL),
             obs: None,
             episode_return: 0.0,
             step: 0,
@@ -225,13 +241,15 @@ impl Trainer {
     }
 
     /// The training action for `obs`: a policy sample (SAC, MVE), or one of N candidates chosen by
-    /// world-model uncertainty (BE: Gibbs draws, closest to the mean; QU: argmax min Q + beta u).
+    /// world-model uncertainty (BE: Gibbs draws, closest to the mean; QU: argmax of normalised
+    /// min Q + beta u). An ensemble that has not had a gradient step yet (the first step after
+    /// `learning_starts`) knows nothing, so that step takes a plain policy sample.
     fn explore(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
         let Some(ModelParts {
             ensemble,
             explorer: Some(explorer),
             ..
-        }) = self.model.as_mut()
+        }) = self.model.as_mut().filter(|m| m.ensemble.updates() > 0)
         else {
             return Ok(self.agent.actor.act(obs, &mut self.rng));
         };
@@ -263,10 +281,12 @@ impl Trainer {
                 ensemble,
                 &state,
                 &candidates.actions,
+                &candidates.mean,
                 &min_q,
                 &self.config.qu(),
             )?
         };
+        self.window.add_choice(&choice);
         Ok(nn::to_vec(&candidates.actions.get(choice.index as i64)))
     }
 
@@ -302,7 +322,7 @@ impl Trainer {
             Some(model) if self.config.algo.uses_value_expansion() => &model.ensemble,
             _ => return Ok(self.agent.update(&batch, &mut self.rng)),
         };
-        let (mve, task, select_rng) = (self.config.mve(), &self.task, &mut self.select_rng);
+        let (mve, task, model_rng) = (self.config.mve(), &self.task, &mut self.model_rng);
         let expanded = |sac: &Sac, alpha: f64, rng: &mut Rng| {
             let real = RealTransitions {
                 rewards: &batch.rewards,
@@ -324,7 +344,8 @@ impl Trainer {
             let target_min_q = |obs: &Tensor, act: &Tensor| {
                 sac.critics.target_min_q(&Tensor::cat(&[obs, act], -1))
             };
-            let terminated = |obs: &Tensor| terminated_rows(task, obs);
+            let terminated =
+                |obs: &Tensor| mve::terminated_batch(obs, |row| task.terminated_from_obs(row));
             mve::value_expansion_target(
                 &mve,
                 model,
@@ -332,9 +353,12 @@ impl Trainer {
                 policy,
                 target_min_q,
                 terminated,
-                select_rng,
+                model_rng,
             )
-            .map(|expansion| expansion.target)
+            .map(|expansion| CriticTarget {
+                real: expansion.target,
+                imagined: expansion.imagined,
+            })
         };
         Ok(self
             .agent
@@ -366,6 +390,7 @@ impl Trainer {
             next_checkpoint,
             rng: self.rng.clone(),
             select_rng: self.select_rng.state(),
+            model_rng: self.model_rng.clone(),
             temperature: self.agent.temperature.clone(),
             adam_steps: self.agent.adam_steps(),
             replay_cursor: self.replay.cursor(),
@@ -403,6 +428,7 @@ impl Trainer {
         self.select_rng = bex_core::Rng::from_state(state.select_rng).ok_or_else(|| {
             file.corrupt("select_rng: the all-zero state is not a generator state".into())
         })?;
+        self.model_rng = state.model_rng.clone();
         self.step = state.step;
         self.episodes = state.episodes;
         self.window = state.window.clone();
@@ -410,21 +436,6 @@ impl Trainer {
         self.episode_return = 0.0;
         Ok(state)
     }
-}
-
-/// The task's termination function over a batch of (model-predicted) observations: `[B, D]` to
-/// `[B, 1]`, 1 where terminal.
-fn terminated_rows(task: &Task, obs: &Tensor) -> Tensor {
-    let rows = obs.size()[0] as usize;
-    let values = nn::to_vec(obs);
-    let dim = values.len() / rows.max(1);
-    let done: Vec<f32> = values
-        .chunks(dim.max(1))
-        .map(|row| f32::from(u8::from(task.terminated_from_obs(row))))
-        .collect();
-    Tensor::from_slice(&done)
-        .view([rows as i64, 1])
-        .to_device(obs.device())
 }
 
 /// How `train` reports progress.
@@ -463,88 +474,152 @@ pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
     if run.is_done() {
         return Ok(Outcome::AlreadyDone);
     }
-    let config = run.config()?;
-    let mut trainer = Trainer::new(&config, options.device)?;
-    let mut evaluations = 0;
-    let mut next_checkpoint = config.checkpoint_every;
-    let mut metrics_bytes = None;
-    if let Some(path) = run.latest_checkpoint()? {
-        let file = CheckpointFile::read(&path, options.device)?;
-        let state = trainer.restore(run, &file)?;
-        evaluations = state.evaluations;
-        next_checkpoint = state.next_checkpoint;
-        metrics_bytes = Some(state.metrics_bytes);
-    }
-    let metrics_path = run.metrics_path();
-    let io = |e| RunError::Io {
-        path: metrics_path.clone(),
-        source: e,
-    };
-    let mut metrics = MetricsWriter::open(&metrics_path, metrics_bytes).map_err(io)?;
-    let mut eval_task = tasks::make(&config.task)?;
-    let bar = progress_bar(options.progress, &config, trainer.step);
-    let mut last_eval = None;
-    let (mut window_start, mut window_step) = (Instant::now(), trainer.step);
-    let started_at = trainer.step;
-
-    while trainer.step < config.steps {
+    let mut session = Session::open(run, options)?;
+    let (steps, started_at) = (session.config.steps, session.trainer.step);
+    while session.trainer.step < steps {
         if options
             .stop_after
-            .is_some_and(|n| trainer.step - started_at >= n)
+            .is_some_and(|n| session.trainer.step - started_at >= n)
         {
-            bar.abandon();
-            return Ok(Outcome::Stopped { step: trainer.step });
+            session.bar.abandon();
+            return Ok(Outcome::Stopped {
+                step: session.trainer.step,
+            });
         }
-        trainer.step()?;
-        bar.inc(1);
-
-        if trainer.step.is_multiple_of(config.eval_every) {
-            let steps_per_s =
-                (trainer.step - window_step) as f64 / window_start.elapsed().as_secs_f64();
-            let seed = eval::eval_seed(config.seed, evaluations);
-            let returns = eval::evaluate(
-                &trainer.agent.actor,
-                &mut eval_task,
-                config.eval_episodes,
-                seed,
-            )?;
-            let row = trainer.window.take(trainer.step, &returns, steps_per_s);
-            metrics.write(&row).map_err(io)?;
-            evaluations += 1;
-            last_eval = Some(row.eval_return_mean);
-            report(&bar, options.progress, &row);
-            (window_start, window_step) = (Instant::now(), trainer.step);
-        }
-
-        let finished = trainer.step == config.steps;
-        if trainer.between_episodes() && (trainer.step >= next_checkpoint || finished) {
-            next_checkpoint =
-                (trainer.step / config.checkpoint_every + 1) * config.checkpoint_every;
-            let tensors = trainer.checkpoint(
-                run,
-                evaluations,
-                next_checkpoint,
-                metrics.bytes_written().map_err(io)?,
-            )?;
-            run.save_checkpoint(trainer.step, &tensors)?;
-        }
+        session.trainer.step()?;
+        session.bar.inc(1);
+        session.evaluate_if_due()?;
+        session.checkpoint_if_due()?;
     }
-    if !trainer.between_episodes() {
-        // The last step fell inside an episode; the final checkpoint marks it as ended there.
-        trainer.obs = None;
-        let tensors = trainer.checkpoint(
+    session.finish()
+}
+
+/// One invocation of [`train`]: the trainer and the run's files around it.
+struct Session<'a> {
+    run: &'a RunDir,
+    config: Config,
+    trainer: Trainer,
+    metrics: MetricsWriter,
+    eval_task: Task,
+    progress: Progress,
+    bar: indicatif::ProgressBar,
+    /// Evaluations written so far (they seed the evaluation episodes).
+    evaluations: u64,
+    next_checkpoint: u64,
+    last_eval: Option<f64>,
+    /// Start of the current metrics window, for its steps/s.
+    window_start: (Instant, u64),
+}
+
+impl<'a> Session<'a> {
+    /// A fresh trainer, restored from the run's latest checkpoint when it has one, and the metrics
+    /// file cut back to what that checkpoint had seen.
+    fn open(run: &'a RunDir, options: &Options) -> Result<Self, TrainError> {
+        let config = run.config()?;
+        let mut trainer = Trainer::new(&config, options.device)?;
+        let (mut evaluations, mut next_checkpoint, mut metrics_bytes) =
+            (0, config.checkpoint_every, None);
+        if let Some(path) = run.latest_checkpoint()? {
+            let file = CheckpointFile::read(&path, options.device)?;
+            let state = trainer.restore(run, &file)?;
+            evaluations = state.evaluations;
+            next_checkpoint = state.next_checkpoint;
+            metrics_bytes = Some(state.metrics_bytes);
+        }
+        let metrics = MetricsWriter::open(&run.metrics_path(), metrics_bytes)
+            .map_err(|e| metrics_error(run, e))?;
+        let eval_task = tasks::make(&config.task)?;
+        let bar = progress_bar(options.progress, &config, trainer.step);
+        let window_start = (Instant::now(), trainer.step);
+        Ok(Self {
             run,
+            config,
+            trainer,
+            metrics,
+            eval_task,
+            progress: options.progress,
+            bar,
             evaluations,
             next_checkpoint,
-            metrics.bytes_written().map_err(io)?,
-        )?;
-        run.save_checkpoint(trainer.step, &tensors)?;
+            last_eval: None,
+            window_start,
+        })
     }
-    run.mark_done()?;
-    bar.finish();
-    Ok(Outcome::Finished {
-        step: trainer.step,
-        last_eval,
+
+    /// Every `eval_every` steps: deterministic episodes, and one row of `metrics.csv` closing the
+    /// training window.
+    fn evaluate_if_due(&mut self) -> Result<(), TrainError> {
+        let step = self.trainer.step;
+        if !step.is_multiple_of(self.config.eval_every) {
+            return Ok(());
+        }
+        let (since, from_step) = self.window_start;
+        let steps_per_s = (step - from_step) as f64 / since.elapsed().as_secs_f64();
+        let seed = eval::eval_seed(self.config.seed, self.evaluations);
+        let returns = eval::evaluate(
+            &self.trainer.agent.actor,
+            &mut self.eval_task,
+            self.config.eval_episodes,
+            seed,
+        )?;
+        let row = self.trainer.window.take(step, &returns, steps_per_s);
+        self.metrics
+            .write(&row)
+            .map_err(|e| metrics_error(self.run, e))?;
+        self.evaluations += 1;
+        self.last_eval = Some(row.eval_return_mean);
+        report(&self.bar, self.progress, &row);
+        self.window_start = (Instant::now(), step);
+        Ok(())
+    }
+
+    /// A checkpoint at the first episode end after every `checkpoint_every` steps, and at the end.
+    fn checkpoint_if_due(&mut self) -> Result<(), TrainError> {
+        let step = self.trainer.step;
+        let finished = step == self.config.steps;
+        if self.trainer.between_episodes() && (step >= self.next_checkpoint || finished) {
+            let every = self.config.checkpoint_every;
+            self.next_checkpoint = (step / every + 1) * every;
+            self.save_checkpoint()?;
+        }
+        Ok(())
+    }
+
+    fn save_checkpoint(&mut self) -> Result<(), TrainError> {
+        let metrics_bytes = self
+            .metrics
+            .bytes_written()
+            .map_err(|e| metrics_error(self.run, e))?;
+        let tensors = self.trainer.checkpoint(
+            self.run,
+            self.evaluations,
+            self.next_checkpoint,
+            metrics_bytes,
+        )?;
+        self.run.save_checkpoint(self.trainer.step, &tensors)?;
+        Ok(())
+    }
+
+    /// All steps done: the final checkpoint (if the last step fell inside an episode, it marks
+    /// the episode as ended there), then `DONE`.
+    fn finish(mut self) -> Result<Outcome, TrainError> {
+        if !self.trainer.between_episodes() {
+            self.trainer.obs = None;
+            self.save_checkpoint()?;
+        }
+        self.run.mark_done()?;
+        self.bar.finish();
+        Ok(Outcome::Finished {
+            step: self.trainer.step,
+            last_eval: self.last_eval,
+        })
+    }
+}
+
+fn metrics_error(run: &RunDir, source: std::io::Error) -> TrainError {
+    TrainError::Run(RunError::Io {
+        path: run.metrics_path(),
+        source,
     })
 }
 

@@ -17,6 +17,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, TchError, Tensor};
 
+use crate::nn::{self, Adam, Params, Rng, StackedMlp};
+
 /// Which output head the members have.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -181,47 +183,59 @@ struct Normaliser {
     delta_std: Tensor,
 }
 
-/// Adam (Kingma & Ba 2015) over the ensemble's parameters, written out so that its moments can be
-/// checkpointed with the weights (tch's built-in optimisers cannot save their state).
-#[derive(Debug)]
-struct Adam {
-    first_moment: Vec<Tensor>,
-    second_moment: Vec<Tensor>,
-    steps: i64,
-}
-
-const ADAM_BETA1: f64 = 0.9;
-const ADAM_BETA2: f64 = 0.999;
-const ADAM_EPS: f64 = 1e-8;
 /// A statistic's spread below this is treated as a constant dimension and given std 1, so the
 /// z-score neither divides by zero nor blows measurement noise up (MBPO's StandardScaler does the same).
 const MIN_STD: f64 = 1e-6;
 
-/// M world models, run as one batched network.
-#[derive(Debug)]
+/// The probabilistic head's learnt soft log-variance bounds and their optimiser.
+struct LogvarBounds {
+    /// Leaves `max_logvar` and `min_logvar`, each `[M, 1, D + 1]`.
+    params: Params,
+    adam: Adam,
+}
+
+impl LogvarBounds {
+    fn max(&self) -> &Tensor {
+        &self.params.leaves()[0]
+    }
+    fn min(&self) -> &Tensor {
+        &self.params.leaves()[1]
+    }
+}
+
+/// M world models, run as one batched network: `nn`'s [`StackedMlp`] (weights `[M, in, out]`, one
+/// `baddbmm` per layer for all members) and its flat [`Adam`], the same code the twin critics use.
 pub struct Ensemble {
     config: WorldModelConfig,
     obs_dim: usize,
     action_dim: usize,
     device: Device,
-    /// Per layer: weight `[M, in, out]` and bias `[M, 1, out]`.
-    weights: Vec<Tensor>,
-    biases: Vec<Tensor>,
-    /// Learnt soft bounds of the log-variance, `[M, 1, D + 1]` (probabilistic head only).
-    max_logvar: Option<Tensor>,
-    min_logvar: Option<Tensor>,
-    normaliser: Normaliser,
+    net: StackedMlp,
     adam: Adam,
+    /// Probabilistic head only.
+    bounds: Option<LogvarBounds>,
+    normaliser: Normaliser,
+}
+
+impl std::fmt::Debug for Ensemble {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ensemble")
+            .field("config", &self.config)
+            .field("obs_dim", &self.obs_dim)
+            .field("action_dim", &self.action_dim)
+            .finish_non_exhaustive()
+    }
 }
 
 impl Ensemble {
     /// Fresh members with PyTorch's default `Linear` initialisation, U(-1/sqrt(in), 1/sqrt(in)),
-    /// drawn from tch's global generator (seed it with `tch::manual_seed`). The normaliser starts as
-    /// the identity until the first `refresh_normaliser`.
+    /// drawn from `rng` (the run's own seeded stream, never torch's global generator), member after
+    /// member. The normaliser starts as the identity until the first `refresh_normaliser`.
     pub fn new(
         obs_dim: usize,
         action_dim: usize,
         config: &WorldModelConfig,
+        rng: &mut Rng,
         device: Device,
     ) -> Result<Self, WorldModelError> {
         config.validate()?;
@@ -231,67 +245,46 @@ impl Ensemble {
             ));
         }
         let members = config.members as i64;
-        let outputs = (obs_dim + 1) as i64;
+        let outputs = obs_dim + 1;
         let head_width = match config.head {
             Head::Probabilistic => 2 * outputs,
             Head::Deterministic => outputs,
         };
-        let mut widths = vec![(obs_dim + action_dim) as i64];
-        widths.extend(config.hidden.iter().map(|&h| h as i64));
-        widths.push(head_width);
-        let opts = (Kind::Float, device);
-        let (mut weights, mut biases) = (Vec::new(), Vec::new());
-        for pair in widths.windows(2) {
-            let bound = 1.0 / (pair[0] as f64).sqrt();
-            let w = Tensor::empty([members, pair[0], pair[1]], opts).uniform_(-bound, bound);
-            let b = Tensor::empty([members, 1, pair[1]], opts).uniform_(-bound, bound);
-            weights.push(w.set_requires_grad(true));
-            biases.push(b.set_requires_grad(true));
-        }
-        let (max_logvar, min_logvar) = match config.head {
-            Head::Probabilistic => (
-                Some(
-                    Tensor::full([members, 1, outputs], config.init_max_logvar, opts)
-                        .set_requires_grad(true),
-                ),
-                Some(
-                    Tensor::full([members, 1, outputs], config.init_min_logvar, opts)
-                        .set_requires_grad(true),
-                ),
-            ),
-            Head::Deterministic => (None, None),
-        };
+        let mut dims = vec![obs_dim + action_dim];
+        dims.extend(&config.hidden);
+        dims.push(head_width);
+        let net = StackedMlp::new(config.members, &dims, rng, device);
+        let adam = Adam::new(&net.params, config.lr);
+        let bounds = (config.head == Head::Probabilistic).then(|| {
+            let shape = vec![members, 1, outputs as i64];
+            let params = Params::filled(
+                &[
+                    (shape.clone(), config.init_max_logvar),
+                    (shape, config.init_min_logvar),
+                ],
+                device,
+            );
+            let adam = Adam::new(&params, config.lr);
+            LogvarBounds { params, adam }
+        });
         let d = obs_dim as i64;
+        let opts = (Kind::Float, device);
         let normaliser = Normaliser {
             obs_mean: Tensor::zeros([d], opts),
             obs_std: Tensor::ones([d], opts),
             delta_mean: Tensor::zeros([d], opts),
             delta_std: Tensor::ones([d], opts),
         };
-        let mut ensemble = Self {
+        Ok(Self {
             config: config.clone(),
             obs_dim,
             action_dim,
             device,
-            weights,
-            biases,
-            max_logvar,
-            min_logvar,
+            net,
+            adam,
+            bounds,
             normaliser,
-            adam: Adam {
-                first_moment: Vec::new(),
-                second_moment: Vec::new(),
-                steps: 0,
-            },
-        };
-        let zeros = ensemble
-            .parameters()
-            .iter()
-            .map(|p| p.zeros_like())
-            .collect::<Vec<_>>();
-        ensemble.adam.second_moment = zeros.iter().map(Tensor::zeros_like).collect();
-        ensemble.adam.first_moment = zeros;
-        Ok(ensemble)
+        })
     }
 
     pub fn config(&self) -> &WorldModelConfig {
@@ -310,10 +303,9 @@ impl Ensemble {
         self.device
     }
 
-    /// One member index, uniformly at random (paper, section 3.2: "a random model was selected").
-    pub fn random_member(&self, rng: &mut bex_core::Rng) -> usize {
-        // Lemire's multiply-shift: uniform enough for M << 2^32 and free of a division.
-        ((u64::from(rng.next_u32()) * self.config.members as u64) >> 32) as usize
+    /// Gradient steps taken so far (0: the members are still their random initialisation).
+    pub fn updates(&self) -> i64 {
+        self.adam.state().2
     }
 
     /// Recomputes the z-score statistics from replay-buffer transitions `obs[N, D]`, `next_obs[N, D]`.
@@ -391,13 +383,14 @@ impl Ensemble {
         }
         .sum(Kind::Float);
         let mut penalties = Vec::new();
-        if let (Some(max), Some(min)) = (&self.max_logvar, &self.min_logvar) {
+        if let Some(bounds) = &self.bounds {
             penalties.push(
-                (max.sum(Kind::Float) - min.sum(Kind::Float)) * self.config.logvar_bound_weight,
+                (bounds.max().sum(Kind::Float) - bounds.min().sum(Kind::Float))
+                    * self.config.logvar_bound_weight,
             );
         }
         if self.config.weight_decay > 0.0 {
-            for w in &self.weights {
+            for w in self.net.weights() {
                 penalties.push(w.square().sum(Kind::Float) * (0.5 * self.config.weight_decay));
             }
         }
@@ -407,9 +400,16 @@ impl Ensemble {
         if !loss_value.is_finite() {
             return Err(WorldModelError::Diverged(loss_value));
         }
-        let params = self.parameters();
-        let grads = Tensor::f_run_backward(&[&loss], &params, false, false)?;
-        self.adam_step(&params, &grads);
+        // One backward pass fills both flat gradient buffers; each has its own Adam (elementwise,
+        // so two optimisers over two buffers are one over their union).
+        match &mut self.bounds {
+            Some(bounds) => {
+                nn::gradients(&loss, &mut [&mut self.net.params, &mut bounds.params]);
+                bounds.adam.step(&mut bounds.params);
+            }
+            None => nn::gradients(&loss, &mut [&mut self.net.params]),
+        }
+        self.adam.step(&mut self.net.params);
 
         let _guard = tch::no_grad_guard();
         Ok(ModelStats {
@@ -441,13 +441,14 @@ impl Ensemble {
 
     /// One model transition in raw units with member `member`: `obs[B, D]`, `act[B, A]` give
     /// `(next_obs[B, D], reward[B, 1])`. With `sample` the probabilistic head's Gaussian is sampled
-    /// (PETS's trajectory sampling); otherwise, and always for the deterministic head, its mean is used.
+    /// with standard normal noise from that generator (PETS's trajectory sampling); otherwise, and
+    /// always for the deterministic head, its mean is used.
     pub fn step(
         &self,
         obs: &Tensor,
         act: &Tensor,
         member: usize,
-        sample: bool,
+        sample: Option<&mut Rng>,
     ) -> Result<(Tensor, Tensor), WorldModelError> {
         if member >= self.config.members {
             return Err(WorldModelError::NoSuchMember {
@@ -464,7 +465,10 @@ impl Ensemble {
         let inputs = self.normalised_inputs(&obs.unsqueeze(0), &act.unsqueeze(0));
         let (mean, logvar) = self.forward_member(&inputs, member as i64);
         let out = match (sample, logvar) {
-            (true, Some(logvar)) => &mean + (logvar * 0.5).exp() * mean.randn_like(),
+            (Some(rng), Some(logvar)) => {
+                let eps = nn::normal(rng, b as usize, self.obs_dim + 1, self.device).unsqueeze(0);
+                &mean + (logvar * 0.5).exp() * eps
+            }
             _ => mean,
         }
         .squeeze_dim(0);
@@ -534,12 +538,12 @@ impl Ensemble {
     pub fn export(&self) -> Result<ExportedEnsemble, WorldModelError> {
         use bex_core::export::{FloatEnsemble, FloatLayer, FloatMlp};
         let _guard = tch::no_grad_guard();
-        let last = self.weights.len() - 1;
+        let last = self.net.dims().len() - 2;
         let d = self.obs_dim as i64;
         let mut members = Vec::with_capacity(self.config.members);
         for m in 0..self.config.members as i64 {
-            let mut layers = Vec::with_capacity(self.weights.len());
-            for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+            let mut layers = Vec::with_capacity(last + 1);
+            for (i, (w, b)) in self.net.weights().zip(self.net.biases()).enumerate() {
                 let (mut w, mut b) = (w.get(m), b.get(m).squeeze_dim(0));
                 if i == last {
                     w = w.narrow(1, 0, d);
@@ -606,69 +610,43 @@ impl Ensemble {
             }
             restored.push(found.1.to_kind(current.kind()));
         }
-        let _guard = tch::no_grad_guard();
-        for ((_, mut current), saved) in self.named_tensors().into_iter().zip(restored) {
-            current.copy_(&saved);
-        }
-        self.adam.steps = loaded
+        let steps = loaded
             .iter()
             .find(|(n, _)| n == "adam_steps")
             .map(|(_, t)| t.int64_value(&[]))
             .ok_or_else(|| fail("has no tensor `adam_steps`".into()))?;
+        let _guard = tch::no_grad_guard();
+        for ((_, mut current), saved) in self.named_tensors().into_iter().zip(restored) {
+            current.copy_(&saved);
+        }
+        self.adam.set_steps(steps);
+        if let Some(bounds) = &mut self.bounds {
+            bounds.adam.set_steps(steps);
+        }
         Ok(())
     }
 
-    fn parameters(&self) -> Vec<Tensor> {
-        let mut params: Vec<Tensor> = Vec::new();
-        for (w, b) in self.weights.iter().zip(&self.biases) {
-            params.push(w.shallow_clone());
-            params.push(b.shallow_clone());
-        }
-        params.extend(self.max_logvar.iter().map(Tensor::shallow_clone));
-        params.extend(self.min_logvar.iter().map(Tensor::shallow_clone));
-        params
-    }
-
     /// Every tensor of the checkpoint, by name (names avoid '.', which tch's format rewrites).
+    /// The tensors share storage with the ensemble, so `load` copies into them in place.
     fn named_tensors(&self) -> Vec<(String, Tensor)> {
         let mut named = Vec::new();
-        for (i, p) in self.parameters().into_iter().enumerate() {
-            named.push((format!("param{i}"), p));
-        }
-        for (i, t) in self.adam.first_moment.iter().enumerate() {
-            named.push((format!("adam_m{i}"), t.shallow_clone()));
-        }
-        for (i, t) in self.adam.second_moment.iter().enumerate() {
-            named.push((format!("adam_v{i}"), t.shallow_clone()));
+        let (m, v, steps) = self.adam.state();
+        named.push(("net".into(), self.net.params.flat().shallow_clone()));
+        named.push(("net_adam_m".into(), m));
+        named.push(("net_adam_v".into(), v));
+        if let Some(bounds) = &self.bounds {
+            let (m, v, _) = bounds.adam.state();
+            named.push(("logvar_bounds".into(), bounds.params.flat().shallow_clone()));
+            named.push(("logvar_bounds_adam_m".into(), m));
+            named.push(("logvar_bounds_adam_v".into(), v));
         }
         let n = &self.normaliser;
         named.push(("obs_mean".into(), n.obs_mean.shallow_clone()));
         named.push(("obs_std".into(), n.obs_std.shallow_clone()));
         named.push(("delta_mean".into(), n.delta_mean.shallow_clone()));
         named.push(("delta_std".into(), n.delta_std.shallow_clone()));
-        named.push(("adam_steps".into(), Tensor::from(self.adam.steps)));
+        named.push(("adam_steps".into(), Tensor::from(steps)));
         named
-    }
-
-    /// Bias-corrected Adam with the L2 penalty already in the loss (MBPO's form, not AdamW).
-    fn adam_step(&mut self, params: &[Tensor], grads: &[Tensor]) {
-        let _guard = tch::no_grad_guard();
-        self.adam.steps += 1;
-        let t = self.adam.steps as f64;
-        let step_size =
-            self.config.lr * (1.0 - ADAM_BETA2.powf(t)).sqrt() / (1.0 - ADAM_BETA1.powf(t));
-        for (((p, g), m), v) in params
-            .iter()
-            .zip(grads)
-            .zip(&mut self.adam.first_moment)
-            .zip(&mut self.adam.second_moment)
-        {
-            let _ = m.lerp_(g, 1.0 - ADAM_BETA1);
-            *v *= ADAM_BETA2;
-            let _ = v.addcmul_(g, &(g * (1.0 - ADAM_BETA2)));
-            let mut p = p.shallow_clone();
-            p -= &*m / (v.sqrt() + ADAM_EPS) * step_size;
-        }
     }
 
     /// `cat((s - obs_mean) / obs_std, a)` along the last axis, for any leading shape.
@@ -681,47 +659,36 @@ impl Ensemble {
     /// All members at once: `inputs[M, B, in]` to means `[M, B, D + 1]` and, for the probabilistic
     /// head, bounded log-variances of the same shape.
     fn forward(&self, inputs: &Tensor) -> (Tensor, Option<Tensor>) {
-        let mut x = inputs.shallow_clone();
-        let last = self.weights.len() - 1;
-        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
-            x = b.baddbmm(&x, w, 1.0, 1.0);
-            if i < last {
-                x = x.relu();
-            }
-        }
-        self.split_head(x, self.max_logvar.as_ref(), self.min_logvar.as_ref())
+        let out = self.net.forward(inputs);
+        let bounds = self
+            .bounds
+            .as_ref()
+            .map(|b| (b.max().shallow_clone(), b.min().shallow_clone()));
+        self.split_head(out, bounds)
     }
 
     /// Member `member` alone: `inputs[1, B, in]` to `[1, B, D + 1]` means (and log-variances).
     fn forward_member(&self, inputs: &Tensor, member: i64) -> (Tensor, Option<Tensor>) {
-        let mut x = inputs.shallow_clone();
-        let last = self.weights.len() - 1;
-        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
-            x = b
-                .narrow(0, member, 1)
-                .baddbmm(&x, &w.narrow(0, member, 1), 1.0, 1.0);
-            if i < last {
-                x = x.relu();
-            }
-        }
-        let max = self.max_logvar.as_ref().map(|t| t.narrow(0, member, 1));
-        let min = self.min_logvar.as_ref().map(|t| t.narrow(0, member, 1));
-        self.split_head(x, max.as_ref(), min.as_ref())
+        let out = self.net.forward_member(inputs, member as usize);
+        let bounds = self
+            .bounds
+            .as_ref()
+            .map(|b| (b.max().narrow(0, member, 1), b.min().narrow(0, member, 1)));
+        self.split_head(out, bounds)
     }
 
     fn split_head(
         &self,
         out: Tensor,
-        max: Option<&Tensor>,
-        min: Option<&Tensor>,
+        bounds: Option<(Tensor, Tensor)>,
     ) -> (Tensor, Option<Tensor>) {
         let outputs = (self.obs_dim + 1) as i64;
-        match (max, min) {
-            (Some(max), Some(min)) => (
+        match bounds {
+            Some((max, min)) => (
                 out.narrow(2, 0, outputs),
-                Some(bounded_logvar(&out.narrow(2, outputs, outputs), max, min)),
+                Some(bounded_logvar(&out.narrow(2, outputs, outputs), &max, &min)),
             ),
-            _ => (out, None),
+            None => (out, None),
         }
     }
 }
@@ -832,8 +799,14 @@ mod tests {
     #[test]
     fn ensemble_learns_a_linear_system_and_disagrees_more_off_distribution() {
         tch::manual_seed(0);
-        let mut ensemble =
-            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        let mut ensemble = Ensemble::new(
+            D as usize,
+            A as usize,
+            &small_config(),
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         let obs = uniform(&[512, D], -1.0, 1.0);
         let act = uniform(&[512, A], -1.0, 1.0);
         let (next, rew) = linear_system(&obs, &act);
@@ -893,7 +866,7 @@ mod tests {
             lr: 1e-2,
             ..WorldModelConfig::default()
         };
-        let mut ensemble = Ensemble::new(1, 1, &config, Device::Cpu).unwrap();
+        let mut ensemble = Ensemble::new(1, 1, &config, &mut nn::rng(0, 0), Device::Cpu).unwrap();
         for _ in 0..800 {
             let obs = uniform(&[2, 256, 1], -1.0, 1.0);
             let act = uniform(&[2, 256, 1], -1.0, 1.0);
@@ -921,7 +894,14 @@ mod tests {
             head: Head::Deterministic,
             ..small_config()
         };
-        let mut ensemble = Ensemble::new(D as usize, A as usize, &config, Device::Cpu).unwrap();
+        let mut ensemble = Ensemble::new(
+            D as usize,
+            A as usize,
+            &config,
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         let first = train_on_linear_system(&mut ensemble, 1).unwrap();
         let last = train_on_linear_system(&mut ensemble, 300).unwrap();
         assert!(last.loss < first.loss / 10.0, "{first:?} -> {last:?}");
@@ -935,7 +915,8 @@ mod tests {
 
     #[test]
     fn normaliser_z_scores_and_gives_constant_dims_unit_std() {
-        let mut ensemble = Ensemble::new(2, 1, &small_config(), Device::Cpu).unwrap();
+        let mut ensemble =
+            Ensemble::new(2, 1, &small_config(), &mut nn::rng(0, 0), Device::Cpu).unwrap();
         let obs = Tensor::from_slice(&[1.0f32, 7.0, 3.0, 7.0, 5.0, 7.0]).view([3, 2]);
         let next = &obs + Tensor::from_slice(&[2.0f32, 0.0]);
         ensemble.refresh_normaliser(&obs, &next).unwrap();
@@ -953,7 +934,8 @@ mod tests {
 
     #[test]
     fn non_finite_normaliser_input_is_rejected() {
-        let mut ensemble = Ensemble::new(1, 1, &small_config(), Device::Cpu).unwrap();
+        let mut ensemble =
+            Ensemble::new(1, 1, &small_config(), &mut nn::rng(0, 0), Device::Cpu).unwrap();
         let obs = Tensor::from_slice(&[1.0f32, f32::NAN]).view([2, 1]);
         let err = ensemble.refresh_normaliser(&obs, &obs).unwrap_err();
         assert!(matches!(err, WorldModelError::NotFinite("obs")), "{err}");
@@ -961,8 +943,14 @@ mod tests {
 
     #[test]
     fn mismatched_shapes_are_rejected() {
-        let mut ensemble =
-            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        let mut ensemble = Ensemble::new(
+            D as usize,
+            A as usize,
+            &small_config(),
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         let obs = uniform(&[5, 8, D], -1.0, 1.0);
         let wrong_act = uniform(&[5, 8, A + 1], -1.0, 1.0);
         let rew = uniform(&[5, 8, 1], -1.0, 1.0);
@@ -972,14 +960,14 @@ mod tests {
             "{err}"
         );
         let err = ensemble
-            .step(&obs.get(0), &wrong_act.get(0), 0, false)
+            .step(&obs.get(0), &wrong_act.get(0), 0, None)
             .unwrap_err();
         assert!(
             matches!(err, WorldModelError::Shape { what: "act", .. }),
             "{err}"
         );
         let err = ensemble
-            .step(&obs.get(0), &wrong_act.get(0).narrow(1, 0, A), 5, false)
+            .step(&obs.get(0), &wrong_act.get(0).narrow(1, 0, A), 5, None)
             .unwrap_err();
         assert!(
             matches!(
@@ -999,22 +987,28 @@ mod tests {
             members: 1,
             ..WorldModelConfig::default()
         };
-        let err = Ensemble::new(3, 1, &config, Device::Cpu).unwrap_err();
+        let err = Ensemble::new(3, 1, &config, &mut nn::rng(0, 0), Device::Cpu).unwrap_err();
         assert!(err.to_string().contains("world_model.members"), "{err}");
     }
 
     #[test]
     fn step_is_the_chosen_members_prediction_in_raw_units() {
         tch::manual_seed(3);
-        let mut ensemble =
-            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        let mut ensemble = Ensemble::new(
+            D as usize,
+            A as usize,
+            &small_config(),
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         train_on_linear_system(&mut ensemble, 20);
         let obs = uniform(&[4, D], -1.0, 1.0);
         let act = uniform(&[4, A], -1.0, 1.0);
         let normalised = ensemble.predict_delta_normalised(&obs, &act).unwrap();
         let n = &ensemble.normaliser;
         for member in 0..ensemble.members() {
-            let (next, reward) = ensemble.step(&obs, &act, member, false).unwrap();
+            let (next, reward) = ensemble.step(&obs, &act, member, None).unwrap();
             let expected = &obs + normalised.get(member as i64) * &n.delta_std + &n.delta_mean;
             assert!(
                 next.allclose(&expected, 1e-5, 1e-5, false),
@@ -1022,16 +1016,22 @@ mod tests {
             );
             assert_eq!(reward.size(), vec![4, 1]);
         }
-        let (a, _) = ensemble.step(&obs, &act, 0, false).unwrap();
-        let (b, _) = ensemble.step(&obs, &act, 1, false).unwrap();
+        let (a, _) = ensemble.step(&obs, &act, 0, None).unwrap();
+        let (b, _) = ensemble.step(&obs, &act, 1, None).unwrap();
         assert!(!a.allclose(&b, 1e-6, 1e-6, false), "members must differ");
     }
 
     #[test]
     fn export_matches_the_batched_forward_pass() {
         tch::manual_seed(4);
-        let mut ensemble =
-            Ensemble::new(D as usize, A as usize, &small_config(), Device::Cpu).unwrap();
+        let mut ensemble = Ensemble::new(
+            D as usize,
+            A as usize,
+            &small_config(),
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         train_on_linear_system(&mut ensemble, 20);
         let exported = ensemble.export().unwrap();
         let obs = [0.3f32, -0.2, 0.9];
@@ -1066,14 +1066,28 @@ mod tests {
     fn checkpoint_round_trip_restores_weights_normaliser_and_optimiser() {
         tch::manual_seed(5);
         let config = small_config();
-        let mut original = Ensemble::new(D as usize, A as usize, &config, Device::Cpu).unwrap();
+        let mut original = Ensemble::new(
+            D as usize,
+            A as usize,
+            &config,
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         train_on_linear_system(&mut original, 10);
         let dir = std::env::temp_dir().join(format!("bex-wm-{}", std::process::id()));
         fs::create_dir_all(&dir).unwrap();
         let path = dir.join("world_model.ot");
         original.save(&path).unwrap();
 
-        let mut restored = Ensemble::new(D as usize, A as usize, &config, Device::Cpu).unwrap();
+        let mut restored = Ensemble::new(
+            D as usize,
+            A as usize,
+            &config,
+            &mut nn::rng(1, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         restored.load(&path).unwrap();
         let obs = uniform(&[5, 16, D], -1.0, 1.0);
         let act = uniform(&[5, 16, A], -1.0, 1.0);
@@ -1091,7 +1105,14 @@ mod tests {
             hidden: vec![16, 16],
             ..config
         };
-        let mut mismatched = Ensemble::new(D as usize, A as usize, &other, Device::Cpu).unwrap();
+        let mut mismatched = Ensemble::new(
+            D as usize,
+            A as usize,
+            &other,
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap();
         let err = mismatched.load(&path).unwrap_err();
         assert!(err.to_string().contains("another config"), "{err}");
         fs::write(&path, b"not a checkpoint").unwrap();
@@ -1100,5 +1121,40 @@ mod tests {
             Err(WorldModelError::Checkpoint { .. })
         ));
         fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn initial_weights_and_sampled_transitions_come_from_the_run_streams() {
+        let config = small_config();
+        let make = |seed| {
+            Ensemble::new(
+                D as usize,
+                A as usize,
+                &config,
+                &mut nn::rng(seed, 0),
+                Device::Cpu,
+            )
+            .unwrap()
+        };
+        // Torch's global generator plays no part: reseeding it changes nothing.
+        tch::manual_seed(1);
+        let a = make(3);
+        tch::manual_seed(2);
+        let b = make(3);
+        assert_eq!(a.export().unwrap().ensemble, b.export().unwrap().ensemble);
+        assert_ne!(
+            a.export().unwrap().ensemble,
+            make(4).export().unwrap().ensemble
+        );
+        let obs = Tensor::zeros([4, D], (Kind::Float, Device::Cpu));
+        let act = Tensor::zeros([4, A], (Kind::Float, Device::Cpu));
+        let sample = |seed| {
+            let (next, _) = a.step(&obs, &act, 0, Some(&mut nn::rng(seed, 9))).unwrap();
+            nn::to_vec(&next)
+        };
+        assert_eq!(sample(1), sample(1));
+        assert_ne!(sample(1), sample(2));
+        let (mean, _) = a.step(&obs, &act, 0, None).unwrap();
+        assert_ne!(nn::to_vec(&mean), sample(1));
     }
 }

@@ -115,6 +115,80 @@ fn killed_and_resumed_model_based_run_matches_an_uninterrupted_one() {
     assert_resume_is_exact("mve-be", &config, 640);
 }
 
+/// Every algo, rule and flag that draws random numbers: resume equality holds for each, so each
+/// run is a function of its config and seed (the ensemble's initialisation, MVE's members and
+/// sampled transitions included).
+#[test]
+fn every_algo_and_random_flag_resumes_exactly() {
+    use bex::config::{Normalisation, RolloutModel, Selection};
+    let tiny = Config {
+        steps: 600,
+        eval_every: 200,
+        checkpoint_every: 150,
+        hidden: Layers(vec![16, 16]),
+        batch_size: 32,
+        members: 3,
+        model_hidden: Layers(vec![16]),
+        model_batch_size: 32,
+        candidates: 8,
+        normaliser_refresh_every: 100,
+        ..small()
+    };
+    let cases = [
+        (
+            "be",
+            Config {
+                algo: Algo::SacBe,
+                ..tiny.clone()
+            },
+        ),
+        (
+            "be-authors",
+            Config {
+                algo: Algo::SacBe,
+                selection: Selection::Authors,
+                ..tiny.clone()
+            },
+        ),
+        (
+            "be-zscore",
+            Config {
+                algo: Algo::SacBe,
+                normalisation: Normalisation::ZScore,
+                draws: 1,
+                ..tiny.clone()
+            },
+        ),
+        (
+            "qu",
+            Config {
+                algo: Algo::SacQu,
+                ..tiny.clone()
+            },
+        ),
+        (
+            "mve-sampled-tdk",
+            Config {
+                algo: Algo::SacMve,
+                sample_transitions: true,
+                mve_td_k: true,
+                ..tiny.clone()
+            },
+        ),
+        (
+            "mve-qu-mean",
+            Config {
+                algo: Algo::SacMveQu,
+                rollout_model: RolloutModel::EnsembleMean,
+                ..tiny.clone()
+            },
+        ),
+    ];
+    for (name, config) in &cases {
+        assert_resume_is_exact(name, config, 410);
+    }
+}
+
 #[test]
 fn existing_run_directory_is_never_reused_or_shared() {
     let root = scratch("guard");

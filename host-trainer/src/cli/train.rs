@@ -10,7 +10,8 @@ use crate::train::{self, Options, Outcome, Progress};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Apply a named preset first (`paper`: N = 100, M = 5, H = 2, G = 10 for every model).
+    /// Apply a named preset first (`paper`: N = 100, M = 5, H = 2, G = 10 for every model, and
+    /// 2e6 steps model-free / 1.2e6 model-based unless `steps` is given).
     #[arg(long, value_enum)]
     preset: Option<Preset>,
     /// TOML file with any subset of the config keys (flags override it).
@@ -56,12 +57,17 @@ pub fn parse_device(name: &str) -> Result<tch::Device> {
 /// The effective config of these arguments.
 fn resolve(args: &Args) -> Result<Config> {
     let mut config = Config::with_preset(args.preset);
+    let mut steps_given = args.overrides.steps.is_some();
     if let Some(path) = &args.config {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read config file {}", path.display()))?;
         config = config.merge_toml(&text, &path.display().to_string())?;
+        steps_given |= text
+            .parse::<toml::Table>()
+            .is_ok_and(|t| t.contains_key("steps"));
     }
     args.overrides.clone().apply(&mut config);
+    config.finish_preset(args.preset, steps_given);
     config.validate()?;
     crate::tasks::make(&config.task)?;
     Ok(config)
