@@ -1,0 +1,105 @@
+#!/usr/bin/env bash
+# The evidence campaign of docs/results.md, from scratch: every run whose config.toml and
+# metrics.csv are committed under results/, in a fixed order, two single-thread runs at a time.
+#
+#   scripts/evidence.sh list [STUDY]     the runs, one line each: study name flags...
+#   scripts/evidence.sh run  [STUDY]     train them (finished runs are skipped, killed ones resume)
+#   scripts/evidence.sh collect          copy each finished run's config.toml and metrics.csv to results/
+#
+# STUDY: ablation (Swimmer-v4: {normalisation, T} x S, 2 seeds, 50k steps), comparison (the paper's
+# rows at 100k steps), or all (default). Seeds were fixed before any result was seen: 100, 101 for
+# the ablation, 0-4 (Swimmer) and 0-2 (HalfCheetah, Hopper) for the comparison.
+# Knobs: BEX_SCALE multiplies every step budget (e.g. 20 for the paper's 2e6 on a cluster);
+# BEX_JOBS (default 2) runs in parallel; BEX_RUNS (default runs/evidence) holds the run folders;
+# BEX_BIN is the bex binary (default: a release build of this checkout).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scale=${BEX_SCALE:-1}
+jobs=${BEX_JOBS:-2}
+runs=${BEX_RUNS:-runs/evidence}
+eval_flags="--eval-episodes 10 --threads 1 --quiet"
+
+steps() { echo $(( $1 * scale )); }
+every() { local e=$(( $1 * scale )); echo $(( e > 0 ? e : 1 )); }
+
+ablation() {
+  local n=$(steps 50000) e=$(every 5000)
+  for seed in 100 101; do
+    echo "ablation sac-s$seed --task Swimmer-v4 --algo sac --seed $seed --steps $n --eval-every $e"
+  done
+  # {normalisation, T} x S; (min-max, 1, 5) is the default before the ablation.
+  local setting
+  for setting in "min-max 1 5" "min-max 1 1" "z-score 1 5" "z-score 1 1" "z-score 0.25 5" "z-score 0.25 1"; do
+    set -- $setting
+    for seed in 100 101; do
+      echo "ablation be-$1-T$2-S$3-s$seed --task Swimmer-v4 --algo sac-be --seed $seed --steps $n --eval-every $e --normalisation $1 --gibbs-temperature $2 --draws $3"
+    done
+  done
+}
+
+comparison() {
+  local n=$(steps 100000) e=$(every 5000)
+  local seed algo task
+  for seed in 0 1 2 3 4; do
+    for algo in sac sac-be sac-qu; do
+      echo "comparison Swimmer-v4-$algo-s$seed --task Swimmer-v4 --algo $algo --seed $seed --steps $n --eval-every $e"
+    done
+  done
+  for task in HalfCheetah-v4 Hopper-v4; do
+    for seed in 0 1 2; do
+      for algo in sac sac-be; do
+        echo "comparison $task-$algo-s$seed --task $task --algo $algo --seed $seed --steps $n --eval-every $e"
+      done
+    done
+  done
+}
+
+list() {
+  case ${1:-all} in
+    ablation) ablation ;;
+    comparison) comparison ;;
+    all) ablation; comparison ;;
+    *) echo "evidence.sh: unknown study \`$1\` (ablation, comparison, all)" >&2; exit 2 ;;
+  esac
+}
+
+bin() {
+  if [[ -n ${BEX_BIN:-} ]]; then echo "$BEX_BIN"; return; fi
+  cargo build -q --release -p host-trainer >&2
+  echo "$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release/bex"
+}
+
+one() { # study name flags...
+  local study=$1 name=$2; shift 2
+  local dir="$runs/$study"
+  mkdir -p "$dir"
+  if [[ -f $dir/$name/DONE ]]; then return 0; fi
+  echo "start $study/$name" >&2
+  # A new run, or a killed one continued exactly; the flags must match the saved config.
+  "$BIN" train "$@" $eval_flags --runs-dir "$dir" --name "$name" --resume >"$dir/$name.log" 2>&1 \
+    && echo "done  $study/$name" >&2 && collect_one "$study" "$name" \
+    || { echo "FAILED $study/$name (log: $dir/$name.log)" >&2; return 1; }
+}
+
+collect_one() {
+  local src="$runs/$1/$2" dst="results/$1/$2"
+  [[ -f $src/DONE ]] || return 0
+  mkdir -p "$dst"
+  cp "$src/config.toml" "$src/metrics.csv" "$dst/"
+}
+
+case ${1:-} in
+  list) list "${2:-all}" ;;
+  run)
+    BIN=$(bin); export BIN runs eval_flags
+    export -f one collect_one
+    list "${2:-all}" | xargs -P "$jobs" -L 1 bash -c 'one "$@"' _
+    ;;
+  collect)
+    for dir in "$runs"/*/*/; do
+      [[ -d $dir ]] || continue
+      study=$(basename "$(dirname "$dir")"); collect_one "$study" "$(basename "$dir")"
+    done
+    ;;
+  *) sed -n '2,16p' "$0" >&2; exit 2 ;;
+esac
