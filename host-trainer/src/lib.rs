@@ -1,5 +1,6 @@
 //! bex host side: MuJoCo tasks, SAC with bounded exploration, world-model ensemble, export.
 pub mod cli;
+pub mod compare;
 pub mod config;
 pub mod eval;
 pub mod exploration;

@@ -30,6 +30,8 @@ enum Command {
     Plot(bex::cli::plot::Args),
     /// Tabulate runs as the paper's Table 1 (Markdown, optionally CSV).
     Table(bex::cli::table::Args),
+    /// Each method against a baseline per task: Welch 95 % intervals over seeds, exploration diagnostics.
+    Compare(bex::cli::compare::Args),
 }
 
 fn main() -> Result<()> {
@@ -41,5 +43,6 @@ fn main() -> Result<()> {
         Command::Bench(bench) => bex::cli::bench::run(bench),
         Command::Plot(args) => bex::cli::plot::run(args),
         Command::Table(args) => bex::cli::table::run(args),
+        Command::Compare(args) => bex::cli::compare::run(args),
     }
 }

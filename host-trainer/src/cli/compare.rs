@@ -1,0 +1,30 @@
+//! `bex compare`: each method against a baseline per task, with Welch 95 % intervals over seeds and
+//! the exploration diagnostics (Markdown on stdout).
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+
+use crate::compare;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Run directories, or folders of run directories (each with config.toml and metrics.csv).
+    #[arg(long, num_args = 1.., required = true)]
+    runs: Vec<PathBuf>,
+    /// The algo every other method of the same task is compared with.
+    #[arg(long, default_value = "sac")]
+    baseline: String,
+    /// Evaluations at the end of each run whose mean is its final return (the paper: the last 10).
+    #[arg(long, default_value_t = 10)]
+    last: usize,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    if args.last == 0 {
+        bail!("--last must be at least 1 evaluation");
+    }
+    let runs = compare::load(&args.runs)?;
+    let groups = compare::groups(&runs);
+    print!("{}", compare::markdown(&groups, &args.baseline, args.last));
+    Ok(())
+}
