@@ -7,7 +7,7 @@
 #   scripts/evidence.sh collect          copy each finished run's config.toml and metrics.csv to results/
 #
 # STUDY: ablation (Swimmer-v4: {normalisation, T} x S, 2 seeds, 50k steps), comparison (the paper's
-# rows at 100k steps), or all (default). Seeds were fixed before any result was seen: 100, 101 for
+# rows at 100k steps), tdk (MVE with and without TD-k, HalfCheetah-v4, 2 seeds, 50k), or all (default). Seeds were fixed before any result was seen: 100, 101 for
 # the ablation, 0-4 (Swimmer) and 0-2 (HalfCheetah, Hopper) for the comparison.
 # Knobs: BEX_SCALE multiplies every step budget (e.g. 20 for the paper's 2e6 on a cluster);
 # BEX_JOBS (default 2) runs in parallel; BEX_RUNS (default runs/evidence) holds the run folders;
@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 scale=${BEX_SCALE:-1}
 jobs=${BEX_JOBS:-2}
 runs=${BEX_RUNS:-runs/evidence}
-eval_flags="--eval-episodes 10 --threads 1 --quiet"
+eval_flags="--eval-episodes 10 --checkpoint-every 10000 --threads 1 --quiet"
 
 steps() { echo $(( $1 * scale )); }
 every() { local e=$(( $1 * scale )); echo $(( e > 0 ? e : 1 )); }
@@ -54,12 +54,23 @@ comparison() {
   done
 }
 
+# MVE's TD-k (Feinberg et al.) on and off, the evidence behind its default.
+tdk() {
+  local n=$(steps 50000) e=$(every 5000) seed flag
+  for seed in 0 1; do
+    for flag in false true; do
+      echo "tdk HalfCheetah-v4-sac-mve-tdk-$flag-s$seed --task HalfCheetah-v4 --algo sac-mve --seed $seed --steps $n --eval-every $e --mve-td-k $flag"
+    done
+  done
+}
+
 list() {
   case ${1:-all} in
     ablation) ablation ;;
     comparison) comparison ;;
-    all) ablation; comparison ;;
-    *) echo "evidence.sh: unknown study \`$1\` (ablation, comparison, all)" >&2; exit 2 ;;
+    tdk) tdk ;;
+    all) ablation; comparison; tdk ;;
+    *) echo "evidence.sh: unknown study \`$1\` (ablation, comparison, tdk, all)" >&2; exit 2 ;;
   esac
 }
 
