@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Records the Gymnasium parity fixtures (tests/fixtures/gymnasium/<id>.json) from the real
-# Gymnasium 1.4.0 on MuJoCo 3.17.0, the versions bex's tasks reproduce. The fixtures are
+# Records the Gymnasium parity fixtures (host-trainer/tasks/tests/fixtures/gymnasium/<id>.json)
+# from the real Gymnasium 1.4.0 on MuJoCo 3.17.0, the versions bex's tasks reproduce. The fixtures are
 # committed; run this only to re-record them (e.g. after a version bump), then run
-# `cargo test -p host-trainer --test parity`.
+# `cargo test -p bex-tasks --test parity`.
 #
 # Python and the packages live in an ignored venv, .deps/fixture-venv (pip's cache is reused).
 set -euo pipefail
@@ -28,4 +28,4 @@ if [[ "$(cat "$stamp" 2>/dev/null)" != "${packages[*]}" ]]; then
   echo "${packages[*]}" >"$stamp"
 fi
 
-"$venv/bin/python" "$root/scripts/record_fixtures.py" "$root/tests/fixtures/gymnasium"
+"$venv/bin/python" "$root/scripts/record_fixtures.py" "$root/host-trainer/tasks/tests/fixtures/gymnasium"

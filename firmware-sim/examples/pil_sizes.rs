@@ -89,7 +89,7 @@ fn costs(episode: &Episode) -> Summary {
 fn main() -> Result<()> {
     let o = options()?;
     let qemu = pil::check_qemu()?;
-    let mut task = bex::tasks::make(&o.task)?;
+    let mut task = bex_tasks::make(&o.task)?;
     let info = task.info().clone();
     let work = std::env::temp_dir().join(format!("bex-pil-sizes-{}", std::process::id()));
     std::fs::create_dir_all(&work)?;

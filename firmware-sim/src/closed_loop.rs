@@ -6,9 +6,9 @@
 //! compared tick by tick. It must never time anything but the policy call itself.
 
 use crate::error::SimError;
-use bex::tasks::Task;
 use bex_core::export::FloatActor;
 use bex_core::{HostController, Mode, Rng};
+use bex_tasks::Task;
 use std::time::Instant;
 
 /// Why one tick produced no action.

@@ -92,7 +92,7 @@ pub enum SimError {
     },
     /// The task could not be made or stepped.
     #[error(transparent)]
-    Task(#[from] bex::tasks::TaskError),
+    Task(#[from] bex_tasks::TaskError),
     /// A control tick failed (non-finite observation from a diverging simulation, ...).
     #[error("tick {tick} of episode {episode} failed: {source}")]
     Tick {

@@ -146,7 +146,7 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
         .task
         .clone()
         .unwrap_or_else(|| model.task().to_string());
-    let mut task = bex::tasks::make(&task_id)?;
+    let mut task = bex_tasks::make(&task_id)?;
     let info = task.info().clone();
     if model.obs_dim() != info.obs_dim || model.action_dim() != info.action_dim {
         return Err(SimError::TaskMismatch {
@@ -316,7 +316,7 @@ fn mismatches(a: &[f32], b: &[f32]) -> usize {
 /// controller's on every observation the quantised run saw.
 #[allow(clippy::too_many_arguments)]
 fn compare_float<'m>(
-    task: &mut bex::tasks::Task,
+    task: &mut bex_tasks::Task,
     actor: &FloatActor,
     source: String,
     model: &Model<'m>,

@@ -32,7 +32,7 @@ pub struct Shape {
 
 impl Shape {
     /// The design's default networks for `task`: actor 256-256, ensemble 5 x 128-128, N = 100.
-    pub fn for_task(info: &bex::tasks::TaskInfo) -> Self {
+    pub fn for_task(info: &bex_tasks::TaskInfo) -> Self {
         Self {
             task: info.id.to_string(),
             obs_dim: info.obs_dim,

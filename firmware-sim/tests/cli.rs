@@ -35,7 +35,7 @@ impl Drop for Scratch {
 }
 
 fn small_shape(task: &str) -> Shape {
-    let info = bex::tasks::make(task).unwrap().info().clone();
+    let info = bex_tasks::make(task).unwrap().info().clone();
     let mut shape = Shape::for_task(&info);
     shape.actor_hidden = vec![16, 16];
     shape.ensemble = Some((3, vec![16]));

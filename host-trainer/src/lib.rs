@@ -12,6 +12,8 @@ pub mod replay;
 pub mod run;
 pub mod sac;
 pub mod table;
-pub mod tasks;
 pub mod train;
 pub mod world_model;
+
+/// The Gymnasium MuJoCo tasks: the `bex-tasks` crate, re-exported so `bex::tasks` paths work.
+pub use bex_tasks as tasks;

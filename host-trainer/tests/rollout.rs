@@ -38,7 +38,7 @@ fn bex(args: &[&str], dir: &Path) -> Output {
 
 fn fixture(id: &str) -> Value {
     let path = format!(
-        "{}/../tests/fixtures/gymnasium/{id}.json",
+        "{}/tasks/tests/fixtures/gymnasium/{id}.json",
         env!("CARGO_MANIFEST_DIR")
     );
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()

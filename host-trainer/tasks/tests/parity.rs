@@ -1,9 +1,9 @@
-//! Replays Gymnasium 1.4.0's recorded trajectories (`tests/fixtures/gymnasium/<id>.json`, from
+//! Replays Gymnasium 1.4.0's recorded trajectories (`tests/fixtures/gymnasium/<id>.json` in this crate, from
 //! `scripts/record-fixtures.sh`) through bex's tasks: same initial state, same actions, and
 //! every observation, reward, termination, truncation and info value must agree to 1e-9
 //! relative. Linked to the same libmujoco the port is bit-exact, so any difference is a bug; a
 //! failure names the id, the first differing step and the field.
-use bex::tasks;
+use bex_tasks as tasks;
 use serde::Deserialize;
 use serde::de::{Deserializer, MapAccess, Visitor};
 use std::fmt;
@@ -55,7 +55,7 @@ impl<'de> Deserialize<'de> for Info {
 }
 
 fn fixture_path(id: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../tests/fixtures/gymnasium/{id}.json"))
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("tests/fixtures/gymnasium/{id}.json"))
 }
 
 fn load(id: &str) -> Fixture {

@@ -1,7 +1,7 @@
 //! Gymnasium 1.4.0's MuJoCo tasks (HalfCheetah, Hopper, Walker2d, Ant, Swimmer, InvertedPendulum,
 //! InvertedDoublePendulum; v4 and v5), addressed by their Gymnasium ids, on mujoco-rs.
 //!
-//! This module owns the physics of a task and everything Gymnasium computes from it: observation,
+//! This crate owns the physics of a task and everything Gymnasium computes from it: observation,
 //! reward and its info breakdown, termination, the 1000-step truncation, reset noise, `dt` and
 //! action bounds. Linked to the same `libmujoco` it reproduces Gymnasium's trajectories exactly
 //! (`tests/parity.rs` replays recorded ones). It must never deviate from Gymnasium silently: a
@@ -12,12 +12,19 @@
 //! MuJoCo clamps controls to their range as it does under Gymnasium.
 //!
 //! ```
-//! let mut task = bex::tasks::make("Hopper-v4")?;
+//! let mut task = bex_tasks::make("Hopper-v4")?;
 //! let obs = task.reset(Some(0));
 //! let step = task.step(&vec![0.0; task.info().action_dim])?;
 //! assert_eq!(step.obs.len(), obs.len());
-//! # Ok::<(), bex::tasks::TaskError>(())
+//! # Ok::<(), bex_tasks::TaskError>(())
 //! ```
+//!
+//! The model files are Gymnasium's own XML, read from `$BEX_GYM_ASSETS` (at run time, else the
+//! value at build time); a missing folder is [`TaskError::MissingAssets`], never a panic.
+//!
+//! Modules: `family` (what distinguishes one family: model file, observation, reward,
+//! termination, reset noise) with one file per family, `assets` (finding and loading the XML).
+//! [`Task`] owns what every family shares: stepping, the episode clock and the seeded RNG.
 mod ant;
 mod assets;
 mod family;
@@ -33,9 +40,10 @@ mod tests;
 
 use family::{Family, Noise, Version};
 use mujoco_rs::prelude::{MjData, MjModel};
-use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal, Uniform};
 use rand_pcg::Pcg64;
+use rand_pcg::rand_core::SeedableRng;
+use std::fmt;
 use std::path::PathBuf;
 
 /// The physics state of one task: MuJoCo's data, owning its model.
@@ -72,37 +80,34 @@ pub fn ids() -> &'static [&'static str] {
 }
 
 /// What can go wrong when making or driving a task.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug)]
 pub enum TaskError {
-    #[error("unknown task '{id}'; known tasks: {}", IDS.join(", "))]
-    UnknownTask { id: String },
-    #[error(
-        "the Gymnasium task models are not in {} (set BEX_GYM_ASSETS, or run scripts/setup.sh)",
-        dir.display()
-    )]
-    MissingAssets { dir: PathBuf },
-    #[error("MuJoCo could not load {}: {reason}", path.display())]
-    Model { path: PathBuf, reason: String },
-    #[error("{id} takes actions of {expected} values, got {got}")]
+    UnknownTask {
+        id: String,
+    },
+    MissingAssets {
+        dir: PathBuf,
+    },
+    Model {
+        path: PathBuf,
+        reason: String,
+    },
     ActionWidth {
         id: &'static str,
         expected: usize,
         got: usize,
     },
-    #[error("{id}: action value {index} is not a finite number ({value})")]
     NonFiniteAction {
         id: &'static str,
         index: usize,
         value: f32,
     },
-    #[error("{id} has {expected} {what} values, got {got}")]
     StateWidth {
         id: &'static str,
         what: &'static str,
         expected: usize,
         got: usize,
     },
-    #[error("{id}: {what}[{index}] is not a finite number ({value})")]
     NonFiniteState {
         id: &'static str,
         what: &'static str,
@@ -110,6 +115,45 @@ pub enum TaskError {
         value: f64,
     },
 }
+
+impl fmt::Display for TaskError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::UnknownTask { id } => {
+                write!(f, "unknown task '{id}'; known tasks: {}", IDS.join(", "))
+            }
+            Self::MissingAssets { dir } => write!(
+                f,
+                "the Gymnasium task models are not in {} (set BEX_GYM_ASSETS, or run scripts/setup.sh)",
+                dir.display()
+            ),
+            Self::Model { path, reason } => {
+                write!(f, "MuJoCo could not load {}: {reason}", path.display())
+            }
+            Self::ActionWidth { id, expected, got } => {
+                write!(f, "{id} takes actions of {expected} values, got {got}")
+            }
+            Self::NonFiniteAction { id, index, value } => write!(
+                f,
+                "{id}: action value {index} is not a finite number ({value})"
+            ),
+            Self::StateWidth {
+                id,
+                what,
+                expected,
+                got,
+            } => write!(f, "{id} has {expected} {what} values, got {got}"),
+            Self::NonFiniteState {
+                id,
+                what,
+                index,
+                value,
+            } => write!(f, "{id}: {what}[{index}] is not a finite number ({value})"),
+        }
+    }
+}
+
+impl std::error::Error for TaskError {}
 
 /// The fixed facts of a task, as Gymnasium's spaces and registry give them.
 #[derive(Debug, Clone, PartialEq)]
@@ -408,3 +452,8 @@ fn draw(noise: Noise, rng: &mut Pcg64) -> f64 {
         }
     }
 }
+
+// The README's example is compiled and run with the doctests.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+struct ReadmeExample;
