@@ -20,11 +20,11 @@ echo "== 1/3 bex train: sac-be on $task, $steps steps"
   --runs-dir "$out/runs" --name "$task-sac-be" --resume
 run="$out/runs/$task-sac-be"
 
-echo "== 2/3 bex export: int8 actor + ensemble -> $out/model.bexq"
+echo "== 2/3 bex export: int8 actor + ensemble -> $out/model.bexq (float actor -> $out/model.bexf)"
 "$bin/bex" export --run "$run" --out "$out/model.bexq" --candidates 32
 
 echo "== 3/3 firmware-sim: the no_std core in closed loop with MuJoCo"
-"$bin/firmware-sim" --model "$out/model.bexq" --task "$task" --episodes 3 --mode mean --compare "$run" \
+"$bin/firmware-sim" --model "$out/model.bexq" --task "$task" --episodes 3 --mode mean --compare \
   --report "$out/report-mean.json"
 "$bin/firmware-sim" --model "$out/model.bexq" --task "$task" --episodes 3 --mode bounded \
   --report "$out/report-bounded.json"

@@ -7,7 +7,9 @@
 //! not the policy's skill.
 
 use bex::config::{Algo, Config, Layers};
-use bex::export::{ExportOptions, Exported, export, parts_from_run, write_atomic};
+use bex::export::{
+    ExportOptions, Exported, export, float_policy_path, parts_from_run, write_atomic,
+};
 use bex::run::RunDir;
 use bex::train::{Options, Outcome, Progress, train};
 use clap::Parser;
@@ -23,7 +25,6 @@ const ACTION_RANGE: f32 = 6.0;
 const ACTION_BOUND: f32 = 0.01 * ACTION_RANGE;
 
 struct Trained {
-    run: PathBuf,
     model: PathBuf,
     exported: Exported,
 }
@@ -65,13 +66,14 @@ fn trained() -> &'static Trained {
         ));
         let parts = parts_from_run(&run, None, false).unwrap();
         let exported = export(&parts, &ExportOptions::default()).unwrap();
-        let model = root.join("policy.bex");
+        let model = root.join("policy.bexq");
         write_atomic(&model, &exported.bytes).unwrap();
-        Trained {
-            run,
-            model,
-            exported,
-        }
+        write_atomic(
+            &float_policy_path(&model),
+            &exported.float_policy.to_bytes(),
+        )
+        .unwrap();
+        Trained { model, exported }
     })
 }
 
@@ -95,13 +97,8 @@ fn run_damaged(name: &str, damage: impl FnOnce(&mut Vec<u8>)) -> SimError {
 
 #[test]
 fn tiny_policy_trains_exports_and_runs_in_closed_loop() {
-    let report = firmware_sim::run(&args(&[
-        "--episodes",
-        "2",
-        "--compare",
-        trained().run.to_str().unwrap(),
-    ]))
-    .unwrap();
+    // `--compare` alone reads policy.bexf, beside the weights file.
+    let report = firmware_sim::run(&args(&["--episodes", "2", "--compare"])).unwrap();
     assert_eq!(report.task.id, TASK);
     assert_eq!(report.episodes.len(), 2);
     let ticks: usize = report.episodes.iter().map(|e| e.steps).sum();
@@ -125,7 +122,8 @@ fn quantised_actions_stay_within_one_percent_of_the_action_range_of_the_float_ac
         "{held_out:?}"
     );
     // ... and every observation of a closed-loop episode, measured by firmware-sim.
-    let report = firmware_sim::run(&args(&["--compare", trained().run.to_str().unwrap()])).unwrap();
+    let float = float_policy_path(&trained().model);
+    let report = firmware_sim::run(&args(&["--compare", float.to_str().unwrap()])).unwrap();
     let float = report.float.unwrap();
     assert!(float.ticks >= 1);
     assert!(
@@ -167,14 +165,14 @@ fn emulated_firmware_returns_equal_the_native_ones() {
 
 #[test]
 fn truncated_file_is_rejected_as_invalid() {
-    let error = run_damaged("truncated.bex", |b| b.truncate(b.len() - 7));
+    let error = run_damaged("truncated.bexq", |b| b.truncate(b.len() - 7));
     assert_eq!(error.exit_code(), ExitCode::InvalidModel);
     assert!(error.to_string().contains("truncated"), "{error}");
 }
 
 #[test]
 fn bit_flipped_file_is_rejected_as_corrupt() {
-    let error = run_damaged("flipped.bex", |b| {
+    let error = run_damaged("flipped.bexq", |b| {
         let last = b.len() - 1;
         b[last] ^= 0x01;
     });
@@ -184,7 +182,7 @@ fn bit_flipped_file_is_rejected_as_corrupt() {
 
 #[test]
 fn wrong_version_file_is_rejected_with_its_version() {
-    let error = run_damaged("version.bex", |b| {
+    let error = run_damaged("version.bexq", |b| {
         b[4..6].copy_from_slice(&2u16.to_le_bytes())
     });
     assert_eq!(error.exit_code(), ExitCode::InvalidModel);

@@ -315,45 +315,53 @@ impl QHead<'_> {
     }
 }
 
+/// The payload of a framed file (the header above, with `magic` and `version`): checks the magic,
+/// version, reserved bytes, length and CRC. The float policy file ([`crate::export::FloatPolicy`])
+/// shares the frame.
+pub(crate) fn unframe(bytes: &[u8], magic: [u8; 4], version: u16) -> Result<&[u8], FormatError> {
+    let found = bytes.get(..4).ok_or(FormatError::Truncated {
+        needed: HEADER_LEN,
+        got: bytes.len(),
+    })?;
+    if found != magic {
+        return Err(FormatError::BadMagic);
+    }
+    let header = bytes.get(..HEADER_LEN).ok_or(FormatError::Truncated {
+        needed: HEADER_LEN,
+        got: bytes.len(),
+    })?;
+    let word = |at: usize| {
+        u32::from_le_bytes([header[at], header[at + 1], header[at + 2], header[at + 3]])
+    };
+    let found = u16::from_le_bytes([header[4], header[5]]);
+    if found != version {
+        return Err(FormatError::UnsupportedVersion { found });
+    }
+    if header[6] != 0 || header[7] != 0 {
+        return Err(inconsistent("reserved header bytes"));
+    }
+    let payload_len = word(8) as usize;
+    let needed = HEADER_LEN.saturating_add(payload_len);
+    let payload = bytes
+        .get(HEADER_LEN..needed)
+        .ok_or(FormatError::Truncated {
+            needed,
+            got: bytes.len(),
+        })?;
+    if bytes.len() != needed {
+        return Err(inconsistent("bytes after the payload"));
+    }
+    let (stored, computed) = (word(12), crc32(payload));
+    if stored != computed {
+        return Err(FormatError::CrcMismatch { stored, computed });
+    }
+    Ok(payload)
+}
+
 impl<'a> Model<'a> {
     /// Reads and validates a weights file without copying it.
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Self, FormatError> {
-        let magic = bytes.get(..4).ok_or(FormatError::Truncated {
-            needed: HEADER_LEN,
-            got: bytes.len(),
-        })?;
-        if magic != MAGIC {
-            return Err(FormatError::BadMagic);
-        }
-        let header = bytes.get(..HEADER_LEN).ok_or(FormatError::Truncated {
-            needed: HEADER_LEN,
-            got: bytes.len(),
-        })?;
-        let word = |at: usize| {
-            u32::from_le_bytes([header[at], header[at + 1], header[at + 2], header[at + 3]])
-        };
-        let version = u16::from_le_bytes([header[4], header[5]]);
-        if version != FORMAT_VERSION {
-            return Err(FormatError::UnsupportedVersion { found: version });
-        }
-        if header[6] != 0 || header[7] != 0 {
-            return Err(inconsistent("reserved header bytes"));
-        }
-        let payload_len = word(8) as usize;
-        let needed = HEADER_LEN.saturating_add(payload_len);
-        let payload = bytes
-            .get(HEADER_LEN..needed)
-            .ok_or(FormatError::Truncated {
-                needed,
-                got: bytes.len(),
-            })?;
-        if bytes.len() != needed {
-            return Err(inconsistent("bytes after the payload"));
-        }
-        let (stored, computed) = (word(12), crc32(payload));
-        if stored != computed {
-            return Err(FormatError::CrcMismatch { stored, computed });
-        }
+        let payload = unframe(bytes, MAGIC, FORMAT_VERSION)?;
         let (p, rest): (Payload<'a>, _) =
             postcard::take_from_bytes(payload).map_err(|_| FormatError::Malformed)?;
         if !rest.is_empty() {

@@ -101,7 +101,7 @@ fn main() -> Result<()> {
             shape.ensemble = Some((o.members, vec![hidden, hidden]));
             shape.selection.candidates = candidates;
             let bytes = model(&shape, 1)?;
-            let path = work.join(format!("h{hidden}-n{candidates}.bex"));
+            let path = work.join(format!("h{hidden}-n{candidates}.bexq"));
             std::fs::write(&path, &bytes)?;
             let image = pil::build_firmware(&path)?;
             let mut run = |mode: Mode| -> Result<Summary> {

@@ -6,7 +6,7 @@
 //! compared tick by tick. It must never time anything but the policy call itself.
 
 use crate::error::SimError;
-use bex_core::export::FloatActor;
+use bex_core::export::{ActionMap, FloatActor};
 use bex_core::{HostController, Mode, Rng};
 use bex_tasks::Task;
 use std::time::Instant;
@@ -135,26 +135,18 @@ impl Policy for Native<'_> {
 /// The float actor the model was quantised from, deterministic: `tanh(mu) * scale + bias`.
 pub struct Float<'a> {
     actor: &'a FloatActor,
-    scale: Vec<f32>,
-    bias: Vec<f32>,
+    actions: ActionMap,
 }
 
 impl<'a> Float<'a> {
-    /// `scale` and `bias` map `[-1, 1]` to the task's action bounds (the model file's values).
-    pub fn new(actor: &'a FloatActor, scale: Vec<f32>, bias: Vec<f32>) -> Self {
-        Self { actor, scale, bias }
+    /// `actions` maps `[-1, 1]` to the task's action bounds (the model file's values).
+    pub fn new(actor: &'a FloatActor, actions: ActionMap) -> Self {
+        Self { actor, actions }
     }
 
     /// The float action for `obs`, env units.
     pub fn action(&self, obs: &[f32], action: &mut Vec<f32>) {
-        let (mean, _log_std) = self.actor.forward(obs);
-        action.clear();
-        action.extend(
-            mean.iter()
-                .zip(&self.scale)
-                .zip(&self.bias)
-                .map(|((m, s), b)| m.tanh() * s + b),
-        );
+        *action = self.actions.deterministic(self.actor, obs);
     }
 }
 

@@ -109,10 +109,10 @@ pub enum SimError {
     /// The PIL session failed (QEMU exited, the firmware answered an error, a frame was bad).
     #[error("processor-in-the-loop: {0}")]
     Pil(String),
-    /// `--compare`: the run directory could not be loaded.
-    #[error("cannot load the float policy from {path}: {message}")]
+    /// `--compare`: the float policy file could not be read or does not fit the model.
+    #[error("cannot use the float policy {path}: {message}")]
     Compare {
-        /// The run directory.
+        /// The float policy file.
         path: PathBuf,
         /// Why.
         message: String,

@@ -9,7 +9,7 @@
 //! returns that must equal the native ones).
 //!
 //! ```text
-//! firmware-sim --model hopper.bex --task Hopper-v5 --episodes 3 --mode mean --report r.json
+//! firmware-sim --model hopper.bexq --task Hopper-v5 --episodes 3 --mode mean --report r.json
 //! ```
 //!
 //! Modules: [`closed_loop`] (episodes, the native and float policies), [`pil`] (QEMU and the
@@ -26,7 +26,7 @@ pub mod synthetic;
 pub use error::{ExitCode, SimError};
 pub use report::{Report, Verdict};
 
-use bex_core::export::FloatActor;
+use bex_core::export::{ActionMap, FloatPolicy, compare_actions, float_policy_path, write_atomic};
 use bex_core::{HostController, Mode, Model};
 use closed_loop::{Episode, Float, Native, run_episode};
 use report::{EpisodeRow, FloatSummary, ModelSummary, NativeSummary, PilSummary, TaskSummary};
@@ -98,9 +98,10 @@ pub struct Args {
     /// Stop each episode after this many ticks (default: the task's time limit).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_steps: Option<u64>,
-    /// A training run directory: also run its float actor on the same seeds and compare actions.
-    #[arg(long)]
-    pub compare: Option<PathBuf>,
+    /// Also run the float policy on the same seeds and compare actions: the `.bexf` file `bex export`
+    /// writes beside the weights file (default: --model with extension .bexf).
+    #[arg(long, value_name = "FLOAT_POLICY", num_args = 0..=1)]
+    pub compare: Option<Option<PathBuf>>,
     /// Also run the controller as Cortex-M4 firmware under QEMU (processor in the loop).
     #[arg(long)]
     pub pil: bool,
@@ -112,107 +113,161 @@ pub struct Args {
     pub mcu_mhz: f64,
 }
 
-/// Runs the simulation `args` describe; with `--compare`, loads the run's float actor first.
+/// Runs the simulation `args` describe; with `--compare`, loads the float policy first.
 pub fn run(args: &Args) -> Result<Report, SimError> {
     match &args.compare {
-        Some(dir) => {
-            let actor = load_float_actor(dir)?;
-            simulate(args, Some((&actor, dir.display().to_string())))
+        Some(given) => {
+            let path = given
+                .clone()
+                .unwrap_or_else(|| float_policy_path(&args.model));
+            let policy = load_float_policy(&path)?;
+            simulate(args, Some((&policy, path.display().to_string())))
         }
         None => simulate(args, None),
     }
 }
 
-/// The float actor of a training run (its latest checkpoint).
-fn load_float_actor(dir: &Path) -> Result<FloatActor, SimError> {
-    let run = bex::run::load_run(dir, None).map_err(|e| SimError::Compare {
-        path: dir.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    Ok(run.actor.export())
+/// The float policy file `bex export` writes beside the weights file.
+pub fn load_float_policy(path: &Path) -> Result<FloatPolicy, SimError> {
+    let fail = |message: String| SimError::Compare {
+        path: path.to_path_buf(),
+        message,
+    };
+    if path.is_dir() {
+        return Err(fail(format!(
+            "a folder; --compare takes the float policy file `bex export` writes beside the \
+             weights file (e.g. {})",
+            float_policy_path(Path::new("hopper.bexq")).display()
+        )));
+    }
+    let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
+    FloatPolicy::from_bytes(&bytes).map_err(|e| fail(e.to_string()))
 }
 
-/// Runs the simulation with `float` (an actor and a label for the report) as the comparison.
-pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Report, SimError> {
-    let bytes = std::fs::read(&args.model).map_err(|source| SimError::ReadModel {
-        path: args.model.clone(),
-        source,
-    })?;
+/// Runs the simulation with `float` (a float policy and a label for the report) as the comparison:
+/// load the model, fit it to the task, run it natively, then on the emulated MCU and the float
+/// policy where asked, and report.
+pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Report, SimError> {
+    let bytes = read_model_file(&args.model)?;
     let model = Model::from_bytes(&bytes).map_err(|source| SimError::InvalidModel {
         path: args.model.clone(),
         source,
     })?;
-    let task_id = args
-        .task
-        .clone()
-        .unwrap_or_else(|| model.task().to_string());
-    let mut task = bex_tasks::make(&task_id)?;
-    let info = task.info().clone();
-    if model.obs_dim() != info.obs_dim || model.action_dim() != info.action_dim {
-        return Err(SimError::TaskMismatch {
-            task: task_id,
-            model_task: model.task().to_string(),
-            model_obs: model.obs_dim(),
-            model_actions: model.action_dim(),
-            task_obs: info.obs_dim,
-            task_actions: info.action_dim,
-        });
-    }
-    if model.task() != task_id {
-        eprintln!(
-            "firmware-sim: warning: the model was exported for {}, running it on {task_id}",
-            model.task()
-        );
-    }
-    let mode = Mode::from(args.mode);
-    if mode == Mode::Bounded && model.members() == 0 {
-        return Err(SimError::NoEnsemble {
-            path: args.model.clone(),
-        });
-    }
-    let max_steps = args
-        .max_steps
-        .map_or(info.max_episode_steps, |m| m as usize);
-    let deadline_us = args.deadline_us.unwrap_or(info.dt * 1e6);
-    let seeds: Vec<u64> = (0..args.episodes)
-        .map(|k| args.seed.wrapping_add(k))
-        .collect();
+    let mut setup = Setup::new(&model, args)?;
+    let episodes = setup.run_all(&mut Native::new(
+        host_controller(model.clone(), args)?,
+        setup.mode,
+    ))?;
+    let pil = args.pil.then(|| run_pil(args, &mut setup)).transpose()?;
+    let float = float
+        .map(|(policy, source)| compare_float(&mut setup, policy, source, &model, &episodes, args))
+        .transpose()?;
+    Ok(report(args, &bytes, &model, &setup, &episodes, pil, float))
+}
 
-    let mut native = Native::new(host_controller(model.clone(), args)?, mode);
-    let episodes = seeds
-        .iter()
-        .enumerate()
-        .map(|(i, &seed)| run_episode(&mut task, &mut native, i, seed, max_steps))
-        .collect::<Result<Vec<Episode>, _>>()?;
-    let native_us = tick_costs(&episodes, 1e-3);
+fn read_model_file(path: &Path) -> Result<Vec<u8>, SimError> {
+    std::fs::read(path).map_err(|source| SimError::ReadModel {
+        path: path.to_path_buf(),
+        source,
+    })
+}
 
-    let pil = if args.pil {
-        let qemu = pil::check_qemu()?;
-        let image = match &args.firmware {
-            Some(image) => image.clone(),
-            None => pil::build_firmware(&args.model)?,
-        };
-        let mut session = pil::Session::start(&qemu, &image, mode, info.obs_dim, info.action_dim)?;
-        let runs = seeds
+/// What every stage shares: the task the model runs on and the episodes' protocol.
+struct Setup {
+    task: bex_tasks::Task,
+    task_id: String,
+    mode: Mode,
+    max_steps: usize,
+    deadline_us: f64,
+    seeds: Vec<u64>,
+}
+
+impl Setup {
+    /// The task `args` name (default: the model's), checked against the model's dims and mode.
+    fn new(model: &Model<'_>, args: &Args) -> Result<Self, SimError> {
+        let task_id = args
+            .task
+            .clone()
+            .unwrap_or_else(|| model.task().to_string());
+        let task = bex_tasks::make(&task_id)?;
+        let info = task.info();
+        if model.obs_dim() != info.obs_dim || model.action_dim() != info.action_dim {
+            return Err(SimError::TaskMismatch {
+                task: task_id,
+                model_task: model.task().to_string(),
+                model_obs: model.obs_dim(),
+                model_actions: model.action_dim(),
+                task_obs: info.obs_dim,
+                task_actions: info.action_dim,
+            });
+        }
+        if model.task() != task_id {
+            eprintln!(
+                "firmware-sim: warning: the model was exported for {}, running it on {task_id}",
+                model.task()
+            );
+        }
+        let mode = Mode::from(args.mode);
+        if mode == Mode::Bounded && model.members() == 0 {
+            return Err(SimError::NoEnsemble {
+                path: args.model.clone(),
+            });
+        }
+        Ok(Self {
+            max_steps: args
+                .max_steps
+                .map_or(info.max_episode_steps, |m| m as usize),
+            deadline_us: args.deadline_us.unwrap_or(info.dt * 1e6),
+            seeds: (0..args.episodes)
+                .map(|k| args.seed.wrapping_add(k))
+                .collect(),
+            task,
+            task_id,
+            mode,
+        })
+    }
+
+    /// One episode per seed under `policy`.
+    fn run_all(&mut self, policy: &mut dyn closed_loop::Policy) -> Result<Vec<Episode>, SimError> {
+        let max_steps = self.max_steps;
+        self.seeds
             .iter()
             .enumerate()
-            .map(|(i, &seed)| run_episode(&mut task, &mut session, i, seed, max_steps))
-            .collect::<Result<Vec<Episode>, _>>()?;
-        drop(session);
-        Some((image, runs))
-    } else {
-        None
+            .map(|(i, &seed)| run_episode(&mut self.task, policy, i, seed, max_steps))
+            .collect()
+    }
+
+    /// Ticks of `costs` (in microseconds) over the deadline.
+    fn missed(&self, us: &[f64]) -> usize {
+        us.iter().filter(|&&t| t > self.deadline_us).count()
+    }
+}
+
+/// The same episodes with the controller running as firmware under QEMU.
+fn run_pil(args: &Args, setup: &mut Setup) -> Result<(PathBuf, Vec<Episode>), SimError> {
+    let qemu = pil::check_qemu()?;
+    let image = match &args.firmware {
+        Some(image) => image.clone(),
+        None => pil::build_firmware(&args.model)?,
     };
+    let info = setup.task.info();
+    let mut session =
+        pil::Session::start(&qemu, &image, setup.mode, info.obs_dim, info.action_dim)?;
+    let runs = setup.run_all(&mut session)?;
+    Ok((image, runs))
+}
 
-    let float = float
-        .map(|(actor, source)| {
-            compare_float(
-                &mut task, actor, source, &model, &episodes, &seeds, max_steps, args,
-            )
-        })
-        .transpose()?;
-
-    let missed = |us: &[f64]| us.iter().filter(|&&t| t > deadline_us).count();
+/// The report of the stages' results.
+fn report(
+    args: &Args,
+    bytes: &[u8],
+    model: &Model<'_>,
+    setup: &Setup,
+    episodes: &[Episode],
+    pil: Option<(PathBuf, Vec<Episode>)>,
+    float: Option<(Vec<f64>, FloatSummary)>,
+) -> Report {
+    let native_us = tick_costs(episodes, 1e-3);
     let pil_summary = pil.as_ref().map(|(image, runs)| {
         let instructions = summary(&tick_costs(runs, 1.0));
         PilSummary {
@@ -220,7 +275,7 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
             mcu_mhz: args.mcu_mhz,
             implied_us: instructions.scaled(1.0 / args.mcu_mhz),
             instructions,
-            missed_ticks: missed(&tick_costs(runs, 1.0 / args.mcu_mhz)),
+            missed_ticks: setup.missed(&tick_costs(runs, 1.0 / args.mcu_mhz)),
             action_mismatches: episodes
                 .iter()
                 .zip(runs)
@@ -244,7 +299,7 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
             float_return: float.as_ref().map(|(returns, _)| returns[i]),
         })
         .collect();
-    Ok(Report {
+    Report {
         model: ModelSummary {
             path: args.model.display().to_string(),
             bytes: bytes.len(),
@@ -258,21 +313,21 @@ pub fn simulate(args: &Args, float: Option<(&FloatActor, String)>) -> Result<Rep
             draws: model.selection().draws,
         },
         task: TaskSummary {
-            id: task_id,
-            dt_s: info.dt,
-            max_episode_steps: max_steps,
+            id: setup.task_id.clone(),
+            dt_s: setup.task.info().dt,
+            max_episode_steps: setup.max_steps,
         },
-        mode,
+        mode: setup.mode,
         seed: args.seed,
-        deadline_us,
+        deadline_us: setup.deadline_us,
         episodes: rows,
         native: NativeSummary {
-            missed_ticks: missed(&native_us),
+            missed_ticks: setup.missed(&native_us),
             latency_us: summary(&native_us),
         },
         pil: pil_summary,
         float: float.map(|(_, summary)| summary),
-    })
+    }
 }
 
 /// A host controller for `model`, or why the model cannot run on one.
@@ -312,19 +367,17 @@ fn mismatches(a: &[f32], b: &[f32]) -> usize {
     differing + a.len().abs_diff(b.len())
 }
 
-/// The float actor's returns on `seeds`, and its deterministic action against the quantised
-/// controller's on every observation the quantised run saw.
-#[allow(clippy::too_many_arguments)]
-fn compare_float<'m>(
-    task: &mut bex_tasks::Task,
-    actor: &FloatActor,
+/// The float policy's returns on the episodes' seeds, and its deterministic action against the
+/// quantised controller's on every observation the quantised run saw.
+fn compare_float(
+    setup: &mut Setup,
+    policy: &FloatPolicy,
     source: String,
-    model: &Model<'m>,
+    model: &Model<'_>,
     episodes: &[Episode],
-    seeds: &[u64],
-    max_steps: usize,
     args: &Args,
 ) -> Result<(Vec<f64>, FloatSummary), SimError> {
+    let actor = &policy.actor;
     if actor.obs_dim() != model.obs_dim() || actor.mean.out_dim != model.action_dim() {
         return Err(SimError::Compare {
             path: PathBuf::from(&source),
@@ -337,45 +390,36 @@ fn compare_float<'m>(
             ),
         });
     }
-    let mut float = Float::new(
-        actor,
-        model.action_scale().iter().collect(),
-        model.action_bias().iter().collect(),
-    );
-    let returns = seeds
-        .iter()
-        .enumerate()
-        .map(|(i, &seed)| run_episode(task, &mut float, i, seed, max_steps).map(|e| e.ret))
-        .collect::<Result<Vec<f64>, _>>()?;
-
-    let mut quantised = host_controller(model.clone(), args)?;
-    let (d, mut float_action) = (model.obs_dim(), Vec::new());
-    let (mut max, mut sum_sq, mut count, mut ticks) = (0.0f64, 0.0f64, 0usize, 0usize);
-    for (i, episode) in episodes.iter().enumerate() {
-        for (tick, obs) in episode.observations.chunks_exact(d).enumerate() {
-            let q = quantised
-                .act(obs, Mode::Mean)
-                .map_err(|source| SimError::Tick {
-                    episode: i,
-                    tick,
-                    source,
-                })?;
-            float.action(obs, &mut float_action);
-            for (a, b) in q.iter().zip(&float_action) {
-                let diff = f64::from((a - b).abs());
-                max = max.max(diff);
-                sum_sq += diff * diff;
-                count += 1;
-            }
-            ticks += 1;
-        }
+    if policy.task != model.task() {
+        eprintln!(
+            "firmware-sim: warning: the float policy was trained on {}, the model exported for {}",
+            policy.task,
+            model.task()
+        );
     }
+    // The float policy runs with the model's action map: the comparison is of the networks.
+    let actions = ActionMap::of_model(model);
+    let returns = setup
+        .run_all(&mut Float::new(actor, actions.clone()))?
+        .iter()
+        .map(|e| e.ret)
+        .collect::<Vec<f64>>();
+    let observations: Vec<f32> = episodes
+        .iter()
+        .flat_map(|e| e.observations.iter().copied())
+        .collect();
+    let error = compare_actions(model, actor, &actions, &observations).map_err(|source| {
+        SimError::Capacity {
+            path: args.model.clone(),
+            source,
+        }
+    })?;
     let summary = FloatSummary {
         source,
         mean_return: returns.iter().sum::<f64>() / returns.len().max(1) as f64,
-        ticks,
-        action_diff_max: max,
-        action_diff_rms: (sum_sq / count.max(1) as f64).sqrt(),
+        ticks: error.samples,
+        action_diff_max: f64::from(error.action_max_abs_error),
+        action_diff_rms: f64::from(error.action_rms_error),
     };
     Ok((returns, summary))
 }
@@ -386,7 +430,7 @@ pub fn write_report(report: &Report, path: &Path) -> Result<(), SimError> {
         path: path.to_path_buf(),
         source: std::io::Error::other(e),
     })?;
-    bex::export::write_atomic(path, &json).map_err(|source| SimError::WriteReport {
+    write_atomic(path, &json).map_err(|source| SimError::WriteReport {
         path: path.to_path_buf(),
         source,
     })

@@ -6,7 +6,9 @@
 //! nothing well; it must never be mistaken for a trained policy, so its task id is the real one
 //! (dims must fit) and only the weights are random.
 
-use bex_core::export::{BuildError, FloatActor, FloatEnsemble, ModelSpec, build};
+use bex_core::export::{
+    ActionMap, BuildError, FloatActor, FloatEnsemble, FloatPolicy, ModelSpec, build,
+};
 use bex_core::{Rng, SelectionParams};
 
 /// The shape of a synthetic model.
@@ -57,18 +59,7 @@ pub fn model(shape: &Shape, seed: u64) -> Result<Vec<u8>, BuildError> {
         .as_ref()
         .map(|(m, hidden)| FloatEnsemble::random(*m, d, hidden, a, &mut rng));
     let calibration: Vec<f32> = (0..256 * d).map(|_| rng.normal()).collect();
-    let scale: Vec<f32> = shape
-        .action_low
-        .iter()
-        .zip(&shape.action_high)
-        .map(|(lo, hi)| ((hi - lo) / 2.0) as f32)
-        .collect();
-    let bias: Vec<f32> = shape
-        .action_low
-        .iter()
-        .zip(&shape.action_high)
-        .map(|(lo, hi)| ((hi + lo) / 2.0) as f32)
-        .collect();
+    let actions = ActionMap::from_bounds(&shape.action_low, &shape.action_high);
     let (zeros, ones) = (vec![0.0; d], vec![1.0; d]);
     let spec = ModelSpec {
         task: &shape.task,
@@ -80,10 +71,26 @@ pub fn model(shape: &Shape, seed: u64) -> Result<Vec<u8>, BuildError> {
         obs_std: &ones,
         delta_mean: &zeros,
         delta_std: &ones,
-        action_scale: &scale,
-        action_bias: &bias,
+        action_scale: &actions.scale,
+        action_bias: &actions.bias,
         selection: shape.selection,
         calibration: &calibration,
     };
     Ok(build(&spec)?.bytes)
+}
+
+/// The float policy [`model`] quantised for the same `shape` and `seed` (the same actor, drawn
+/// first from the same stream), as `bex export` writes it beside a trained model.
+pub fn float_policy(shape: &Shape, seed: u64) -> FloatPolicy {
+    let mut rng = Rng::new(seed);
+    FloatPolicy {
+        task: shape.task.clone(),
+        actor: FloatActor::random(
+            shape.obs_dim,
+            &shape.actor_hidden,
+            shape.action_dim,
+            &mut rng,
+        ),
+        actions: ActionMap::from_bounds(&shape.action_low, &shape.action_high),
+    }
 }

@@ -44,7 +44,7 @@ fn small_shape(task: &str) -> Shape {
 }
 
 fn write_model(dir: &Path, task: &str) -> PathBuf {
-    let path = dir.join("model.bex");
+    let path = dir.join("model.bexq");
     std::fs::write(&path, model(&small_shape(task), 7).unwrap()).unwrap();
     path
 }
@@ -167,7 +167,7 @@ fn bounded_mode_needs_the_ensemble() {
     let dir = Scratch::new("actor-only");
     let mut shape = small_shape(TASK);
     shape.ensemble = None;
-    let path = dir.join("actor.bex");
+    let path = dir.join("actor.bexq");
     std::fs::write(&path, model(&shape, 1).unwrap()).unwrap();
     let out = sim(&["--model", path.to_str().unwrap(), "--mode", "bounded"]);
     assert_eq!(out.status.code(), Some(1));
@@ -176,10 +176,10 @@ fn bounded_mode_needs_the_ensemble() {
 
 #[test]
 fn missing_model_file_is_one_clear_sentence() {
-    let out = sim(&["--model", "/nonexistent/model.bex"]);
+    let out = sim(&["--model", "/nonexistent/model.bexq"]);
     assert_eq!(out.status.code(), Some(1));
     assert!(
-        stderr(&out).contains("cannot read the model file /nonexistent/model.bex"),
+        stderr(&out).contains("cannot read the model file /nonexistent/model.bexq"),
         "{}",
         stderr(&out)
     );
@@ -271,4 +271,50 @@ fn pil_returns_equal_native_and_instructions_are_counted() {
     );
     let implied = pil["implied_us"]["p50"].as_f64().unwrap() * 168.0;
     assert!((implied - pil["instructions"]["p50"].as_f64().unwrap()).abs() < 1e-6);
+}
+
+#[test]
+fn compare_reads_the_float_policy_beside_the_model() {
+    let dir = Scratch::new("compare");
+    let model = write_model(&dir, TASK);
+    let policy = firmware_sim::synthetic::float_policy(&small_shape(TASK), 7);
+    std::fs::write(dir.join("model.bexf"), policy.to_bytes()).unwrap();
+    let report = dir.join("report.json");
+    let out = sim(&[
+        "--model",
+        model.to_str().unwrap(),
+        "--max-steps",
+        "20",
+        "--compare",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let float = &json["float"];
+    // Every observation of the quantised episode is compared.
+    assert_eq!(float["ticks"], json["episodes"][0]["steps"], "{json}");
+    assert!(json["episodes"][0]["float_return"].is_number(), "{json}");
+    // The same actor, int8 against f32: close on the action range of 6, but not bit-equal.
+    let max = float["action_diff_max"].as_f64().unwrap();
+    assert!(max > 0.0 && max < 0.1, "{float}");
+}
+
+#[test]
+fn compare_with_a_run_folder_says_what_it_takes() {
+    let dir = Scratch::new("compare-dir");
+    let model = write_model(&dir, TASK);
+    let out = sim(&[
+        "--model",
+        model.to_str().unwrap(),
+        "--compare",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    let message = stderr(&out);
+    assert!(
+        message.contains("a folder") && message.contains(".bexf"),
+        "{message}"
+    );
 }

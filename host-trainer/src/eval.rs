@@ -1,36 +1,16 @@
-//! Evaluation: the deterministic policy tanh(mu) for whole episodes, and the map from the policy's
-//! [-1, 1] actions to the task's units.
+//! Evaluation: the deterministic policy tanh(mu) for whole episodes, through the one map from the
+//! policy's [-1, 1] actions to the task's units (`bex_core::export::ActionMap`).
 //!
 //! This module runs episodes and reports returns; it never trains or writes files.
 use crate::nn;
 use crate::sac::Actor;
 use crate::tasks::{Task, TaskError, TaskInfo};
 
-/// env action = low + (a + 1) / 2 (high - low), per dimension (SB3's `unscale_action`).
-#[derive(Clone, Debug)]
-pub struct ActionMap {
-    pub scale: Vec<f32>,
-    pub bias: Vec<f32>,
-}
+pub use bex_core::export::ActionMap;
 
-impl ActionMap {
-    pub fn new(info: &TaskInfo) -> Self {
-        let (scale, bias) = info
-            .action_low
-            .iter()
-            .zip(&info.action_high)
-            .map(|(&low, &high)| (((high - low) / 2.0) as f32, ((high + low) / 2.0) as f32))
-            .unzip();
-        Self { scale, bias }
-    }
-
-    /// The task's action for policy action `a` in [-1, 1].
-    pub fn to_env(&self, a: &[f32]) -> Vec<f32> {
-        a.iter()
-            .zip(self.scale.iter().zip(&self.bias))
-            .map(|(a, (s, b))| a * s + b)
-            .collect()
-    }
+/// The map from the policy's `[-1, 1]` onto `info`'s action bounds (SB3's `unscale_action`).
+pub fn action_map(info: &TaskInfo) -> ActionMap {
+    ActionMap::from_bounds(&info.action_low, &info.action_high)
 }
 
 /// The returns of `episodes` deterministic episodes; episode `k` resets with `seed + k`.
@@ -40,7 +20,7 @@ pub fn evaluate(
     episodes: usize,
     seed: u64,
 ) -> Result<Vec<f64>, TaskError> {
-    let map = ActionMap::new(task.info());
+    let map = action_map(task.info());
     (0..episodes as u64)
         .map(|k| {
             let mut obs = f32s(&task.reset(Some(seed.wrapping_add(k))));
@@ -66,27 +46,4 @@ pub fn f32s(obs: &[f64]) -> Vec<f32> {
 pub fn eval_seed(run_seed: u64, k: u64) -> u64 {
     use rand::RngCore;
     nn::rng(run_seed, 0xE7A1 + k).next_u64()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn action_map_sends_the_unit_box_onto_the_bounds() {
-        let info = TaskInfo {
-            id: "test",
-            obs_dim: 1,
-            action_dim: 2,
-            action_low: vec![-3.0, 0.0],
-            action_high: vec![3.0, 1.0],
-            dt: 0.01,
-            max_episode_steps: 10,
-            frame_skip: 1,
-        };
-        let map = ActionMap::new(&info);
-        assert_eq!(map.to_env(&[-1.0, -1.0]), vec![-3.0, 0.0]);
-        assert_eq!(map.to_env(&[1.0, 1.0]), vec![3.0, 1.0]);
-        assert_eq!(map.to_env(&[0.0, 0.5]), vec![0.0, 0.75]);
-    }
 }

@@ -6,15 +6,21 @@
 //! checking the result against the target's capacities, and measuring the quantised actor
 //! against the float one on states the calibration never saw. The quantizer and the format live
 //! in `bex_core`; this module must never encode weights itself, and it never writes a torn file
-//! ([`write_atomic`]).
+//! ([`write_atomic`]). Beside the weights file it hands over the float actor it was quantised from
+//! ([`FloatPolicy`], the `.bexf` file), so the comparison needs no trainer.
 
 use crate::world_model::ExportedEnsemble;
-use bex_core::export::{BuildError, FloatActor, ModelSpec, QuantReport, build};
-use bex_core::{HostController, Mode, Model, Normalisation, Rng, SelectionParams, SelectionRule};
+use bex_core::export::{
+    ActionError, BuildError, FloatActor, FloatPolicy, ModelSpec, QuantReport, build,
+    compare_actions,
+};
+use bex_core::{Model, Normalisation, Rng, SelectionParams, SelectionRule};
 use serde::Serialize;
 use std::fmt;
-use std::io::Write;
 use std::path::{Path, PathBuf};
+
+/// The one atomic write (temp file, fsync, rename, folder fsync), re-exported for bex's callers.
+pub use bex_core::export::{float_policy_path, replace_atomic, write_atomic};
 
 /// Held-out states at most (they are only measured on, so a thousand is plenty).
 pub const MAX_HELD_OUT: usize = 1024;
@@ -152,23 +158,15 @@ pub struct Parts {
     pub selection: SelectionParams,
 }
 
-/// Quantised vs float actor on states the calibration did not see.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-pub struct HeldOut {
-    /// Held-out states measured.
-    pub samples: usize,
-    /// Largest |quantised - float| deterministic action, env units.
-    pub action_max_abs_error: f32,
-    /// RMS of the same.
-    pub action_rms_error: f32,
-}
-
 /// A written-to-memory weights file and what was measured about it.
 #[derive(Clone, Debug, Serialize)]
 pub struct Exported {
     /// The file's bytes.
     #[serde(skip)]
     pub bytes: Vec<u8>,
+    /// The float actor it was quantised from, for `firmware-sim --compare` (the `.bexf` file).
+    #[serde(skip)]
+    pub float_policy: FloatPolicy,
     /// The task stored.
     pub task: String,
     /// File size, bytes.
@@ -187,8 +185,8 @@ pub struct Exported {
     pub selection: SelectionSummary,
     /// Per-layer and action error on the calibration states (from the quantizer).
     pub calibration: QuantReport,
-    /// Action error on held-out states.
-    pub held_out: HeldOut,
+    /// Quantised vs float deterministic action on states the calibration did not see.
+    pub held_out: ActionError,
 }
 
 /// The selection parameters, as the report shows them.
@@ -274,18 +272,7 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         Some(rows) => (rows.clone(), sample_rows(&parts.states, d, MAX_HELD_OUT)),
         None => split(&parts.states, d),
     };
-    let scale: Vec<f32> = info
-        .action_low
-        .iter()
-        .zip(&info.action_high)
-        .map(|(lo, hi)| ((hi - lo) / 2.0) as f32)
-        .collect();
-    let bias: Vec<f32> = info
-        .action_low
-        .iter()
-        .zip(&info.action_high)
-        .map(|(lo, hi)| ((hi + lo) / 2.0) as f32)
-        .collect();
+    let actions = crate::eval::action_map(info);
     let ensemble = if options.actor_only {
         None
     } else {
@@ -312,8 +299,8 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         obs_std: &obs_std,
         delta_mean: &delta_mean,
         delta_std: &delta_std,
-        action_scale: &scale,
-        action_bias: &bias,
+        action_scale: &actions.scale,
+        action_bias: &actions.bias,
         selection,
         calibration: &calibration,
     };
@@ -324,7 +311,7 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         .capacities
         .check(&model, built.bytes.len())
         .map_err(ExportError::Capacity)?;
-    let held_out = measure_held_out(&model, &parts.actor, &scale, &bias, &held_out, d)
+    let held_out = compare_actions(&model, &parts.actor, &actions, &held_out)
         .map_err(|e| ExportError::Capacity(format!("the host controller cannot run it: {e}")))?;
     let (actor_hidden, members, ensemble_hidden) = (
         model.actor_hidden().collect(),
@@ -345,34 +332,11 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         calibration: built.report,
         held_out,
         bytes: built.bytes,
-    })
-}
-
-/// The deterministic action of the quantised controller against the float actor's.
-fn measure_held_out(
-    model: &Model<'_>,
-    actor: &FloatActor,
-    scale: &[f32],
-    bias: &[f32],
-    states: &[f32],
-    d: usize,
-) -> Result<HeldOut, bex_core::Error> {
-    let mut controller = Box::new(HostController::new(model.clone(), 0)?);
-    let (mut max, mut sum_sq, mut count) = (0.0f32, 0.0f64, 0usize);
-    for obs in states.chunks_exact(d) {
-        let quantised = controller.act(obs, Mode::Mean)?;
-        let (mean, _) = actor.forward(obs);
-        for (((q, m), s), b) in quantised.iter().zip(&mean).zip(scale).zip(bias) {
-            let e = (q - (m.tanh() * s + b)).abs();
-            max = max.max(e);
-            sum_sq += f64::from(e) * f64::from(e);
-            count += 1;
-        }
-    }
-    Ok(HeldOut {
-        samples: states.len() / d,
-        action_max_abs_error: max,
-        action_rms_error: (sum_sq / count.max(1) as f64).sqrt() as f32,
+        float_policy: FloatPolicy {
+            task: info.id.to_string(),
+            actor: parts.actor.clone(),
+            actions,
+        },
     })
 }
 
@@ -518,34 +482,6 @@ impl fmt::Display for Exported {
     }
 }
 
-/// Writes `bytes` to `path` atomically: a temp file in the same folder, fsync, rename, fsync of
-/// the folder. Readers see the old file or the new one, never a part.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| std::io::Error::other("the path names no file"))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut file = std::fs::File::create(&tmp)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        std::fs::File::open(dir)?.sync_all()
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -612,6 +548,19 @@ mod tests {
     }
 
     #[test]
+    fn the_float_policy_is_the_actor_with_the_files_action_map() {
+        let parts = parts(100);
+        let exported = export(&parts, &ExportOptions::default()).unwrap();
+        let model = Model::from_bytes(&exported.bytes).unwrap();
+        let policy = FloatPolicy::from_bytes(&exported.float_policy.to_bytes()).unwrap();
+        assert_eq!((policy.task.as_str(), &policy.actor), (TASK, &parts.actor));
+        assert_eq!(
+            policy.actions,
+            bex_core::export::ActionMap::of_model(&model)
+        );
+    }
+
+    #[test]
     fn actor_only_export_has_no_ensemble() {
         let options = ExportOptions {
             actor_only: true,
@@ -671,17 +620,5 @@ mod tests {
         let mut all: Vec<f32> = calibration.iter().chain(&held_out).copied().collect();
         all.sort_by(f32::total_cmp);
         assert_eq!(all, states);
-    }
-
-    #[test]
-    fn atomic_write_replaces_the_file_and_leaves_no_temp() {
-        let dir = std::env::temp_dir().join(format!("bex-atomic-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("model.bex");
-        write_atomic(&path, b"old").unwrap();
-        write_atomic(&path, b"new").unwrap();
-        assert_eq!(std::fs::read(&path).unwrap(), b"new");
-        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

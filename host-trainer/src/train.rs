@@ -166,7 +166,7 @@ impl Trainer {
             replay,
             model,
             task,
-            action_map: ActionMap::new(&info),
+            action_map: eval::action_map(&info),
             sampler,
             rng: nn::rng(config.seed, stream::TRAIN),
             select_rng: bex_core::Rng::new(config.seed ^ stream::SELECT),

@@ -4,7 +4,7 @@
 //! mirror the trainer's torch modules exactly (`weights` is `torch.nn.Linear.weight`, `[out][in]`).
 
 /// One fully connected layer, `y = W x + b`.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FloatLayer {
     /// Input width.
     pub in_dim: usize,
@@ -44,7 +44,7 @@ impl FloatLayer {
 }
 
 /// A multilayer perceptron: ReLU between layers, none after the last.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FloatMlp {
     /// The layers, input first.
     pub layers: Vec<FloatLayer>,
@@ -75,7 +75,7 @@ impl FloatMlp {
 ///
 /// Input is the raw observation (SB3 does not normalise); the deterministic action is
 /// `tanh(mean) * action_scale + action_bias`; `log_std` is clamped to `[-20, 2]` (SB3).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FloatActor {
     /// Hidden layers, ReLU after every one.
     pub trunk: FloatMlp,

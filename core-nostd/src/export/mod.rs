@@ -1,4 +1,6 @@
-//! The host side of the weights file (feature `std`): float networks, the quantizer and the writer.
+//! The host side of the weights file (feature `std`): float networks, the quantizer and the writer,
+//! and what the exporter and firmware-sim share (the action map, the float policy file, the
+//! quantised-vs-float comparison, the atomic file write).
 //!
 //! Owns the one writer of the format [`crate::weights`] reads: [`build`] calibrates activation
 //! scales on observations from the replay buffer, quantises the actor and the ensemble (int8
@@ -7,11 +9,19 @@
 //! [`crate::Model::from_bytes`] and measures the quantisation error against the f32 reference passes
 //! ([`QuantReport`]). It must never write a file the reader rejects: `build` checks its own output.
 
+mod action;
+mod atomic;
+mod compare;
 mod float;
+mod policy;
 mod quantize;
 mod random;
 
+pub use action::ActionMap;
+pub use atomic::{replace_atomic, write_atomic};
+pub use compare::{ActionError, compare_actions};
 pub use float::{FloatActor, FloatEnsemble, FloatLayer, FloatMlp};
+pub use policy::{FLOAT_FORMAT_VERSION, FLOAT_MAGIC, FloatPolicy, float_policy_path};
 pub use quantize::{LayerError, QuantReport};
 
 use crate::select::{SelectError, SelectionParams};
@@ -110,6 +120,18 @@ impl core::fmt::Display for BuildError {
 }
 
 impl std::error::Error for BuildError {}
+
+/// `payload` in the frame [`crate::weights`] defines: magic, version, reserved, length, CRC.
+fn frame(magic: [u8; 4], version: u16, payload: &[u8]) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(crate::weights::HEADER_LEN + payload.len());
+    bytes.extend(magic);
+    bytes.extend(version.to_le_bytes());
+    bytes.extend([0, 0]);
+    bytes.extend((payload.len() as u32).to_le_bytes());
+    bytes.extend(crate::crc::crc32(payload).to_le_bytes());
+    bytes.extend(payload);
+    bytes
+}
 
 /// Quantises and writes the model described by `spec`, and reports its quantisation error.
 pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {

@@ -15,8 +15,8 @@ use crate::mlp::quantise_input;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
-    F32s, FORMAT_VERSION, HEADER_LEN, I32s, InputQuant, MAGIC, MAX_HIDDEN_LAYERS, Model, Payload,
-    QActor, QEnsemble, QHead, QLayer,
+    F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_HIDDEN_LAYERS, Model, Payload, QActor,
+    QEnsemble, QHead, QLayer,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -469,18 +469,14 @@ pub(super) fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
     Ok(Built { bytes, report })
 }
 
-/// Header (magic, version, reserved, length, CRC) followed by the postcard payload.
+/// The weights file: the postcard payload in the file's frame.
 fn frame(payload: &Payload<'_>) -> Vec<u8> {
     // Serialising into a Vec cannot fail: every field is a plain value or a byte slice.
-    let body = postcard::to_allocvec(payload).unwrap_or_default();
-    let mut bytes = Vec::with_capacity(HEADER_LEN + body.len());
-    bytes.extend(MAGIC);
-    bytes.extend(FORMAT_VERSION.to_le_bytes());
-    bytes.extend([0, 0]);
-    bytes.extend((body.len() as u32).to_le_bytes());
-    bytes.extend(crate::crc::crc32(&body).to_le_bytes());
-    bytes.extend(body);
-    bytes
+    super::frame(
+        MAGIC,
+        FORMAT_VERSION,
+        &postcard::to_allocvec(payload).unwrap_or_default(),
+    )
 }
 
 struct ActorBytes {

@@ -1,7 +1,8 @@
 //! `bex export`: a trained run -> one int8 weights file for the robot, and its quantisation report.
 use crate::config::{Normalisation, Selection};
 use crate::export::{
-    Capacities, ExportOptions, SelectionOverrides, export, read_calibration, write_atomic,
+    Capacities, ExportOptions, SelectionOverrides, export, float_policy_path, read_calibration,
+    write_atomic,
 };
 use anyhow::{Context, Result};
 use std::path::PathBuf;
@@ -14,7 +15,8 @@ pub struct Args {
     /// A checkpoint of the run to export (default: its latest).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// The weights file to write (atomically).
+    /// The weights file to write (atomically), e.g. `hopper.bexq`; the float actor it was quantised
+    /// from goes beside it with extension `.bexf` (for `firmware-sim --compare`).
     #[arg(long)]
     pub out: PathBuf,
     /// Calibrate activation scales on these observations (CSV: one observation per line)
@@ -66,6 +68,12 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    let float_out = float_policy_path(&args.out);
+    anyhow::ensure!(
+        float_out != args.out,
+        "--out {}: .bexf is the float policy's extension; name the weights file e.g. model.bexq",
+        args.out.display()
+    );
     let parts =
         crate::export::parts_from_run(&args.run, args.checkpoint.as_deref(), args.actor_only)?;
     let calibration = match &args.calibration {
@@ -95,11 +103,17 @@ pub fn run(args: Args) -> Result<()> {
     let exported = export(&parts, &options)?;
     write_atomic(&args.out, &exported.bytes)
         .with_context(|| format!("cannot write {}", args.out.display()))?;
+    write_atomic(&float_out, &exported.float_policy.to_bytes())
+        .with_context(|| format!("cannot write {}", float_out.display()))?;
     if let Some(path) = &args.report {
         let json = serde_json::to_vec_pretty(&exported)?;
         write_atomic(path, &json).with_context(|| format!("cannot write {}", path.display()))?;
     }
     println!("{exported}");
-    println!("wrote {}", args.out.display());
+    println!(
+        "wrote {} and its float policy {}",
+        args.out.display(),
+        float_out.display()
+    );
     Ok(())
 }
