@@ -6,6 +6,7 @@
 #   the Cortex-M4F Rust target (thumbv7em-none-eabihf), via rustup
 #   qemu-system-arm (Debian), for the processor-in-the-loop and on-target checks
 #   fonts-dejavu-core (Debian), the font bex plot draws its labels with
+#   slurmctld slurmd slurm-client munge (Debian), for the one-node Slurm cluster of bex sweep's test
 # Wheels are cached per user in ~/.cache/bex/wheels (override with BEX_CACHE); unpacked files live
 # in the ignored project folder .deps/. A step that is already done is skipped.
 set -euo pipefail
@@ -104,5 +105,13 @@ if [[ ${BEX_SKIP_QEMU:-0} != 1 ]] && ! command -v qemu-system-arm >/dev/null; th
   say "installing qemu-system-arm (Debian)"
   if ! { apt-get update -qq && apt-get install -y -qq --no-install-recommends qemu-system-arm; } >/dev/null 2>&1; then
     die "could not install qemu-system-arm with apt-get (set BEX_SKIP_QEMU=1 to skip the on-target checks)"
+  fi
+fi
+
+# bex sweep's test starts a private one-node Slurm cluster (no systemd: it runs the daemons itself).
+if [[ ${BEX_SKIP_SLURM:-0} != 1 ]] && ! { command -v slurmctld && command -v slurmd && command -v sbatch && command -v munged; } >/dev/null; then
+  say "installing slurmctld slurmd slurm-client munge (Debian), for the Slurm sweep test"
+  if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends slurmctld slurmd slurm-client munge; } >/dev/null 2>&1; then
+    die "could not install Slurm with apt-get (set BEX_SKIP_SLURM=1 to skip the Slurm sweep test)"
   fi
 fi

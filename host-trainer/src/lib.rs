@@ -12,6 +12,8 @@ pub mod plot;
 pub mod replay;
 pub mod run;
 pub mod sac;
+pub mod stop;
+pub mod sweep;
 pub mod table;
 pub mod tasks;
 pub mod train;

@@ -32,6 +32,9 @@ enum Command {
     Table(bex::cli::table::Args),
     /// Each method against a baseline per task: Welch 95 % intervals over seeds, exploration diagnostics.
     Compare(bex::cli::compare::Args),
+    /// Run a study (grid of tasks, algos, seeds, config values) locally or as a Slurm job array.
+    #[command(subcommand)]
+    Sweep(bex::cli::sweep::Sweep),
 }
 
 fn main() -> Result<()> {
@@ -44,5 +47,6 @@ fn main() -> Result<()> {
         Command::Plot(args) => bex::cli::plot::run(args),
         Command::Table(args) => bex::cli::table::run(args),
         Command::Compare(args) => bex::cli::compare::run(args),
+        Command::Sweep(command) => bex::cli::sweep::run(command),
     }
 }

@@ -486,6 +486,17 @@ pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
                 step: session.trainer.step,
             });
         }
+        // A stop request (SIGTERM, SIGUSR1; see `stop`) ends the invocation at the next episode
+        // end with a checkpoint there, so nothing since the last one is lost.
+        if crate::stop::requested() && session.trainer.between_episodes() {
+            if session.trainer.step > started_at {
+                session.save_checkpoint()?;
+            }
+            session.bar.abandon();
+            return Ok(Outcome::Stopped {
+                step: session.trainer.step,
+            });
+        }
         session.trainer.step()?;
         session.bar.inc(1);
         session.evaluate_if_due()?;

@@ -6,5 +6,6 @@ pub mod eval;
 pub mod export;
 pub mod plot;
 pub mod rollout;
+pub mod sweep;
 pub mod table;
 pub mod train;

@@ -6,15 +6,21 @@ use std::path::PathBuf;
 #[derive(clap::Args)]
 pub struct Args {
     /// Run directories, or folders of run directories (each with config.toml and metrics.csv).
-    #[arg(long, num_args = 1.., required = true)]
+    #[arg(long, num_args = 1.., required_unless_present = "study")]
     runs: Vec<PathBuf>,
+    /// A study file instead of --runs: its runs that have evaluations (`bex sweep`).
+    #[arg(long, conflicts_with = "runs")]
+    study: Option<PathBuf>,
     /// Image to write; the format follows the extension, .png or .svg.
     #[arg(long)]
     out: PathBuf,
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let runs = plot::load_runs(&args.runs)?;
+    let runs = match &args.study {
+        Some(study) => crate::sweep::curves(&crate::sweep::Study::load(study)?)?,
+        None => plot::load_runs(&args.runs)?,
+    };
     plot::plot(&runs, &args.out)?;
     let groups = plot::group_curves(&runs);
     println!(

@@ -7,8 +7,11 @@ use std::path::PathBuf;
 #[derive(clap::Args)]
 pub struct Args {
     /// Run directories, or folders of run directories (each with config.toml and metrics.csv).
-    #[arg(long, num_args = 1.., required = true)]
+    #[arg(long, num_args = 1.., required_unless_present = "study")]
     runs: Vec<PathBuf>,
+    /// A study file instead of --runs: its runs that have evaluations (`bex sweep`).
+    #[arg(long, conflicts_with = "runs")]
+    study: Option<PathBuf>,
     /// Also write the table as CSV to this file (atomically).
     #[arg(long)]
     csv: Option<PathBuf>,
@@ -24,7 +27,10 @@ pub fn run(args: Args) -> Result<()> {
     if args.last == 0 {
         bail!("--last must be at least 1 evaluation");
     }
-    let runs = plot::load_runs(&args.runs)?;
+    let runs = match &args.study {
+        Some(study) => crate::sweep::curves(&crate::sweep::Study::load(study)?)?,
+        None => plot::load_runs(&args.runs)?,
+    };
     let cells = table::cells(&runs, args.last)?;
     print!("{}", table::markdown(&cells, args.rows));
     if let Some(path) = &args.csv {

@@ -97,6 +97,10 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         Progress::Bar
     };
+    // Slurm's warning before the time limit (USR1) and a scheduler's or a pool's TERM stop the
+    // run at the next episode end with a checkpoint; `--resume` continues from there.
+    crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
+        .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
     let options = Options {
         device,
         progress,
@@ -109,6 +113,10 @@ pub fn run(args: Args) -> Result<()> {
                 .unwrap_or_default();
             eprintln!("{}: finished {step} steps{eval}", path.display());
         }
+        Outcome::Stopped { step } if crate::stop::requested() => eprintln!(
+            "{}: stopped by a signal at step {step}, checkpoint written; continue with --resume",
+            path.display()
+        ),
         Outcome::Stopped { step } => eprintln!(
             "{}: stopped at step {step}; continue with --resume",
             path.display()
