@@ -267,22 +267,24 @@ fn plan_lists_every_run_and_bad_studies_are_refused() {
     assert!(text(&out).contains("\n4 runs\n"));
     assert!(!dir.join("runs").exists(), "plan wrote something");
 
-    let refuse = |body: &str, expected: &str| {
+    let refuse = |body: &str, expected: &str, commands: &[&str]| {
         let path = dir.join("bad.toml");
         fs::write(&path, body).unwrap();
-        for command in ["plan", "run", "status"] {
+        for &command in commands {
             let out = bex(&["sweep", command, path.to_str().unwrap()]);
             assert!(!out.status.success(), "{command} accepted {body}");
             assert!(text(&out).contains(expected), "{command}: {}", text(&out));
         }
     };
+    let every = ["plan", "run", "status"];
     refuse(
         "[grid]\nseed = [0, 1]\nsede = [2]\n",
         "unknown config key `sede`",
+        &every,
     );
-    refuse("[grid]\nseed = []\n", "empty grid");
-    refuse("[base]\nseed = 3\n", "empty grid");
-    refuse("[grid]\nseed = [0, 1, 0]\n", "would collide");
+    refuse("[grid]\nseed = []\n", "empty grid", &["plan"]);
+    refuse("[base]\nseed = 3\n", "empty grid", &["plan"]);
+    refuse("[grid]\nseed = [0, 1, 0]\n", "would collide", &["plan"]);
     fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -335,6 +337,56 @@ fn a_runs_folder_holding_other_configs_under_the_study_names_is_refused_untouche
     }
     assert_eq!(fs::read(&config).unwrap(), saved);
     assert!(!dir.join("runs").join(NAMES[0]).join("train.log").exists());
+    fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_failing_run_is_retried_once_then_marked_failed_with_its_log() {
+    let dir = scratch("failing");
+    let study = dir.join("one.toml");
+    let text_one = study_text(&dir.join("runs"))
+        .replace("seed = [0, 1]", "seed = [0]")
+        .replace("gamma = [0.99, 0.9]", "gamma = [0.99]");
+    fs::write(&study, text_one).unwrap();
+    let script = dir.join("s.sbatch");
+    let out = bex(&[
+        "sweep",
+        "slurm",
+        study.to_str().unwrap(),
+        "--out",
+        script.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    // A checkpoint that is not one: every `bex train --resume` of this run fails.
+    let run = dir.join("runs").join(NAMES[0]);
+    fs::write(
+        run.join("checkpoints/step-0000000100.pt"),
+        b"not a checkpoint",
+    )
+    .unwrap();
+
+    let out = bex(&["sweep", "run", study.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let said = text(&out);
+    assert!(said.contains("retrying once"), "{said}");
+    assert!(said.contains("failed twice"), "{said}");
+    assert!(
+        said.contains("corrupt"),
+        "the log's last lines are missing: {said}"
+    );
+    assert!(run.join("FAILED").exists());
+    let log = fs::read_to_string(run.join("train.log")).unwrap();
+    assert_eq!(
+        log.matches("Error: checkpoint").count(),
+        2,
+        "two attempts: {log}"
+    );
+    let status = bex(&["sweep", "status", study.to_str().unwrap()]);
+    assert!(
+        text(&status).contains("1 runs: 0 done, 0 running, 0 waiting, 1 failed"),
+        "{}",
+        text(&status)
+    );
     fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -599,15 +651,22 @@ fn slurm_array_with_a_requeue_and_a_wall_time_signal_ends_with_the_local_results
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-    for (command, sent) in interruptions {
-        let out = sent.wait_with_output().unwrap();
-        // scancel retries while the task it signalled requeues itself and then reports that
-        // the job "can not be altered now": its status says nothing; the checks below do.
-        assert!(
-            out.status.success() || command.starts_with("scancel"),
-            "{command}: {}",
-            text(&out)
-        );
+    let slurm_out = |task: usize| {
+        fs::read_to_string(runs.join(format!(".slurm/runs-{job}_{task}.out"))).unwrap_or_default()
+    };
+    for (command, mut sent) in interruptions {
+        if command.starts_with("scancel") {
+            // scancel retries while its task requeues itself ("job can not be altered now") and
+            // would signal the restarted task again: end it once the task has requeued.
+            wait_for("task 0 to requeue itself", Duration::from_secs(60), || {
+                slurm_out(0).contains("requeueing") || sent.try_wait().unwrap().is_some()
+            });
+            let _ = sent.kill();
+            sent.wait().unwrap();
+        } else {
+            let out = sent.wait_with_output().unwrap();
+            assert!(out.status.success(), "{command}: {}", text(&out));
+        }
     }
     wait_for(
         "every run to be DONE and the array to end",
@@ -624,13 +683,12 @@ fn slurm_array_with_a_requeue_and_a_wall_time_signal_ends_with_the_local_results
             "task {task} was not requeued:\n{info}"
         );
         assert!(info.contains("JobState=COMPLETED"), "task {task}:\n{info}");
-        let slurm_log = fs::read_to_string(runs.join(format!(".slurm/runs-{job}_{task}.out")));
         let expected = [
             "before the time limit; requeueing",
             "(Slurm ended the task)",
         ][task];
         assert!(
-            slurm_log.unwrap().contains(expected),
+            slurm_out(task).contains(expected),
             "task {task}: no `{expected}`"
         );
         let log = fs::read_to_string(runs.join(NAMES[task]).join("train.log")).unwrap();

@@ -167,20 +167,23 @@ pub fn run(study: &Study, jobs: usize, bex: &PathBuf) -> io::Result<Summary> {
                 finished.push((k, exit));
                 continue;
             }
-            let now = status::of(&study.runs[a.run]);
-            let eta = now
-                .eta_s()
-                .map(|s| format!("ETA {}", status::duration(s)))
+            // Our own child: progress from its files, no lock probe.
+            let run = &study.runs[a.run];
+            let (step, steps_per_s) = status::progress(&run.dir);
+            let eta = steps_per_s
+                .filter(|r| *r > 0.0 && r.is_finite())
+                .map(|r| status::duration(run.config.steps.saturating_sub(step) as f64 / r))
+                .map(|d| format!("ETA {d}"))
                 .unwrap_or_else(|| "ETA -".into());
-            a.bar.set_position(now.step);
+            a.bar.set_position(step);
             a.bar.set_message(format!("running, {eta}"));
-            if bars.is_hidden() && now.step != a.last_step {
+            if bars.is_hidden() && step != a.last_step {
                 eprintln!(
-                    "{}: running, step {}/{}, {eta}",
-                    study.runs[a.run].name, now.step, now.steps
+                    "{}: running, step {step}/{}, {eta}",
+                    run.name, run.config.steps
                 );
             }
-            a.last_step = now.step;
+            a.last_step = step;
         }
         for (k, exit) in finished.into_iter().rev() {
             let a = active.swap_remove(k);
@@ -252,6 +255,8 @@ fn spawn(study: &Study, i: usize, bex: &PathBuf) -> io::Result<(Child, u64)> {
         .arg("--threads")
         .arg(study.threads.to_string())
         .arg("--quiet")
+        // The error's message ends the log, not an anyhow backtrace (panics keep theirs).
+        .env("RUST_LIB_BACKTRACE", "0")
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log)

@@ -172,7 +172,7 @@ if ! command -v bex > /dev/null; then
 fi
 rm -f "$dir/{FAILED}"
 say "bex train --resume (output in $dir/{LOG})"
-bex train --runs-dir "$runs_dir" --name "$name" --resume --threads {threads} --quiet >> "$dir/{LOG}" 2>&1 &
+RUST_LIB_BACKTRACE=0 bex train --runs-dir "$runs_dir" --name "$name" --resume --threads {threads} --quiet >> "$dir/{LOG}" 2>&1 &
 child=$!
 # USR1: the wall time is near: checkpoint, then requeue. TERM: Slurm ends the task (requeue,
 # cancel); checkpoint and leave the rest to Slurm.

@@ -94,8 +94,9 @@ pub fn is_locked(dir: &Path) -> bool {
     probe != 0 && io::Error::last_os_error().raw_os_error() == Some(libc::EWOULDBLOCK)
 }
 
-/// The newest step on disk and the last row's speed.
-fn progress(dir: &Path) -> (u64, Option<f64>) {
+/// The newest step on disk and the last row's speed. Reads files only, never the lock (a probe
+/// of a run's `LOCK` at the moment its trainer takes it would make the trainer fail).
+pub fn progress(dir: &Path) -> (u64, Option<f64>) {
     let checkpoint = std::fs::read_dir(dir.join("checkpoints"))
         .into_iter()
         .flatten()
