@@ -11,7 +11,8 @@
 //! ```toml
 //! runs_dir = "runs/table1"   # relative to the study file's folder (default "runs")
 //! threads = 1                # torch threads per run (default 1)
-//! preset = "paper"           # optional, as `bex train --preset`
+//! preset = "paper"           # optional, as `bex train --preset` (each algo gets the paper's
+//!                            # steps unless `steps` is given)
 //!
 //! [base]                     # any config keys, for every run
 //! eval_episodes = 10
@@ -24,7 +25,7 @@
 //! ```
 //!
 //! `[[grid]]` (several blocks) is the union of their products; a non-list value in a block is a
-//! fixed setting of that block only (e.g. `steps` of the model-based methods). Run names are
+//! fixed setting of that block only (e.g. a `horizon` for the MVE methods alone). Run names are
 //! `<task>-<algo>-s<seed>` (as `bex train` names a run) followed by `-<key>=<value>` for every other
 //! swept key, in key order, so a name says what differs and does not depend on the file's layout.
 //!
@@ -163,6 +164,10 @@ impl Study {
         let label = |section: &str| format!("{} [{section}]", path.display());
         let config_error = |e: crate::config::ConfigError| invalid(e.to_string());
         let mut base = Config::with_preset(preset);
+        let base_steps = table
+            .get("base")
+            .and_then(|b| b.as_table())
+            .is_some_and(|b| b.contains_key("steps"));
         match table.get("base") {
             None => {}
             Some(toml::Value::Table(keys)) => {
@@ -232,6 +237,7 @@ impl Study {
                     key.to_string(),
                 )
             });
+            let steps_given = base_steps || fixed.contains_key("steps");
             let block_base = if fixed.is_empty() {
                 base.clone()
             } else {
@@ -246,12 +252,14 @@ impl Study {
                 for (key, value) in &point {
                     keys.insert(key.to_string(), (*value).clone());
                 }
-                let config = block_base
+                let mut config = block_base
                     .merge_toml(
                         &toml::to_string(&keys).unwrap_or_default(),
                         &label(&section),
                     )
                     .map_err(config_error)?;
+                // As `bex train --preset paper`: the paper's budget for the algo unless steps is set.
+                config.finish_preset(preset, steps_given || keys.contains_key("steps"));
                 let saved = toml::Table::try_from(&config).expect("Config is a TOML table");
                 let variant: Vec<String> = point
                     .iter()
@@ -504,6 +512,16 @@ mod tests {
         assert_eq!(study.runs[1].name, "HalfCheetah-v4-sac-mve-s0-hidden=64x64");
         assert_eq!(study.runs[1].config.steps, 1_200_000);
         assert_eq!(study.runs[1].config.updates_per_step, 10);
+    }
+
+    #[test]
+    fn paper_preset_gives_each_algo_the_papers_budget_unless_steps_is_set() {
+        let study = parse("preset = \"paper\"\n[grid]\nalgo = [\"sac\", \"sac-mve\"]\n").unwrap();
+        let steps: Vec<u64> = study.runs.iter().map(|r| r.config.steps).collect();
+        assert_eq!(steps, [2_000_000, 1_200_000]);
+        let study =
+            parse("preset = \"paper\"\n[base]\nsteps = 7\n[grid]\nalgo = [\"sac-mve\"]\n").unwrap();
+        assert_eq!(study.runs[0].config.steps, 7);
     }
 
     #[test]
