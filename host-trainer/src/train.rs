@@ -463,7 +463,8 @@ pub struct Options {
 pub enum Outcome {
     /// All steps done, `DONE` written; the last evaluation's mean return.
     Finished { step: u64, last_eval: Option<f64> },
-    /// Stopped by `stop_after` at this step; resume continues from the last checkpoint.
+    /// Stopped by `stop_after` or a stop request (`stop`) at this step; resume continues from the
+    /// last checkpoint.
     Stopped { step: u64 },
     /// The run had finished before (nothing was done).
     AlreadyDone,

@@ -187,6 +187,9 @@ fn pool_stopped_by_ctrl_c_then_killed_then_rerun_ends_with_the_uninterrupted_res
     // Ctrl-C: the children stop at a checkpoint and the pool says how to continue.
     let mut pool = start();
     mid_run(&runs, &[0; 4], &mut pool);
+    // From the markers alone, while the pool trains.
+    let status = bex(&["sweep", "status", study.to_str().unwrap()]);
+    assert!(text(&status).contains(" running "), "{}", text(&status));
     // SAFETY: kill(2) on the pid of our own child.
     unsafe { libc::kill(pool.id() as i32, libc::SIGINT) };
     let out = pool.wait_with_output().unwrap();
@@ -223,6 +226,12 @@ fn pool_stopped_by_ctrl_c_then_killed_then_rerun_ends_with_the_uninterrupted_res
         "{}",
         text(&status)
     );
+    // The table keeps the swept gamma apart: one row per (algo, gamma), two seeds each.
+    let table = bex(&["table", "--study", study.to_str().unwrap(), "--last", "2"]);
+    assert!(table.status.success(), "{}", text(&table));
+    for row in ["| sac gamma=0.99 |", "| sac gamma=0.9 |"] {
+        assert!(text(&table).contains(row), "{}", text(&table));
+    }
     fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -81,6 +81,7 @@ pub fn run(study: &Study, jobs: usize, bex: &PathBuf) -> io::Result<Summary> {
         summary.done,
         queue.len()
     ));
+    let width = study.runs.iter().map(|r| r.name.len()).max().unwrap_or(0);
     let mut attempts = vec![0u32; study.runs.len()];
     let mut active: Vec<Active> = Vec::new();
     let mut busy: Vec<usize> = Vec::new();
@@ -145,9 +146,11 @@ pub fn run(study: &Study, jobs: usize, bex: &PathBuf) -> io::Result<Summary> {
             let started = spawn(study, i, bex)?;
             let bar = bars.add(ProgressBar::new(run.config.steps));
             bar.set_style(
-                ProgressStyle::with_template("{prefix} [{bar:24}] {pos}/{len} {msg}")
-                    .expect("the template is valid")
-                    .progress_chars("=> "),
+                ProgressStyle::with_template(&format!(
+                    "{{prefix:{width}}} [{{bar:24}}] {{pos}}/{{len}} {{msg}}"
+                ))
+                .expect("the template is valid")
+                .progress_chars("=> "),
             );
             bar.set_prefix(run.name.clone());
             let retry = if attempts[i] > 1 { " (retry)" } else { "" };
