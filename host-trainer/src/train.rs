@@ -463,7 +463,8 @@ pub struct Options {
 pub enum Outcome {
     /// All steps done, `DONE` written; the last evaluation's mean return.
     Finished { step: u64, last_eval: Option<f64> },
-    /// Stopped by `stop_after` at this step; resume continues from the last checkpoint.
+    /// Stopped by `stop_after` or a stop request (`stop`) at this step; resume continues from the
+    /// last checkpoint.
     Stopped { step: u64 },
     /// The run had finished before (nothing was done).
     AlreadyDone,
@@ -481,6 +482,17 @@ pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
             .stop_after
             .is_some_and(|n| session.trainer.step - started_at >= n)
         {
+            session.bar.abandon();
+            return Ok(Outcome::Stopped {
+                step: session.trainer.step,
+            });
+        }
+        // A stop request (SIGTERM, SIGUSR1; see `stop`) ends the invocation at the next episode
+        // end with a checkpoint there, so nothing since the last one is lost.
+        if crate::stop::requested() && session.trainer.between_episodes() {
+            if session.trainer.step > started_at {
+                session.save_checkpoint()?;
+            }
             session.bar.abandon();
             return Ok(Outcome::Stopped {
                 step: session.trainer.step,
