@@ -538,7 +538,7 @@ mod tests {
             Normalisation::ZScore,
         ] {
             assert_eq!(
-                q_uncertainty(&[1.0, 2.0, 0.0], &[0.0, 0.0, 3.0], 1.0, norm),
+                q_uncertainty(&[1.0, 2.0, 1.5], &[0.0, 0.0, 3.0], 1.0, norm),
                 Ok(2),
                 "{norm:?}"
             );

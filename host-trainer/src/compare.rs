@@ -37,20 +37,12 @@ pub struct Run {
 }
 
 impl Run {
-    fn text(&self, key: &str) -> String {
-        match self.config.get(key) {
-            Some(toml::Value::String(s)) => s.clone(),
-            Some(v) => v.to_string(),
-            None => String::new(),
-        }
-    }
-
     pub fn task(&self) -> String {
-        self.text("task")
+        text(&self.config, "task")
     }
 
     pub fn algo(&self) -> String {
-        self.text("algo")
+        text(&self.config, "algo")
     }
 
     /// Mean of the last `last` evaluation returns.
@@ -66,8 +58,9 @@ impl Run {
     }
 }
 
-/// Reads every run under `paths` (run directories, or folders of them), sorted by directory.
-pub fn load(paths: &[PathBuf]) -> Result<Vec<Run>, CompareError> {
+/// Reads every run under `paths` (run directories, or folders of them), sorted by directory, and
+/// the directories of runs that have no evaluation yet (left out, for the caller to say so).
+pub fn load(paths: &[PathBuf]) -> Result<(Vec<Run>, Vec<PathBuf>), CompareError> {
     let mut dirs = Vec::new();
     for path in paths {
         if path.join("metrics.csv").is_file() {
@@ -91,7 +84,15 @@ pub fn load(paths: &[PathBuf]) -> Result<Vec<Run>, CompareError> {
     }
     dirs.sort();
     dirs.dedup();
-    dirs.iter().map(|dir| load_run(dir)).collect()
+    let (mut runs, mut pending) = (Vec::new(), Vec::new());
+    for dir in dirs {
+        match load_run(&dir) {
+            Ok(run) => runs.push(run),
+            Err(CompareError::NoEvaluations(dir)) => pending.push(dir),
+            Err(e) => return Err(e),
+        }
+    }
+    Ok((runs, pending))
 }
 
 fn load_run(dir: &Path) -> Result<Run, CompareError> {
@@ -149,6 +150,36 @@ impl Group {
 /// Config keys that never set a method apart (the replicate, and the budget's bookkeeping).
 const NOT_A_SETTING: [&str; 1] = ["seed"];
 
+/// For runs of one task and algo, each run's `key=value` list of the config values that differ
+/// between them (the seed aside), sorted by key.
+fn settings(configs: &[&toml::Table]) -> Vec<Vec<String>> {
+    let mut varying: Vec<&String> = configs
+        .iter()
+        .flat_map(|c| c.keys())
+        .filter(|k| !NOT_A_SETTING.contains(&k.as_str()))
+        .filter(|k| configs.iter().any(|c| c.get(*k) != configs[0].get(*k)))
+        .collect();
+    varying.sort();
+    varying.dedup();
+    configs
+        .iter()
+        .map(|c| {
+            varying
+                .iter()
+                .map(|k| format!("{k}={}", text(c, k)))
+                .collect()
+        })
+        .collect()
+}
+
+fn text(config: &toml::Table, key: &str) -> String {
+    match config.get(key) {
+        Some(toml::Value::String(s)) => s.clone(),
+        Some(v) => v.to_string(),
+        None => String::new(),
+    }
+}
+
 /// Groups runs by task, algo and every config value that differs between runs of that task and
 /// algo (the seed aside), so an ablation's settings come apart without naming them.
 pub fn groups(runs: &[Run]) -> Vec<Group> {
@@ -161,26 +192,13 @@ pub fn groups(runs: &[Run]) -> Vec<Group> {
     }
     let mut out = Vec::new();
     for ((task, algo), members) in by_method {
-        let mut varying: Vec<&String> = members[0]
-            .config
-            .keys()
-            .chain(members.iter().flat_map(|r| r.config.keys()))
-            .filter(|k| !NOT_A_SETTING.contains(&k.as_str()))
-            .filter(|k| {
-                members
-                    .iter()
-                    .any(|r| r.config.get(*k) != members[0].config.get(*k))
-            })
-            .collect();
-        varying.sort();
-        varying.dedup();
+        let configs: Vec<&toml::Table> = members.iter().map(|r| &r.config).collect();
         let mut by_settings: BTreeMap<Vec<String>, Vec<Run>> = BTreeMap::new();
-        for run in members {
-            let settings = varying
-                .iter()
-                .map(|k| format!("{k}={}", run.text(k)))
-                .collect();
-            by_settings.entry(settings).or_default().push(run.clone());
+        for (run, settings) in members.iter().zip(settings(&configs)) {
+            by_settings
+                .entry(settings)
+                .or_default()
+                .push((*run).clone());
         }
         for (settings, runs) in by_settings {
             out.push(Group {
@@ -192,6 +210,43 @@ pub fn groups(runs: &[Run]) -> Vec<Group> {
         }
     }
     out
+}
+
+/// Appends to each curve's method the config values that set its run apart from the other runs of
+/// its task and algo (`sac-be draws=1`), as [`groups`] splits them, so `bex table` and `bex plot`
+/// never average different settings together.
+pub fn label_settings(curves: &mut [crate::plot::RunCurve]) -> Result<(), CompareError> {
+    let mut configs = Vec::with_capacity(curves.len());
+    for curve in curves.iter() {
+        let path = curve.dir.join("config.toml");
+        let text = std::fs::read_to_string(&path).map_err(|source| CompareError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let table: toml::Table =
+            text.parse()
+                .map_err(|e: toml::de::Error| CompareError::Malformed {
+                    path: path.clone(),
+                    reason: e.message().to_string(),
+                })?;
+        configs.push(table);
+    }
+    let mut by_method: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
+    for (i, curve) in curves.iter().enumerate() {
+        by_method
+            .entry((curve.task.clone(), curve.algo.clone()))
+            .or_default()
+            .push(i);
+    }
+    for members in by_method.values() {
+        let tables: Vec<&toml::Table> = members.iter().map(|&i| &configs[i]).collect();
+        for (&i, settings) in members.iter().zip(settings(&tables)) {
+            if !settings.is_empty() {
+                curves[i].algo = format!("{} {}", curves[i].algo, settings.join(" "));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Mean and sample standard deviation (divisor n - 1; 0 for a single value).

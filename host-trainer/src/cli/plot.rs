@@ -19,7 +19,11 @@ pub struct Args {
 pub fn run(args: Args) -> Result<()> {
     let runs = match &args.study {
         Some(study) => crate::sweep::curves(&crate::sweep::Study::load(study)?)?,
-        None => plot::load_runs(&args.runs)?,
+        None => {
+            let mut runs = plot::load_runs(&args.runs)?;
+            crate::compare::label_settings(&mut runs)?;
+            runs
+        }
     };
     plot::plot(&runs, &args.out)?;
     let groups = plot::group_curves(&runs);

@@ -29,7 +29,11 @@ pub fn run(args: Args) -> Result<()> {
     }
     let runs = match &args.study {
         Some(study) => crate::sweep::curves(&crate::sweep::Study::load(study)?)?,
-        None => plot::load_runs(&args.runs)?,
+        None => {
+            let mut runs = plot::load_runs(&args.runs)?;
+            crate::compare::label_settings(&mut runs)?;
+            runs
+        }
     };
     let cells = table::cells(&runs, args.last)?;
     print!("{}", table::markdown(&cells, args.rows));
