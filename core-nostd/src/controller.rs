@@ -181,6 +181,22 @@ pub struct Controller<
 /// members 8, candidates 128, actions 16. Several tens of KiB: box it or keep it off small stacks.
 pub type HostController<'m> = Controller<'m, 128, 256, 8, 128, 16>;
 
+/// The capacities of a controller type: its const parameters, as values (what a model may need at
+/// most to run on it).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Capacities {
+    /// `OBS`: largest observation dimension.
+    pub obs: usize,
+    /// `HIDDEN`: widest hidden layer.
+    pub hidden: usize,
+    /// `MEMBERS`: most ensemble members.
+    pub members: usize,
+    /// `CANDIDATES`: most candidates N.
+    pub candidates: usize,
+    /// `ACTIONS`: largest action dimension.
+    pub actions: usize,
+}
+
 fn fits(what: &'static str, needed: usize, capacity: usize) -> Result<(), Error> {
     if needed <= capacity {
         Ok(())
@@ -202,6 +218,15 @@ impl<
     const ACTIONS: usize,
 > Controller<'m, OBS, HIDDEN, MEMBERS, CANDIDATES, ACTIONS>
 {
+    /// This type's capacities (`HostController::CAPACITIES` is what `bex export` measures on).
+    pub const CAPACITIES: Capacities = Capacities {
+        obs: OBS,
+        hidden: HIDDEN,
+        members: MEMBERS,
+        candidates: CANDIDATES,
+        actions: ACTIONS,
+    };
+
     /// A controller for `model`, its PRNG seeded with `seed`. Fails when the model exceeds a capacity.
     pub fn new(model: Model<'m>, seed: u64) -> Result<Self, Error> {
         fits("OBS", model.obs_dim(), OBS)?;

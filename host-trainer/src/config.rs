@@ -23,6 +23,12 @@ pub enum ConfigError {
         value: String,
         expected: &'static str,
     },
+    #[error("`{key}` = {value}: {source}")]
+    Selection {
+        key: &'static str,
+        value: String,
+        source: bex_core::SelectError,
+    },
 }
 
 /// The six methods of the paper's Table 1.
@@ -115,13 +121,32 @@ pub enum Normalisation {
 }
 
 // The command line's spelling of the core's selection types (bex-core cannot derive clap's
-// ValueEnum); every trainer and exporter path converts through these two impls.
+// ValueEnum); every trainer and exporter path converts through these impls, one per direction.
 impl From<Normalisation> for bex_core::Normalisation {
     fn from(n: Normalisation) -> Self {
         match n {
             Normalisation::MinMax => bex_core::Normalisation::MinMax,
             Normalisation::ZScore => bex_core::Normalisation::ZScore,
             Normalisation::None => bex_core::Normalisation::None,
+        }
+    }
+}
+
+impl From<bex_core::Normalisation> for Normalisation {
+    fn from(n: bex_core::Normalisation) -> Self {
+        match n {
+            bex_core::Normalisation::MinMax => Normalisation::MinMax,
+            bex_core::Normalisation::ZScore => Normalisation::ZScore,
+            bex_core::Normalisation::None => Normalisation::None,
+        }
+    }
+}
+
+impl From<bex_core::SelectionRule> for Selection {
+    fn from(s: bex_core::SelectionRule) -> Self {
+        match s {
+            bex_core::SelectionRule::Paper => Selection::Paper,
+            bex_core::SelectionRule::Authors => Selection::Authors,
         }
     }
 }
@@ -236,20 +261,33 @@ impl<'de> Deserialize<'de> for TargetEntropy {
     }
 }
 
-/// Declares `Config` (serde), its `Default`, and `Overrides` (clap, every field optional) from one
-/// list, so a TOML key and a flag exist for every field.
+/// Declares `Config` (serde), its `Default`, `Overrides` (clap, every field optional) and the
+/// selection parameters' own flag group `SelectionArgs` (flattened into `Overrides` and into
+/// `bex export`) from one list, so a TOML key and a flag exist for every field.
 macro_rules! config_fields {
-    ($( $(#[doc = $doc:literal])+ $field:ident : $ty:ty = $default:expr, )+) => {
+    (
+        $( $(#[doc = $doc:literal])+ $field:ident : $ty:ty = $default:expr, )+
+        selection {
+            $( $(#[doc = $sdoc:literal])+ $sfield:ident : $sty:ty = $sdefault:expr, )+
+        }
+        $( $(#[doc = $adoc:literal])+ $afield:ident : $aty:ty = $adefault:expr, )+
+    ) => {
         /// Every hyper-parameter of a run. A run is a pure function of this struct.
         #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
         #[serde(deny_unknown_fields)]
         pub struct Config {
             $( $(#[doc = $doc])+ pub $field: $ty, )+
+            $( $(#[doc = $sdoc])+ pub $sfield: $sty, )+
+            $( $(#[doc = $adoc])+ pub $afield: $aty, )+
         }
 
         impl Default for Config {
             fn default() -> Self {
-                Self { $( $field: $default, )+ }
+                Self {
+                    $( $field: $default, )+
+                    $( $sfield: $sdefault, )+
+                    $( $afield: $adefault, )+
+                }
             }
         }
 
@@ -257,24 +295,50 @@ macro_rules! config_fields {
         #[derive(clap::Args, Clone, Debug, Default)]
         pub struct Overrides {
             $( $(#[doc = $doc])+ #[arg(long, help_heading = "Config (also TOML keys)")] pub $field: Option<$ty>, )+
+            $( $(#[doc = $adoc])+ #[arg(long, help_heading = "Config (also TOML keys)")] pub $afield: Option<$aty>, )+
+            #[command(flatten)]
+            pub selection: SelectionArgs,
         }
 
         impl Overrides {
             /// Writes every given flag into `config`.
             pub fn apply(self, config: &mut Config) {
                 $( if let Some(value) = self.$field { config.$field = value; } )+
+                $( if let Some(value) = self.$afield { config.$afield = value; } )+
+                self.selection.apply(config);
             }
 
             /// Whether no flag was given.
             pub fn is_empty(&self) -> bool {
-                true $( && self.$field.is_none() )+
+                true $( && self.$field.is_none() )+ $( && self.$afield.is_none() )+
+                    && self.selection.is_empty()
+            }
+        }
+
+        /// The selection parameters' flags, one per `Config` key of bounded selection: `bex train`
+        /// and `bex export` flatten this one group (in `export`, a given flag overrides the run's).
+        #[derive(clap::Args, Clone, Debug, Default)]
+        #[command(next_help_heading = "Selection (also TOML keys)")]
+        pub struct SelectionArgs {
+            $( $(#[doc = $sdoc])+ #[arg(long)] pub $sfield: Option<$sty>, )+
+        }
+
+        impl SelectionArgs {
+            /// Writes every given flag into `config`.
+            pub fn apply(self, config: &mut Config) {
+                $( if let Some(value) = self.$sfield { config.$sfield = value; } )+
+            }
+
+            /// Whether no flag was given.
+            pub fn is_empty(&self) -> bool {
+                true $( && self.$sfield.is_none() )+
             }
         }
     };
 }
 
 config_fields! {
-    /// Gymnasium task id, e.g. HalfCheetah-v4 (`bex_tasks`' list).
+    /// Gymnasium task id, e.g. HalfCheetah-v4 (one of `bex_tasks::ids()`).
     task: String = "HalfCheetah-v4".to_string(),
     /// Method: sac, sac-be, sac-qu, sac-mve, sac-mve-be, sac-mve-qu.
     algo: Algo = Algo::Sac,
@@ -326,6 +390,7 @@ config_fields! {
     model_updates_per_step: usize = 1,
     /// Environment steps between refreshes of the ensemble's normalisation statistics from replay.
     normaliser_refresh_every: u64 = 1_000,
+    selection {
     /// Action candidates sampled from the policy per step, N (the paper: 100).
     candidates: usize = 100,
     /// Draws from the Gibbs distribution, S (the paper names it, gives no value; ours, see docs/results.md; large S stays near SAC).
@@ -338,6 +403,7 @@ config_fields! {
     selection: Selection = Selection::Paper,
     /// Weight b of the uncertainty softmax in the authors' rule.
     mix: f64 = 0.5,
+    }
     /// Weight beta of the uncertainty in QU's argmax of Q~ + beta * u~ (no published value).
     qu_beta: f64 = 1.0,
     /// Normalisation of Q and of u over the candidates before QU adds them (ours: z-score; none = raw Q + beta u, which is argmax Q).
@@ -582,33 +648,77 @@ impl Config {
             self.normaliser_refresh_every,
             "at least 1",
         )?;
-        check(
-            self.candidates >= 1 && self.candidates <= 1024,
-            "candidates",
-            self.candidates,
-            "in [1, 1024]",
-        )?;
-        check(
-            (1..=u16::MAX as usize).contains(&self.draws),
-            "draws",
-            self.draws,
-            "in [1, 65535]",
-        )?;
-        check(
-            self.gibbs_temperature > 0.0 && self.gibbs_temperature.is_finite(),
-            "gibbs_temperature",
-            self.gibbs_temperature,
-            "> 0",
-        )?;
-        check(
-            (0.0..=1.0).contains(&self.mix),
-            "mix",
-            self.mix,
-            "in [0, 1]",
-        )?;
+        self.validate_selection()?;
         check(self.qu_beta.is_finite(), "qu_beta", self.qu_beta, "finite")?;
         check(self.horizon >= 1, "horizon", self.horizon, "at least 1")?;
         Ok(())
+    }
+}
+
+/// The selection parameters: `Config`'s keys in the core's types, validated by the core.
+impl Config {
+    /// The selection keys checked where the robot checks them ([`bex_core::SelectionParams::validate`]),
+    /// after the conversion to its integer widths.
+    pub fn validate_selection(&self) -> Result<(), ConfigError> {
+        let out_of_range = |key, value: String, expected| ConfigError::OutOfRange {
+            key,
+            value,
+            expected,
+        };
+        for (key, value) in [("candidates", self.candidates), ("draws", self.draws)] {
+            if !(1..=usize::from(u16::MAX)).contains(&value) {
+                return Err(out_of_range(key, value.to_string(), "in [1, 65535]"));
+            }
+        }
+        self.selection_params().validate().map_err(|e| {
+            let (key, value) = match e {
+                bex_core::SelectError::Mix => ("mix", self.mix.to_string()),
+                bex_core::SelectError::NoDraws => ("draws", self.draws.to_string()),
+                bex_core::SelectError::NoCandidates => ("candidates", self.candidates.to_string()),
+                _ => ("gibbs_temperature", self.gibbs_temperature.to_string()),
+            };
+            ConfigError::Selection {
+                key,
+                value,
+                source: e,
+            }
+        })
+    }
+
+    /// Bounded exploration's selection parameters, as core-nostd (and the weights file) take them.
+    pub fn selection_params(&self) -> bex_core::SelectionParams {
+        bex_core::SelectionParams {
+            candidates: self.candidates as u16,
+            draws: self.draws as u16,
+            temperature: self.gibbs_temperature as f32,
+            normalisation: self.normalisation.into(),
+            rule: self.selection.into(),
+            mix: self.mix as f32,
+        }
+    }
+
+    /// Sets the selection keys to `params` (widening each value exactly).
+    pub fn set_selection_params(&mut self, params: bex_core::SelectionParams) {
+        self.candidates = usize::from(params.candidates);
+        self.draws = usize::from(params.draws);
+        self.gibbs_temperature = f64::from(params.temperature);
+        self.normalisation = params.normalisation.into();
+        self.selection = params.rule.into();
+        self.mix = f64::from(params.mix);
+    }
+}
+
+impl SelectionArgs {
+    /// `base` (a run's stored parameters) with every given flag applied, validated.
+    pub fn over(
+        &self,
+        base: bex_core::SelectionParams,
+    ) -> Result<bex_core::SelectionParams, ConfigError> {
+        let mut config = Config::default();
+        config.set_selection_params(base);
+        self.clone().apply(&mut config);
+        config.validate_selection()?;
+        Ok(config.selection_params())
     }
 }
 
@@ -628,18 +738,6 @@ impl Config {
             lr: self.model_learning_rate,
             batch_size: self.model_batch_size,
             ..WorldModelConfig::default()
-        }
-    }
-
-    /// Bounded exploration's selection parameters, as core-nostd (and the weights file) take them.
-    pub fn selection_params(&self) -> bex_core::SelectionParams {
-        bex_core::SelectionParams {
-            candidates: self.candidates as u16,
-            draws: self.draws as u16,
-            temperature: self.gibbs_temperature as f32,
-            normalisation: self.normalisation.into(),
-            rule: self.selection.into(),
-            mix: self.mix as f32,
         }
     }
 
@@ -798,6 +896,53 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn selection_values_are_checked_by_the_core_and_named_by_key() {
+        let c = Config {
+            gibbs_temperature: 0.0,
+            ..Config::default()
+        };
+        let message = c.validate().unwrap_err().to_string();
+        assert!(message.starts_with("`gibbs_temperature` = 0:"), "{message}");
+        let c = Config {
+            candidates: 70_000,
+            ..Config::default()
+        };
+        assert!(matches!(
+            c.validate(),
+            Err(ConfigError::OutOfRange {
+                key: "candidates",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn selection_flags_override_stored_parameters_exactly() {
+        let base = bex_core::SelectionParams {
+            temperature: 0.3,
+            ..bex_core::SelectionParams::default()
+        };
+        assert_eq!(SelectionArgs::default().over(base).unwrap(), base);
+        let args = SelectionArgs {
+            draws: Some(9),
+            mix: Some(0.25),
+            ..SelectionArgs::default()
+        };
+        let p = args.over(base).unwrap();
+        assert_eq!((p.draws, p.mix, p.temperature), (9, 0.25, 0.3));
+        let bad = SelectionArgs {
+            mix: Some(2.0),
+            ..SelectionArgs::default()
+        };
+        assert!(
+            bad.over(base)
+                .unwrap_err()
+                .to_string()
+                .contains("`mix` = 2")
+        );
     }
 
     #[test]

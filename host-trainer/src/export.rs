@@ -9,12 +9,15 @@
 //! ([`write_atomic`]). Beside the weights file it hands over the float actor it was quantised from
 //! ([`FloatPolicy`], the `.bexf` file), so the comparison needs no trainer.
 
+use crate::config::{Config, SelectionArgs};
+use crate::tasks::TaskInfo;
 use crate::world_model::ExportedEnsemble;
 use bex_core::export::{
     ActionError, BuildError, FloatActor, FloatPolicy, ModelSpec, QuantReport, build,
     compare_actions,
 };
-use bex_core::{Model, Normalisation, Rng, SelectionParams, SelectionRule};
+use bex_core::weights::MAX_HIDDEN_LAYERS;
+use bex_core::{HostController, Model, Rng, SelectionParams};
 use serde::Serialize;
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -47,6 +50,9 @@ pub enum ExportError {
     /// The calibration file could not be read or parsed.
     #[error("calibration file {}: {message}", path.display())]
     Calibration { path: PathBuf, message: String },
+    /// A selection override is out of range.
+    #[error(transparent)]
+    Selection(#[from] crate::config::ConfigError),
     /// The quantizer refused the networks.
     #[error("cannot quantise the model: {0}")]
     Build(#[from] BuildError),
@@ -59,37 +65,6 @@ pub enum ExportError {
         path: PathBuf,
         source: std::io::Error,
     },
-}
-
-/// The selection parameters an export stores: the run's, each overridable.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct SelectionOverrides {
-    /// `N`, candidates per tick.
-    pub candidates: Option<u16>,
-    /// `S`, Gibbs draws.
-    pub draws: Option<u16>,
-    /// `T`, Gibbs temperature.
-    pub temperature: Option<f32>,
-    /// Normalisation of the uncertainties over the candidates.
-    pub normalisation: Option<Normalisation>,
-    /// Paper or authors' rule.
-    pub rule: Option<SelectionRule>,
-    /// `b` of the authors' rule.
-    pub mix: Option<f32>,
-}
-
-impl SelectionOverrides {
-    /// `base` with every given override applied.
-    pub fn apply(&self, base: SelectionParams) -> SelectionParams {
-        SelectionParams {
-            candidates: self.candidates.unwrap_or(base.candidates),
-            draws: self.draws.unwrap_or(base.draws),
-            temperature: self.temperature.unwrap_or(base.temperature),
-            normalisation: self.normalisation.unwrap_or(base.normalisation),
-            rule: self.rule.unwrap_or(base.rule),
-            mix: self.mix.unwrap_or(base.mix),
-        }
-    }
 }
 
 /// A target's const-generic capacities (`bex_core::Controller<'_, OBS, HIDDEN, MEMBERS,
@@ -118,28 +93,35 @@ impl Capacities {
         } else {
             0
         };
-        let needs = [
-            ("OBS", self.obs, model.obs_dim()),
-            ("HIDDEN", self.hidden, model.max_hidden()),
-            ("MEMBERS", self.members, model.members()),
-            ("CANDIDATES", self.candidates, candidates),
-            ("ACTIONS", self.actions, model.action_dim()),
-            ("bytes", self.bytes, file_bytes),
-        ];
-        let over: Vec<String> = needs
-            .iter()
-            .filter_map(|&(what, cap, need)| match cap {
-                Some(cap) if need > cap => {
-                    Some(format!("{what} needs {need}, the target holds {cap}"))
-                }
-                _ => None,
-            })
-            .collect();
-        if over.is_empty() {
-            Ok(())
-        } else {
-            Err(over.join("; "))
-        }
+        within(
+            &[
+                ("OBS", model.obs_dim(), self.obs),
+                ("HIDDEN", model.max_hidden(), self.hidden),
+                ("MEMBERS", model.members(), self.members),
+                ("CANDIDATES", candidates, self.candidates),
+                ("ACTIONS", model.action_dim(), self.actions),
+                ("bytes", file_bytes, self.bytes),
+            ],
+            "the target holds",
+        )
+    }
+}
+
+/// Every `(what, need, limit)` whose need exceeds its limit (`None`: not checked), as one
+/// sentence; `Ok` when all fit. The one comparison behind [`Capacities::check`] and
+/// [`check_exportable`].
+fn within(needs: &[(&str, usize, Option<usize>)], holder: &str) -> Result<(), String> {
+    let over: Vec<String> = needs
+        .iter()
+        .filter_map(|&(what, need, limit)| match limit {
+            Some(limit) if need > limit => Some(format!("{what} needs {need}, {holder} {limit}")),
+            _ => None,
+        })
+        .collect();
+    if over.is_empty() {
+        Ok(())
+    } else {
+        Err(over.join("; "))
     }
 }
 
@@ -182,45 +164,11 @@ pub struct Exported {
     /// Each member's hidden widths.
     pub ensemble_hidden: Vec<usize>,
     /// Selection parameters stored.
-    pub selection: SelectionSummary,
+    pub selection: SelectionParams,
     /// Per-layer and action error on the calibration states (from the quantizer).
     pub calibration: QuantReport,
     /// Quantised vs float deterministic action on states the calibration did not see.
     pub held_out: ActionError,
-}
-
-/// The selection parameters, as the report shows them.
-#[derive(Clone, Copy, Debug, Serialize)]
-pub struct SelectionSummary {
-    /// N.
-    pub candidates: u16,
-    /// S.
-    pub draws: u16,
-    /// T.
-    pub temperature: f32,
-    /// Normalisation.
-    pub normalisation: &'static str,
-    /// Rule.
-    pub rule: &'static str,
-}
-
-impl From<SelectionParams> for SelectionSummary {
-    fn from(p: SelectionParams) -> Self {
-        Self {
-            candidates: p.candidates,
-            draws: p.draws,
-            temperature: p.temperature,
-            normalisation: match p.normalisation {
-                Normalisation::MinMax => "min-max",
-                Normalisation::ZScore => "z-score",
-                Normalisation::None => "none",
-            },
-            rule: match p.rule {
-                SelectionRule::Paper => "paper",
-                SelectionRule::Authors => "authors",
-            },
-        }
-    }
 }
 
 /// Options of one export.
@@ -231,10 +179,58 @@ pub struct ExportOptions {
     pub calibration: Option<Vec<f32>>,
     /// Leave the ensemble out (deterministic deployment, `Mode::Mean` only).
     pub actor_only: bool,
-    /// Overrides of the run's selection parameters.
-    pub selection: SelectionOverrides,
+    /// Overrides of the run's selection parameters (the flags `bex train` takes too).
+    pub selection: SelectionArgs,
     /// The target's capacities to check.
     pub capacities: Capacities,
+}
+
+/// Whether a run of `config` on the task `info` will export: its networks within the weights
+/// format ([`MAX_HIDDEN_LAYERS`], and widths, members and candidates within the host controller
+/// `bex export` measures every file on, [`HostController`]'s `CAPACITIES`). `Err` names every limit
+/// the run exceeds; `bex train` says so at start.
+pub fn check_exportable(config: &Config, info: &TaskInfo) -> Result<(), String> {
+    let cap = HostController::CAPACITIES;
+    let widest = |layers: &[usize]| layers.iter().copied().max().unwrap_or(0);
+    let mut needs = vec![
+        ("OBS (observation values)", info.obs_dim, cap.obs),
+        ("ACTIONS (action values)", info.action_dim, cap.actions),
+        (
+            "HIDDEN (the actor's widest layer)",
+            widest(&config.hidden.0),
+            cap.hidden,
+        ),
+        (
+            "the actor's hidden layers",
+            config.hidden.0.len(),
+            MAX_HIDDEN_LAYERS,
+        ),
+    ];
+    if config.algo.uses_model() {
+        needs.extend([
+            ("MEMBERS (`members`)", config.members, cap.members),
+            (
+                "CANDIDATES (`candidates`)",
+                config.candidates,
+                cap.candidates,
+            ),
+            (
+                "HIDDEN (a world model's widest layer)",
+                widest(&config.model_hidden.0),
+                cap.hidden,
+            ),
+            (
+                "a world model's hidden layers",
+                config.model_hidden.0.len(),
+                MAX_HIDDEN_LAYERS,
+            ),
+        ]);
+    }
+    let needs: Vec<_> = needs
+        .into_iter()
+        .map(|(what, need, limit)| (what, need, Some(limit)))
+        .collect();
+    within(&needs, "at most")
 }
 
 /// The parts of the run in `dir` (its latest checkpoint, or `checkpoint`): the actor, the
@@ -288,7 +284,7 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         Some(e) => (e.delta_mean.clone(), e.delta_std.clone()),
         None => (vec![0.0; d], vec![1.0; d]),
     };
-    let selection = options.selection.apply(parts.selection);
+    let selection = options.selection.over(parts.selection)?;
     let spec = ModelSpec {
         task: info.id,
         obs_dim: d,
@@ -328,7 +324,7 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         actor_hidden,
         members,
         ensemble_hidden,
-        selection: selection.into(),
+        selection,
         calibration: built.report,
         held_out,
         bytes: built.bytes,
@@ -438,6 +434,14 @@ pub fn read_calibration(path: &Path, obs_dim: usize) -> Result<Vec<f32>, ExportE
     Ok(rows)
 }
 
+/// How the command line spells `value`.
+fn flag_value(value: impl clap::ValueEnum) -> String {
+    value
+        .to_possible_value()
+        .map(|v| v.get_name().to_owned())
+        .unwrap_or_default()
+}
+
 impl fmt::Display for Exported {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let widths = |w: &[usize]| {
@@ -465,8 +469,8 @@ impl fmt::Display for Exported {
                 s.candidates,
                 s.draws,
                 s.temperature,
-                s.normalisation,
-                s.rule
+                flag_value(crate::config::Normalisation::from(s.normalisation)),
+                flag_value(crate::config::Selection::from(s.rule)),
             )?;
         } else {
             writeln!(f, "actor only (Mode::Mean)")?;
@@ -514,9 +518,9 @@ mod tests {
     #[test]
     fn exported_file_reads_back_with_the_tasks_bounds_and_overrides() {
         let options = ExportOptions {
-            selection: SelectionOverrides {
+            selection: SelectionArgs {
                 draws: Some(9),
-                ..SelectionOverrides::default()
+                ..SelectionArgs::default()
             },
             ..ExportOptions::default()
         };
@@ -593,6 +597,40 @@ mod tests {
                 && message.contains("bytes needs"),
             "{message}"
         );
+    }
+
+    #[test]
+    fn the_default_run_exports_and_256_candidates_do_not() {
+        let info = crate::tasks::make("Hopper-v4").unwrap().info().clone();
+        let config = Config {
+            algo: crate::config::Algo::SacBe,
+            ..Config::default()
+        };
+        check_exportable(&config, &info).unwrap();
+        let config = Config {
+            candidates: 256,
+            model_hidden: crate::config::Layers(vec![512; 7]),
+            ..config
+        };
+        let why = check_exportable(&config, &info).unwrap_err();
+        assert!(
+            why.contains("CANDIDATES (`candidates`) needs 256, at most 128"),
+            "{why}"
+        );
+        assert!(
+            why.contains("a world model's hidden layers needs 7, at most 6"),
+            "{why}"
+        );
+        assert!(
+            why.contains("HIDDEN (a world model's widest layer) needs 512, at most 256"),
+            "{why}"
+        );
+        // Plain SAC exports the actor only: candidates do not matter.
+        let sac = Config {
+            algo: crate::config::Algo::Sac,
+            ..config
+        };
+        check_exportable(&sac, &info).unwrap();
     }
 
     #[test]

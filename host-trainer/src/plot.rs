@@ -8,7 +8,6 @@
 //! skipped) and never writes into a run directory; the image is written atomically.
 use std::collections::BTreeMap;
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -285,40 +284,36 @@ pub fn plot(runs: &[RunCurve], out: &Path) -> Result<(), CurvesError> {
         reason,
     };
 
-    let dir = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    // Same folder (so the rename is atomic), same extension (the PNG encoder picks the format by it).
-    let tmp = dir.join(format!(
-        ".{name}.{}.tmp.{}",
-        std::process::id(),
-        format.as_deref().unwrap_or("")
-    ));
-    if format.as_deref() == Some("svg") {
-        let mut svg = String::new();
-        {
-            let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
-            draw(&root, &tasks, &groups, (rows, cols)).map_err(draw_error)?;
-            root.present().map_err(|e| draw_error(e.to_string()))?;
+    // The temporary file keeps the extension: the bitmap encoder picks the format by it.
+    let mut drawing = None;
+    let written = bex_core::export::replace_atomic(out, |tmp| {
+        let drawn = if format.as_deref() == Some("svg") {
+            let mut svg = String::new();
+            let drawn = {
+                let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+                draw(&root, &tasks, &groups, (rows, cols))
+                    .and_then(|()| root.present().map_err(|e| e.to_string()))
+            };
+            drawn.map(|()| Some(svg))
+        } else {
+            let root = BitMapBackend::new(tmp, size).into_drawing_area();
+            draw(&root, &tasks, &groups, (rows, cols))
+                .and_then(|()| root.present().map_err(|e| e.to_string()))
+                .map(|()| None)
+        };
+        match drawn {
+            Ok(Some(svg)) => fs::write(tmp, svg),
+            Ok(None) => Ok(()),
+            Err(reason) => {
+                drawing = Some(reason);
+                Err(std::io::Error::other("drawing failed"))
+            }
         }
-        write_file(&tmp, svg.as_bytes())?;
-    } else {
-        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
-        draw(&root, &tasks, &groups, (rows, cols)).map_err(draw_error)?;
-        root.present().map_err(|e| draw_error(e.to_string()))?;
-        fs::File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(|source| CurvesError::Io {
-                path: tmp.clone(),
-                source,
-            })?;
+    });
+    if let Some(reason) = drawing {
+        return Err(draw_error(reason));
     }
-    fs::rename(&tmp, out).map_err(|source| CurvesError::Io {
+    written.map_err(|source| CurvesError::Io {
         path: out.to_path_buf(),
         source,
     })
@@ -433,26 +428,9 @@ fn register_font() -> Result<(), CurvesError> {
         .map_err(CurvesError::Font)
 }
 
-/// Writes `bytes` to `path` and fsyncs it.
-pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CurvesError> {
-    let io = |source| CurvesError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut file = fs::File::create(path).map_err(io)?;
-    file.write_all(bytes).map_err(io)?;
-    file.sync_all().map_err(io)
-}
-
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, fsync, rename.
+/// Writes `bytes` to `path` atomically ([`bex_core::export::write_atomic`]).
 pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CurvesError> {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
-    write_file(&tmp, bytes)?;
-    fs::rename(&tmp, path).map_err(|source| CurvesError::Io {
+    bex_core::export::write_atomic(path, bytes).map_err(|source| CurvesError::Io {
         path: path.to_path_buf(),
         source,
     })

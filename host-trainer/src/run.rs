@@ -8,7 +8,7 @@
 //!
 //! This module owns the layout, atomic writes and checkpoint files; it never trains.
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, Write};
+use std::io;
 use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 
@@ -51,32 +51,10 @@ fn io_at(path: &Path) -> impl FnOnce(io::Error) -> RunError + '_ {
     }
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename.
+/// Writes `bytes` to `path` atomically ([`bex_core::export::write_atomic`]: temporary file,
+/// fsync, rename, folder fsync).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
-    let tmp = temporary_sibling(path);
-    let mut file = File::create(&tmp).map_err(io_at(&tmp))?;
-    file.write_all(bytes).map_err(io_at(&tmp))?;
-    file.sync_all().map_err(io_at(&tmp))?;
-    commit(&tmp, path)
-}
-
-fn temporary_sibling(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
-}
-
-/// Renames a fully written, fsynced temporary file into place and fsyncs the directory.
-fn commit(tmp: &Path, path: &Path) -> Result<(), RunError> {
-    fs::rename(tmp, path).map_err(io_at(path))?;
-    if let Some(dir) = path.parent() {
-        File::open(dir)
-            .and_then(|d| d.sync_all())
-            .map_err(io_at(dir))?;
-    }
-    Ok(())
+    bex_core::export::write_atomic(path, bytes).map_err(io_at(path))
 }
 
 /// An open run directory whose lock this process holds.
@@ -184,15 +162,7 @@ impl RunDir {
         tensors: &[(String, Tensor)],
     ) -> Result<PathBuf, RunError> {
         let path = self.checkpoint_path(step);
-        let tmp = temporary_sibling(&path);
-        Tensor::save_multi(tensors, &tmp).map_err(|e| RunError::Io {
-            path: tmp.clone(),
-            source: io::Error::other(e.to_string()),
-        })?;
-        File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(io_at(&tmp))?;
-        commit(&tmp, &path)?;
+        save_tensors(tensors, &path)?;
         // Older checkpoints and their ensemble files; the new pair stays.
         let keep = [path.clone(), self.model_checkpoint_path(step)];
         let folder = self.path.join("checkpoints");
@@ -204,6 +174,14 @@ impl RunDir {
         }
         Ok(path)
     }
+}
+
+/// Saves named tensors (libtorch's format) atomically to `path`.
+pub fn save_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<(), RunError> {
+    bex_core::export::replace_atomic(path, |tmp| {
+        Tensor::save_multi(tensors, tmp).map_err(|e| io::Error::other(e.to_string()))
+    })
+    .map_err(io_at(path))
 }
 
 fn model_checkpoint_path(dir: &Path, step: u64) -> PathBuf {

@@ -11,7 +11,6 @@
 //!
 //! Must never: choose actions (that is `exploration`), read the replay buffer (the caller passes
 //! tensors, one bootstrap minibatch per member), or know about SAC's networks.
-use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -568,22 +567,17 @@ impl Ensemble {
         })
     }
 
-    /// Writes weights, normaliser and optimiser state to `path` atomically (temporary file in the
-    /// same folder, fsync, rename), so a crash leaves either the old checkpoint or the new one.
+    /// Writes weights, normaliser and optimiser state to `path` atomically
+    /// ([`bex_core::export::replace_atomic`]), so a crash leaves either the old checkpoint or the new one.
     pub fn save(&self, path: &Path) -> Result<(), WorldModelError> {
-        let tmp = temporary_sibling(path);
         let named = self.named_tensors();
-        Tensor::save_multi(&named, &tmp)?;
-        let io = |source| WorldModelError::Io {
+        bex_core::export::replace_atomic(path, |tmp| {
+            Tensor::save_multi(&named, tmp).map_err(|e| std::io::Error::other(e.to_string()))
+        })
+        .map_err(|source| WorldModelError::Io {
             path: path.to_path_buf(),
             source,
-        };
-        File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
-        fs::rename(&tmp, path).map_err(io)?;
-        if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            File::open(dir).and_then(|f| f.sync_all()).map_err(io)?;
-        }
-        Ok(())
+        })
     }
 
     /// Restores a checkpoint written by `save` from an ensemble built with the same dimensions and
@@ -737,18 +731,10 @@ fn to_vec(t: &Tensor) -> Result<Vec<f32>, WorldModelError> {
     )?)
 }
 
-fn temporary_sibling(path: &Path) -> PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
-    name.push(".tmp");
-    path.with_file_name(name)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fs;
 
     const D: i64 = 3;
     const A: i64 = 2;

@@ -1,8 +1,7 @@
 //! `bex export`: a trained run -> one int8 weights file for the robot, and its quantisation report.
-use crate::config::{Normalisation, Selection};
+use crate::config::SelectionArgs;
 use crate::export::{
-    Capacities, ExportOptions, SelectionOverrides, export, float_policy_path, read_calibration,
-    write_atomic,
+    Capacities, ExportOptions, export, float_policy_path, read_calibration, write_atomic,
 };
 use anyhow::{Context, Result};
 use std::path::PathBuf;
@@ -26,24 +25,9 @@ pub struct Args {
     /// Export only the actor: deterministic deployment (Mode::Mean), the smallest file.
     #[arg(long)]
     pub actor_only: bool,
-    /// N, candidates per tick in bounded mode (default: the run's).
-    #[arg(long)]
-    pub candidates: Option<u16>,
-    /// S, Gibbs draws (default: the run's).
-    #[arg(long)]
-    pub draws: Option<u16>,
-    /// T, Gibbs temperature (default: the run's).
-    #[arg(long)]
-    pub temperature: Option<f32>,
-    /// Normalisation of the uncertainties over candidates (default: the run's).
-    #[arg(long, value_enum)]
-    pub normalisation: Option<Normalisation>,
-    /// Selection rule (default: the run's).
-    #[arg(long, value_enum)]
-    pub selection: Option<Selection>,
-    /// b of the authors' rule (default: the run's).
-    #[arg(long)]
-    pub mix: Option<f32>,
+    /// Selection parameters stored in the file (each defaults to the run's).
+    #[command(flatten)]
+    pub selection: SelectionArgs,
     /// Fail unless the model fits a controller with this observation capacity (const generic OBS).
     #[arg(long)]
     pub max_obs: Option<usize>,
@@ -83,14 +67,7 @@ pub fn run(args: Args) -> Result<()> {
     let options = ExportOptions {
         calibration,
         actor_only: args.actor_only,
-        selection: SelectionOverrides {
-            candidates: args.candidates,
-            draws: args.draws,
-            temperature: args.temperature,
-            normalisation: args.normalisation.map(Into::into),
-            rule: args.selection.map(Into::into),
-            mix: args.mix,
-        },
+        selection: args.selection,
         capacities: Capacities {
             obs: args.max_obs,
             hidden: args.max_hidden,
@@ -116,4 +93,52 @@ pub fn run(args: Args) -> Result<()> {
         float_out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Overrides, Selection};
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Export {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    #[derive(Parser)]
+    struct Train {
+        #[command(flatten)]
+        overrides: Overrides,
+    }
+
+    #[test]
+    fn export_and_train_take_the_same_selection_flags() {
+        let flags = [
+            "--candidates",
+            "8",
+            "--gibbs-temperature",
+            "0.5",
+            "--selection",
+            "authors",
+        ];
+        let export = Export::try_parse_from(
+            ["bex", "--run", "r", "--out", "m.bexq"]
+                .into_iter()
+                .chain(flags),
+        )
+        .unwrap();
+        let train = Train::try_parse_from(["bex"].into_iter().chain(flags)).unwrap();
+        for selection in [&export.args.selection, &train.overrides.selection] {
+            assert_eq!(
+                (
+                    selection.candidates,
+                    selection.gibbs_temperature,
+                    selection.selection
+                ),
+                (Some(8), Some(0.5), Some(Selection::Authors))
+            );
+        }
+    }
 }

@@ -155,31 +155,11 @@ fn write_lines(out: &mut impl Write, steps: &[Step]) -> Result<()> {
     Ok(())
 }
 
-/// Writes `path` through a temporary file in the same folder, synced and then renamed, so the
-/// file is either complete or absent.
+/// Writes `path` through [`bex_core::export::replace_atomic`], so the file is either complete or
+/// absent.
 fn write_atomically(path: &Path, write: impl FnOnce(&mut File) -> Result<()>) -> Result<()> {
-    let dir = match path.parent() {
-        Some(dir) if !dir.as_os_str().is_empty() => dir,
-        _ => Path::new("."),
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| anyhow!("{} is not a file name", path.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut file = File::create(&tmp)?;
-        write(&mut file)?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        Ok::<_, anyhow::Error>(())
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        bail!("could not write {}: {e}", path.display());
-    }
-    Ok(())
+    bex_core::export::replace_atomic(path, |tmp| {
+        write(&mut File::create(tmp)?).map_err(|e| std::io::Error::other(format!("{e:#}")))
+    })
+    .map_err(|e| anyhow!("could not write {}: {e}", path.display()))
 }

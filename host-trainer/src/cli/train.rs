@@ -69,7 +69,13 @@ fn resolve(args: &Args) -> Result<Config> {
     args.overrides.clone().apply(&mut config);
     config.finish_preset(args.preset, steps_given);
     config.validate()?;
-    crate::tasks::make(&config.task)?;
+    let task = crate::tasks::make(&config.task)?;
+    if let Err(why) = crate::export::check_exportable(&config, task.info()) {
+        eprintln!(
+            "bex train: warning: this run will not fit the on-robot core, so `bex export` will \
+             refuse it: {why}"
+        );
+    }
     Ok(config)
 }
 
