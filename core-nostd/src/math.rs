@@ -1,4 +1,5 @@
-//! The transcendental functions of a control tick, in one place so the library choice is one line.
+//! The transcendental functions of a control tick (`tanh`, `exp`, `ln`, `sqrt`), in one place so the
+//! library choice is one line: the forward passes, the PRNG and the selection rule call these.
 //!
 //! `libm` (Rust's port of musl) is used: it is pure Rust, so host and target compute the same
 //! bits, and on the Cortex-M4 it is both more accurate and, for `exp`, faster than `micromath`.
@@ -28,4 +29,9 @@ pub(crate) fn exp(x: f32) -> f32 {
 #[inline]
 pub(crate) fn ln(x: f32) -> f32 {
     libm::logf(x)
+}
+
+#[inline]
+pub(crate) fn sqrt(x: f32) -> f32 {
+    libm::sqrtf(x)
 }

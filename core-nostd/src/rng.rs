@@ -99,7 +99,7 @@ impl Rng {
             let v = 2.0 * self.uniform() - 1.0;
             let s = u * u + v * v;
             if s > 0.0 && s < 1.0 {
-                return u * libm::sqrtf(-2.0 * libm::logf(s) / s);
+                return u * crate::math::sqrt(-2.0 * crate::math::ln(s) / s);
             }
         }
     }

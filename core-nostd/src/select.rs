@@ -281,7 +281,7 @@ fn affine(xs: &[f32], norm: Normalisation) -> (f32, f32) {
             let n = xs.len() as f32;
             let mean = xs.iter().sum::<f32>() / n;
             let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / n;
-            let std = libm::sqrtf(var);
+            let std = crate::math::sqrt(var);
             (mean, if std > 0.0 { 1.0 / std } else { 0.0 })
         }
         Normalisation::None => (0.0, 1.0),
@@ -371,9 +371,12 @@ pub fn authors(
         .iter()
         .copied()
         .fold(f32::NEG_INFINITY, f32::max);
-    let u_sum: f32 = uncertainty.iter().map(|u| libm::expf(u - u_max)).sum();
+    let u_sum: f32 = uncertainty
+        .iter()
+        .map(|u| crate::math::exp(u - u_max))
+        .sum();
     for (p, u) in mixed.iter_mut().zip(uncertainty) {
-        *p = (1.0 - mix) * *p + mix * libm::expf(u - u_max) / u_sum;
+        *p = (1.0 - mix) * *p + mix * crate::math::exp(u - u_max) / u_sum;
     }
     softmax_in_place(mixed);
     Ok(draw(mixed, rng))
@@ -426,7 +429,7 @@ fn softmax_in_place(x: &mut [f32]) {
     let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0f32;
     for v in x.iter_mut() {
-        *v = libm::expf(*v - max);
+        *v = crate::math::exp(*v - max);
         sum += *v;
     }
     let inv = 1.0 / sum;

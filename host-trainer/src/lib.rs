@@ -1,4 +1,48 @@
-//! bex host side: MuJoCo tasks, SAC with bounded exploration, world-model ensemble, export.
+//! bex host side: Soft Actor-Critic with bounded exploration on Gymnasium's MuJoCo tasks, the
+//! world-model ensemble it explores with, and the export of a trained run to the robot's int8 core.
+//!
+//! A run is a pure function of its [`config::Config`] into its own directory: the trainer acts,
+//! steps the task, stores, learns, and writes evaluations and checkpoints; the exporter turns the
+//! last checkpoint into one weights file for [`bex_core`]. The selection rule is not here: the
+//! trainer calls the one copy in `bex_core::select`, which the robot runs too.
+//!
+//! ```no_run
+//! use bex::config::{Algo, Config};
+//! let config = Config { task: "Hopper-v4".into(), algo: Algo::SacBe, steps: 10_000, ..Config::default() };
+//! config.validate()?;
+//! let run = bex::run::RunDir::create("runs/hopper-be".as_ref(), &config)?;
+//! let options = bex::train::Options {
+//!     device: tch::Device::Cpu,
+//!     progress: bex::train::Progress::Lines,
+//!     stop_after: None,
+//! };
+//! bex::train::train(&run, &options)?;
+//! let parts = bex::export::parts_from_run("runs/hopper-be".as_ref(), None, false)?;
+//! let exported = bex::export::export(&parts, &Default::default())?;
+//! bex::export::write_atomic("hopper.bexq".as_ref(), &exported.bytes)?;
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
+//! The pipeline, module by module (the paper's Figure 3 box by box in the middle rows):
+//!
+//! | stage | module | owns |
+//! |---|---|---|
+//! | configure | [`config`] | every hyper-parameter, as TOML key and flag; validation |
+//! | environment | [`tasks`] | the `bex-tasks` crate: the 14 Gymnasium tasks |
+//! | networks | [`nn`] | flat-buffer MLPs, their Adam, the run's seeded streams |
+//! | agent | [`sac`] | the actor, twin critics, temperature and SAC's update (SB3's order) |
+//! | world model | [`world_model`] | the ensemble of probabilistic dynamics models and its normalisers |
+//! | exploration | [`exploration`] | candidates -> ensemble uncertainty -> `bex_core::select` (BE, QU) |
+//! | value expansion | [`mve`] | MVE's H-step critic targets |
+//! | memory | [`replay`] | the replay buffer |
+//! | loop | [`train`] | `Trainer::step` (the algorithm) and `train` (evaluations, checkpoints) |
+//! | evaluation | [`eval`] | deterministic episodes through the action map |
+//! | on disk | [`run`], [`metrics`] | run directories, checkpoints, `metrics.csv` |
+//! | reporting | [`plot`], [`table`] | learning curves, the paper's Table 1 |
+//! | deployment | [`export`] | a run -> `.bexq` (int8) and `.bexf` (float) via `bex_core::export` |
+//! | command line | [`cli`] | one module per `bex` subcommand |
+//!
+//! `ARCHITECTURE.md` at the project root draws the crates and the path to the robot.
 pub mod cli;
 pub mod compare;
 pub mod config;
