@@ -37,8 +37,9 @@
 //! | memory | [`replay`] | the replay buffer |
 //! | loop | [`train`] | `Trainer::step` (the algorithm) and `train` (evaluations, checkpoints) |
 //! | evaluation | [`eval`] | deterministic episodes through the action map |
-//! | on disk | [`run`], [`metrics`] | run directories, checkpoints, `metrics.csv` |
-//! | reporting | [`plot`], [`table`] | learning curves, the paper's Table 1 |
+//! | on disk | [`run`], [`metrics`], [`stop`] | run directories, checkpoints, `metrics.csv`; stop requests (signals) |
+//! | many runs | [`sweep`] | study files, a local pool, Slurm job arrays, status from the markers |
+//! | reporting | [`plot`], [`table`], [`compare`] | learning curves, the paper's Table 1, method vs baseline with intervals |
 //! | deployment | [`export`] | a run -> `.bexq` (int8) and `.bexf` (float) via `bex_core::export` |
 //! | command line | [`cli`] | one module per `bex` subcommand |
 //!

@@ -3,24 +3,38 @@ use crate::plot;
 use anyhow::Result;
 use std::path::PathBuf;
 
+/// Which runs to read: `--runs` or `--study` (shared by `bex plot` and `bex table`).
 #[derive(clap::Args)]
-pub struct Args {
+pub struct Runs {
     /// Run directories, or folders of run directories (each with config.toml and metrics.csv).
     #[arg(long, num_args = 1.., required_unless_present = "study")]
     runs: Vec<PathBuf>,
     /// A study file instead of --runs: its runs that have evaluations (`bex sweep`).
     #[arg(long, conflicts_with = "runs")]
     study: Option<PathBuf>,
+}
+
+impl Runs {
+    /// The evaluation curves of the runs named.
+    pub fn load(&self) -> Result<Vec<plot::RunCurve>> {
+        Ok(match &self.study {
+            Some(study) => crate::sweep::curves(&crate::sweep::Study::load(study)?)?,
+            None => plot::load_runs(&self.runs)?,
+        })
+    }
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    runs: Runs,
     /// Image to write; the format follows the extension, .png or .svg.
     #[arg(long)]
     out: PathBuf,
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let runs = match &args.study {
-        Some(study) => crate::sweep::curves(&crate::sweep::Study::load(study)?)?,
-        None => plot::load_runs(&args.runs)?,
-    };
+    let runs = args.runs.load()?;
     plot::plot(&runs, &args.out)?;
     let groups = plot::group_curves(&runs);
     println!(

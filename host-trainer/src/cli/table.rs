@@ -1,17 +1,13 @@
 //! `bex table`: the paper's Table 1 (mean ± std over the last evaluations, per task and method)
 //! as Markdown on stdout and, optionally, CSV.
-use crate::{plot, table};
+use crate::table;
 use anyhow::{Result, bail};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Run directories, or folders of run directories (each with config.toml and metrics.csv).
-    #[arg(long, num_args = 1.., required_unless_present = "study")]
-    runs: Vec<PathBuf>,
-    /// A study file instead of --runs: its runs that have evaluations (`bex sweep`).
-    #[arg(long, conflicts_with = "runs")]
-    study: Option<PathBuf>,
+    #[command(flatten)]
+    runs: super::plot::Runs,
     /// Also write the table as CSV to this file (atomically).
     #[arg(long)]
     csv: Option<PathBuf>,
@@ -27,10 +23,7 @@ pub fn run(args: Args) -> Result<()> {
     if args.last == 0 {
         bail!("--last must be at least 1 evaluation");
     }
-    let runs = match &args.study {
-        Some(study) => crate::sweep::curves(&crate::sweep::Study::load(study)?)?,
-        None => plot::load_runs(&args.runs)?,
-    };
+    let runs = args.runs.load()?;
     let cells = table::cells(&runs, args.last)?;
     print!("{}", table::markdown(&cells, args.rows));
     if let Some(path) = &args.csv {
