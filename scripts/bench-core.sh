@@ -51,8 +51,8 @@ for line in open(sys.argv[1]):
         cfg['stack'] = int(kv(line)['stack_high_water'])
     elif line.startswith('bex-bench kernel'):
         d = kv(line); cfg['kernel'] = int(d['instructions']) / (int(d['length']) * int(d['reps']))
-    elif line.startswith('bex-bench pair_kernel'):
-        d = kv(line); cfg['pair'] = int(d['instructions']) / (int(d['macs']) * int(d['reps']))
+    elif line.startswith('bex-bench quad_kernel'):
+        d = kv(line); cfg['quad'] = int(d['instructions']) / (int(d['macs']) * int(d['reps']))
     elif line.startswith('bex-host mode='):
         d = kv(line); cfg['host'].setdefault(d['mode'], {}).update(d)
 print('| hidden | N | mode | M4 instructions/tick | MACs/tick | instructions/MAC | host us/tick | host == M4 bits |')
@@ -64,11 +64,11 @@ for r in rows:
         same = 'yes' if m4['checksum'] == host['checksum'] else 'NO'
         print(f"| {r['hidden']} | {r['n']} | {mode} | {instr:,} | {macs:,} | {instr / macs:.2f} | {float(host['us_per_tick']):.1f} | {same} |")
 print()
-print('| hidden | N | .text | .rodata (model, tables) | .data | .bss | stack high-water | RAM total | matvec kernel instructions/MAC | pair kernel instructions/MAC |')
+print('| hidden | N | .text | .rodata (model, tables) | .data | .bss | stack high-water | RAM total | matvec kernel instructions/MAC | quad kernel instructions/MAC |')
 print('|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|')
 for r in rows:
     ram = int(r['data']) + int(r['bss']) + r['stack']
-    print(f"| {r['hidden']} | {r['n']} | {int(r['text']):,} | {int(r['rodata']):,} | {r['data']} | {int(r['bss']):,} | {r['stack']:,} | {ram:,} B ({ram / 1024:.1f} KiB) | {r['kernel']:.2f} | {r['pair']:.2f} |")
+    print(f"| {r['hidden']} | {r['n']} | {int(r['text']):,} | {int(r['rodata']):,} | {r['data']} | {int(r['bss']):,} | {r['stack']:,} | {ram:,} B ({ram / 1024:.1f} KiB) | {r['kernel']:.2f} | {r['quad']:.2f} |")
 if any(r['m4'][m]['checksum'] != r['host'][m]['checksum'] for r in rows for m in ('mean', 'bounded')):
     sys.exit('bench-core: host and Cortex-M4 actions differ')
 PY

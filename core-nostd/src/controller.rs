@@ -7,10 +7,10 @@
 
 use crate::math;
 use crate::mlp::quantise_input;
-use crate::quant::widen_pair;
+use crate::quant::lane;
 use crate::rng::Rng;
 use crate::select::{self, SelectError, SelectionRule};
-use crate::weights::{FormatError, Model};
+use crate::weights::{FormatError, MAX_HIDDEN_LAYERS, Model};
 use core::fmt;
 
 /// How the controller chooses the action.
@@ -134,8 +134,8 @@ const HALF_LN_TAU: f32 = 0.918_938_5;
 ///
 /// Capacities: `OBS` >= observation dim `D`; `HIDDEN` >= every hidden width; `MEMBERS` >= `M`;
 /// `CANDIDATES` >= `N`; `ACTIONS` >= action dim `A`. Memory is about
-/// `4 (N A + 3 N + M HIDDEN + 2 M D + 2 HIDDEN + 5 A) + 4 HIDDEN + D + 2 A` bytes (with the
-/// capacities in place of the dims) plus the [`Model`] view; e.g. 3.9 KiB for D = 17, A = 6,
+/// `4 (N A + 3 N + M HIDDEN + 4 M D + 5 HIDDEN + 5 A) + 2 HIDDEN + D` bytes (with the
+/// capacities in place of the dims) plus the [`Model`] view; e.g. 5.2 KiB for D = 17, A = 6,
 /// hidden 64, M = 5, N = 32.
 pub struct Controller<
     'm,
@@ -149,18 +149,19 @@ pub struct Controller<
     rng: Rng,
     /// Quantised network input (observation, or the ensemble's normalised state).
     input: [i8; OBS],
-    /// Quantised candidate actions (the ensemble's action inputs), a pair of candidates at a time.
-    action_input: [[i8; ACTIONS]; 2],
-    /// `action_input` widened for the pair kernel ([`widen_pair`]).
-    action_ext: [u32; ACTIONS],
-    /// Activations of the layer being read and written; the actor uses the first of each pair,
-    /// the ensemble both (two candidates per pass).
-    ping: [[i8; HIDDEN]; 2],
-    pong: [[i8; HIDDEN]; 2],
-    /// The ensemble layer input's pair widened for the pair kernel ([`widen_pair`]).
-    ext: [u32; HIDDEN],
+    /// Quantised candidate actions (the ensemble's action inputs), four candidates at a time.
+    action_input: [[i8; ACTIONS]; 4],
+    /// The actor's activations of the layer being read and written.
+    ping: [i8; HIDDEN],
+    pong: [i8; HIDDEN],
+    /// The ensemble's activations of the layer being read and written, four candidates at a
+    /// time in the [`lane`] layout.
+    lanes: [Lanes<HIDDEN>; 2],
     /// Raw dot products of the layer being computed, before requantisation.
     acc: [i32; HIDDEN],
+    /// The same for four candidates (the ensemble's hidden layers and its output head).
+    acc4: [[i32; 4]; HIDDEN],
+    head_acc4: [[i32; 4]; OBS],
     mu: [f32; ACTIONS],
     sigma: [f32; ACTIONS],
     /// `tanh(mu)`, the point bounded selection stays close to.
@@ -172,9 +173,25 @@ pub struct Controller<
     scratch: [f32; CANDIDATES],
     /// Each member's first-layer accumulators for the state part, once per tick.
     state_acc: [[i32; HIDDEN]; MEMBERS],
-    /// A pair of candidates' predicted normalised deltas, each member-major (`[M][D]` flattened).
-    predictions: [[[f32; OBS]; MEMBERS]; 2],
+    /// Four candidates' predicted normalised deltas, each member-major (`[M][D]` flattened).
+    predictions: [[[f32; OBS]; MEMBERS]; 4],
+    /// Per ensemble hidden layer, whether all its rows take the exact fast requantisation.
+    fast_layers: [bool; MAX_HIDDEN_LAYERS],
     action: [f32; ACTIONS],
+}
+
+/// Four candidates' activations of one layer, `4 H` halfwords in the [`lane`] layout, aligned
+/// for the DSP kernel's word loads.
+#[repr(C, align(4))]
+struct Lanes<const H: usize>([[i16; 4]; H]);
+
+impl<const H: usize> Lanes<H> {
+    fn all(&self) -> &[i16] {
+        self.0.as_flattened()
+    }
+    fn all_mut(&mut self) -> &mut [i16] {
+        self.0.as_flattened_mut()
+    }
 }
 
 /// Generous capacities for running on a host (firmware-sim, tests): obs 128, hidden 256,
@@ -240,16 +257,23 @@ impl<
                 CANDIDATES,
             )?;
         }
+        let mut fast_layers = [false; MAX_HIDDEN_LAYERS];
+        if let Some(e) = model.p.ensemble.as_ref() {
+            for (fast, layer) in fast_layers.iter_mut().zip(&e.hidden) {
+                *fast = layer.all_rows_fast();
+            }
+        }
         Ok(Self {
             model,
             rng: Rng::new(seed),
             input: [0; OBS],
-            action_input: [[0; ACTIONS]; 2],
-            action_ext: [0; ACTIONS],
-            ping: [[0; HIDDEN]; 2],
-            pong: [[0; HIDDEN]; 2],
-            ext: [0; HIDDEN],
+            action_input: [[0; ACTIONS]; 4],
+            ping: [0; HIDDEN],
+            pong: [0; HIDDEN],
+            lanes: [Lanes([[0; 4]; HIDDEN]), Lanes([[0; 4]; HIDDEN])],
             acc: [0; HIDDEN],
+            acc4: [[0; 4]; HIDDEN],
+            head_acc4: [[0; 4]; OBS],
             mu: [0.0; ACTIONS],
             sigma: [0.0; ACTIONS],
             mean_action: [0.0; ACTIONS],
@@ -258,7 +282,8 @@ impl<
             uncertainty: [0.0; CANDIDATES],
             scratch: [0.0; CANDIDATES],
             state_acc: [[0; HIDDEN]; MEMBERS],
-            predictions: [[[0.0; OBS]; MEMBERS]; 2],
+            predictions: [[[0.0; OBS]; MEMBERS]; 4],
+            fast_layers,
             action: [0.0; ACTIONS],
         })
     }
@@ -324,7 +349,7 @@ impl<
         let actor = &self.model.p.actor;
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         quantise_input(&actor.input, 0, obs, &mut self.input[..d]);
-        let (mut x, mut y) = (&mut self.ping[0], &mut self.pong[0]);
+        let (mut x, mut y) = (&mut self.ping, &mut self.pong);
         let mut width = d;
         for (i, layer) in actor.trunk.iter().enumerate() {
             let out = usize::from(layer.out_dim);
@@ -380,10 +405,10 @@ impl<
     }
 
     /// Step 2: every member's prediction for every candidate, reduced to `u_n` candidate by
-    /// candidate, so only two candidates' `M x D` predictions are ever held. Candidates go through
-    /// the ensemble in pairs (an odd `N`'s last one paired with itself), so each weight is read
-    /// once per pair. The state part of each member's first layer is accumulated once per tick;
-    /// only the action part is per candidate.
+    /// candidate, so only four candidates' `M x D` predictions are ever held. Candidates go
+    /// through the ensemble four at a time (the last group padded with copies of the last
+    /// candidate), so each weight is read once per four candidates. The state part of each
+    /// member's first layer is accumulated once per tick; only the action part is per candidate.
     fn candidate_uncertainty(&mut self, obs: &[f32], n: usize) -> Result<(), Error> {
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         let ensemble = self.model.p.ensemble.as_ref().ok_or(Error::NoEnsemble)?;
@@ -394,52 +419,60 @@ impl<
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
             first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width]);
         }
+        // The first layer's columns per candidate: the action part, widened to whole words
+        // ending at the row's end where the row and the lanes allow (the state columns it then
+        // covers read zeros), so the DSP kernel runs it without a byte tail.
+        let (row, words) = (d + a, a.div_ceil(4));
+        let window = if row >= 4 * words && 4 * words <= HIDDEN {
+            row - 4 * words..row
+        } else {
+            d..row
+        };
+        let width = window.len();
         let n = n.min(CANDIDATES);
         let candidates = self.candidates.as_flattened();
-        for c0 in (0..n).step_by(2) {
-            let c1 = (c0 + 1).min(n - 1);
-            let [in0, in1] = &mut self.action_input;
-            for (c, input) in [(c0, &mut *in0), (c1, &mut *in1)] {
+        for g0 in (0..n).step_by(4) {
+            let group = [0, 1, 2, 3].map(|c| (g0 + c).min(n - 1));
+            for (&c, input) in group.iter().zip(&mut self.action_input) {
                 let candidate = candidates.get(c * a..(c + 1) * a).unwrap_or(&[]);
                 quantise_input(&ensemble.input, d, candidate, &mut input[..a]);
             }
-            let actions = [&in0[..a], &in1[..a]];
-            widen_pair(actions[0], actions[1], &mut self.action_ext);
-            let [p0, p1] = &mut self.predictions;
-            // Member-major, D values each: the layout `select::uncertainty` reads.
-            let predictions = p0
-                .as_flattened_mut()
-                .chunks_exact_mut(d)
-                .zip(p1.as_flattened_mut().chunks_exact_mut(d));
-            for ((member, acc), (pred0, pred1)) in
-                self.state_acc.iter().enumerate().take(m).zip(predictions)
-            {
-                let (mut x, mut y) = (&mut self.ping, &mut self.pong);
-                let [x0, x1] = &mut *x;
-                first.forward_tail_columns_pair(
-                    member,
-                    &acc[..first_width],
-                    actions,
-                    &self.action_ext,
-                    [&mut x0[..first_width], &mut x1[..first_width]],
-                );
-                let mut width = first_width;
-                for layer in ensemble.hidden.iter().skip(1) {
-                    let out = usize::from(layer.out_dim);
-                    let input = [&x[0][..width], &x[1][..width]];
-                    widen_pair(input[0], input[1], &mut self.ext);
-                    let [y0, y1] = &mut *y;
-                    layer.forward_pair(member, input, &self.ext, [&mut y0[..out], &mut y1[..out]]);
-                    core::mem::swap(&mut x, &mut y);
-                    width = out;
+            for member in 0..m {
+                let [x, y] = &mut self.lanes;
+                // The action lanes go in `y`, which the first layer does not write.
+                let actions = y.all_mut().get_mut(..4 * width).unwrap_or(&mut []);
+                actions.fill(0);
+                for (c, input) in self.action_input.iter().enumerate() {
+                    for (k, &q) in input[..a].iter().enumerate() {
+                        let column = d + k - window.start;
+                        if let Some(slot) = actions.get_mut(lane(column, c, width)) {
+                            *slot = i16::from(q);
+                        }
+                    }
                 }
-                let input = [&x[0][..width], &x[1][..width]];
-                widen_pair(input[0], input[1], &mut self.ext);
+                let state = self.state_acc.get(member).map(|s| &s[..first_width]);
+                let io = (&*actions, x.all_mut());
+                let acc = &mut self.acc4;
+                first.forward4(member, window.clone(), state, io, acc, self.fast_layers[0]);
+                let (mut x, mut y) = (x, y);
+                let mut width = first_width;
+                for (layer, &fast) in ensemble.hidden.iter().zip(&self.fast_layers).skip(1) {
+                    let io = (x.all(), y.all_mut());
+                    layer.forward4(member, 0..width, None, io, &mut self.acc4, fast);
+                    core::mem::swap(&mut x, &mut y);
+                    width = usize::from(layer.out_dim);
+                }
+                // Member-major, D values each: the layout `select::uncertainty` reads.
+                let span = member * d..(member + 1) * d;
+                let out = self.predictions.each_mut().map(|p| {
+                    let flat = p.as_flattened_mut();
+                    flat.get_mut(span.clone()).unwrap_or(&mut [])
+                });
                 ensemble
                     .output
-                    .forward_pair(member, input, &self.ext, [pred0, pred1]);
+                    .forward4(member, x.all(), &mut self.head_acc4, out);
             }
-            for (c, predictions) in [(c0, &self.predictions[0]), (c1, &self.predictions[1])] {
+            for (c, predictions) in (g0..n).zip(&self.predictions) {
                 let predictions = predictions.as_flattened().get(..m * d).unwrap_or(&[]);
                 let u = self.uncertainty.get_mut(c..=c).unwrap_or(&mut []);
                 select::uncertainty(predictions, m, 1, d, u)?;

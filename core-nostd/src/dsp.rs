@@ -5,14 +5,16 @@
 //! rotate), and multiplied-accumulated two at a time with `SMLAD`. Pairing the same bytes of
 //! weights and activations means no reordering of either is needed, so the weights file is
 //! identical with or without this feature. Rust exposes these instructions only as unstable
-//! intrinsics, hence inline assembly: each `asm!` block is one register-only instruction
-//! (no memory, no stack, no control flow), which is what the `SAFETY` notes rely on.
+//! intrinsics, hence inline assembly: every `asm!` block but one is a single register-only
+//! instruction (no memory, no stack, no control flow), which is what their `SAFETY` notes rely
+//! on; the exception, the four-candidate loop below, states its own contract.
 //!
-//! The ensemble's pair kernel (`widen_pair`, `dot_pair`) runs two candidates through one row:
-//! their activations are widened once per layer output into `SXTB16`-ordered halfword pairs, so
-//! the row loop loads and extends each weight word once and feeds it to four `SMLAD`s (12
-//! instructions per 8 MACs in the compiled loop against `dot2`'s 16). A single-pass 2 rows x 2
-//! candidates loop was tried and is slower: its live values exceed the core's registers.
+//! The ensemble's kernel (`dot4_words`) runs four candidates through one row: the layers write
+//! their outputs already as `SXTB16`-ordered halfword pairs ([`crate::quant::lane`]), so the row
+//! loop loads and extends each weight word once, loads the four candidates' pairs with one `LDM`
+//! and feeds eight `SMLAD`s (13 instructions per 16 MACs, against 12 per 8 for the former
+//! two-candidate loop). It is one `asm!` block rather than intrinsics so that every one of its
+//! twelve live values stays in a register.
 //!
 //! Integer results are exactly those of [`crate::quant::dot`]'s portable loop (the sum cannot
 //! overflow for the dims the format allows, so wrapping `SMLAD` never wraps); only the
@@ -124,42 +126,232 @@ pub(crate) fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
     (a0 + scalar(t0, xt), a1 + scalar(t1, xt))
 }
 
-/// [`crate::quant::widen_pair`] on the DSP: per four columns, `SXTB16` and `SXTB16 ROR 8` of
-/// each candidate's activation word.
+/// `acc + floor((a * b + 2^31) / 2^32)`: `SMMLAR`, the rounding most-significant-word multiply
+/// accumulate ([`crate::quant::FastRow`]'s multiply).
 #[inline(always)]
-pub(crate) fn widen_pair(x0: &[i8], x1: &[i8], ext: &mut [u32]) {
-    let n = x0.len().min(x1.len());
-    let ((q0, _), (q1, _)) = (words(x0, n), words(x1, n));
-    for ((e, u4), v4) in ext
-        .chunks_exact_mut(4)
-        .zip(q0.chunks_exact(4))
-        .zip(q1.chunks_exact(4))
-    {
-        let (u, v) = (word_i8(u4), word_i8(v4));
-        e[0] = sxtb16(u);
-        e[1] = sxtb16_ror8(u);
-        e[2] = sxtb16(v);
-        e[3] = sxtb16_ror8(v);
-    }
+pub(crate) fn smmlar(a: i32, b: i32, acc: i32) -> i32 {
+    let r: i32;
+    // SAFETY: one ALU instruction on registers; touches no memory, stack or flags.
+    unsafe {
+        asm!("smmlar {r}, {a}, {b}, {acc}", r = lateout(reg) r, a = in(reg) a, b = in(reg) b, acc = in(reg) acc, options(pure, nomem, nostack, preserves_flags))
+    };
+    r
 }
 
-/// One row against two pre-extended candidates (`ext` from [`widen_pair`]); the columns past the
-/// last whole word come from the bytes.
+/// The whole words of [`crate::quant::dot4`]: four candidates' sums over the first
+/// `4 * groups` columns of `w` (`groups` = whole words of `w` that `lanes` covers), and the
+/// number of columns done (0 when `lanes` is not word-aligned, which `LDM` needs).
+///
+/// Per group of four columns: `LDR` the weight word (unaligned is fine on the M4), `SXTB16` its
+/// bytes 0 and 2, `LDM` the four candidates' `[x[k], x[k+2]]` words into r0-r3, four `SMLAD`s,
+/// then `SXTB16 ROR 8` for bytes 1 and 3, `LDM` the `[x[k+1], x[k+3]]` words, four `SMLAD`s:
+/// 13 instructions per 16 MACs. The groups past a multiple of eight run one at a time first,
+/// then the rest eight per loop trip. Its live values fill every register the compiler may hand
+/// out (r0-r3 for the `LDM` list, which must ascend, plus eight), so the two loop bounds wait on
+/// the stack and the extension register, free by then, loads each for the trip's compare: three
+/// instructions of loop overhead per trip.
 #[inline(always)]
-pub(crate) fn dot_pair(w: &[u8], x0: &[i8], x1: &[i8], ext: &[u32]) -> (i32, i32) {
-    let n = w.len().min(x0.len()).min(x1.len());
-    // Whole words as far as `ext` covers them (all of them when it comes from `widen_pair`),
-    // the rest from the bytes, so a short `ext` costs speed, never correctness.
-    let split = (n & !3).min(ext.len() & !3);
-    let (wq, wt) = w.get(..n).unwrap_or(&[]).split_at(split);
-    let t0 = x0.get(split..n).unwrap_or(&[]);
-    let t1 = x1.get(split..n).unwrap_or(&[]);
-    let (mut a0, mut a1) = (0i32, 0i32);
-    for (w4, e) in wq.chunks_exact(4).zip(ext.chunks_exact(4)) {
-        let wv = word(w4);
-        let (w02, w13) = (sxtb16(wv), sxtb16_ror8(wv));
-        a0 = smlad(w13, e[1], smlad(w02, e[0], a0));
-        a1 = smlad(w13, e[3], smlad(w02, e[2], a1));
+pub(crate) fn dot4_words(w: &[u8], lanes: &[i16]) -> ([i32; 4], usize) {
+    let groups = (w.len() / 4).min(lanes.len() / 16);
+    let (mut a0, mut a1, mut a2, mut a3) = (0i32, 0i32, 0i32, 0i32);
+    if groups == 0 || lanes.as_ptr() as usize % 4 != 0 {
+        return ([0; 4], 0);
     }
-    (a0 + scalar(wt, t0), a1 + scalar(wt, t1))
+    let wp = w.as_ptr();
+    // One past the single-group trips, and one past the last group: both inside `w` or at its end.
+    let mid = wp.wrapping_add(4 * (groups % 8));
+    let end = wp.wrapping_add(4 * groups);
+    // SAFETY: the block reads `4 * groups <= w.len()` bytes from `w` (LDR, any alignment) and
+    // `32 * groups <= 2 * lanes.len()` bytes from `lanes` (LDM, word-aligned: checked above), in
+    // order, never past either; it writes only the registers it declares (the pointers and bounds
+    // are consumed, r0-r3 are clobbered) and 8 bytes below the stack pointer, which it pops
+    // before it ends; it sets flags, which are not declared preserved.
+    unsafe {
+        asm!(
+            "str {t}, [sp, #-4]!",
+            "str {w}, [sp, #-4]!",
+            "cmp {wp}, {w}",
+            "beq 2f",
+            "1:",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad {a0}, {t}, r0, {a0}",
+            "smlad {a1}, {t}, r1, {a1}",
+            "smlad {a2}, {t}, r2, {a2}",
+            "smlad {a3}, {t}, r3, {a3}",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad {a0}, {w}, r0, {a0}",
+            "smlad {a1}, {w}, r1, {a1}",
+            "smlad {a2}, {w}, r2, {a2}",
+            "smlad {a3}, {w}, r3, {a3}",
+            "ldr {t}, [sp]",
+            "cmp {wp}, {t}",
+            "bne 1b",
+            "2:",
+            "ldr {t}, [sp, #4]",
+            "cmp {wp}, {t}",
+            "beq 4f",
+            "3:",
+            ".rept 8",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad {a0}, {t}, r0, {a0}",
+            "smlad {a1}, {t}, r1, {a1}",
+            "smlad {a2}, {t}, r2, {a2}",
+            "smlad {a3}, {t}, r3, {a3}",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad {a0}, {w}, r0, {a0}",
+            "smlad {a1}, {w}, r1, {a1}",
+            "smlad {a2}, {w}, r2, {a2}",
+            "smlad {a3}, {w}, r3, {a3}",
+            ".endr",
+            "ldr {t}, [sp, #4]",
+            "cmp {wp}, {t}",
+            "bne 3b",
+            "4:",
+            "add sp, sp, #8",
+            wp = inout(reg) wp => _,
+            ep = inout(reg) lanes.as_ptr() => _,
+            w = inout(reg) mid => _,
+            t = inout(reg) end => _,
+            a0 = inout(reg) a0,
+            a1 = inout(reg) a1,
+            a2 = inout(reg) a2,
+            a3 = inout(reg) a3,
+            out("r0") _,
+            out("r1") _,
+            out("r2") _,
+            out("r3") _,
+            options(readonly),
+        )
+    };
+    ([a0, a1, a2, a3], 4 * groups)
+}
+
+/// [`crate::quant::dot4_rows`] on the DSP: `acc[r] = dot4(row r's window, lanes)` over the
+/// window's whole words, for `acc.len()` rows of `stride` bytes starting at `block[start..]`, in
+/// one block so no per-row work returns to the compiler. Returns the columns done (0, doing
+/// nothing, when `lanes` is not word-aligned, the rows do not fit in `block` or there are none).
+///
+/// Per row: zero the four accumulators (r4, r5, r8, r9), run the groups past a multiple of eight
+/// one at a time and the rest eight per trip (13 instructions per group of four columns, see
+/// [`dot4_words`]), `STM` the accumulators, step to the next row. Every register the compiler
+/// may hand out is live in the inner loop, so the loop bounds and row bookkeeping wait on the
+/// stack (six words, pushed at entry and popped at exit) and are compared against the lanes
+/// pointer, which runs over the same words for every row: three instructions of overhead per
+/// trip, about twenty per row.
+#[inline(always)]
+pub(crate) fn dot4_rows(
+    block: &[u8],
+    stride: usize,
+    start: usize,
+    width: usize,
+    lanes: &[i16],
+    acc: &mut [[i32; 4]],
+) -> usize {
+    let rows = acc.len();
+    let groups = (width / 4).min(lanes.len() / 16);
+    let fits = rows > 0
+        && 4 * groups <= stride
+        && (rows - 1)
+            .checked_mul(stride)
+            .and_then(|x| x.checked_add(start + 4 * groups))
+            .is_some_and(|end| end <= block.len());
+    if !fits || lanes.as_ptr() as usize % 4 != 0 {
+        return 0;
+    }
+    let base = lanes.as_ptr();
+    // Where the lanes pointer stands after the single-group trips and after all groups.
+    let mid = base.wrapping_add(16 * (groups % 8));
+    let end = base.wrapping_add(16 * groups);
+    let skip = stride - 4 * groups;
+    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
+    // SAFETY: row r reads bytes `start + r stride .. start + r stride + 4 groups` of `block`
+    // (checked above to lie inside it; LDR, any alignment) and the first `32 groups <=
+    // 2 lanes.len()` bytes of `lanes` (LDM, word-aligned: checked above); it writes `acc[r]`
+    // (16 bytes, STM, `[i32; 4]` is word-aligned) for each of the `rows >= 1` rows and 24 bytes
+    // below the stack pointer, popped before it ends. Registers: r0-r5, r8, r9 are declared
+    // clobbered (r0-r5 carry the inputs pushed at entry), the four allocated ones consumed; flags
+    // are not declared preserved.
+    unsafe {
+        asm!(
+            "push {{r0, r1, r2, r3, r4, r5}}",
+            "5:",
+            "movs r4, #0",
+            "movs r5, #0",
+            "mov.w r8, #0",
+            "mov.w r9, #0",
+            "ldr {ep}, [sp]",
+            "ldr {t}, [sp, #4]",
+            "cmp {ep}, {t}",
+            "beq 2f",
+            "1:",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad r4, {t}, r0, r4",
+            "smlad r5, {t}, r1, r5",
+            "smlad r8, {t}, r2, r8",
+            "smlad r9, {t}, r3, r9",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad r4, {w}, r0, r4",
+            "smlad r5, {w}, r1, r5",
+            "smlad r8, {w}, r2, r8",
+            "smlad r9, {w}, r3, r9",
+            "ldr {t}, [sp, #4]",
+            "cmp {ep}, {t}",
+            "bne 1b",
+            "2:",
+            "ldr {t}, [sp, #8]",
+            "cmp {ep}, {t}",
+            "beq 4f",
+            "3:",
+            ".rept 8",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad r4, {t}, r0, r4",
+            "smlad r5, {t}, r1, r5",
+            "smlad r8, {t}, r2, r8",
+            "smlad r9, {t}, r3, r9",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad r4, {w}, r0, r4",
+            "smlad r5, {w}, r1, r5",
+            "smlad r8, {w}, r2, r8",
+            "smlad r9, {w}, r3, r9",
+            ".endr",
+            "ldr {t}, [sp, #8]",
+            "cmp {ep}, {t}",
+            "bne 3b",
+            "4:",
+            "ldr {t}, [sp, #16]",
+            "stm {t}!, {{r4, r5, r8, r9}}",
+            "str {t}, [sp, #16]",
+            "ldr {w}, [sp, #12]",
+            "add {wp}, {wp}, {w}",
+            "ldr {w}, [sp, #20]",
+            "cmp {t}, {w}",
+            "bne 5b",
+            "add sp, sp, #24",
+            wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
+            ep = out(reg) _,
+            w = out(reg) _,
+            t = out(reg) _,
+            inout("r0") base => _,
+            inout("r1") mid => _,
+            inout("r2") end => _,
+            inout("r3") skip => _,
+            inout("r4") acc.as_mut_ptr() => _,
+            inout("r5") acc_end => _,
+            out("r8") _,
+            out("r9") _,
+        )
+    };
+    4 * groups
 }

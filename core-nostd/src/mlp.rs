@@ -1,17 +1,17 @@
 //! Forward passes of the int8 layers of a validated [`Model`](crate::Model).
 //!
 //! Owns the loops over rows; the integer arithmetic itself is in [`crate::quant`]. Layers may
-//! stack several ensemble members' rows, so every pass takes the member index. Rows go two at a
-//! time through [`dot2`] so the DSP kernel loads each activation word once per pair. The
-//! ensemble's passes (`*_pair`) take two candidates at once through [`dot_pair`], so each weight
-//! word is loaded once per two candidates and each row's requantisation constants are read once
-//! for both. Slices are
+//! stack several ensemble members' rows, so every pass takes the member index. The actor's rows
+//! go two at a time through [`dot2`] so the DSP kernel loads each activation word once per pair.
+//! The ensemble's passes (`forward4`) take four candidates at once through [`dot4_rows`], so each
+//! weight word is loaded once per four candidates and each row's requantisation constants are
+//! read once for all four; their activations live in the [`lane`] layout. Slices are
 //! taken with `get`, falling back to empty, so these functions hold no panic path even though the
 //! reader has already checked every length (a model that exists is consistent). Biases are
 //! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
 //! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
-use crate::quant::{RowRequant, dot, dot_pair, dot2};
+use crate::quant::{FAST_ROW_LIMIT, FastRow, RowRequant, dot, dot2, dot4_rows, lane};
 use crate::weights::{InputQuant, QHead, QLayer};
 use core::ops::Range;
 
@@ -115,24 +115,18 @@ fn matvec(
     }
 }
 
-/// `member`'s `len` entries of a per-row array of `width`-byte values.
+/// `member`'s `len` entries of a per-row array of 4-byte values, as arrays (so each reads as
+/// one unaligned word load).
 #[inline(always)]
-fn member_rows(
-    bytes: &[u8],
-    width: usize,
-    member: usize,
-    len: usize,
-) -> core::slice::ChunksExact<'_, u8> {
-    let start = member * len * width;
-    bytes
-        .get(start..start + len * width)
-        .unwrap_or(&[])
-        .chunks_exact(width)
+fn member_rows(bytes: &[u8], member: usize, len: usize) -> core::slice::Iter<'_, [u8; 4]> {
+    let start = member * len * 4;
+    let words = bytes.get(start..start + len * 4).unwrap_or(&[]);
+    words.as_chunks::<4>().0.iter()
 }
 
 #[inline(always)]
-fn le_i32(b: &[u8]) -> i32 {
-    i32::from_le_bytes([b[0], b[1], b[2], b[3]])
+fn le_i32(b: &[u8; 4]) -> i32 {
+    i32::from_le_bytes(*b)
 }
 
 impl QLayer<'_> {
@@ -164,8 +158,8 @@ impl QLayer<'_> {
         activation: impl Fn(i32) -> i8,
     ) {
         let o = usize::from(self.out_dim);
-        let biases = member_rows(self.bias.0, 4, member, o);
-        let multipliers = member_rows(self.multiplier.0, 4, member, o);
+        let biases = member_rows(self.bias.0, member, o);
+        let multipliers = member_rows(self.multiplier.0, member, o);
         let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
         for ((((q, &a), b), m), &s) in out
             .iter_mut()
@@ -192,100 +186,162 @@ impl QLayer<'_> {
         matvec(self.weights, i, member, o, 0..x.len(), x, acc);
     }
 
-    /// Two candidates through `member`'s rows: `out_c = relu(b_m + (offset + W_m[:, cols] x_c))`,
-    /// `offsets` giving each row's state-part accumulator (all 0 makes it [`Self::forward`]: the
-    /// adds saturate in this order). `ext` is the inputs' [`widen_pair`](crate::quant::widen_pair).
-    /// Generic over the offsets so the plain layer's zeros cost nothing.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn forward_pair_cols(
-        &self,
-        member: usize,
-        cols: Range<usize>,
-        offsets: impl Iterator<Item = i32>,
-        x: [&[i8]; 2],
-        ext: &[u32],
-        out0: &mut [i8],
-        out1: &mut [i8],
-    ) {
-        let zp = i32::from(self.output_zero_point);
-        // Post-ReLU activations calibrated onto [-128, 127] (every layer the exporter writes)
-        // clamp to the full int8 range: one SSAT instead of two compare-and-selects.
-        if zp == -128 {
-            let activation = |y: i32| y.saturating_add(-128).clamp(-128, 127) as i8;
-            self.rows_pair(member, cols, offsets, x, ext, out0, out1, activation);
-        } else {
-            let activation = |y: i32| y.saturating_add(zp).clamp(zp, 127) as i8;
-            self.rows_pair(member, cols, offsets, x, ext, out0, out1, activation);
-        }
+    /// Whether every row of this layer (all members) lies in [`FastRow`]'s domain for any input
+    /// the controller gives it: zero point -128, right shifts of 1 to 20, and
+    /// `|bias| + in_dim 2^14 < FAST_ROW_LIMIT`, so both a row's state-part sum `pre` and its dot
+    /// product stay under the limit. Checked once per controller, not per row per tick.
+    pub(crate) fn all_rows_fast(&self) -> bool {
+        let reach = i64::from(self.in_dim) << 14;
+        self.output_zero_point == -128
+            && self.shift.iter().all(|&s| (-20..=-1).contains(&(s as i8)))
+            && self.multiplier.iter().all(|m| m >= 0)
+            && self
+                .bias
+                .iter()
+                .all(|b| i64::from(b).abs() + reach < FAST_ROW_LIMIT)
     }
 
-    /// [`Self::forward_pair_cols`]'s row loop, `activation` adding the zero point and clamping.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn rows_pair(
+    /// Four candidates through `member`'s rows: for each row `r` and candidate `c`,
+    /// `relu(b_r + (pre_r + W_m[r, window] x_c))` requantised, written to `lanes.1` in the
+    /// [`lane`] layout of width `out_dim` (the next layer's input as it reads it).
+    ///
+    /// `lanes.0` holds the candidates' inputs over the window's columns (lanes of width
+    /// `window.len()`); `pre` is each row's state-part accumulator for the ensemble's first layer
+    /// ([`Self::accumulate_head_columns`]), `None` (zero) elsewhere; `acc` is scratch of
+    /// `out_dim` rows. The adds saturate in this order, as [`Self::forward`]'s do; when
+    /// `all_fast` ([`Self::all_rows_fast`]) holds every row takes [`FastRow`]'s exact shortcut.
+    pub(crate) fn forward4(
         &self,
         member: usize,
-        cols: Range<usize>,
-        offsets: impl Iterator<Item = i32>,
-        x: [&[i8]; 2],
-        ext: &[u32],
-        out0: &mut [i8],
-        out1: &mut [i8],
-        activation: impl Fn(i32) -> i8,
+        window: Range<usize>,
+        pre: Option<&[i32]>,
+        lanes: (&[i16], &mut [i16]),
+        acc: &mut [[i32; 4]],
+        all_fast: bool,
     ) {
         let (i, o) = self.dims();
+        let (lanes_in, lanes_out) = lanes;
         let start = member * o * i;
         let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
-        let biases = member_rows(self.bias.0, 4, member, o);
-        let multipliers = member_rows(self.multiplier.0, 4, member, o);
-        let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
-        let rows = block.chunks_exact(i.max(1)).zip(biases).zip(multipliers);
-        for (((((row, b), m), &s), offset), (y0, y1)) in rows
-            .zip(shifts)
-            .zip(offsets)
-            .zip(out0.iter_mut().zip(out1.iter_mut()))
-        {
-            let (a0, a1) = dot_pair(row.get(cols.clone()).unwrap_or(&[]), x[0], x[1], ext);
-            let (bias, requant) = (le_i32(b), RowRequant::new(le_i32(m), s as i8));
-            let finish =
-                |a: i32| activation(requant.apply(bias.saturating_add(offset.saturating_add(a))));
-            (*y0, *y1) = (finish(a0), finish(a1));
+        let acc = acc.get_mut(..o).unwrap_or(&mut []);
+        dot4_rows(block, i, window, lanes_in, acc);
+        match (pre, all_fast) {
+            (Some(p), true) => self.requantise4_fast::<true>(member, p, acc, lanes_out),
+            (None, true) => self.requantise4_fast::<false>(member, &[], acc, lanes_out),
+            (_, false) => self.requantise4_rows(member, 0, pre, acc, lanes_out),
         }
     }
 
-    /// [`Self::forward`] for two candidates at once (`ext`: their
-    /// [`widen_pair`](crate::quant::widen_pair)).
-    pub(crate) fn forward_pair(
+    /// [`Self::forward4`]'s general requantisation of rows `first..` (`acc[0]` is row `first`):
+    /// per row the domain check, then [`FastRow`] or [`RowRequant`].
+    fn requantise4_rows(
         &self,
         member: usize,
-        x: [&[i8]; 2],
-        ext: &[u32],
-        out: [&mut [i8]; 2],
+        first: usize,
+        pre: Option<&[i32]>,
+        acc: &[[i32; 4]],
+        out: &mut [i16],
     ) {
-        let i = usize::from(self.in_dim);
-        let [out0, out1] = out;
-        let zeros = core::iter::repeat(0);
-        self.forward_pair_cols(member, 0..i, zeros, x, ext, out0, out1);
+        let o = usize::from(self.out_dim);
+        let zp = self.output_zero_point;
+        let activation = |y: i32| y.saturating_add(i32::from(zp)).clamp(i32::from(zp), 127);
+        // |W x| <= columns * 2^14 < FAST_ROW_LIMIT: the fast path's bound on the dot product.
+        let fast_columns = usize::from(self.in_dim) < 1 << 15;
+        let biases = member_rows(self.bias.0, member, o).skip(first);
+        let multipliers = member_rows(self.multiplier.0, member, o).skip(first);
+        let shifts = self
+            .shift
+            .get(member * o + first..(member + 1) * o)
+            .unwrap_or(&[]);
+        let rows = acc.iter().zip(biases).zip(multipliers).zip(shifts);
+        for (r, (((acc, b), m), &s)) in (first..).zip(rows) {
+            let offset = pre.and_then(|p| p.get(r)).copied().unwrap_or(0);
+            let (bias, multiplier, shift) = (le_i32(b), le_i32(m), s as i8);
+            let pre_sum = i64::from(bias) + i64::from(offset);
+            let y = match FastRow::new(pre_sum, multiplier, shift, zp) {
+                Some(fast) if fast_columns => acc.map(|a| fast.apply(a)),
+                _ => {
+                    let requant = RowRequant::new(multiplier, shift);
+                    acc.map(|a| {
+                        activation(requant.apply(bias.saturating_add(offset.saturating_add(a))))
+                    })
+                }
+            };
+            for (c, y) in y.into_iter().enumerate() {
+                if let Some(slot) = out.get_mut(lane(r, c, o)) {
+                    *slot = y as i16;
+                }
+            }
+        }
     }
 
-    /// Finishes [`Self::accumulate_head_columns`] for two candidates with the remaining inputs
-    /// `x` (their action parts; `ext` their [`widen_pair`](crate::quant::widen_pair)) and
-    /// requantises: `out_c = relu(b_m + (state_acc + W_m[:, k..] x_c))`.
-    pub(crate) fn forward_tail_columns_pair(
+    /// [`Self::forward4`]'s requantisation for a layer whose [`Self::all_rows_fast`] holds: the
+    /// same bits with no per-row checks. Rows go four at a time, as fixed-size arrays, so each
+    /// output lands at a constant offset of its group of 16 halfwords and no index is checked
+    /// inside a group; `pre` (the state part, with `HAS_PRE`) adds to the biases.
+    fn requantise4_fast<const HAS_PRE: bool>(
         &self,
         member: usize,
-        state_acc: &[i32],
-        x: [&[i8]; 2],
-        ext: &[u32],
-        out: [&mut [i8]; 2],
+        pre: &[i32],
+        acc: &[[i32; 4]],
+        out: &mut [i16],
     ) {
-        let i = usize::from(self.in_dim);
-        let cols = i.saturating_sub(x[0].len().min(x[1].len()))..i;
-        let [out0, out1] = out;
-        let offsets = state_acc.iter().copied();
-        self.forward_pair_cols(member, cols, offsets, x, ext, out0, out1);
+        let o = usize::from(self.out_dim);
+        let span = 4 * member * o..4 * (member + 1) * o;
+        let biases = self.bias.0.get(span.clone()).unwrap_or(&[]);
+        let multipliers = self.multiplier.0.get(span).unwrap_or(&[]);
+        let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
+        let quads = acc
+            .as_chunks::<4>()
+            .0
+            .iter()
+            .zip(biases.as_chunks::<16>().0)
+            .zip(multipliers.as_chunks::<16>().0)
+            .zip(shifts.as_chunks::<4>().0)
+            .zip(out.as_chunks_mut::<16>().0);
+        let pre_quads = pre.as_chunks::<4>().0;
+        let mut done = 0;
+        for (q, ((((acc, b), m), s), group)) in quads.enumerate() {
+            let offsets = if HAS_PRE {
+                pre_quads.get(q).copied().unwrap_or([0; 4])
+            } else {
+                [0; 4]
+            };
+            let (b, m) = (b.as_chunks::<4>().0, m.as_chunks::<4>().0);
+            // Row 4q + j's candidate c goes to halfword lane(4q + j, c, o) - 16 q, which is
+            // [0, 8, 1, 9][j] + 2 c: written out so every offset is a constant.
+            let y = fast_rows4(&acc[0], &b[0], &m[0], s[0], offsets[0]);
+            (group[0], group[2], group[4], group[6]) = (y[0], y[1], y[2], y[3]);
+            let y = fast_rows4(&acc[1], &b[1], &m[1], s[1], offsets[1]);
+            (group[8], group[10], group[12], group[14]) = (y[0], y[1], y[2], y[3]);
+            let y = fast_rows4(&acc[2], &b[2], &m[2], s[2], offsets[2]);
+            (group[1], group[3], group[5], group[7]) = (y[0], y[1], y[2], y[3]);
+            let y = fast_rows4(&acc[3], &b[3], &m[3], s[3], offsets[3]);
+            (group[9], group[11], group[13], group[15]) = (y[0], y[1], y[2], y[3]);
+            done += 4;
+        }
+        // The last `o % 4` rows (none for the usual widths) through the general path.
+        if done < o {
+            let rest = acc.get(done..).unwrap_or(&[]);
+            let pre = if HAS_PRE { Some(pre) } else { None };
+            self.requantise4_rows(member, done, pre, rest, out);
+        }
     }
+}
+
+/// One row of a layer whose [`QLayer::all_rows_fast`] holds, for four candidates' dot products:
+/// `shift` is the row's (negative) shift byte, `offset` its state-part sum.
+#[inline(always)]
+fn fast_rows4(
+    acc: &[i32; 4],
+    bias: &[u8; 4],
+    multiplier: &[u8; 4],
+    shift: u8,
+    offset: i32,
+) -> [i16; 4] {
+    let right = (-i32::from(shift as i8)) as u32 & 31;
+    let fast = FastRow::from_parts(le_i32(bias).wrapping_add(offset), le_i32(multiplier), right);
+    acc.map(|a| fast.apply(a) as i16)
 }
 
 impl QHead<'_> {
@@ -301,31 +357,31 @@ impl QHead<'_> {
             }
         });
     }
-}
 
-impl QHead<'_> {
-    /// [`Self::forward`] for two candidates at once (`ext`: their
-    /// [`widen_pair`](crate::quant::widen_pair)).
-    pub(crate) fn forward_pair(
+    /// [`Self::forward`] for four candidates at once, their inputs as `lanes` of width `in_dim`;
+    /// `acc` is scratch of `out_dim` rows.
+    pub(crate) fn forward4(
         &self,
         member: usize,
-        x: [&[i8]; 2],
-        ext: &[u32],
-        out: [&mut [f32]; 2],
+        lanes: &[i16],
+        acc: &mut [[i32; 4]],
+        out: [&mut [f32]; 4],
     ) {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
         let start = member * o * i;
         let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
-        let rows = block
-            .chunks_exact(i.max(1))
-            .zip(member_rows(self.bias.0, 4, member, o))
-            .zip(member_rows(self.scale.0, 4, member, o));
-        let [out0, out1] = out;
-        for (((row, b), scale), (y0, y1)) in rows.zip(out0.iter_mut().zip(out1.iter_mut())) {
-            let (a0, a1) = dot_pair(row, x[0], x[1], ext);
-            let (bias, scale) = (le_i32(b), f32_le(scale));
-            *y0 = bias.saturating_add(a0) as f32 * scale;
-            *y1 = bias.saturating_add(a1) as f32 * scale;
+        let acc = acc.get_mut(..o).unwrap_or(&mut []);
+        dot4_rows(block, i, 0..i, lanes, acc);
+        let rows = acc
+            .iter()
+            .zip(member_rows(self.bias.0, member, o))
+            .zip(member_rows(self.scale.0, member, o));
+        let [out0, out1, out2, out3] = out;
+        let outs = out0.iter_mut().zip(out1).zip(out2.iter_mut().zip(out3));
+        for (((acc, b), scale), ((y0, y1), (y2, y3))) in rows.zip(outs) {
+            let (bias, scale) = (le_i32(b), f32::from_le_bytes(*scale));
+            let y = acc.map(|a| bias.saturating_add(a) as f32 * scale);
+            (*y0, *y1, *y2, *y3) = (y[0], y[1], y[2], y[3]);
         }
     }
 }
@@ -333,15 +389,16 @@ impl QHead<'_> {
 #[cfg(all(test, feature = "std"))]
 mod tests {
     use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build};
+    use crate::quant::lane;
     use crate::{Model, Rng, SelectionParams};
     use std::vec;
 
     #[test]
-    fn split_first_layer_equals_the_full_layer() {
-        let (d, a) = (7, 3);
+    fn four_candidate_passes_equal_the_single_candidate_layers() {
+        let (d, a, h) = (7, 3, 16);
         let mut rng = Rng::new(41);
-        let actor = FloatActor::random(d, &[16], a, &mut rng);
-        let ensemble = FloatEnsemble::random(3, d, &[16, 16], a, &mut rng);
+        let actor = FloatActor::random(d, &[h], a, &mut rng);
+        let ensemble = FloatEnsemble::random(3, d, &[h, h], a, &mut rng);
         let calibration: vec::Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
         let (zeros, ones) = (vec![0.0; d], vec![1.0; d]);
         let spec = ModelSpec {
@@ -362,31 +419,81 @@ mod tests {
         let bytes = build(&spec).unwrap().bytes;
         let model = Model::from_bytes(&bytes).unwrap();
         let e = model.p.ensemble.as_ref().unwrap();
-        let first = &e.hidden[0];
+        let (first, second) = (&e.hidden[0], &e.hidden[1]);
         for trial in 0..20 {
-            let raw: vec::Vec<f32> = (0..d + a).map(|_| rng.normal()).collect();
-            let mut x = vec![0i8; d + a];
-            super::quantise_input(&e.input, 0, &raw, &mut x);
+            // Four candidates sharing one state.
+            let state: vec::Vec<f32> = (0..d).map(|_| rng.normal()).collect();
+            let x: vec::Vec<vec::Vec<i8>> = (0..4)
+                .map(|_| {
+                    let mut raw = state.clone();
+                    raw.extend((0..a).map(|_| rng.normal()));
+                    let mut q = vec![0i8; d + a];
+                    super::quantise_input(&e.input, 0, &raw, &mut q);
+                    q
+                })
+                .collect();
             for member in 0..3 {
-                let (mut full, mut split, mut other) = ([0i8; 16], [0i8; 16], [0i8; 16]);
-                let (mut acc, mut state) = ([0i32; 16], [0i32; 16]);
-                let zeros = [0i8; 3];
-                let mut ext = [0u32; 16];
-                crate::quant::widen_pair(&x[d..], &zeros, &mut ext);
-                first.forward(member, &x, &mut acc, &mut full);
-                first.accumulate_head_columns(member, &x[..d], &mut state);
-                first.forward_tail_columns_pair(
-                    member,
-                    &state,
-                    [&x[d..], &zeros],
-                    &ext,
-                    [&mut split, &mut other],
-                );
-                assert_eq!(full, split, "trial {trial}, member {member}");
-                let mut with_zeros = x.clone();
-                with_zeros[d..].fill(0);
-                first.forward(member, &with_zeros, &mut acc, &mut full);
-                assert_eq!(full, other, "trial {trial}, member {member}");
+                let mut acc = [0i32; 16];
+                let mut want = [[0i8; 16]; 4];
+                let mut want2 = [[0i8; 16]; 4];
+                let mut want_head = [[0f32; 7]; 4];
+                for c in 0..4 {
+                    first.forward(member, &x[c], &mut acc, &mut want[c]);
+                    second.forward(member, &want[c], &mut acc, &mut want2[c]);
+                    e.output.forward(member, &want2[c], &mut want_head[c]);
+                }
+                let mut state_acc = [0i32; 16];
+                let mut acc4 = [[0i32; 4]; 16];
+                first.accumulate_head_columns(member, &x[0][..d], &mut state_acc);
+                // The action columns exactly (plain tail), and a word ending at the row's end
+                // whose one state column is zero.
+                for window in [d..d + a, d + a - 4..d + a] {
+                    let width = window.len();
+                    let mut lanes_in = [0i16; 16];
+                    for (c, x) in x.iter().enumerate() {
+                        for (k, col) in window.clone().enumerate() {
+                            if col >= d {
+                                lanes_in[lane(k, c, width)] = i16::from(x[col]);
+                            }
+                        }
+                    }
+                    let mut lanes = [0i16; 4 * 16];
+                    let fast = first.all_rows_fast();
+                    assert!(fast, "the exporter's rows are in the fast domain");
+                    for all_fast in [false, fast] {
+                        let lanes_in = &lanes_in[..4 * width];
+                        let io = (lanes_in, &mut lanes[..]);
+                        let state = Some(&state_acc[..]);
+                        first.forward4(member, window.clone(), state, io, &mut acc4, all_fast);
+                        for c in 0..4 {
+                            let got: vec::Vec<i8> =
+                                (0..h).map(|r| lanes[lane(r, c, h)] as i8).collect();
+                            assert_eq!(got, want[c], "trial {trial}, member {member}");
+                        }
+                    }
+                    for c in 0..4 {
+                        let got: vec::Vec<i8> =
+                            (0..h).map(|r| lanes[lane(r, c, h)] as i8).collect();
+                        assert_eq!(got, want[c], "trial {trial}, member {member}, {window:?}");
+                    }
+                    let mut lanes2 = [0i16; 4 * 16];
+                    let io = (&lanes[..], &mut lanes2[..]);
+                    second.forward4(member, 0..h, None, io, &mut acc4, false);
+                    let mut fast2 = [0i16; 4 * 16];
+                    let io = (&lanes[..], &mut fast2[..]);
+                    second.forward4(member, 0..h, None, io, &mut acc4, true);
+                    assert_eq!(fast2, lanes2, "trial {trial}, member {member}");
+                    let mut head = [[0f32; 7]; 4];
+                    let [h0, h1, h2, h3] = &mut head;
+                    e.output
+                        .forward4(member, &lanes2, &mut acc4, [h0, h1, h2, h3]);
+                    for c in 0..4 {
+                        let got: vec::Vec<i8> =
+                            (0..h).map(|r| lanes2[lane(r, c, h)] as i8).collect();
+                        assert_eq!(got, want2[c], "trial {trial}, member {member}");
+                        assert_eq!(head[c], want_head[c], "trial {trial}, member {member}");
+                    }
+                }
             }
         }
     }

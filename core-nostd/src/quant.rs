@@ -136,57 +136,172 @@ pub fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
     }
 }
 
-/// Two candidates' int8 activations widened for the DSP pair kernel: per four columns `k..k + 4`,
-/// the words `[x0[k], x0[k + 2]]`, `[x0[k + 1], x0[k + 3]]`, then the same for `x1` (each word
-/// two sign-extended halfwords, `SXTB16`'s order), so [`dot_pair`] extends only the weights. Done
-/// once per layer output and read by every row; `ext` needs `common length & !3` words. On other
-/// targets the kernel reads the bytes and this does nothing.
+/// Halfword index of column `k` of candidate `c` (of four) in a layer's four-candidate
+/// activation buffer ("lanes") of `width` columns.
+///
+/// Whole groups of four columns `4g..4g + 4` take 16 halfwords: the words `8g + c` hold
+/// `[x_c[4g], x_c[4g + 2]]` and the words `8g + 4 + c` hold `[x_c[4g + 1], x_c[4g + 3]]`, each a
+/// pair of sign-extended halfwords in `SXTB16`'s order, so [`dot4`] extends only the weights and
+/// loads all four candidates' pairs with one `LDM`. The last `width % 4` columns are stored
+/// plainly, `4 k + c`. Layers write their outputs straight into this layout (no separate
+/// widening pass); `4 width` halfwords hold it.
 #[inline(always)]
-pub fn widen_pair(x0: &[i8], x1: &[i8], ext: &mut [u32]) {
-    #[cfg(all(feature = "dsp", target_arch = "arm"))]
-    {
-        crate::dsp::widen_pair(x0, x1, ext)
-    }
-    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
-    {
-        let _ = (x0, x1, ext);
+pub const fn lane(k: usize, c: usize, width: usize) -> usize {
+    if k < width & !3 {
+        16 * (k >> 2) + 8 * (k & 1) + 2 * c + ((k >> 1) & 1)
+    } else {
+        4 * k + c
     }
 }
 
-/// One weight row against two candidates, `(dot(w, x0), dot(w, x1))`; `ext` is
-/// [`widen_pair`]`(x0, x1)`. On the DSP kernel each weight word is loaded and extended once for
-/// both candidates and the activations come pre-extended: 1 load, 2 extensions, 2 doubleword
-/// loads and 4 `SMLAD`s per 8 MACs. Elsewhere one pass over the bytes.
+/// One weight row against four candidates: `acc_c = sum_k w[k] * x_c[k]`, the `x_c` given as
+/// `lanes` of `w.len()` columns ([`lane`]).
+///
+/// On the DSP kernel each weight word is loaded and extended once for the four candidates: per
+/// four columns one `LDR`, two `SXTB16`, two `LDM`s and eight `SMLAD`s (13 instructions per 16
+/// MACs); elsewhere, and for the plain tail columns, a loop over the halfwords. Both give the
+/// exact integer sums (see [`dot`] for why they cannot overflow).
 #[inline(always)]
-pub fn dot_pair(w: &[u8], x0: &[i8], x1: &[i8], ext: &[u32]) -> (i32, i32) {
+pub fn dot4(w: &[u8], lanes: &[i16]) -> [i32; 4] {
     #[cfg(all(feature = "dsp", target_arch = "arm"))]
     {
-        crate::dsp::dot_pair(w, x0, x1, ext)
+        let (acc, done) = crate::dsp::dot4_words(w, lanes);
+        portable_dot4_from(w, lanes, done, acc)
     }
     #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
     {
-        let _ = ext;
-        portable_dot_pair(w, x0, x1)
+        portable_dot4_from(w, lanes, 0, [0; 4])
     }
 }
 
-/// Both sums in one pass over the weights, so a host loads each weight vector once.
+/// [`dot4`] for `acc.len()` rows at once: `acc[r] = dot4(&block[r stride + cols.start..][..
+/// cols.len()], lanes)`, rows of `stride` bytes (a layer's rows, or their windows). On the DSP
+/// the whole loop over rows is one assembly block; elsewhere, and for the plain tail columns,
+/// [`dot4`]'s portable loop. Rows past the end of `block` come out zero (a valid model never
+/// has them).
 #[inline(always)]
-#[cfg_attr(all(feature = "dsp", target_arch = "arm"), allow(dead_code))]
-fn portable_dot_pair(w: &[u8], x0: &[i8], x1: &[i8]) -> (i32, i32) {
-    let n = w.len().min(x0.len()).min(x1.len());
-    let (w, x0, x1) = (
-        w.get(..n).unwrap_or(&[]),
-        x0.get(..n).unwrap_or(&[]),
-        x1.get(..n).unwrap_or(&[]),
-    );
-    w.iter()
-        .zip(x0)
-        .zip(x1)
-        .fold((0i32, 0i32), |(a, b), ((&w, &x0), &x1)| {
-            let w = i32::from(w as i8);
-            (a + w * i32::from(x0), b + w * i32::from(x1))
-        })
+pub fn dot4_rows(
+    block: &[u8],
+    stride: usize,
+    cols: core::ops::Range<usize>,
+    lanes: &[i16],
+    acc: &mut [[i32; 4]],
+) {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    let done = crate::dsp::dot4_rows(block, stride, cols.start, cols.len(), lanes, acc);
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    let done = 0;
+    if done == cols.len() {
+        return;
+    }
+    for (r, a) in acc.iter_mut().enumerate() {
+        let first = r * stride + cols.start;
+        match block.get(first..first + cols.len()) {
+            Some(w) => *a = portable_dot4_from(w, lanes, done, if done > 0 { *a } else { [0; 4] }),
+            None => *a = [0; 4],
+        }
+    }
+}
+
+/// [`dot4`]'s columns `first..` added to `acc`, reading `lanes` halfword by halfword.
+#[inline(always)]
+fn portable_dot4_from(w: &[u8], lanes: &[i16], first: usize, mut acc: [i32; 4]) -> [i32; 4] {
+    let whole = w.len() & !3;
+    let mut k = first;
+    // Whole groups: the 16 halfwords of a group, as `lane` lays them out.
+    while k + 4 <= whole {
+        if let (Some(w4), Some(x)) = (w.get(k..k + 4), lanes.get(4 * k..4 * k + 16)) {
+            let w4 = [0, 1, 2, 3].map(|j| i32::from(w4[j] as i8));
+            for (c, a) in acc.iter_mut().enumerate() {
+                *a += w4[0] * i32::from(x[2 * c])
+                    + w4[2] * i32::from(x[2 * c + 1])
+                    + w4[1] * i32::from(x[8 + 2 * c])
+                    + w4[3] * i32::from(x[8 + 2 * c + 1]);
+            }
+        }
+        k += 4;
+    }
+    for (k, &wk) in w.iter().enumerate().skip(k) {
+        if let Some(x) = lanes.get(4 * k..4 * k + 4) {
+            let wk = i32::from(wk as i8);
+            for (a, &x) in acc.iter_mut().zip(x) {
+                *a += wk * i32::from(x);
+            }
+        }
+    }
+    acc
+}
+
+/// `acc + floor((a * b + 2^31) / 2^32)`: the DSP's `SMMLAR`, portable elsewhere.
+#[inline(always)]
+pub fn rounding_high_mul_add(a: i32, b: i32, acc: i32) -> i32 {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    {
+        crate::dsp::smmlar(a, b, acc)
+    }
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    {
+        acc.wrapping_add(((i64::from(a) * i64::from(b) + (1 << 31)) >> 32) as i32)
+    }
+}
+
+/// One output row's requantisation and ReLU for the rows the exporter writes (zero point -128,
+/// a right shift of 1 to 20, moderate biases), in six instructions per output on the DSP, with
+/// exactly the bits of `clamp(RowRequant(multiplier, shift).apply(pre + a) - 128, -128, 127)`.
+///
+/// Why it is exact: inside its domain (`|pre| < 2^29`, `|a| < 2^29`) no saturation of the
+/// general path can act, `x = pre + a` fits in 30 bits, so `d = 2 x` does not overflow and
+/// `SMMLAR(d, M)` is TFLite's doubling high product `h = floor((x M + 2^30) / 2^31)`. TFLite's
+/// rounding right shift by `r >= 1` is `floor((h + 2^(r-1) - [h < 0]) / 2^r)`, where `[h < 0]`
+/// may be replaced by `[x < 0]` (they differ only when `h = 0`, where both give 0), and
+/// subtracting the zero point's 128 is adding `-128 * 2^r` before the floor. So
+/// `out = ssat8((nudge + (d >> 31) + SMMLAR(d, M)) >> r)` with `nudge = 2^(r-1) - 2^(r+7)`.
+#[derive(Clone, Copy, Debug)]
+pub struct FastRow {
+    pre2: i32,
+    multiplier: i32,
+    nudge: i32,
+    right: u32,
+}
+
+/// Bound on `|a|` and `|pre|` (both exclusive) inside which [`FastRow`] is exact.
+pub const FAST_ROW_LIMIT: i64 = 1 << 29;
+
+impl FastRow {
+    /// The fast form of a row with `pre = bias + offset` (summed without saturation), or `None`
+    /// when the row is outside the fast path's domain (the caller then uses [`RowRequant`]).
+    #[inline(always)]
+    pub fn new(pre: i64, multiplier: i32, shift: i8, zero_point: i8) -> Option<Self> {
+        let right = -i32::from(shift);
+        if zero_point != -128 || !(1..=20).contains(&right) || multiplier < 0 {
+            return None;
+        }
+        if pre.unsigned_abs() >= FAST_ROW_LIMIT as u64 {
+            return None;
+        }
+        Some(Self::from_parts(pre as i32, multiplier, right as u32))
+    }
+
+    /// A row already known to lie in the domain (`|pre| < FAST_ROW_LIMIT`, `right` in 1..=20,
+    /// the exporter's zero point -128 and a non-negative multiplier), so nothing is checked.
+    #[inline(always)]
+    pub fn from_parts(pre: i32, multiplier: i32, right: u32) -> Self {
+        Self {
+            pre2: pre.wrapping_mul(2),
+            multiplier,
+            // 2^(r-1) - 128 * 2^r = (-255 * 2^r) / 2, exact for r <= 20.
+            nudge: (-255i32).wrapping_shl(right) >> 1,
+            right,
+        }
+    }
+
+    /// The row's int8 output for the dot product `a`, `|a| < FAST_ROW_LIMIT`.
+    #[inline(always)]
+    pub fn apply(&self, a: i32) -> i32 {
+        let d = self.pre2.wrapping_add(a.wrapping_mul(2));
+        let t = rounding_high_mul_add(d, self.multiplier, self.nudge.wrapping_add(d >> 31));
+        t.wrapping_shr(self.right).clamp(-128, 127)
+    }
 }
 
 /// A plain multiply-accumulate loop over the common length, which LLVM vectorises on hosts
@@ -336,20 +451,86 @@ mod tests {
     }
 
     #[test]
-    fn pair_dot_equals_two_dots_for_all_lengths() {
+    fn dot4_equals_four_dots_for_all_lengths() {
         let w: [u8; 11] = [0x80, 0x7F, 3, 0xFD, 9, 0, 1, 2, 0xFF, 4, 5];
-        let x0: [i8; 11] = [-128, 127, -3, 4, 5, 6, -7, 8, 9, -10, 11];
-        let x1: [i8; 11] = [127, -128, -128, 127, -1, 3, -128, 2, -9, 127, -128];
+        let x: [[i8; 11]; 4] = [
+            [-128, 127, -3, 4, 5, 6, -7, 8, 9, -10, 11],
+            [127, -128, -128, 127, -1, 3, -128, 2, -9, 127, -128],
+            [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11],
+            [-1, -2, -3, -4, -5, -6, -7, -8, -9, -10, -128],
+        ];
         for n in 0..=11 {
-            let (w, x0, x1) = (&w[..n], &x0[..n], &x1[..n]);
-            let mut ext = [0u32; 8];
-            widen_pair(x0, x1, &mut ext);
+            let mut lanes = [0i16; 44];
+            for (c, x) in x.iter().enumerate() {
+                for (k, &v) in x[..n].iter().enumerate() {
+                    lanes[lane(k, c, n)] = i16::from(v);
+                }
+            }
+            let want = [0, 1, 2, 3].map(|c| dot(&w[..n], &x[c][..n]));
+            assert_eq!(dot4(&w[..n], &lanes[..4 * n]), want, "n = {n}");
+        }
+    }
+
+    #[test]
+    fn lanes_of_a_width_are_a_permutation() {
+        for width in 0..=13 {
+            let mut seen = [false; 52];
+            for k in 0..width {
+                for c in 0..4 {
+                    let i = lane(k, c, width);
+                    assert!(i < 4 * width && !seen[i], "width {width}, k {k}, c {c}");
+                    seen[i] = true;
+                }
+            }
+        }
+    }
+
+    /// The general path as the layers apply it: requantise `pre + a`, add the zero point, clamp.
+    fn general_output(pre: i64, a: i32, m: i32, s: i8) -> i32 {
+        let y = (pre as i32).saturating_add(a);
+        RowRequant::new(m, s)
+            .apply(y)
+            .saturating_add(-128)
+            .clamp(-128, 127)
+    }
+
+    #[test]
+    fn fast_row_equals_the_general_requantisation_in_its_domain() {
+        let mut rng = crate::Rng::new(79);
+        let limit = FAST_ROW_LIMIT as i32 - 1;
+        for trial in 0..2_000_000 {
+            let m = (rng.next_u32() >> 1) as i32 | (1 << 30);
+            let s = -(1 + rng.below(20) as i8);
+            let mut pre = i64::from((rng.next_u32() as i32) >> (3 + rng.below(29)));
+            let mut a = (rng.next_u32() as i32) >> (3 + rng.below(29));
+            if trial % 7 == 0 {
+                // The domain's corners.
+                pre = if trial % 2 == 0 {
+                    i64::from(limit)
+                } else {
+                    -i64::from(limit)
+                };
+                a = if trial % 3 == 0 { limit } else { -limit };
+            }
+            let row = FastRow::new(pre, m, s, -128).expect("in the domain");
             assert_eq!(
-                dot_pair(w, x0, x1, &ext),
-                (dot(w, x0), dot(w, x1)),
-                "n = {n}"
+                row.apply(a),
+                general_output(pre, a, m, s),
+                "pre {pre}, a {a}, m {m}, s {s}"
             );
         }
+    }
+
+    #[test]
+    fn fast_row_declines_rows_outside_its_domain() {
+        let m = 1 << 30;
+        assert!(FastRow::new(0, m, 0, -128).is_none());
+        assert!(FastRow::new(0, m, 3, -128).is_none());
+        assert!(FastRow::new(0, m, -21, -128).is_none());
+        assert!(FastRow::new(0, m, -5, 0).is_none());
+        assert!(FastRow::new(FAST_ROW_LIMIT, m, -5, -128).is_none());
+        assert!(FastRow::new(-FAST_ROW_LIMIT, m, -5, -128).is_none());
+        assert!(FastRow::new(FAST_ROW_LIMIT - 1, m, -5, -128).is_some());
     }
 
     #[test]

@@ -1,5 +1,5 @@
 //! Fixed benchmark: instructions per tick in both modes, the int8 matrix-vector kernel's and
-//! the ensemble's two-candidate pair kernel's instructions per MAC,
+//! the ensemble's four-candidate kernel's instructions per MAC,
 //! the stack high-water mark and a checksum of every action, printed over semihosting.
 //!
 //! Observations are `Rng::new(OBS_SEED).normal()` per dimension and the controller is seeded
@@ -21,6 +21,10 @@ const OBS_SEED: u64 = 7;
 const CONTROLLER_SEED: u64 = 0;
 /// Repetitions of the kernel measurement.
 const KERNEL_REPS: u32 = 4;
+
+/// Four candidates' activations, word-aligned as the DSP kernel's `LDM` needs.
+#[repr(align(4))]
+struct Lanes([i16; 4 * HIDDEN]);
 
 /// Pseudo-random int8 weights for the kernel measurement, generated at compile time (in flash).
 static KERNEL_WEIGHTS: [u8; HIDDEN * HIDDEN] = {
@@ -159,25 +163,23 @@ fn main() -> ! {
         ACTIONS
     );
 
-    // The ensemble's pair kernel alone: the same matrix against two candidates, one `dot_pair`
-    // per row after one `widen_pair`, as in the ensemble's layers.
-    let mut second = [0i8; HIDDEN];
-    second.iter_mut().for_each(|x| *x = fill.next_u32() as i8);
-    let mut ext = [0u32; HIDDEN];
+    // The ensemble's four-candidate kernel alone: the same matrix against four candidates, one
+    // `dot4` per row, the candidates in the `lane` layout the ensemble's layers write.
+    let mut lanes = Lanes([0i16; 4 * HIDDEN]);
+    lanes.0.iter_mut().for_each(|x| *x = i16::from(fill.next_u32() as i8));
     let t0 = counter::now();
     for _ in 0..KERNEL_REPS {
-        let (x0, x1) = core::hint::black_box((&activations, &second));
-        bex_core::quant::widen_pair(x0, x1, &mut ext);
+        let x = core::hint::black_box(&lanes.0[..]);
         for row in weights.chunks_exact(HIDDEN) {
-            let (a, b) = bex_core::quant::dot_pair(row, x0, x1, &ext);
-            sink = sink.wrapping_add(a ^ b);
+            let acc = bex_core::quant::dot4(row, x);
+            sink = sink.wrapping_add(acc[0] ^ acc[1] ^ acc[2] ^ acc[3]);
         }
     }
     let t1 = counter::now();
     core::hint::black_box(sink);
     hprintln!(
-        "bex-bench pair_kernel macs={} reps={} instructions={}",
-        2 * HIDDEN * HIDDEN,
+        "bex-bench quad_kernel macs={} reps={} instructions={}",
+        4 * HIDDEN * HIDDEN,
         KERNEL_REPS,
         (t1 - t0) * per_count
     );
