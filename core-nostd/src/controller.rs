@@ -171,7 +171,8 @@ pub struct Controller<
     log_pi: [f32; CANDIDATES],
     uncertainty: [f32; CANDIDATES],
     scratch: [f32; CANDIDATES],
-    /// Each member's first-layer accumulators for the state part, once per tick.
+    /// Each member's first-layer accumulators for the state part, once per tick (with the biases
+    /// folded in when that layer takes the fast requantisation).
     state_acc: [[i32; HIDDEN]; MEMBERS],
     /// Four candidates' predicted normalised deltas, each member-major (`[M][D]` flattened).
     predictions: [[[f32; OBS]; MEMBERS]; 4],
@@ -418,6 +419,9 @@ impl<
         quantise_input(&ensemble.input, 0, obs, &mut self.input[..d]);
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
             first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width]);
+            if self.fast_layers[0] {
+                first.fold_biases(member, &mut acc[..first_width]);
+            }
         }
         // The first layer's columns per candidate: the action part, widened to whole words
         // ending at the row's end where the row and the lanes allow (the state columns it then

@@ -355,3 +355,269 @@ pub(crate) fn dot4_rows(
     };
     4 * groups
 }
+
+/// The assembly shared by the fused row loops: `BEX_GROUP` (one group of four columns for four
+/// candidates, accumulating into r4, r5, r8, r9), `BEX_FIRST` (the same starting the sums with
+/// `SMUAD`) and `BEX_REQUANT off` (row r's four outputs from the sums, stored at `off`,
+/// `off + 4`, `off + 8`, `off + 12` bytes past the quad's output base at [sp, #28]; it steps the
+/// frame's pre, multiplier and shift pointers). Register roles as in [`dot4_rows_requant`].
+macro_rules! fused_macros {
+    () => {
+        concat!(
+            ".macro BEX_GROUP\n",
+            "ldr {w}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {t}, {w}\n",
+            "smlad r4, {t}, r0, r4\n",
+            "smlad r5, {t}, r1, r5\n",
+            "smlad r8, {t}, r2, r8\n",
+            "smlad r9, {t}, r3, r9\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad r4, {w}, r0, r4\n",
+            "smlad r5, {w}, r1, r5\n",
+            "smlad r8, {w}, r2, r8\n",
+            "smlad r9, {w}, r3, r9\n",
+            ".endm\n",
+            ".macro BEX_FIRST\n",
+            "ldr {w}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {t}, {w}\n",
+            "smuad r4, {t}, r0\n",
+            "smuad r5, {t}, r1\n",
+            "smuad r8, {t}, r2\n",
+            "smuad r9, {t}, r3\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad r4, {w}, r0, r4\n",
+            "smlad r5, {w}, r1, r5\n",
+            "smlad r8, {w}, r2, r8\n",
+            "smlad r9, {w}, r3, r9\n",
+            ".endm\n",
+            ".macro BEX_REQUANT off\n",
+            "ldr {t}, [sp, #16]\n",
+            "ldr r0, [{t}], #4\n",
+            "str {t}, [sp, #16]\n",
+            "ldr {t}, [sp, #20]\n",
+            "ldr r1, [{t}], #4\n",
+            "str {t}, [sp, #20]\n",
+            "ldr {t}, [sp, #24]\n",
+            "ldrsb r2, [{t}], #1\n",
+            "str {t}, [sp, #24]\n",
+            "rsbs r2, r2, #0\n",
+            "mvn r3, #254\n",
+            "lsls r3, r3, r2\n",
+            "asrs r3, r3, #1\n",
+            "lsls r0, r0, #1\n",
+            "ldr {ep}, [sp, #28]\n",
+            "add.w {w}, r0, r4, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off)]\n",
+            "add.w {w}, r0, r5, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off + 4)]\n",
+            "add.w {w}, r0, r8, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off + 8)]\n",
+            "add.w {w}, r0, r9, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off + 12)]\n",
+            ".endm\n",
+        )
+    };
+}
+
+/// The quad loop of the fused row loops around a `BEX_ROW off` macro the caller defines: four
+/// rows with their outputs at halfwords `[0, 8, 1, 9][j] + 2 c` of the quad (bytes 0, 16, 2,
+/// 18), then the quad base steps 32 bytes, until it reaches the end at [sp, #32].
+macro_rules! fused_quads {
+    () => {
+        concat!(
+            "sub sp, sp, #40\n",
+            "stm sp, {{r0, r1, r2, r3, r4, r5, r8, r9}}\n",
+            "str {t}, [sp, #32]\n",
+            "5:\n",
+            "BEX_ROW 0\n",
+            "BEX_ROW 16\n",
+            "BEX_ROW 2\n",
+            "BEX_ROW 18\n",
+            "ldr {t}, [sp, #28]\n",
+            "adds {t}, {t}, #32\n",
+            "str {t}, [sp, #28]\n",
+            "ldr {w}, [sp, #32]\n",
+            "cmp {t}, {w}\n",
+            "bne 5b\n",
+            "add sp, sp, #40\n",
+            ".purgem BEX_ROW\n",
+            ".purgem BEX_REQUANT\n",
+            ".purgem BEX_FIRST\n",
+            ".purgem BEX_GROUP\n",
+        )
+    };
+}
+
+/// [`dot4_rows`] fused with [`crate::quant::FastRow`]'s requantisation, for layers whose every
+/// row is in its domain ([`crate::weights::QLayer`]'s `all_rows_fast`): row `r`'s four sums
+/// `a_c` become `ssat8(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored straight into
+/// `out` in the [`crate::quant::lane`] layout, so accumulators never go through memory.
+///
+/// `pre` holds each row's `bias (+ state part)` as 4 little-endian bytes, `multipliers` the Q31
+/// multipliers likewise, `shifts` the shift bytes (-20..=-1); `out` gets 16 halfwords per four
+/// rows. Rows go four at a time (`rows % 4 == 0`), each with its outputs at constant offsets.
+/// Returns false, doing nothing, when a precondition fails (the caller then takes the portable
+/// path): rows a positive multiple of 4, every slice long enough, `lanes` word-aligned and
+/// covering the window's whole words, the window either two words (the first layer's action
+/// columns, run straight-line without loop bookkeeping) or a multiple of eight words (hidden
+/// widths that are multiples of 32, run eight words per loop trip).
+///
+/// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, bytes from one row's window end to the next row's start, the pre,
+/// multiplier and shift pointers, the current quad's output base and the output end.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+pub(crate) fn dot4_rows_requant(
+    block: &[u8],
+    stride: usize,
+    start: usize,
+    width: usize,
+    lanes: &[i16],
+    pre: &[u8],
+    multipliers: &[u8],
+    shifts: &[u8],
+    out: &mut [i16],
+) -> bool {
+    let rows = shifts.len();
+    let groups = width / 4;
+    // Two words (the first layer's action window) or whole trips of eight.
+    let shape = groups == 2 || (groups > 0 && groups % 8 == 0);
+    let fits = shape
+        && rows > 0
+        && rows % 4 == 0
+        && width % 4 == 0
+        && 16 * groups <= lanes.len()
+        && 4 * groups <= stride
+        && pre.len() >= 4 * rows
+        && multipliers.len() >= 4 * rows
+        && out.len() >= 4 * rows
+        && (rows - 1)
+            .checked_mul(stride)
+            .and_then(|x| x.checked_add(start + 4 * groups))
+            .is_some_and(|end| end <= block.len());
+    if !fits || lanes.as_ptr() as usize % 4 != 0 {
+        return false;
+    }
+    let base = lanes.as_ptr();
+    let end = base.wrapping_add(16 * groups);
+    let skip = stride - 4 * groups;
+    let out_end = out.as_mut_ptr().wrapping_add(4 * rows);
+    // SAFETY: row r reads bytes `start + r stride .. + 4 groups` of `block` (inside it, checked
+    // above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of `lanes` (LDM,
+    // word-aligned: checked above), `pre[4r..4r + 4]`, `multipliers[4r..4r + 4]` (LDR) and
+    // `shifts[r]`, all in bounds (checked above), and writes the 4 halfwords of row r inside
+    // `out[..4 rows]` (STRH at 0-30 bytes from its quad's base, which steps 32 bytes per four
+    // rows). The frame is 40 bytes below the stack pointer, released before the block ends.
+    // Registers: r0-r5, r8, r9 are declared clobbered (they carry the inputs stored to the frame
+    // at entry), the four allocated ones consumed; flags are not declared preserved. The
+    // assembler macros are purged at the end, so every copy of the block defines its own.
+    unsafe {
+        if groups == 2 {
+            asm!(
+                fused_macros!(),
+                ".macro BEX_ROW off",
+                "ldr {ep}, [sp]",
+                "BEX_FIRST",
+                "BEX_GROUP",
+                "ldr {t}, [sp, #12]",
+                "add {wp}, {wp}, {t}",
+                "BEX_REQUANT \\off",
+                ".endm",
+                fused_quads!(),
+                wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
+                ep = out(reg) _,
+                w = out(reg) _,
+                t = inout(reg) out_end => _,
+                inout("r0") base => _,
+                inout("r1") 0usize => _,
+                inout("r2") end => _,
+                inout("r3") skip => _,
+                inout("r4") pre.as_ptr() => _,
+                inout("r5") multipliers.as_ptr() => _,
+                inout("r8") shifts.as_ptr() => _,
+                inout("r9") out.as_mut_ptr() => _,
+            )
+        } else {
+            asm!(
+                fused_macros!(),
+                ".macro BEX_ROW off",
+                "movs r4, #0",
+                "movs r5, #0",
+                "mov.w r8, #0",
+                "mov.w r9, #0",
+                "ldr {ep}, [sp]",
+                "3:",
+                ".rept 8",
+                "BEX_GROUP",
+                ".endr",
+                "ldr {t}, [sp, #8]",
+                "cmp {ep}, {t}",
+                "bne 3b",
+                "ldr {t}, [sp, #12]",
+                "add {wp}, {wp}, {t}",
+                "BEX_REQUANT \\off",
+                ".endm",
+                fused_quads!(),
+                wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
+                ep = out(reg) _,
+                w = out(reg) _,
+                t = inout(reg) out_end => _,
+                inout("r0") base => _,
+                inout("r1") 0usize => _,
+                inout("r2") end => _,
+                inout("r3") skip => _,
+                inout("r4") pre.as_ptr() => _,
+                inout("r5") multipliers.as_ptr() => _,
+                inout("r8") shifts.as_ptr() => _,
+                inout("r9") out.as_mut_ptr() => _,
+            )
+        }
+    };
+    true
+}
+
+/// [`dot4_rows_requant`] with the rows' `bias + state part` as `i32`s in RAM (the ensemble's
+/// first layer) instead of the file's bias bytes.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(crate) fn dot4_rows_requant_folded(
+    block: &[u8],
+    stride: usize,
+    start: usize,
+    width: usize,
+    lanes: &[i16],
+    pre: &[i32],
+    multipliers: &[u8],
+    shifts: &[u8],
+    out: &mut [i16],
+) -> bool {
+    // SAFETY: the bytes of `pre`'s `4 pre.len()` initialised bytes, borrowed for the same
+    // lifetime; `u8` has no alignment or validity requirement.
+    let bytes = unsafe { core::slice::from_raw_parts(pre.as_ptr().cast::<u8>(), 4 * pre.len()) };
+    dot4_rows_requant(
+        block,
+        stride,
+        start,
+        width,
+        lanes,
+        bytes,
+        multipliers,
+        shifts,
+        out,
+    )
+}

@@ -179,6 +179,15 @@ impl QLayer<'_> {
         self.requantise(member, acc, out);
     }
 
+    /// Adds `member`'s biases to its state-part accumulators `acc` (once per tick, for a first
+    /// layer whose [`Self::all_rows_fast`] holds: its fast path then reads them as they are).
+    pub(crate) fn fold_biases(&self, member: usize, acc: &mut [i32]) {
+        let o = usize::from(self.out_dim);
+        for (a, b) in acc.iter_mut().zip(member_rows(self.bias.0, member, o)) {
+            *a = a.wrapping_add(le_i32(b));
+        }
+    }
+
     /// The part of `member`'s dot products that depends on the first `x.len()` inputs only:
     /// `acc = W_m[:, ..k] x` (the state part of the ensemble's first layer, once per tick).
     pub(crate) fn accumulate_head_columns(&self, member: usize, x: &[i8], acc: &mut [i32]) {
@@ -209,7 +218,9 @@ impl QLayer<'_> {
     /// `window.len()`); `pre` is each row's state-part accumulator for the ensemble's first layer
     /// ([`Self::accumulate_head_columns`]), `None` (zero) elsewhere; `acc` is scratch of
     /// `out_dim` rows. The adds saturate in this order, as [`Self::forward`]'s do; when
-    /// `all_fast` ([`Self::all_rows_fast`]) holds every row takes [`FastRow`]'s exact shortcut.
+    /// `all_fast` ([`Self::all_rows_fast`]) holds every row takes [`FastRow`]'s exact shortcut,
+    /// and `pre` must then already hold the biases too ([`Self::fold_biases`]), as the fast path
+    /// adds nothing else.
     pub(crate) fn forward4(
         &self,
         member: usize,
@@ -224,11 +235,61 @@ impl QLayer<'_> {
         let start = member * o * i;
         let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
         let acc = acc.get_mut(..o).unwrap_or(&mut []);
+        #[cfg(all(feature = "dsp", target_arch = "arm"))]
+        if all_fast && self.forward4_dsp(member, &window, pre, lanes_in, lanes_out) {
+            return;
+        }
         dot4_rows(block, i, window, lanes_in, acc);
         match (pre, all_fast) {
             (Some(p), true) => self.requantise4_fast::<true>(member, p, acc, lanes_out),
             (None, true) => self.requantise4_fast::<false>(member, &[], acc, lanes_out),
             (_, false) => self.requantise4_rows(member, 0, pre, acc, lanes_out),
+        }
+    }
+
+    /// [`Self::forward4`] of a fast layer on the DSP: the kernel and the requantisation in one
+    /// assembly loop (`pre`, when given, with the biases folded in). False when the shapes do not
+    /// suit it (the caller then runs the portable passes).
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    fn forward4_dsp(
+        &self,
+        member: usize,
+        window: &Range<usize>,
+        pre: Option<&[i32]>,
+        lanes_in: &[i16],
+        lanes_out: &mut [i16],
+    ) -> bool {
+        let (i, o) = self.dims();
+        let start = member * o * i;
+        let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
+        let span = 4 * member * o..4 * (member + 1) * o;
+        let biases = self.bias.0.get(span.clone()).unwrap_or(&[]);
+        let multipliers = self.multiplier.0.get(span).unwrap_or(&[]);
+        let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
+        let (first, width) = (window.start, window.len());
+        match pre {
+            None => crate::dsp::dot4_rows_requant(
+                block,
+                i,
+                first,
+                width,
+                lanes_in,
+                biases,
+                multipliers,
+                shifts,
+                lanes_out,
+            ),
+            Some(folded) => crate::dsp::dot4_rows_requant_folded(
+                block,
+                i,
+                first,
+                width,
+                lanes_in,
+                folded,
+                multipliers,
+                shifts,
+                lanes_out,
+            ),
         }
     }
 
@@ -302,21 +363,22 @@ impl QLayer<'_> {
         let pre_quads = pre.as_chunks::<4>().0;
         let mut done = 0;
         for (q, ((((acc, b), m), s), group)) in quads.enumerate() {
-            let offsets = if HAS_PRE {
+            let b = b.as_chunks::<4>().0;
+            let biases = if HAS_PRE {
                 pre_quads.get(q).copied().unwrap_or([0; 4])
             } else {
-                [0; 4]
+                [0, 1, 2, 3].map(|j| le_i32(&b[j]))
             };
-            let (b, m) = (b.as_chunks::<4>().0, m.as_chunks::<4>().0);
+            let m = m.as_chunks::<4>().0;
             // Row 4q + j's candidate c goes to halfword lane(4q + j, c, o) - 16 q, which is
             // [0, 8, 1, 9][j] + 2 c: written out so every offset is a constant.
-            let y = fast_rows4(&acc[0], &b[0], &m[0], s[0], offsets[0]);
+            let y = fast_rows4(&acc[0], biases[0], &m[0], s[0]);
             (group[0], group[2], group[4], group[6]) = (y[0], y[1], y[2], y[3]);
-            let y = fast_rows4(&acc[1], &b[1], &m[1], s[1], offsets[1]);
+            let y = fast_rows4(&acc[1], biases[1], &m[1], s[1]);
             (group[8], group[10], group[12], group[14]) = (y[0], y[1], y[2], y[3]);
-            let y = fast_rows4(&acc[2], &b[2], &m[2], s[2], offsets[2]);
+            let y = fast_rows4(&acc[2], biases[2], &m[2], s[2]);
             (group[1], group[3], group[5], group[7]) = (y[0], y[1], y[2], y[3]);
-            let y = fast_rows4(&acc[3], &b[3], &m[3], s[3], offsets[3]);
+            let y = fast_rows4(&acc[3], biases[3], &m[3], s[3]);
             (group[9], group[11], group[13], group[15]) = (y[0], y[1], y[2], y[3]);
             done += 4;
         }
@@ -330,17 +392,11 @@ impl QLayer<'_> {
 }
 
 /// One row of a layer whose [`QLayer::all_rows_fast`] holds, for four candidates' dot products:
-/// `shift` is the row's (negative) shift byte, `offset` its state-part sum.
+/// `pre` is the row's bias (plus its state part), `shift` its (negative) shift byte.
 #[inline(always)]
-fn fast_rows4(
-    acc: &[i32; 4],
-    bias: &[u8; 4],
-    multiplier: &[u8; 4],
-    shift: u8,
-    offset: i32,
-) -> [i16; 4] {
+fn fast_rows4(acc: &[i32; 4], pre: i32, multiplier: &[u8; 4], shift: u8) -> [i16; 4] {
     let right = (-i32::from(shift as i8)) as u32 & 31;
-    let fast = FastRow::from_parts(le_i32(bias).wrapping_add(offset), le_i32(multiplier), right);
+    let fast = FastRow::from_parts(pre, le_i32(multiplier), right);
     acc.map(|a| fast.apply(a) as i16)
 }
 
@@ -460,10 +516,12 @@ mod tests {
                     let mut lanes = [0i16; 4 * 16];
                     let fast = first.all_rows_fast();
                     assert!(fast, "the exporter's rows are in the fast domain");
-                    for all_fast in [false, fast] {
+                    let mut folded = state_acc;
+                    first.fold_biases(member, &mut folded);
+                    for (all_fast, pre) in [(false, &state_acc), (fast, &folded)] {
                         let lanes_in = &lanes_in[..4 * width];
                         let io = (lanes_in, &mut lanes[..]);
-                        let state = Some(&state_acc[..]);
+                        let state = Some(&pre[..]);
                         first.forward4(member, window.clone(), state, io, &mut acc4, all_fast);
                         for c in 0..4 {
                             let got: vec::Vec<i8> =

@@ -246,16 +246,17 @@ pub fn rounding_high_mul_add(a: i32, b: i32, acc: i32) -> i32 {
 }
 
 /// One output row's requantisation and ReLU for the rows the exporter writes (zero point -128,
-/// a right shift of 1 to 20, moderate biases), in six instructions per output on the DSP, with
+/// a right shift of 1 to 20, moderate biases), in four instructions per output on the DSP, with
 /// exactly the bits of `clamp(RowRequant(multiplier, shift).apply(pre + a) - 128, -128, 127)`.
 ///
 /// Why it is exact: inside its domain (`|pre| < 2^29`, `|a| < 2^29`) no saturation of the
 /// general path can act, `x = pre + a` fits in 30 bits, so `d = 2 x` does not overflow and
-/// `SMMLAR(d, M)` is TFLite's doubling high product `h = floor((x M + 2^30) / 2^31)`. TFLite's
-/// rounding right shift by `r >= 1` is `floor((h + 2^(r-1) - [h < 0]) / 2^r)`, where `[h < 0]`
-/// may be replaced by `[x < 0]` (they differ only when `h = 0`, where both give 0), and
-/// subtracting the zero point's 128 is adding `-128 * 2^r` before the floor. So
-/// `out = ssat8((nudge + (d >> 31) + SMMLAR(d, M)) >> r)` with `nudge = 2^(r-1) - 2^(r+7)`.
+/// `SMMLAR(d, M)` is TFLite's doubling high product `h = floor((x M + 2^30) / 2^31)` (the
+/// multiplier is non-negative, so `h` has the sign of `x` or is 0). TFLite's rounding right shift
+/// by `r >= 1` is `floor((h + 2^(r-1) - [h < 0]) / 2^r)`, and subtracting the zero point's 128 is
+/// adding `-128 * 2^r` before the floor. The `[h < 0]` term can be dropped: for `h <= 0` both
+/// forms give at most `-128`, which the ReLU's clamp turns into exactly `-128`. So
+/// `out = ssat8(SMMLAR(d, M, nudge) >> r)` with `nudge = 2^(r-1) - 2^(r+7)`.
 #[derive(Clone, Copy, Debug)]
 pub struct FastRow {
     pre2: i32,
@@ -299,7 +300,7 @@ impl FastRow {
     #[inline(always)]
     pub fn apply(&self, a: i32) -> i32 {
         let d = self.pre2.wrapping_add(a.wrapping_mul(2));
-        let t = rounding_high_mul_add(d, self.multiplier, self.nudge.wrapping_add(d >> 31));
+        let t = rounding_high_mul_add(d, self.multiplier, self.nudge);
         t.wrapping_shr(self.right).clamp(-128, 127)
     }
 }
