@@ -425,8 +425,9 @@ impl<
         }
         // The first layer's columns per candidate: the action part, widened to whole words
         // ending at the row's end where the row and the lanes allow (the state columns it then
-        // covers read zeros), so the DSP kernel runs it without a byte tail.
-        let (row, words) = (d + a, a.div_ceil(4));
+        // covers read zeros), so the DSP kernel runs it without a byte tail; up to 8 actions
+        // take exactly two words, the shape of its straight-line first-layer loop.
+        let (row, words) = (d + a, a.div_ceil(4).max(2));
         let window = if row >= 4 * words && 4 * words <= HIDDEN {
             row - 4 * words..row
         } else {
