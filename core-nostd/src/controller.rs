@@ -178,6 +178,8 @@ pub struct Controller<
     predictions: [[[f32; OBS]; MEMBERS]; 4],
     /// Per ensemble hidden layer, whether all its rows take the exact fast requantisation.
     fast_layers: [bool; MAX_HIDDEN_LAYERS],
+    /// The same for the actor's trunk.
+    actor_fast: [bool; MAX_HIDDEN_LAYERS],
     action: [f32; ACTIONS],
 }
 
@@ -258,6 +260,10 @@ impl<
                 CANDIDATES,
             )?;
         }
+        let mut actor_fast = [false; MAX_HIDDEN_LAYERS];
+        for (fast, layer) in actor_fast.iter_mut().zip(&model.p.actor.trunk) {
+            *fast = layer.all_rows_fast();
+        }
         let mut fast_layers = [false; MAX_HIDDEN_LAYERS];
         if let Some(e) = model.p.ensemble.as_ref() {
             for (fast, layer) in fast_layers.iter_mut().zip(&e.hidden) {
@@ -285,6 +291,7 @@ impl<
             state_acc: [[0; HIDDEN]; MEMBERS],
             predictions: [[[0.0; OBS]; MEMBERS]; 4],
             fast_layers,
+            actor_fast,
             action: [0.0; ACTIONS],
         })
     }
@@ -359,7 +366,8 @@ impl<
             } else {
                 &x[..width]
             };
-            layer.forward(0, input, &mut self.acc, &mut y[..out]);
+            let (ext, fast) = (self.lanes[0].all_mut(), self.actor_fast[i]);
+            layer.forward(0, input, &mut self.acc, ext, fast, &mut y[..out]);
             core::mem::swap(&mut x, &mut y);
             width = out;
         }
@@ -418,7 +426,8 @@ impl<
         let first_width = usize::from(first.out_dim);
         quantise_input(&ensemble.input, 0, obs, &mut self.input[..d]);
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
-            first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width]);
+            let ext = self.lanes[0].all_mut();
+            first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width], ext);
             if self.fast_layers[0] {
                 first.fold_biases(member, &mut acc[..first_width]);
             }

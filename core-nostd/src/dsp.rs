@@ -621,3 +621,108 @@ pub(crate) fn dot4_rows_requant_folded(
         out,
     )
 }
+
+/// Four rows against one input (the actor's matrix-vector products): `acc[r] = row r . x` over
+/// the first `4 groups` columns, for `acc.len()` rows (a multiple of 4) of `stride` bytes, `ext`
+/// holding `x` widened: per group of four columns the words `[x[k], x[k+2]]`, `[x[k+1],
+/// x[k+3]]` ([`crate::quant::widen`]). Returns the columns done (0 when a precondition fails:
+/// rows a positive multiple of four, the rows inside `block`, `ext` word-aligned).
+///
+/// Per group: one `LDRD` of the input pair, then per row `LDR`, `SXTB16`, `SMLAD`,
+/// `SXTB16 ROR 8`, `SMLAD` (21 instructions per 16 MACs); rows 1 and 3 are addressed from rows
+/// 0 and 2 by the stride register. The group loop's bound and the block bookkeeping wait on the
+/// stack (five words), as in [`dot4_rows`].
+#[inline(never)]
+pub(crate) fn dot_rows4(
+    block: &[u8],
+    stride: usize,
+    width: usize,
+    ext: &[i16],
+    acc: &mut [i32],
+) -> usize {
+    let rows = acc.len();
+    let groups = (width / 4).min(ext.len() / 4);
+    let fits = groups > 0
+        && ext.as_ptr() as usize % 4 == 0
+        && rows > 0
+        && rows % 4 == 0
+        && 4 * groups <= stride
+        && (rows - 1)
+            .checked_mul(stride)
+            .and_then(|x| x.checked_add(4 * groups))
+            .is_some_and(|end| end <= block.len());
+    if !fits {
+        return 0;
+    }
+    let ext_end = ext.as_ptr().wrapping_add(4 * groups);
+    // From one block's row 0 (or 2) after its groups to the next block's.
+    let skip = 4 * stride - 4 * groups;
+    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
+    // SAFETY: block b reads bytes `4b stride + j stride .. + 4 groups` (j < 4) of `block`, inside
+    // it (checked above; LDR, any alignment), and the first `8 groups` bytes of `ext` (LDRD,
+    // word-aligned: checked above); it writes `acc[4b..4b + 4]` (STM, `i32`s are word-aligned) for
+    // each of the `rows / 4 >= 1` blocks, and 20 bytes below the stack pointer, released before
+    // it ends. Registers: r0-r5, r8, r9 are declared clobbered (r0-r4 carry inputs stored to the
+    // frame at entry), the allocated ones consumed or (the stride) only read; flags are not
+    // declared preserved.
+    unsafe {
+        asm!(
+            "sub sp, sp, #20",
+            "stm sp, {{r0, r1, r2, r3, r4}}",
+            "5:",
+            "movs r4, #0",
+            "movs r5, #0",
+            "mov.w r8, #0",
+            "mov.w r9, #0",
+            "ldr {xp}, [sp]",
+            "add {q}, {p}, {s}, lsl #1",
+            "1:",
+            "ldrd r0, r1, [{xp}], #8",
+            "ldr r2, [{p}, {s}]",
+            "sxtb16 r3, r2",
+            "smlad r5, r3, r0, r5",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r5, r2, r1, r5",
+            "ldr r2, [{p}], #4",
+            "sxtb16 r3, r2",
+            "smlad r4, r3, r0, r4",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r4, r2, r1, r4",
+            "ldr r2, [{q}, {s}]",
+            "sxtb16 r3, r2",
+            "smlad r9, r3, r0, r9",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r9, r2, r1, r9",
+            "ldr r2, [{q}], #4",
+            "sxtb16 r3, r2",
+            "smlad r8, r3, r0, r8",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r8, r2, r1, r8",
+            "ldr r2, [sp, #4]",
+            "cmp {xp}, r2",
+            "bne 1b",
+            "ldr r2, [sp, #8]",
+            "stm r2!, {{r4, r5, r8, r9}}",
+            "str r2, [sp, #8]",
+            "ldr r3, [sp, #12]",
+            "add {p}, {p}, r3",
+            "ldr r3, [sp, #16]",
+            "cmp r2, r3",
+            "bne 5b",
+            "add sp, sp, #20",
+            p = inout(reg) block.as_ptr() => _,
+            q = out(reg) _,
+            s = in(reg) stride,
+            xp = out(reg) _,
+            inout("r0") ext.as_ptr() => _,
+            inout("r1") ext_end => _,
+            inout("r2") acc.as_mut_ptr() => _,
+            inout("r3") skip => _,
+            inout("r4") acc_end => _,
+            out("r5") _,
+            out("r8") _,
+            out("r9") _,
+        )
+    };
+    4 * groups
+}

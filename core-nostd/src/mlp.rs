@@ -85,6 +85,7 @@ fn rows_dot(
 /// `acc[row] = w_row[cols] . x` for `member`'s rows, two rows per [`dot2`] call. Kept free of
 /// per-row bias and requantisation work so the loop stays in registers.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn matvec(
     weights: &[u8],
     in_dim: usize,
@@ -93,11 +94,17 @@ fn matvec(
     cols: Range<usize>,
     x: &[i8],
     acc: &mut [i32],
+    ext: &mut [i16],
 ) {
     let start = member * out_dim * in_dim;
     let block = weights.get(start..start + out_dim * in_dim).unwrap_or(&[]);
     let in_dim = in_dim.max(1);
     let acc = acc.get_mut(..out_dim).unwrap_or(&mut []);
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    if cols.start == 0 && matvec_dsp(block, in_dim, cols.end, x, acc, ext) {
+        return;
+    }
+    let _ = ext;
     let mut pairs = block.chunks_exact(2 * in_dim);
     let mut acc_pairs = acc.chunks_exact_mut(2);
     for (pair, a) in (&mut pairs).zip(&mut acc_pairs) {
@@ -113,6 +120,38 @@ fn matvec(
     if let (Some(last), [a]) = (pairs.remainder().get(..in_dim), acc_pairs.into_remainder()) {
         *a = dot(last.get(cols).unwrap_or(&[]), x);
     }
+}
+
+/// [`matvec`] on the DSP: four rows at a time through `dot_rows4` on `x` widened into `ext`
+/// (whole words), the tail columns and the last `out_dim % 4` rows through [`dot`]. False when
+/// `ext` is too short or not word-aligned (the caller then runs the portable loop).
+#[cfg(all(feature = "dsp", target_arch = "arm"))]
+#[inline(always)]
+fn matvec_dsp(
+    block: &[u8],
+    stride: usize,
+    width: usize,
+    x: &[i8],
+    acc: &mut [i32],
+    ext: &mut [i16],
+) -> bool {
+    let whole = width & !3;
+    if ext.len() < whole || ext.as_ptr() as usize % 4 != 0 || x.len() < width {
+        return false;
+    }
+    crate::quant::widen(&x[..whole], &mut ext[..whole]);
+    let quads = acc.len() & !3;
+    let done = crate::dsp::dot_rows4(block, stride, width, &ext[..whole], &mut acc[..quads]);
+    let x_tail = &x[done..width];
+    for (r, a) in acc.iter_mut().enumerate() {
+        let row = block.get(r * stride..r * stride + width).unwrap_or(&[]);
+        if r < quads && done > 0 {
+            *a += dot(row.get(done..).unwrap_or(&[]), x_tail);
+        } else {
+            *a = dot(row, &x[..width]);
+        }
+    }
+    true
 }
 
 /// `member`'s `len` entries of a per-row array of 4-byte values, as arrays (so each reads as
@@ -173,10 +212,42 @@ impl QLayer<'_> {
     }
 
     /// `out = relu(W_m x + b_m)` in int8, for member `member`; `acc` is scratch of `out_dim` values.
-    pub(crate) fn forward(&self, member: usize, x: &[i8], acc: &mut [i32], out: &mut [i8]) {
+    /// `ext` is scratch for the DSP kernel's widened input (`in_dim` halfwords, word-aligned);
+    /// with `all_fast` ([`Self::all_rows_fast`]) every row takes [`FastRow`]'s exact shortcut.
+    pub(crate) fn forward(
+        &self,
+        member: usize,
+        x: &[i8],
+        acc: &mut [i32],
+        ext: &mut [i16],
+        all_fast: bool,
+        out: &mut [i8],
+    ) {
         let (i, o) = self.dims();
-        matvec(self.weights, i, member, o, 0..i, x, acc);
-        self.requantise(member, acc, out);
+        matvec(self.weights, i, member, o, 0..i, x, acc, ext);
+        if all_fast {
+            self.requantise_fast(member, acc, out);
+        } else {
+            self.requantise(member, acc, out);
+        }
+    }
+
+    /// [`Self::requantise`] for a layer whose [`Self::all_rows_fast`] holds: the same bits.
+    fn requantise_fast(&self, member: usize, acc: &[i32], out: &mut [i8]) {
+        let o = usize::from(self.out_dim);
+        let biases = member_rows(self.bias.0, member, o);
+        let multipliers = member_rows(self.multiplier.0, member, o);
+        let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
+        let rows = out
+            .iter_mut()
+            .zip(acc)
+            .zip(biases)
+            .zip(multipliers)
+            .zip(shifts);
+        for ((((q, &a), b), m), &s) in rows {
+            let right = (-i32::from(s as i8)) as u32 & 31;
+            *q = FastRow::from_parts(le_i32(b), le_i32(m), right).apply(a) as i8;
+        }
     }
 
     /// Adds `member`'s biases to its state-part accumulators `acc` (once per tick, for a first
@@ -190,9 +261,16 @@ impl QLayer<'_> {
 
     /// The part of `member`'s dot products that depends on the first `x.len()` inputs only:
     /// `acc = W_m[:, ..k] x` (the state part of the ensemble's first layer, once per tick).
-    pub(crate) fn accumulate_head_columns(&self, member: usize, x: &[i8], acc: &mut [i32]) {
+    /// `ext` is scratch as for [`Self::forward`].
+    pub(crate) fn accumulate_head_columns(
+        &self,
+        member: usize,
+        x: &[i8],
+        acc: &mut [i32],
+        ext: &mut [i16],
+    ) {
         let (i, o) = self.dims();
-        matvec(self.weights, i, member, o, 0..x.len(), x, acc);
+        matvec(self.weights, i, member, o, 0..x.len(), x, acc, ext);
     }
 
     /// Whether every row of this layer (all members) lies in [`FastRow`]'s domain for any input
@@ -493,14 +571,15 @@ mod tests {
                 let mut want = [[0i8; 16]; 4];
                 let mut want2 = [[0i8; 16]; 4];
                 let mut want_head = [[0f32; 7]; 4];
+                let mut ext = [0i16; 16];
                 for c in 0..4 {
-                    first.forward(member, &x[c], &mut acc, &mut want[c]);
-                    second.forward(member, &want[c], &mut acc, &mut want2[c]);
+                    first.forward(member, &x[c], &mut acc, &mut ext, false, &mut want[c]);
+                    second.forward(member, &want[c], &mut acc, &mut ext, false, &mut want2[c]);
                     e.output.forward(member, &want2[c], &mut want_head[c]);
                 }
                 let mut state_acc = [0i32; 16];
                 let mut acc4 = [[0i32; 4]; 16];
-                first.accumulate_head_columns(member, &x[0][..d], &mut state_acc);
+                first.accumulate_head_columns(member, &x[0][..d], &mut state_acc, &mut ext);
                 // The action columns exactly (plain tail), and a word ending at the row's end
                 // whose one state column is zero.
                 for window in [d..d + a, d + a - 4..d + a] {

@@ -232,6 +232,19 @@ fn portable_dot4_from(w: &[u8], lanes: &[i16], first: usize, mut acc: [i32; 4]) 
     acc
 }
 
+/// One input's int8 activations widened for the DSP's four-row kernel: per four columns
+/// `k..k + 4`, the halfwords `x[k], x[k + 2], x[k + 1], x[k + 3]` (two `SXTB16`-ordered words), so
+/// the kernel extends only the weights. `ext` gets `x.len() & !3` halfwords.
+#[inline(always)]
+pub fn widen(x: &[i8], ext: &mut [i16]) {
+    for (e, x) in ext.chunks_exact_mut(4).zip(x.chunks_exact(4)) {
+        e[0] = i16::from(x[0]);
+        e[1] = i16::from(x[2]);
+        e[2] = i16::from(x[1]);
+        e[3] = i16::from(x[3]);
+    }
+}
+
 /// `acc + floor((a * b + 2^31) / 2^32)`: the DSP's `SMMLAR`, portable elsewhere.
 #[inline(always)]
 pub fn rounding_high_mul_add(a: i32, b: i32, acc: i32) -> i32 {

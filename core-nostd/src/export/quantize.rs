@@ -609,7 +609,7 @@ impl ActorBytes {
                 x = layer.forward(&x);
                 relu(&mut x);
                 let mut yq = vec![0i8; layer.out_dim];
-                qlayer.forward(0, &xq, &mut vec![0; layer.out_dim], &mut yq);
+                qlayer.forward(0, &xq, &mut vec![0; layer.out_dim], &mut [], false, &mut yq);
                 for (f, &qv) in x.iter().zip(&yq) {
                     err.add(
                         (s_out * (f64::from(qv) - f64::from(RELU_ZERO_POINT))) as f32,
@@ -793,7 +793,7 @@ impl EnsembleBytes {
                 let mut xq = xq0.clone();
                 for (l, (qlayer, err)) in q.hidden.iter().zip(&mut hidden_err).enumerate() {
                     let mut yq = vec![0i8; usize::from(qlayer.out_dim)];
-                    qlayer.forward(m, &xq, &mut vec![0; yq.len()], &mut yq);
+                    qlayer.forward(m, &xq, &mut vec![0; yq.len()], &mut [], false, &mut yq);
                     let s_out = self.hidden_scales[l][m];
                     for (f, &qv) in trace[l].iter().zip(&yq) {
                         err.add(
