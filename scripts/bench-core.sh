@@ -4,7 +4,8 @@
 #   microseconds per tick on this host, MACs per tick and instructions per MAC, for Mode::Mean and
 #   Mode::Bounded at N in {16, 32, 100}, M = 5, hidden 64 and 128 (two hidden layers, D = 17,
 #   A = 6: HalfCheetah's dims), plus the firmware's flash (.text/.rodata), RAM (.data/.bss) and
-#   measured stack high-water mark, and whether the host and target actions are bit-identical.
+#   measured stack high-water mark, whether the host and target actions are bit-identical, and
+#   how many candidates a bounded tick scores under a deadline of half its own length.
 # Usage: scripts/bench-core.sh [HIDDEN...]   (default: 64 128). Needs qemu-system-arm and the
 # thumbv7em-none-eabihf target. Takes a few minutes (one LTO firmware build per model).
 set -euo pipefail
@@ -53,6 +54,8 @@ for line in open(sys.argv[1]):
         d = kv(line); cfg['kernel'] = int(d['instructions']) / (int(d['length']) * int(d['reps']))
     elif line.startswith('bex-bench quad_kernel'):
         d = kv(line); cfg['quad'] = int(d['instructions']) / (int(d['macs']) * int(d['reps']))
+    elif line.startswith('bex-bench deadline'):
+        cfg['deadline'] = kv(line)
     elif line.startswith('bex-host mode='):
         d = kv(line); cfg['host'].setdefault(d['mode'], {}).update(d)
 print('| hidden | N | mode | M4 instructions/tick | MACs/tick | instructions/MAC | host us/tick | host == M4 bits |')
@@ -69,6 +72,16 @@ print('|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|')
 for r in rows:
     ram = int(r['data']) + int(r['bss']) + r['stack']
     print(f"| {r['hidden']} | {r['n']} | {int(r['text']):,} | {int(r['rodata']):,} | {r['data']} | {int(r['bss']):,} | {r['stack']:,} | {ram:,} B ({ram / 1024:.1f} KiB) | {r['kernel']:.2f} | {r['quad']:.2f} |")
+print()
+print('| hidden | N | deadline (half the bounded tick), instructions | slowest tick under it | candidates scored |')
+print('|---:|---:|---:|---:|---:|')
+for r in rows:
+    dl = r.get('deadline')
+    if dl:
+        used = dl['candidates_min'] if dl['candidates_min'] == dl['candidates_max'] else f"{dl['candidates_min']}-{dl['candidates_max']}"
+        print(f"| {r['hidden']} | {r['n']} | {int(dl['budget']):,} | {int(dl['instructions_max']):,} | {used} of {dl['of']} |")
+        if int(dl['instructions_max']) > int(dl['budget']):
+            sys.exit('bench-core: a tick under a deadline was late')
 if any(r['m4'][m]['checksum'] != r['host'][m]['checksum'] for r in rows for m in ('mean', 'bounded')):
     sys.exit('bench-core: host and Cortex-M4 actions differ')
 PY

@@ -180,6 +180,10 @@ pub struct Controller<
     fast_layers: [bool; MAX_HIDDEN_LAYERS],
     /// The same for the actor's trunk.
     actor_fast: [bool; MAX_HIDDEN_LAYERS],
+    /// The slowest group of four candidates and the slowest selection seen by
+    /// [`Self::act_within`], in its clock's units (0 until measured).
+    group_cost: u64,
+    select_cost: u64,
     action: [f32; ACTIONS],
 }
 
@@ -195,6 +199,42 @@ impl<const H: usize> Lanes<H> {
     fn all_mut(&mut self) -> &mut [i16] {
         self.0.as_flattened_mut()
     }
+}
+
+/// A tick budget for [`Controller::act_within`]: a monotone clock in any unit (cycles,
+/// instructions, nanoseconds; wrapping is fine) and the budget in the same unit.
+pub struct Deadline<C: FnMut() -> u64> {
+    /// Reads the clock.
+    pub clock: C,
+    /// Most clock units one tick may take, from entry to return.
+    pub budget: u64,
+    /// A prior for the cost of scoring one group of four candidates, used until (and while it
+    /// exceeds) the slowest group measured; 0 trusts the measurements alone, which lets the
+    /// very first group of a controller's life run unchecked.
+    pub group_cost_hint: u64,
+}
+
+impl Deadline<fn() -> u64> {
+    /// No budget: every candidate is scored ([`Controller::act`]'s bounded mode).
+    pub fn unlimited() -> Self {
+        fn zero() -> u64 {
+            0
+        }
+        Self {
+            clock: zero,
+            budget: u64::MAX,
+            group_cost_hint: 0,
+        }
+    }
+}
+
+/// What [`Controller::act_within`] returns: the action and how many candidates it scored.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BoundedTick<'a> {
+    /// The action in env units, `A` values.
+    pub action: &'a [f32],
+    /// `N'`, the candidates the ensemble scored and the rule chose among (0: the policy mean).
+    pub candidates: usize,
 }
 
 /// Generous capacities for running on a host (firmware-sim, tests): obs 128, hidden 256,
@@ -292,6 +332,8 @@ impl<
             predictions: [[[0.0; OBS]; MEMBERS]; 4],
             fast_layers,
             actor_fast,
+            group_cost: 0,
+            select_cost: 0,
             action: [0.0; ACTIONS],
         })
     }
@@ -308,6 +350,40 @@ impl<
 
     /// One control tick: the action for `obs` (raw observation, `D` values), in env units.
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<&[f32], Error> {
+        let mut unlimited = Deadline::unlimited();
+        let deadline = (mode == Mode::Bounded).then_some(&mut unlimited);
+        self.tick(obs, deadline).map(|t| t.action)
+    }
+
+    /// One bounded tick that returns within `deadline`: the actor runs and the `N` candidates
+    /// are drawn as in [`Mode::Bounded`] (always: the budget must cover them), then the ensemble
+    /// scores them four at a time, in their fixed order, for as long as the next group is
+    /// predicted to fit (the slowest group so far, or the deadline's hint, plus the slowest
+    /// selection so far, both measured check to check on the deadline's clock, so the checks'
+    /// own cost is included); the file's selection rule then runs over the `N'` candidates
+    /// scored. Reports `N'`. A tick is late only if a group or the selection takes longer than
+    /// any before it (or than the hint, for the first).
+    ///
+    /// What this does to the rule: the candidates are i.i.d. draws from the policy, so the
+    /// first `N'` of them are themselves a sample of `N'` candidates, and the result is exactly
+    /// the rule with `N = N'` (min-max normalisation, Gibbs weights, `S` draws and the closest to
+    /// the mean, all over those `N'`; the authors' rule likewise). Fewer candidates mean less
+    /// exploration per tick, never a biased one. With `N' = N` the action is bit for bit that of
+    /// [`Self::act`] in [`Mode::Bounded`]; when not even one group fits (`N' = 0`) the tick
+    /// returns the policy mean `tanh(mu)`, the rule's own limit of no exploration.
+    pub fn act_within<C: FnMut() -> u64>(
+        &mut self,
+        obs: &[f32],
+        deadline: &mut Deadline<C>,
+    ) -> Result<BoundedTick<'_>, Error> {
+        self.tick(obs, Some(deadline))
+    }
+
+    fn tick<C: FnMut() -> u64>(
+        &mut self,
+        obs: &[f32],
+        deadline: Option<&mut Deadline<C>>,
+    ) -> Result<BoundedTick<'_>, Error> {
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         if obs.len() != d {
             return Err(Error::ObservationLength {
@@ -318,24 +394,32 @@ impl<
         if !obs.iter().all(|x| x.is_finite()) {
             return Err(Error::NonFiniteObservation);
         }
-        self.policy(obs, mode == Mode::Bounded);
-        let chosen = match mode {
-            Mode::Mean => self.mean_action,
-            Mode::Bounded => {
-                if self.model.members() == 0 {
-                    return Err(Error::NoEnsemble);
-                }
+        if deadline.is_some() && self.model.members() == 0 {
+            return Err(Error::NoEnsemble);
+        }
+        let mut deadline = deadline;
+        let t0 = deadline.as_mut().map_or(0, |dl| (dl.clock)());
+        self.policy(obs, deadline.is_some());
+        let mut last_check = None;
+        let (chosen, used) = match deadline.as_mut() {
+            None => (self.mean_action, 0),
+            Some(dl) => {
                 let n = self.sample_candidates();
-                self.candidate_uncertainty(obs, n)?;
-                let index = self.select(n)?;
-                let mut chosen = [0.0; ACTIONS];
-                let packed = self
-                    .candidates
-                    .as_flattened()
-                    .get(index * a..(index + 1) * a)
-                    .unwrap_or(&[]);
-                chosen.iter_mut().zip(packed).for_each(|(c, p)| *c = *p);
-                chosen
+                let (used, last) = self.candidate_uncertainty(obs, n, dl, t0)?;
+                if used == 0 {
+                    (self.mean_action, 0)
+                } else {
+                    last_check = Some(last);
+                    let index = self.select(used)?;
+                    let mut chosen = [0.0; ACTIONS];
+                    let packed = self
+                        .candidates
+                        .as_flattened()
+                        .get(index * a..(index + 1) * a)
+                        .unwrap_or(&[]);
+                    chosen.iter_mut().zip(packed).for_each(|(c, p)| *c = *p);
+                    (chosen, used)
+                }
             }
         };
         let scale = self.model.action_scale();
@@ -349,7 +433,14 @@ impl<
         {
             *out = c * s + b;
         }
-        Ok(&self.action[..a])
+        if let (Some(dl), Some(last)) = (deadline, last_check) {
+            let spent = (dl.clock)().wrapping_sub(last);
+            self.select_cost = self.select_cost.max(spent);
+        }
+        Ok(BoundedTick {
+            action: &self.action[..a],
+            candidates: used,
+        })
     }
 
     /// The int8 actor: `mu`, `tanh(mu)` and (for bounded mode) `sigma = exp(clamp(log_std))`.
@@ -418,7 +509,13 @@ impl<
     /// through the ensemble four at a time (the last group padded with copies of the last
     /// candidate), so each weight is read once per four candidates. The state part of each
     /// member's first layer is accumulated once per tick; only the action part is per candidate.
-    fn candidate_uncertainty(&mut self, obs: &[f32], n: usize) -> Result<(), Error> {
+    fn candidate_uncertainty<C: FnMut() -> u64>(
+        &mut self,
+        obs: &[f32],
+        n: usize,
+        deadline: &mut Deadline<C>,
+        t0: u64,
+    ) -> Result<(usize, u64), Error> {
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         let ensemble = self.model.p.ensemble.as_ref().ok_or(Error::NoEnsemble)?;
         let first = ensemble.hidden.first().ok_or(Error::NoEnsemble)?;
@@ -445,7 +542,16 @@ impl<
         let width = window.len();
         let n = n.min(CANDIDATES);
         let candidates = self.candidates.as_flattened();
+        let mut used = 0;
+        // Costs are measured from one check to the next (and from the last check to the end of
+        // the tick), so the checks' own time is counted too.
+        let mut last = (deadline.clock)();
         for g0 in (0..n).step_by(4) {
+            // Would the next group and the selection still end inside the budget?
+            let need = self.group_cost.max(deadline.group_cost_hint) + self.select_cost;
+            if last.wrapping_sub(t0).saturating_add(need) > deadline.budget {
+                break;
+            }
             let group = [0, 1, 2, 3].map(|c| (g0 + c).min(n - 1));
             for (&c, input) in group.iter().zip(&mut self.action_input) {
                 let candidate = candidates.get(c * a..(c + 1) * a).unwrap_or(&[]);
@@ -491,8 +597,12 @@ impl<
                 let u = self.uncertainty.get_mut(c..=c).unwrap_or(&mut []);
                 select::uncertainty(predictions, m, 1, d, u)?;
             }
+            used = (g0 + 4).min(n);
+            let now = (deadline.clock)();
+            self.group_cost = self.group_cost.max(now.wrapping_sub(last));
+            last = now;
         }
-        Ok(())
+        Ok((used, last))
     }
 
     /// Steps 3-5 (or the authors' rule): the index of the executed candidate.
@@ -522,5 +632,176 @@ impl<
             )?,
         };
         Ok(index)
+    }
+}
+
+#[cfg(all(test, feature = "std"))]
+mod tests {
+    use super::*;
+    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build};
+    use crate::select::SelectionParams;
+    use std::boxed::Box;
+    use std::cell::Cell;
+    use std::vec::Vec;
+
+    type Small<'m> = Controller<'m, 8, 16, 3, 16, 4>;
+
+    /// D = 7, A = 3, hidden 16-16, M = 3, N = 10 (the last group of four is partial).
+    fn model_bytes() -> Vec<u8> {
+        let (d, a) = (7, 3);
+        let mut rng = Rng::new(5);
+        let actor = FloatActor::random(d, &[16, 16], a, &mut rng);
+        let ensemble = FloatEnsemble::random(3, d, &[16, 16], a, &mut rng);
+        let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+        let (zeros, ones) = ([0.0; 7], [1.0; 7]);
+        let spec = ModelSpec {
+            task: "t",
+            obs_dim: d,
+            action_dim: a,
+            actor: &actor,
+            ensemble: Some(&ensemble),
+            obs_mean: &zeros,
+            obs_std: &ones,
+            delta_mean: &zeros,
+            delta_std: &ones,
+            action_scale: &[1.0; 3],
+            action_bias: &[0.0; 3],
+            selection: SelectionParams {
+                candidates: 10,
+                ..SelectionParams::default()
+            },
+            calibration: &calibration,
+        };
+        build(&spec).unwrap().bytes
+    }
+
+    fn observation(rng: &mut Rng) -> [f32; 7] {
+        core::array::from_fn(|_| rng.normal())
+    }
+
+    /// A clock that advances `step` per reading: the tick's "work" is its clock reads.
+    fn stepping(time: &Cell<u64>, step: u64) -> impl FnMut() -> u64 + '_ {
+        move || {
+            time.set(time.get() + step);
+            time.get()
+        }
+    }
+
+    #[test]
+    fn an_unlimited_deadline_scores_every_candidate_and_matches_bounded_mode() {
+        let bytes = model_bytes();
+        let model = Model::from_bytes(&bytes).unwrap();
+        let mut plain = Box::new(Small::new(model.clone(), 3).unwrap());
+        let mut timed = Box::new(Small::new(model, 3).unwrap());
+        let time = Cell::new(0);
+        let mut deadline = Deadline {
+            clock: stepping(&time, 1),
+            budget: u64::MAX / 2,
+            group_cost_hint: 0,
+        };
+        let mut obs_rng = Rng::new(1);
+        for _ in 0..30 {
+            let obs = observation(&mut obs_rng);
+            let want: Vec<u32> = plain
+                .act(&obs, Mode::Bounded)
+                .unwrap()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect();
+            let tick = timed.act_within(&obs, &mut deadline).unwrap();
+            assert_eq!(tick.candidates, 10);
+            let got: Vec<u32> = tick.action.iter().map(|x| x.to_bits()).collect();
+            assert_eq!(got, want);
+        }
+    }
+
+    #[test]
+    fn a_tick_never_exceeds_its_budget_and_scores_whole_groups_in_order() {
+        let bytes = model_bytes();
+        let model = Model::from_bytes(&bytes).unwrap();
+        let mut obs_rng = Rng::new(2);
+        let obs = observation(&mut obs_rng);
+        let mut previous = 0;
+        // Each clock reading costs 10 units: a group costs 10 (check to check), the selection
+        // 10 (last check to the end), the actor and sampling 10 (entry to the first check).
+        for budget in [0, 15, 25, 35, 45, 55, 65, 1000] {
+            let mut c = Box::new(Small::new(model.clone(), 9).unwrap());
+            // Warm up the measured costs on one unlimited tick.
+            let time = Cell::new(0);
+            let mut warm = Deadline {
+                clock: stepping(&time, 10),
+                budget: u64::MAX / 2,
+                group_cost_hint: 0,
+            };
+            c.act_within(&obs, &mut warm).unwrap();
+            let time = Cell::new(0);
+            let mut deadline = Deadline {
+                clock: stepping(&time, 10),
+                budget,
+                group_cost_hint: 0,
+            };
+            let tick = c.act_within(&obs, &mut deadline).unwrap();
+            let used = tick.candidates;
+            let action: Vec<f32> = tick.action.to_vec();
+            // From the first reading (t0) to the last.
+            assert!(
+                time.get() - 10 <= budget.max(10),
+                "budget {budget}: spent {}",
+                time.get()
+            );
+            assert!(
+                used == 10 || used.is_multiple_of(4),
+                "budget {budget}: {used}"
+            );
+            assert!(used >= previous, "more budget never scores fewer");
+            previous = used;
+            if used > 0 {
+                // The executed action is one of the candidates scored.
+                let a = 3;
+                let scored = &c.candidates.as_flattened()[..used * a];
+                assert!(scored.chunks_exact(a).any(|cand| cand == &action[..]));
+            } else {
+                let mean = c.act(&obs, Mode::Mean).unwrap().to_vec();
+                assert_eq!(action, mean, "no group fits: the policy mean");
+            }
+        }
+        assert_eq!(previous, 10);
+    }
+
+    #[test]
+    fn a_cut_tick_is_the_rule_over_the_candidates_it_scored() {
+        let bytes = model_bytes();
+        let model = Model::from_bytes(&bytes).unwrap();
+        let mut obs_rng = Rng::new(4);
+        for trial in 0..20 {
+            let obs = observation(&mut obs_rng);
+            // The cut tick: a budget for exactly one group (at the first check 10 units have
+            // passed; a group and the selection take 10 each, so two groups need 40).
+            let mut cut = Box::new(Small::new(model.clone(), trial).unwrap());
+            cut.group_cost = 10;
+            cut.select_cost = 10;
+            let time = Cell::new(0);
+            let mut deadline = Deadline {
+                clock: stepping(&time, 10),
+                budget: 35,
+                group_cost_hint: 0,
+            };
+            let tick = cut.act_within(&obs, &mut deadline).unwrap();
+            assert_eq!(tick.candidates, 4, "trial {trial}");
+            let got = tick.action.to_vec();
+            // The same tick scoring every candidate, then the rule over the first four: the
+            // RNG stands at the same point (all N candidates drawn, none selected yet).
+            let mut full = Box::new(Small::new(model.clone(), trial).unwrap());
+            full.policy(&obs, true);
+            let n = full.sample_candidates();
+            let mut unlimited = Deadline::unlimited();
+            let (scored, _) = full
+                .candidate_uncertainty(&obs, n, &mut unlimited, 0)
+                .unwrap();
+            assert_eq!(scored, n);
+            let index = full.select(4).unwrap();
+            let want = &full.candidates.as_flattened()[3 * index..3 * index + 3];
+            assert_eq!(&got[..], want, "trial {trial}");
+        }
     }
 }

@@ -64,7 +64,9 @@ pub mod weights;
 #[cfg(feature = "std")]
 pub mod export;
 
-pub use controller::{Capacities, Controller, Error, HostController, Mode};
+pub use controller::{
+    BoundedTick, Capacities, Controller, Deadline, Error, HostController, Mode,
+};
 pub use rng::Rng;
 pub use select::{Normalisation, SelectError, SelectionParams, SelectionRule};
 pub use weights::{FormatError, Model};

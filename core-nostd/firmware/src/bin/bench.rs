@@ -135,6 +135,45 @@ fn main() -> ! {
     }
     hprintln!("bex-bench stack_high_water={}", stack::high_water());
 
+    // Never late: bounded ticks under a budget of half the unlimited tick, on the same
+    // instruction counter; the controller scores as many candidates as fit.
+    if members > 0 {
+        let t0 = counter::now();
+        if controller.act(&obs[..d], Mode::Bounded).is_err() {
+            exit(false)
+        }
+        let whole = counter::now() - t0;
+        let budget = whole / 2;
+        let (mut used_min, mut used_max, mut worst) = (usize::MAX, 0usize, 0u64);
+        for _ in 0..TICKS {
+            obs[..d].iter_mut().for_each(|x| *x = obs_rng.normal());
+            let mut deadline = bex_core::Deadline {
+                clock: counter::now,
+                budget,
+                group_cost_hint: 0,
+            };
+            let t0 = counter::now();
+            let used = match controller.act_within(&obs[..d], &mut deadline) {
+                Ok(tick) => tick.candidates,
+                Err(e) => {
+                    hprintln!("bex-bench error: {}", e);
+                    exit(false)
+                }
+            };
+            worst = worst.max(counter::now() - t0);
+            used_min = used_min.min(used);
+            used_max = used_max.max(used);
+        }
+        hprintln!(
+            "bex-bench deadline budget={} instructions_max={} candidates_min={} candidates_max={} of={}",
+            budget * per_count,
+            worst * per_count,
+            used_min,
+            used_max,
+            n
+        );
+    }
+
     // The int8 kernel alone: a HIDDEN x HIDDEN matrix-vector product from flash, two rows per
     // `dot2` as in the layers, without bias or requantisation.
     let mut activations = [0i8; HIDDEN];
