@@ -1,5 +1,6 @@
 //! Host and Cortex-M4 (QEMU mps2-an386) compute the same actions, bit for bit, over the PIL
-//! protocol. Skipped, with a message, when `qemu-system-arm` or the thumbv7em target is missing.
+//! protocol. Fails when `qemu-system-arm` or the thumbv7em target is missing, unless
+//! `BEX_SKIP_QEMU=1` is set, which skips it with a message saying so.
 //!
 //! Builds `core-nostd/firmware` (binary `pil`, release, its own target folder) around a random
 //! model, serves it under QEMU in a temporary folder holding the two FIFOs, and compares every
@@ -57,13 +58,22 @@ fn send(obs: &mut std::fs::File, request: &Request) {
     obs.flush().unwrap();
 }
 
+/// Set to 1 to skip the test where QEMU or the target cannot be installed (never in CI).
+const SKIP_SWITCH: &str = "BEX_SKIP_QEMU";
+
 #[test]
 fn qemu_and_host_actions_are_bit_identical() {
     if !tool_present("qemu-system-arm") || !target_installed() {
-        eprintln!(
-            "SKIPPED qemu_and_host_actions_are_bit_identical: needs qemu-system-arm and `rustup target add thumbv7em-none-eabihf`"
+        let missing = "needs qemu-system-arm and `rustup target add thumbv7em-none-eabihf` (scripts/setup.sh installs both)";
+        if std::env::var(SKIP_SWITCH).is_ok_and(|v| v == "1") {
+            eprintln!(
+                "SKIPPED qemu_and_host_actions_are_bit_identical because {SKIP_SWITCH}=1: {missing}"
+            );
+            return;
+        }
+        panic!(
+            "qemu_and_host_actions_are_bit_identical {missing}; set {SKIP_SWITCH}=1 to skip it on a machine without them"
         );
-        return;
     }
     let fixture = common::hopper_like(31);
     let bytes = fixture.bytes();

@@ -1,0 +1,89 @@
+//! Golden bytes: a committed weights file and the exact action bits it must give for fixed
+//! observations, in both modes, so a change to the writer, the format, the kernels or the
+//! selection rule cannot pass unnoticed (as postcard's tests pin their bytes).
+//!
+//! `tests/fixtures/golden.bexq` is the `Fixture` below built by `export::build`;
+//! `tests/fixtures/golden-actions.txt` holds one line per tick, `mode` and the actions' f32 bits
+//! in hex. An intended change re-blesses both: `BEX_BLESS=1 cargo test -p bex-core --features
+//! std --test golden`, then review and commit the diff with the change that caused it.
+#![cfg(feature = "std")]
+
+mod common;
+
+use bex_core::{HostController, Mode, Model, Rng, SelectionParams};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+fn fixture() -> common::Fixture {
+    // Hidden 32-32 (the DSP's fused shapes), A = 3 (the first layer's two-word window), N = 10
+    // (a partial last group of four).
+    common::Fixture::new(
+        2024,
+        11,
+        3,
+        &[32, 32],
+        3,
+        SelectionParams {
+            candidates: 10,
+            ..SelectionParams::default()
+        },
+    )
+}
+
+fn path(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
+}
+
+/// Twelve ticks of each mode from one controller (seed 7) on observations from seed 11.
+fn actions(bytes: &[u8]) -> String {
+    let fixture = fixture();
+    let model = Model::from_bytes(bytes).expect("the golden file reads");
+    let mut controller = Box::new(HostController::new(model, 7).unwrap());
+    let mut rng = Rng::new(11);
+    let mut out = String::new();
+    for mode in [Mode::Mean, Mode::Bounded] {
+        for _ in 0..12 {
+            let obs = fixture.observation(&mut rng);
+            let action = controller.act(&obs, mode).unwrap();
+            let name = if mode == Mode::Mean {
+                "mean"
+            } else {
+                "bounded"
+            };
+            write!(out, "{name}").unwrap();
+            for a in action {
+                write!(out, " {:08x}", a.to_bits()).unwrap();
+            }
+            out.push('\n');
+        }
+    }
+    out
+}
+
+#[test]
+fn golden_file_and_its_actions_are_unchanged() {
+    let built = fixture().bytes();
+    let computed = actions(&built);
+    if std::env::var("BEX_BLESS").is_ok_and(|v| v == "1") {
+        std::fs::write(path("golden.bexq"), &built).unwrap();
+        std::fs::write(path("golden-actions.txt"), &computed).unwrap();
+        eprintln!("BLESSED tests/fixtures/golden.bexq and golden-actions.txt: review the diff");
+        return;
+    }
+    let committed = std::fs::read(path("golden.bexq")).expect("tests/fixtures/golden.bexq");
+    let expected = std::fs::read_to_string(path("golden-actions.txt")).expect("golden-actions.txt");
+    assert!(
+        built == committed,
+        "export::build no longer writes the committed golden.bexq ({} vs {} bytes): a format or \
+         quantiser change; re-bless with BEX_BLESS=1 if intended",
+        built.len(),
+        committed.len()
+    );
+    let from_file = actions(&committed);
+    for (i, (got, want)) in from_file.lines().zip(expected.lines()).enumerate() {
+        assert_eq!(got, want, "tick {i}: the committed file's actions changed");
+    }
+    assert_eq!(from_file.lines().count(), expected.lines().count());
+}
