@@ -130,6 +130,26 @@ impl From<SelectError> for Error {
 /// `ln(sqrt(2 pi))`, the Gaussian log-density's constant.
 const HALF_LN_TAU: f32 = 0.918_938_5;
 
+/// SAC's squashed Gaussian sample: `action_k = tanh(mu_k + sigma_k eps_k)` (the candidates of
+/// bounded exploration, given the standard-normal draws `eps`).
+pub fn squashed_sample(mu: &[f32], sigma: &[f32], eps: &[f32], action: &mut [f32]) {
+    for (((c, mu), sigma), eps) in action.iter_mut().zip(mu).zip(sigma).zip(eps) {
+        *c = math::tanh(mu + sigma * eps);
+    }
+}
+
+/// `log pi(action | s)` of a [`squashed_sample`]: the Gaussian log-density of the draws minus
+/// the tanh correction, with SB3's `1e-6` inside the log, summed over the action dims. The
+/// authors' rule weighs candidates by it; it must equal the trainer's `squash` on the same
+/// draws (host-trainer's `sac` tests check that).
+pub fn squashed_log_density(sigma: &[f32], eps: &[f32], action: &[f32]) -> f32 {
+    let mut density = 0.0;
+    for ((sigma, eps), c) in sigma.iter().zip(eps).zip(action) {
+        density += -0.5 * eps * eps - math::ln(*sigma) - HALF_LN_TAU - math::ln(1.0 - c * c + 1e-6);
+    }
+    density
+}
+
 /// The on-robot policy: a model plus every buffer a tick needs.
 ///
 /// Capacities: `OBS` >= observation dim `D`; `HIDDEN` >= every hidden width; `MEMBERS` >= `M`;
@@ -483,23 +503,16 @@ impl<
         let n = usize::from(self.model.selection().candidates);
         let with_log_pi = self.model.selection().rule == SelectionRule::Authors;
         let packed = self.candidates.as_flattened_mut().chunks_exact_mut(a);
+        let mut eps = [0.0f32; ACTIONS];
         for (candidate, log_pi) in packed.zip(self.log_pi.iter_mut()).take(n) {
-            let mut density = 0.0;
-            for ((c, mu), sigma) in candidate
-                .iter_mut()
-                .zip(&self.mu[..a])
-                .zip(&self.sigma[..a])
-            {
-                let eps = self.rng.normal();
-                *c = math::tanh(mu + sigma * eps);
-                if with_log_pi {
-                    density += -0.5 * eps * eps
-                        - math::ln(*sigma)
-                        - HALF_LN_TAU
-                        - math::ln(1.0 - *c * *c + 1e-6);
-                }
-            }
-            *log_pi = density;
+            let eps = &mut eps[..a];
+            eps.iter_mut().for_each(|e| *e = self.rng.normal());
+            squashed_sample(&self.mu[..a], &self.sigma[..a], eps, candidate);
+            *log_pi = if with_log_pi {
+                squashed_log_density(&self.sigma[..a], eps, candidate)
+            } else {
+                0.0
+            };
         }
         n
     }

@@ -66,6 +66,7 @@ pub mod export;
 
 pub use controller::{
     BoundedTick, Capacities, Controller, Deadline, Error, HostController, Mode,
+    squashed_log_density, squashed_sample,
 };
 pub use rng::Rng;
 pub use select::{Normalisation, SelectError, SelectionParams, SelectionRule};

@@ -141,15 +141,28 @@ fn matvec_dsp(
     }
     crate::quant::widen(&x[..whole], &mut ext[..whole]);
     let quads = acc.len() & !3;
-    let done = crate::dsp::dot_rows4(block, stride, width, &ext[..whole], &mut acc[..quads]);
-    let x_tail = &x[done..width];
-    for (r, a) in acc.iter_mut().enumerate() {
-        let row = block.get(r * stride..r * stride + width).unwrap_or(&[]);
-        if r < quads && done > 0 {
-            *a += dot(row.get(done..).unwrap_or(&[]), x_tail);
-        } else {
-            *a = dot(row, &x[..width]);
+    let (head, rest) = acc.split_at_mut(quads);
+    let done = crate::dsp::dot_rows4(block, stride, width, &ext[..whole], head);
+    if done == 0 {
+        head.fill(0);
+    }
+    // The columns past the whole words (0 to 3 of them), row by row.
+    if done < width {
+        let x_tail = &x[done..width];
+        for (r, a) in head.iter_mut().enumerate() {
+            let w = block
+                .get(r * stride + done..r * stride + width)
+                .unwrap_or(&[]);
+            for (&w, &x) in w.iter().zip(x_tail) {
+                *a += i32::from(w as i8) * i32::from(x);
+            }
         }
+    }
+    for (r, a) in (quads..).zip(rest) {
+        *a = dot(
+            block.get(r * stride..r * stride + width).unwrap_or(&[]),
+            &x[..width],
+        );
     }
     true
 }
