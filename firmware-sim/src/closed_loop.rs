@@ -7,7 +7,7 @@
 
 use crate::error::SimError;
 use bex_core::export::{ActionMap, FloatActor};
-use bex_core::{HostController, Mode, Rng};
+use bex_core::{Deadline, HostController, Mode, Rng};
 use bex_tasks::Task;
 use std::time::Instant;
 
@@ -102,6 +102,10 @@ pub fn run_episode(
 pub struct Native<'m> {
     controller: Box<HostController<'m>>,
     mode: Mode,
+    /// Bounded ticks' budget in nanoseconds ([`bex_core::Controller::act_within`]).
+    budget_ns: Option<u64>,
+    /// Candidates each deadline-aware tick scored, in order.
+    pub candidates: Vec<usize>,
 }
 
 impl<'m> Native<'m> {
@@ -110,7 +114,15 @@ impl<'m> Native<'m> {
         Self {
             controller: Box::new(controller),
             mode,
+            budget_ns: None,
+            candidates: Vec::new(),
         }
+    }
+
+    /// Bounded ticks that score candidates only while they fit in `budget_ns` of host time.
+    pub fn with_budget(mut self, budget_ns: u64) -> Self {
+        self.budget_ns = Some(budget_ns);
+        self
     }
 }
 
@@ -123,7 +135,22 @@ impl Policy for Native<'_> {
 
     fn act(&mut self, obs: &[f32], action: &mut Vec<f32>) -> Result<u64, TickFailure> {
         let start = Instant::now();
-        let result = self.controller.act(obs, self.mode);
+        let result = match (self.mode, self.budget_ns) {
+            (Mode::Bounded, Some(budget)) => {
+                let clock = || u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX);
+                let mut deadline = Deadline {
+                    clock,
+                    budget,
+                    group_cost_hint: 0,
+                };
+                let tick = self.controller.act_within(obs, &mut deadline);
+                tick.map(|t| {
+                    self.candidates.push(t.candidates);
+                    t.action
+                })
+            }
+            _ => self.controller.act(obs, self.mode),
+        };
         let nanos = start.elapsed().as_nanos();
         let chosen = result.map_err(TickFailure::Core)?;
         action.clear();

@@ -41,6 +41,9 @@ impl ExitCode {
 /// A failure that stops a run before it produces a report.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
+    /// Flags that cannot be used together.
+    #[error("{0}")]
+    Usage(String),
     /// The weights file could not be read at all.
     #[error("cannot read the model file {path}: {source}")]
     ReadModel {
@@ -138,6 +141,7 @@ impl SimError {
             Self::TaskMismatch { .. } => ExitCode::TaskMismatch,
             Self::PilUnavailable(_) => ExitCode::PilUnavailable,
             Self::Interrupted => ExitCode::Interrupted,
+            Self::Usage(_) => ExitCode::Usage,
             Self::ReadModel { .. }
             | Self::NoEnsemble { .. }
             | Self::Task(_)

@@ -29,7 +29,9 @@ pub use report::{Report, Verdict};
 use bex_core::export::{ActionMap, FloatPolicy, compare_actions, float_policy_path, write_atomic};
 use bex_core::{HostController, Mode, Model};
 use closed_loop::{Episode, Float, Native, run_episode};
-use report::{EpisodeRow, FloatSummary, ModelSummary, NativeSummary, PilSummary, TaskSummary};
+use report::{
+    CandidateCounts, EpisodeRow, FloatSummary, ModelSummary, NativeSummary, PilSummary, TaskSummary,
+};
 use stats::Summary;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -92,7 +94,9 @@ pub struct Args {
     /// Write the report as JSON to this file (atomically).
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Per-tick deadline in microseconds; defaults to the task's control period.
+    /// Per-tick deadline in microseconds; defaults to the task's control period. Given in bounded
+    /// mode, it also drives the native controller's deadline-aware ticks: candidates are scored
+    /// only while they fit, and the report counts how many each tick used.
     #[arg(long)]
     pub deadline_us: Option<f64>,
     /// Stop each episode after this many ticks (default: the task's time limit).
@@ -154,15 +158,28 @@ pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Re
         source,
     })?;
     let mut setup = Setup::new(&model, args)?;
-    let episodes = setup.run_all(&mut Native::new(
-        host_controller(model.clone(), args)?,
-        setup.mode,
-    ))?;
+    let mut native = Native::new(host_controller(model.clone(), args)?, setup.mode);
+    if let (Mode::Bounded, Some(us)) = (setup.mode, args.deadline_us) {
+        if args.pil {
+            return Err(SimError::Usage(
+                "--deadline-us in bounded mode cuts the native controller's ticks to the \
+                 candidates that fit, while the PIL firmware scores them all, so their actions \
+                 would not compare; run --pil and --deadline-us separately"
+                    .into(),
+            ));
+        }
+        native = native.with_budget((us * 1e3) as u64);
+    }
+    let episodes = setup.run_all(&mut native)?;
+    let candidates = (!native.candidates.is_empty())
+        .then(|| CandidateCounts::of(&native.candidates, model.selection().candidates));
     let pil = args.pil.then(|| run_pil(args, &mut setup)).transpose()?;
     let float = float
         .map(|(policy, source)| compare_float(&mut setup, policy, source, &model, &episodes, args))
         .transpose()?;
-    Ok(report(args, &bytes, &model, &setup, &episodes, pil, float))
+    let mut report = report(args, &bytes, &model, &setup, &episodes, pil, float);
+    report.native.candidates = candidates;
+    Ok(report)
 }
 
 fn read_model_file(path: &Path) -> Result<Vec<u8>, SimError> {
@@ -324,6 +341,7 @@ fn report(
         native: NativeSummary {
             missed_ticks: setup.missed(&native_us),
             latency_us: summary(&native_us),
+            candidates: None,
         },
         pil: pil_summary,
         float: float.map(|(_, summary)| summary),

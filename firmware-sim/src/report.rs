@@ -94,6 +94,43 @@ pub struct NativeSummary {
     pub latency_us: Summary,
     /// Ticks over the deadline.
     pub missed_ticks: usize,
+    /// With `--deadline-us` in bounded mode: how many candidates the ticks scored.
+    pub candidates: Option<CandidateCounts>,
+}
+
+/// The distribution of `N'`, the candidates deadline-aware bounded ticks scored.
+#[derive(Clone, Debug, Serialize)]
+pub struct CandidateCounts {
+    /// `N`, the candidates every tick drew.
+    pub of: u16,
+    /// Fewest, median and most scored.
+    pub min: usize,
+    pub p50: usize,
+    pub max: usize,
+    /// `[N', ticks]` for each `N'` that occurred, ascending.
+    pub ticks: Vec<[usize; 2]>,
+}
+
+impl CandidateCounts {
+    /// The counts of `used` (one entry per tick, at least one).
+    pub fn of(used: &[usize], of: u16) -> Self {
+        let mut sorted = used.to_vec();
+        sorted.sort_unstable();
+        let mut ticks: Vec<[usize; 2]> = Vec::new();
+        for &n in &sorted {
+            match ticks.last_mut() {
+                Some(last) if last[0] == n => last[1] += 1,
+                _ => ticks.push([n, 1]),
+            }
+        }
+        Self {
+            of,
+            min: sorted.first().copied().unwrap_or(0),
+            p50: sorted.get(sorted.len() / 2).copied().unwrap_or(0),
+            max: sorted.last().copied().unwrap_or(0),
+            ticks,
+        }
+    }
 }
 
 /// The emulated Cortex-M4's cost and its agreement with the native controller.
@@ -311,6 +348,18 @@ impl fmt::Display for Report {
             self.deadline_us,
             format!("{}/{}", self.native.missed_ticks, n.count)
         )?;
+        if let Some(c) = &self.native.candidates {
+            let spread: Vec<String> = c.ticks.iter().map(|[n, t]| format!("{n}: {t}")).collect();
+            writeln!(
+                f,
+                "candidates scored under the deadline (of {}): min {}, median {}, max {}; N': ticks {}",
+                c.of,
+                c.min,
+                c.p50,
+                c.max,
+                spread.join(", ")
+            )?;
+        }
         if let Some(p) = &self.pil {
             let i = &p.instructions;
             writeln!(

@@ -60,6 +60,10 @@ fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+fn stdout(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 #[test]
 fn native_run_prints_the_table_and_writes_the_report() {
     let dir = Scratch::new("native");
@@ -317,4 +321,51 @@ fn compare_with_a_run_folder_says_what_it_takes() {
         message.contains("a folder") && message.contains(".bexf"),
         "{message}"
     );
+}
+
+#[test]
+fn a_bounded_deadline_cuts_candidates_and_reports_how_many() {
+    let dir = Scratch::new("deadline-bounded");
+    let model = write_model(&dir, TASK);
+    let report = dir.join("report.json");
+    // A deadline far below one group of candidates: every tick scores none and returns the
+    // policy mean, within budget except for the actor itself.
+    let out = sim(&[
+        "--model",
+        model.to_str().unwrap(),
+        "--mode",
+        "bounded",
+        "--max-steps",
+        "5",
+        "--deadline-us",
+        "0.001",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(
+        stdout(&out).contains("candidates scored under the deadline"),
+        "{}",
+        stdout(&out)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let counts = &json["native"]["candidates"];
+    assert_eq!(counts["max"].as_u64(), Some(0), "{counts}");
+    assert_eq!(counts["ticks"][0][1].as_u64(), Some(5), "{counts}");
+    // A generous deadline scores every candidate on every tick.
+    let out = sim(&[
+        "--model",
+        model.to_str().unwrap(),
+        "--mode",
+        "bounded",
+        "--max-steps",
+        "5",
+        "--deadline-us",
+        "10000000",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let counts = &json["native"]["candidates"];
+    assert_eq!(counts["min"], counts["of"], "{counts}");
 }
