@@ -537,6 +537,42 @@ mod tests {
     }
 
     #[test]
+    fn robot_log_density_matches_squash_on_the_same_draws() {
+        // The authors' rule on the robot weighs candidates by bex-core's log-density: it must
+        // be the trainer's, draw for draw. Only where tanh is not saturated (|u| <= 4): past it
+        // `ln(1 - a^2 + 1e-6)` amplifies one ulp of `a` into tenths of a nat, and the two also
+        // add the 1e-6 in different orders (SB3's `1 - a^2 + eps` on the robot, `(1 + eps) - a^2`
+        // in f32 here), which differs by hundredths of a nat on saturated draws.
+        let mut draws = bex_core::Rng::new(3);
+        let mut checked = 0;
+        while checked < 200 {
+            let a = 1 + draws.below(6) as usize;
+            let mu: Vec<f32> = (0..a).map(|_| draws.normal()).collect();
+            let log_std: Vec<f32> = (0..a).map(|_| -2.0 + 2.0 * draws.uniform()).collect();
+            let eps: Vec<f32> = (0..a).map(|_| draws.normal()).collect();
+            let sigma: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
+            let pre: Vec<f32> = (0..a).map(|k| mu[k] + sigma[k] * eps[k]).collect();
+            if pre.iter().any(|u| u.abs() > 4.0) {
+                continue;
+            }
+            checked += 1;
+            let mut action = vec![0.0; a];
+            bex_core::squashed_sample(&mu, &sigma, &eps, &mut action);
+            let robot = bex_core::squashed_log_density(&sigma, &eps, &action);
+            let t = |v: &[f32]| Tensor::from_slice(v).view([1, a as i64]);
+            let (trainer_action, trainer) = squash(&t(&mu), &t(&log_std), &t(&eps));
+            for (r, t) in action.iter().zip(to_vec(&trainer_action)) {
+                assert!((r - t).abs() < 1e-6, "action {r} vs {t}");
+            }
+            let trainer = scalar(&trainer) as f32;
+            assert!(
+                (robot - trainer).abs() <= 1e-3 * a as f32,
+                "log pi {robot} vs {trainer} (a = {a})"
+            );
+        }
+    }
+
+    #[test]
     fn squashed_log_prob_matches_hand_computation() {
         // mu = 0.3, log sigma = -0.5, eps = 0.8: u = 0.3 + e^-0.5 * 0.8, a = tanh(u).
         let (mu, log_std, eps) = (0.3f64, -0.5f64, 0.8f64);
