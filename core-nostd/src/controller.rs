@@ -7,10 +7,10 @@
 
 use crate::math;
 use crate::mlp::quantise_input;
-use crate::quant::widen_pair;
+use crate::quant::lane;
 use crate::rng::Rng;
 use crate::select::{self, SelectError, SelectionRule};
-use crate::weights::{FormatError, Model};
+use crate::weights::{FormatError, MAX_HIDDEN_LAYERS, Model};
 use core::fmt;
 
 /// How the controller chooses the action.
@@ -130,12 +130,32 @@ impl From<SelectError> for Error {
 /// `ln(sqrt(2 pi))`, the Gaussian log-density's constant.
 const HALF_LN_TAU: f32 = 0.918_938_5;
 
+/// SAC's squashed Gaussian sample: `action_k = tanh(mu_k + sigma_k eps_k)` (the candidates of
+/// bounded exploration, given the standard-normal draws `eps`).
+pub fn squashed_sample(mu: &[f32], sigma: &[f32], eps: &[f32], action: &mut [f32]) {
+    for (((c, mu), sigma), eps) in action.iter_mut().zip(mu).zip(sigma).zip(eps) {
+        *c = math::tanh(mu + sigma * eps);
+    }
+}
+
+/// `log pi(action | s)` of a [`squashed_sample`]: the Gaussian log-density of the draws minus
+/// the tanh correction, with SB3's `1e-6` inside the log, summed over the action dims. The
+/// authors' rule weighs candidates by it; it must equal the trainer's `squash` on the same
+/// draws (host-trainer's `sac` tests check that).
+pub fn squashed_log_density(sigma: &[f32], eps: &[f32], action: &[f32]) -> f32 {
+    let mut density = 0.0;
+    for ((sigma, eps), c) in sigma.iter().zip(eps).zip(action) {
+        density += -0.5 * eps * eps - math::ln(*sigma) - HALF_LN_TAU - math::ln(1.0 - c * c + 1e-6);
+    }
+    density
+}
+
 /// The on-robot policy: a model plus every buffer a tick needs.
 ///
 /// Capacities: `OBS` >= observation dim `D`; `HIDDEN` >= every hidden width; `MEMBERS` >= `M`;
 /// `CANDIDATES` >= `N`; `ACTIONS` >= action dim `A`. Memory is about
-/// `4 (N A + 3 N + M HIDDEN + 2 M D + 2 HIDDEN + 5 A) + 4 HIDDEN + D + 2 A` bytes (with the
-/// capacities in place of the dims) plus the [`Model`] view; e.g. 3.9 KiB for D = 17, A = 6,
+/// `4 (N A + 3 N + M HIDDEN + 4 M D + 5 HIDDEN + 5 A) + 2 HIDDEN + D` bytes (with the
+/// capacities in place of the dims) plus the [`Model`] view; e.g. 5.2 KiB for D = 17, A = 6,
 /// hidden 64, M = 5, N = 32.
 pub struct Controller<
     'm,
@@ -149,18 +169,19 @@ pub struct Controller<
     rng: Rng,
     /// Quantised network input (observation, or the ensemble's normalised state).
     input: [i8; OBS],
-    /// Quantised candidate actions (the ensemble's action inputs), a pair of candidates at a time.
-    action_input: [[i8; ACTIONS]; 2],
-    /// `action_input` widened for the pair kernel ([`widen_pair`]).
-    action_ext: [u32; ACTIONS],
-    /// Activations of the layer being read and written; the actor uses the first of each pair,
-    /// the ensemble both (two candidates per pass).
-    ping: [[i8; HIDDEN]; 2],
-    pong: [[i8; HIDDEN]; 2],
-    /// The ensemble layer input's pair widened for the pair kernel ([`widen_pair`]).
-    ext: [u32; HIDDEN],
+    /// Quantised candidate actions (the ensemble's action inputs), four candidates at a time.
+    action_input: [[i8; ACTIONS]; 4],
+    /// The actor's activations of the layer being read and written.
+    ping: [i8; HIDDEN],
+    pong: [i8; HIDDEN],
+    /// The ensemble's activations of the layer being read and written, four candidates at a
+    /// time in the [`lane`] layout.
+    lanes: [Lanes<HIDDEN>; 2],
     /// Raw dot products of the layer being computed, before requantisation.
     acc: [i32; HIDDEN],
+    /// The same for four candidates (the ensemble's hidden layers and its output head).
+    acc4: [[i32; 4]; HIDDEN],
+    head_acc4: [[i32; 4]; OBS],
     mu: [f32; ACTIONS],
     sigma: [f32; ACTIONS],
     /// `tanh(mu)`, the point bounded selection stays close to.
@@ -170,11 +191,70 @@ pub struct Controller<
     log_pi: [f32; CANDIDATES],
     uncertainty: [f32; CANDIDATES],
     scratch: [f32; CANDIDATES],
-    /// Each member's first-layer accumulators for the state part, once per tick.
+    /// Each member's first-layer accumulators for the state part, once per tick (with the biases
+    /// folded in when that layer takes the fast requantisation).
     state_acc: [[i32; HIDDEN]; MEMBERS],
-    /// A pair of candidates' predicted normalised deltas, each member-major (`[M][D]` flattened).
-    predictions: [[[f32; OBS]; MEMBERS]; 2],
+    /// Four candidates' predicted normalised deltas, each member-major (`[M][D]` flattened).
+    predictions: [[[f32; OBS]; MEMBERS]; 4],
+    /// Per ensemble hidden layer, whether all its rows take the exact fast requantisation.
+    fast_layers: [bool; MAX_HIDDEN_LAYERS],
+    /// The same for the actor's trunk.
+    actor_fast: [bool; MAX_HIDDEN_LAYERS],
+    /// The slowest group of four candidates and the slowest selection seen by
+    /// [`Self::act_within`], in its clock's units (0 until measured).
+    group_cost: u64,
+    select_cost: u64,
     action: [f32; ACTIONS],
+}
+
+/// Four candidates' activations of one layer, `4 H` halfwords in the [`lane`] layout, aligned
+/// for the DSP kernel's word loads.
+#[repr(C, align(4))]
+struct Lanes<const H: usize>([[i16; 4]; H]);
+
+impl<const H: usize> Lanes<H> {
+    fn all(&self) -> &[i16] {
+        self.0.as_flattened()
+    }
+    fn all_mut(&mut self) -> &mut [i16] {
+        self.0.as_flattened_mut()
+    }
+}
+
+/// A tick budget for [`Controller::act_within`]: a monotone clock in any unit (cycles,
+/// instructions, nanoseconds; wrapping is fine) and the budget in the same unit.
+pub struct Deadline<C: FnMut() -> u64> {
+    /// Reads the clock.
+    pub clock: C,
+    /// Most clock units one tick may take, from entry to return.
+    pub budget: u64,
+    /// A prior for the cost of scoring one group of four candidates, used until (and while it
+    /// exceeds) the slowest group measured; 0 trusts the measurements alone, which lets the
+    /// very first group of a controller's life run unchecked.
+    pub group_cost_hint: u64,
+}
+
+impl Deadline<fn() -> u64> {
+    /// No budget: every candidate is scored ([`Controller::act`]'s bounded mode).
+    pub fn unlimited() -> Self {
+        fn zero() -> u64 {
+            0
+        }
+        Self {
+            clock: zero,
+            budget: u64::MAX,
+            group_cost_hint: 0,
+        }
+    }
+}
+
+/// What [`Controller::act_within`] returns: the action and how many candidates it scored.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BoundedTick<'a> {
+    /// The action in env units, `A` values.
+    pub action: &'a [f32],
+    /// `N'`, the candidates the ensemble scored and the rule chose among (0: the policy mean).
+    pub candidates: usize,
 }
 
 /// Generous capacities for running on a host (firmware-sim, tests): obs 128, hidden 256,
@@ -240,16 +320,27 @@ impl<
                 CANDIDATES,
             )?;
         }
+        let mut actor_fast = [false; MAX_HIDDEN_LAYERS];
+        for (fast, layer) in actor_fast.iter_mut().zip(&model.p.actor.trunk) {
+            *fast = layer.all_rows_fast();
+        }
+        let mut fast_layers = [false; MAX_HIDDEN_LAYERS];
+        if let Some(e) = model.p.ensemble.as_ref() {
+            for (fast, layer) in fast_layers.iter_mut().zip(&e.hidden) {
+                *fast = layer.all_rows_fast();
+            }
+        }
         Ok(Self {
             model,
             rng: Rng::new(seed),
             input: [0; OBS],
-            action_input: [[0; ACTIONS]; 2],
-            action_ext: [0; ACTIONS],
-            ping: [[0; HIDDEN]; 2],
-            pong: [[0; HIDDEN]; 2],
-            ext: [0; HIDDEN],
+            action_input: [[0; ACTIONS]; 4],
+            ping: [0; HIDDEN],
+            pong: [0; HIDDEN],
+            lanes: [Lanes([[0; 4]; HIDDEN]), Lanes([[0; 4]; HIDDEN])],
             acc: [0; HIDDEN],
+            acc4: [[0; 4]; HIDDEN],
+            head_acc4: [[0; 4]; OBS],
             mu: [0.0; ACTIONS],
             sigma: [0.0; ACTIONS],
             mean_action: [0.0; ACTIONS],
@@ -258,7 +349,11 @@ impl<
             uncertainty: [0.0; CANDIDATES],
             scratch: [0.0; CANDIDATES],
             state_acc: [[0; HIDDEN]; MEMBERS],
-            predictions: [[[0.0; OBS]; MEMBERS]; 2],
+            predictions: [[[0.0; OBS]; MEMBERS]; 4],
+            fast_layers,
+            actor_fast,
+            group_cost: 0,
+            select_cost: 0,
             action: [0.0; ACTIONS],
         })
     }
@@ -275,6 +370,40 @@ impl<
 
     /// One control tick: the action for `obs` (raw observation, `D` values), in env units.
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<&[f32], Error> {
+        let mut unlimited = Deadline::unlimited();
+        let deadline = (mode == Mode::Bounded).then_some(&mut unlimited);
+        self.tick(obs, deadline).map(|t| t.action)
+    }
+
+    /// One bounded tick that returns within `deadline`: the actor runs and the `N` candidates
+    /// are drawn as in [`Mode::Bounded`] (always: the budget must cover them), then the ensemble
+    /// scores them four at a time, in their fixed order, for as long as the next group is
+    /// predicted to fit (the slowest group so far, or the deadline's hint, plus the slowest
+    /// selection so far, both measured check to check on the deadline's clock, so the checks'
+    /// own cost is included); the file's selection rule then runs over the `N'` candidates
+    /// scored. Reports `N'`. A tick is late only if a group or the selection takes longer than
+    /// any before it (or than the hint, for the first).
+    ///
+    /// What this does to the rule: the candidates are i.i.d. draws from the policy, so the
+    /// first `N'` of them are themselves a sample of `N'` candidates, and the result is exactly
+    /// the rule with `N = N'` (min-max normalisation, Gibbs weights, `S` draws and the closest to
+    /// the mean, all over those `N'`; the authors' rule likewise). Fewer candidates mean less
+    /// exploration per tick, never a biased one. With `N' = N` the action is bit for bit that of
+    /// [`Self::act`] in [`Mode::Bounded`]; when not even one group fits (`N' = 0`) the tick
+    /// returns the policy mean `tanh(mu)`, the rule's own limit of no exploration.
+    pub fn act_within<C: FnMut() -> u64>(
+        &mut self,
+        obs: &[f32],
+        deadline: &mut Deadline<C>,
+    ) -> Result<BoundedTick<'_>, Error> {
+        self.tick(obs, Some(deadline))
+    }
+
+    fn tick<C: FnMut() -> u64>(
+        &mut self,
+        obs: &[f32],
+        deadline: Option<&mut Deadline<C>>,
+    ) -> Result<BoundedTick<'_>, Error> {
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         if obs.len() != d {
             return Err(Error::ObservationLength {
@@ -285,24 +414,32 @@ impl<
         if !obs.iter().all(|x| x.is_finite()) {
             return Err(Error::NonFiniteObservation);
         }
-        self.policy(obs, mode == Mode::Bounded);
-        let chosen = match mode {
-            Mode::Mean => self.mean_action,
-            Mode::Bounded => {
-                if self.model.members() == 0 {
-                    return Err(Error::NoEnsemble);
-                }
+        if deadline.is_some() && self.model.members() == 0 {
+            return Err(Error::NoEnsemble);
+        }
+        let mut deadline = deadline;
+        let t0 = deadline.as_mut().map_or(0, |dl| (dl.clock)());
+        self.policy(obs, deadline.is_some());
+        let mut last_check = None;
+        let (chosen, used) = match deadline.as_mut() {
+            None => (self.mean_action, 0),
+            Some(dl) => {
                 let n = self.sample_candidates();
-                self.candidate_uncertainty(obs, n)?;
-                let index = self.select(n)?;
-                let mut chosen = [0.0; ACTIONS];
-                let packed = self
-                    .candidates
-                    .as_flattened()
-                    .get(index * a..(index + 1) * a)
-                    .unwrap_or(&[]);
-                chosen.iter_mut().zip(packed).for_each(|(c, p)| *c = *p);
-                chosen
+                let (used, last) = self.candidate_uncertainty(obs, n, dl, t0)?;
+                if used == 0 {
+                    (self.mean_action, 0)
+                } else {
+                    last_check = Some(last);
+                    let index = self.select(used)?;
+                    let mut chosen = [0.0; ACTIONS];
+                    let packed = self
+                        .candidates
+                        .as_flattened()
+                        .get(index * a..(index + 1) * a)
+                        .unwrap_or(&[]);
+                    chosen.iter_mut().zip(packed).for_each(|(c, p)| *c = *p);
+                    (chosen, used)
+                }
             }
         };
         let scale = self.model.action_scale();
@@ -316,7 +453,14 @@ impl<
         {
             *out = c * s + b;
         }
-        Ok(&self.action[..a])
+        if let (Some(dl), Some(last)) = (deadline, last_check) {
+            let spent = (dl.clock)().wrapping_sub(last);
+            self.select_cost = self.select_cost.max(spent);
+        }
+        Ok(BoundedTick {
+            action: &self.action[..a],
+            candidates: used,
+        })
     }
 
     /// The int8 actor: `mu`, `tanh(mu)` and (for bounded mode) `sigma = exp(clamp(log_std))`.
@@ -324,7 +468,7 @@ impl<
         let actor = &self.model.p.actor;
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         quantise_input(&actor.input, 0, obs, &mut self.input[..d]);
-        let (mut x, mut y) = (&mut self.ping[0], &mut self.pong[0]);
+        let (mut x, mut y) = (&mut self.ping, &mut self.pong);
         let mut width = d;
         for (i, layer) in actor.trunk.iter().enumerate() {
             let out = usize::from(layer.out_dim);
@@ -333,7 +477,8 @@ impl<
             } else {
                 &x[..width]
             };
-            layer.forward(0, input, &mut self.acc, &mut y[..out]);
+            let (ext, fast) = (self.lanes[0].all_mut(), self.actor_fast[i]);
+            layer.forward(0, input, &mut self.acc, ext, fast, &mut y[..out]);
             core::mem::swap(&mut x, &mut y);
             width = out;
         }
@@ -358,33 +503,32 @@ impl<
         let n = usize::from(self.model.selection().candidates);
         let with_log_pi = self.model.selection().rule == SelectionRule::Authors;
         let packed = self.candidates.as_flattened_mut().chunks_exact_mut(a);
+        let mut eps = [0.0f32; ACTIONS];
         for (candidate, log_pi) in packed.zip(self.log_pi.iter_mut()).take(n) {
-            let mut density = 0.0;
-            for ((c, mu), sigma) in candidate
-                .iter_mut()
-                .zip(&self.mu[..a])
-                .zip(&self.sigma[..a])
-            {
-                let eps = self.rng.normal();
-                *c = math::tanh(mu + sigma * eps);
-                if with_log_pi {
-                    density += -0.5 * eps * eps
-                        - math::ln(*sigma)
-                        - HALF_LN_TAU
-                        - math::ln(1.0 - *c * *c + 1e-6);
-                }
-            }
-            *log_pi = density;
+            let eps = &mut eps[..a];
+            eps.iter_mut().for_each(|e| *e = self.rng.normal());
+            squashed_sample(&self.mu[..a], &self.sigma[..a], eps, candidate);
+            *log_pi = if with_log_pi {
+                squashed_log_density(&self.sigma[..a], eps, candidate)
+            } else {
+                0.0
+            };
         }
         n
     }
 
     /// Step 2: every member's prediction for every candidate, reduced to `u_n` candidate by
-    /// candidate, so only two candidates' `M x D` predictions are ever held. Candidates go through
-    /// the ensemble in pairs (an odd `N`'s last one paired with itself), so each weight is read
-    /// once per pair. The state part of each member's first layer is accumulated once per tick;
-    /// only the action part is per candidate.
-    fn candidate_uncertainty(&mut self, obs: &[f32], n: usize) -> Result<(), Error> {
+    /// candidate, so only four candidates' `M x D` predictions are ever held. Candidates go
+    /// through the ensemble four at a time (the last group padded with copies of the last
+    /// candidate), so each weight is read once per four candidates. The state part of each
+    /// member's first layer is accumulated once per tick; only the action part is per candidate.
+    fn candidate_uncertainty<C: FnMut() -> u64>(
+        &mut self,
+        obs: &[f32],
+        n: usize,
+        deadline: &mut Deadline<C>,
+        t0: u64,
+    ) -> Result<(usize, u64), Error> {
         let (d, a) = (self.model.obs_dim(), self.model.action_dim());
         let ensemble = self.model.p.ensemble.as_ref().ok_or(Error::NoEnsemble)?;
         let first = ensemble.hidden.first().ok_or(Error::NoEnsemble)?;
@@ -392,60 +536,86 @@ impl<
         let first_width = usize::from(first.out_dim);
         quantise_input(&ensemble.input, 0, obs, &mut self.input[..d]);
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
-            first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width]);
+            let ext = self.lanes[0].all_mut();
+            first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width], ext);
+            if self.fast_layers[0] {
+                first.fold_biases(member, &mut acc[..first_width]);
+            }
         }
+        // The first layer's columns per candidate: the action part, widened to whole words
+        // ending at the row's end where the row and the lanes allow (the state columns it then
+        // covers read zeros), so the DSP kernel runs it without a byte tail; up to 8 actions
+        // take exactly two words, the shape of its straight-line first-layer loop.
+        let (row, words) = (d + a, a.div_ceil(4).max(2));
+        let window = if row >= 4 * words && 4 * words <= HIDDEN {
+            row - 4 * words..row
+        } else {
+            d..row
+        };
+        let width = window.len();
         let n = n.min(CANDIDATES);
         let candidates = self.candidates.as_flattened();
-        for c0 in (0..n).step_by(2) {
-            let c1 = (c0 + 1).min(n - 1);
-            let [in0, in1] = &mut self.action_input;
-            for (c, input) in [(c0, &mut *in0), (c1, &mut *in1)] {
+        let mut used = 0;
+        // Costs are measured from one check to the next (and from the last check to the end of
+        // the tick), so the checks' own time is counted too.
+        let mut last = (deadline.clock)();
+        for g0 in (0..n).step_by(4) {
+            // Would the next group and the selection still end inside the budget?
+            let need = self.group_cost.max(deadline.group_cost_hint) + self.select_cost;
+            if last.wrapping_sub(t0).saturating_add(need) > deadline.budget {
+                break;
+            }
+            let group = [0, 1, 2, 3].map(|c| (g0 + c).min(n - 1));
+            for (&c, input) in group.iter().zip(&mut self.action_input) {
                 let candidate = candidates.get(c * a..(c + 1) * a).unwrap_or(&[]);
                 quantise_input(&ensemble.input, d, candidate, &mut input[..a]);
             }
-            let actions = [&in0[..a], &in1[..a]];
-            widen_pair(actions[0], actions[1], &mut self.action_ext);
-            let [p0, p1] = &mut self.predictions;
-            // Member-major, D values each: the layout `select::uncertainty` reads.
-            let predictions = p0
-                .as_flattened_mut()
-                .chunks_exact_mut(d)
-                .zip(p1.as_flattened_mut().chunks_exact_mut(d));
-            for ((member, acc), (pred0, pred1)) in
-                self.state_acc.iter().enumerate().take(m).zip(predictions)
-            {
-                let (mut x, mut y) = (&mut self.ping, &mut self.pong);
-                let [x0, x1] = &mut *x;
-                first.forward_tail_columns_pair(
-                    member,
-                    &acc[..first_width],
-                    actions,
-                    &self.action_ext,
-                    [&mut x0[..first_width], &mut x1[..first_width]],
-                );
-                let mut width = first_width;
-                for layer in ensemble.hidden.iter().skip(1) {
-                    let out = usize::from(layer.out_dim);
-                    let input = [&x[0][..width], &x[1][..width]];
-                    widen_pair(input[0], input[1], &mut self.ext);
-                    let [y0, y1] = &mut *y;
-                    layer.forward_pair(member, input, &self.ext, [&mut y0[..out], &mut y1[..out]]);
-                    core::mem::swap(&mut x, &mut y);
-                    width = out;
+            for member in 0..m {
+                let [x, y] = &mut self.lanes;
+                // The action lanes go in `y`, which the first layer does not write.
+                let actions = y.all_mut().get_mut(..4 * width).unwrap_or(&mut []);
+                actions.fill(0);
+                for (c, input) in self.action_input.iter().enumerate() {
+                    for (k, &q) in input[..a].iter().enumerate() {
+                        let column = d + k - window.start;
+                        if let Some(slot) = actions.get_mut(lane(column, c, width)) {
+                            *slot = i16::from(q);
+                        }
+                    }
                 }
-                let input = [&x[0][..width], &x[1][..width]];
-                widen_pair(input[0], input[1], &mut self.ext);
+                let state = self.state_acc.get(member).map(|s| &s[..first_width]);
+                let io = (&*actions, x.all_mut());
+                let acc = &mut self.acc4;
+                first.forward4(member, window.clone(), state, io, acc, self.fast_layers[0]);
+                let (mut x, mut y) = (x, y);
+                let mut width = first_width;
+                for (layer, &fast) in ensemble.hidden.iter().zip(&self.fast_layers).skip(1) {
+                    let io = (x.all(), y.all_mut());
+                    layer.forward4(member, 0..width, None, io, &mut self.acc4, fast);
+                    core::mem::swap(&mut x, &mut y);
+                    width = usize::from(layer.out_dim);
+                }
+                // Member-major, D values each: the layout `select::uncertainty` reads.
+                let span = member * d..(member + 1) * d;
+                let out = self.predictions.each_mut().map(|p| {
+                    let flat = p.as_flattened_mut();
+                    flat.get_mut(span.clone()).unwrap_or(&mut [])
+                });
                 ensemble
                     .output
-                    .forward_pair(member, input, &self.ext, [pred0, pred1]);
+                    .forward4(member, x.all(), &mut self.head_acc4, out);
             }
-            for (c, predictions) in [(c0, &self.predictions[0]), (c1, &self.predictions[1])] {
+            for (c, predictions) in (g0..n).zip(&self.predictions) {
                 let predictions = predictions.as_flattened().get(..m * d).unwrap_or(&[]);
                 let u = self.uncertainty.get_mut(c..=c).unwrap_or(&mut []);
                 select::uncertainty(predictions, m, 1, d, u)?;
             }
+            used = (g0 + 4).min(n);
+            let now = (deadline.clock)();
+            self.group_cost = self.group_cost.max(now.wrapping_sub(last));
+            last = now;
         }
-        Ok(())
+        Ok((used, last))
     }
 
     /// Steps 3-5 (or the authors' rule): the index of the executed candidate.
@@ -475,5 +645,176 @@ impl<
             )?,
         };
         Ok(index)
+    }
+}
+
+#[cfg(all(test, feature = "std"))]
+mod tests {
+    use super::*;
+    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build};
+    use crate::select::SelectionParams;
+    use std::boxed::Box;
+    use std::cell::Cell;
+    use std::vec::Vec;
+
+    type Small<'m> = Controller<'m, 8, 16, 3, 16, 4>;
+
+    /// D = 7, A = 3, hidden 16-16, M = 3, N = 10 (the last group of four is partial).
+    fn model_bytes() -> Vec<u8> {
+        let (d, a) = (7, 3);
+        let mut rng = Rng::new(5);
+        let actor = FloatActor::random(d, &[16, 16], a, &mut rng);
+        let ensemble = FloatEnsemble::random(3, d, &[16, 16], a, &mut rng);
+        let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+        let (zeros, ones) = ([0.0; 7], [1.0; 7]);
+        let spec = ModelSpec {
+            task: "t",
+            obs_dim: d,
+            action_dim: a,
+            actor: &actor,
+            ensemble: Some(&ensemble),
+            obs_mean: &zeros,
+            obs_std: &ones,
+            delta_mean: &zeros,
+            delta_std: &ones,
+            action_scale: &[1.0; 3],
+            action_bias: &[0.0; 3],
+            selection: SelectionParams {
+                candidates: 10,
+                ..SelectionParams::default()
+            },
+            calibration: &calibration,
+        };
+        build(&spec).unwrap().bytes
+    }
+
+    fn observation(rng: &mut Rng) -> [f32; 7] {
+        core::array::from_fn(|_| rng.normal())
+    }
+
+    /// A clock that advances `step` per reading: the tick's "work" is its clock reads.
+    fn stepping(time: &Cell<u64>, step: u64) -> impl FnMut() -> u64 + '_ {
+        move || {
+            time.set(time.get() + step);
+            time.get()
+        }
+    }
+
+    #[test]
+    fn an_unlimited_deadline_scores_every_candidate_and_matches_bounded_mode() {
+        let bytes = model_bytes();
+        let model = Model::from_bytes(&bytes).unwrap();
+        let mut plain = Box::new(Small::new(model.clone(), 3).unwrap());
+        let mut timed = Box::new(Small::new(model, 3).unwrap());
+        let time = Cell::new(0);
+        let mut deadline = Deadline {
+            clock: stepping(&time, 1),
+            budget: u64::MAX / 2,
+            group_cost_hint: 0,
+        };
+        let mut obs_rng = Rng::new(1);
+        for _ in 0..30 {
+            let obs = observation(&mut obs_rng);
+            let want: Vec<u32> = plain
+                .act(&obs, Mode::Bounded)
+                .unwrap()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect();
+            let tick = timed.act_within(&obs, &mut deadline).unwrap();
+            assert_eq!(tick.candidates, 10);
+            let got: Vec<u32> = tick.action.iter().map(|x| x.to_bits()).collect();
+            assert_eq!(got, want);
+        }
+    }
+
+    #[test]
+    fn a_tick_never_exceeds_its_budget_and_scores_whole_groups_in_order() {
+        let bytes = model_bytes();
+        let model = Model::from_bytes(&bytes).unwrap();
+        let mut obs_rng = Rng::new(2);
+        let obs = observation(&mut obs_rng);
+        let mut previous = 0;
+        // Each clock reading costs 10 units: a group costs 10 (check to check), the selection
+        // 10 (last check to the end), the actor and sampling 10 (entry to the first check).
+        for budget in [0, 15, 25, 35, 45, 55, 65, 1000] {
+            let mut c = Box::new(Small::new(model.clone(), 9).unwrap());
+            // Warm up the measured costs on one unlimited tick.
+            let time = Cell::new(0);
+            let mut warm = Deadline {
+                clock: stepping(&time, 10),
+                budget: u64::MAX / 2,
+                group_cost_hint: 0,
+            };
+            c.act_within(&obs, &mut warm).unwrap();
+            let time = Cell::new(0);
+            let mut deadline = Deadline {
+                clock: stepping(&time, 10),
+                budget,
+                group_cost_hint: 0,
+            };
+            let tick = c.act_within(&obs, &mut deadline).unwrap();
+            let used = tick.candidates;
+            let action: Vec<f32> = tick.action.to_vec();
+            // From the first reading (t0) to the last.
+            assert!(
+                time.get() - 10 <= budget.max(10),
+                "budget {budget}: spent {}",
+                time.get()
+            );
+            assert!(
+                used == 10 || used.is_multiple_of(4),
+                "budget {budget}: {used}"
+            );
+            assert!(used >= previous, "more budget never scores fewer");
+            previous = used;
+            if used > 0 {
+                // The executed action is one of the candidates scored.
+                let a = 3;
+                let scored = &c.candidates.as_flattened()[..used * a];
+                assert!(scored.chunks_exact(a).any(|cand| cand == &action[..]));
+            } else {
+                let mean = c.act(&obs, Mode::Mean).unwrap().to_vec();
+                assert_eq!(action, mean, "no group fits: the policy mean");
+            }
+        }
+        assert_eq!(previous, 10);
+    }
+
+    #[test]
+    fn a_cut_tick_is_the_rule_over_the_candidates_it_scored() {
+        let bytes = model_bytes();
+        let model = Model::from_bytes(&bytes).unwrap();
+        let mut obs_rng = Rng::new(4);
+        for trial in 0..20 {
+            let obs = observation(&mut obs_rng);
+            // The cut tick: a budget for exactly one group (at the first check 10 units have
+            // passed; a group and the selection take 10 each, so two groups need 40).
+            let mut cut = Box::new(Small::new(model.clone(), trial).unwrap());
+            cut.group_cost = 10;
+            cut.select_cost = 10;
+            let time = Cell::new(0);
+            let mut deadline = Deadline {
+                clock: stepping(&time, 10),
+                budget: 35,
+                group_cost_hint: 0,
+            };
+            let tick = cut.act_within(&obs, &mut deadline).unwrap();
+            assert_eq!(tick.candidates, 4, "trial {trial}");
+            let got = tick.action.to_vec();
+            // The same tick scoring every candidate, then the rule over the first four: the
+            // RNG stands at the same point (all N candidates drawn, none selected yet).
+            let mut full = Box::new(Small::new(model.clone(), trial).unwrap());
+            full.policy(&obs, true);
+            let n = full.sample_candidates();
+            let mut unlimited = Deadline::unlimited();
+            let (scored, _) = full
+                .candidate_uncertainty(&obs, n, &mut unlimited, 0)
+                .unwrap();
+            assert_eq!(scored, n);
+            let index = full.select(4).unwrap();
+            let want = &full.candidates.as_flattened()[3 * index..3 * index + 3];
+            assert_eq!(&got[..], want, "trial {trial}");
+        }
     }
 }

@@ -5,14 +5,16 @@
 //! rotate), and multiplied-accumulated two at a time with `SMLAD`. Pairing the same bytes of
 //! weights and activations means no reordering of either is needed, so the weights file is
 //! identical with or without this feature. Rust exposes these instructions only as unstable
-//! intrinsics, hence inline assembly: each `asm!` block is one register-only instruction
-//! (no memory, no stack, no control flow), which is what the `SAFETY` notes rely on.
+//! intrinsics, hence inline assembly: every `asm!` block but one is a single register-only
+//! instruction (no memory, no stack, no control flow), which is what their `SAFETY` notes rely
+//! on; the exception, the four-candidate loop below, states its own contract.
 //!
-//! The ensemble's pair kernel (`widen_pair`, `dot_pair`) runs two candidates through one row:
-//! their activations are widened once per layer output into `SXTB16`-ordered halfword pairs, so
-//! the row loop loads and extends each weight word once and feeds it to four `SMLAD`s (12
-//! instructions per 8 MACs in the compiled loop against `dot2`'s 16). A single-pass 2 rows x 2
-//! candidates loop was tried and is slower: its live values exceed the core's registers.
+//! The ensemble's kernel (`dot4_words`) runs four candidates through one row: the layers write
+//! their outputs already as `SXTB16`-ordered halfword pairs ([`crate::quant::lane`]), so the row
+//! loop loads and extends each weight word once, loads the four candidates' pairs with one `LDM`
+//! and feeds eight `SMLAD`s (13 instructions per 16 MACs, against 12 per 8 for the former
+//! two-candidate loop). It is one `asm!` block rather than intrinsics so that every one of its
+//! twelve live values stays in a register.
 //!
 //! Integer results are exactly those of [`crate::quant::dot`]'s portable loop (the sum cannot
 //! overflow for the dims the format allows, so wrapping `SMLAD` never wraps); only the
@@ -124,42 +126,603 @@ pub(crate) fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
     (a0 + scalar(t0, xt), a1 + scalar(t1, xt))
 }
 
-/// [`crate::quant::widen_pair`] on the DSP: per four columns, `SXTB16` and `SXTB16 ROR 8` of
-/// each candidate's activation word.
+/// `acc + floor((a * b + 2^31) / 2^32)`: `SMMLAR`, the rounding most-significant-word multiply
+/// accumulate ([`crate::quant::FastRow`]'s multiply).
 #[inline(always)]
-pub(crate) fn widen_pair(x0: &[i8], x1: &[i8], ext: &mut [u32]) {
-    let n = x0.len().min(x1.len());
-    let ((q0, _), (q1, _)) = (words(x0, n), words(x1, n));
-    for ((e, u4), v4) in ext
-        .chunks_exact_mut(4)
-        .zip(q0.chunks_exact(4))
-        .zip(q1.chunks_exact(4))
-    {
-        let (u, v) = (word_i8(u4), word_i8(v4));
-        e[0] = sxtb16(u);
-        e[1] = sxtb16_ror8(u);
-        e[2] = sxtb16(v);
-        e[3] = sxtb16_ror8(v);
-    }
+pub(crate) fn smmlar(a: i32, b: i32, acc: i32) -> i32 {
+    let r: i32;
+    // SAFETY: one ALU instruction on registers; touches no memory, stack or flags.
+    unsafe {
+        asm!("smmlar {r}, {a}, {b}, {acc}", r = lateout(reg) r, a = in(reg) a, b = in(reg) b, acc = in(reg) acc, options(pure, nomem, nostack, preserves_flags))
+    };
+    r
 }
 
-/// One row against two pre-extended candidates (`ext` from [`widen_pair`]); the columns past the
-/// last whole word come from the bytes.
+/// The whole words of [`crate::quant::dot4`]: four candidates' sums over the first
+/// `4 * groups` columns of `w` (`groups` = whole words of `w` that `lanes` covers), and the
+/// number of columns done (0 when `lanes` is not word-aligned, which `LDM` needs).
+///
+/// Per group of four columns: `LDR` the weight word (unaligned is fine on the M4), `SXTB16` its
+/// bytes 0 and 2, `LDM` the four candidates' `[x[k], x[k+2]]` words into r0-r3, four `SMLAD`s,
+/// then `SXTB16 ROR 8` for bytes 1 and 3, `LDM` the `[x[k+1], x[k+3]]` words, four `SMLAD`s:
+/// 13 instructions per 16 MACs. The groups past a multiple of eight run one at a time first,
+/// then the rest eight per loop trip. Its live values fill every register the compiler may hand
+/// out (r0-r3 for the `LDM` list, which must ascend, plus eight), so the two loop bounds wait on
+/// the stack and the extension register, free by then, loads each for the trip's compare: three
+/// instructions of loop overhead per trip.
 #[inline(always)]
-pub(crate) fn dot_pair(w: &[u8], x0: &[i8], x1: &[i8], ext: &[u32]) -> (i32, i32) {
-    let n = w.len().min(x0.len()).min(x1.len());
-    // Whole words as far as `ext` covers them (all of them when it comes from `widen_pair`),
-    // the rest from the bytes, so a short `ext` costs speed, never correctness.
-    let split = (n & !3).min(ext.len() & !3);
-    let (wq, wt) = w.get(..n).unwrap_or(&[]).split_at(split);
-    let t0 = x0.get(split..n).unwrap_or(&[]);
-    let t1 = x1.get(split..n).unwrap_or(&[]);
-    let (mut a0, mut a1) = (0i32, 0i32);
-    for (w4, e) in wq.chunks_exact(4).zip(ext.chunks_exact(4)) {
-        let wv = word(w4);
-        let (w02, w13) = (sxtb16(wv), sxtb16_ror8(wv));
-        a0 = smlad(w13, e[1], smlad(w02, e[0], a0));
-        a1 = smlad(w13, e[3], smlad(w02, e[2], a1));
+pub(crate) fn dot4_words(w: &[u8], lanes: &[i16]) -> ([i32; 4], usize) {
+    let groups = (w.len() / 4).min(lanes.len() / 16);
+    let (mut a0, mut a1, mut a2, mut a3) = (0i32, 0i32, 0i32, 0i32);
+    if groups == 0 || lanes.as_ptr() as usize % 4 != 0 {
+        return ([0; 4], 0);
     }
-    (a0 + scalar(wt, t0), a1 + scalar(wt, t1))
+    let wp = w.as_ptr();
+    // One past the single-group trips, and one past the last group: both inside `w` or at its end.
+    let mid = wp.wrapping_add(4 * (groups % 8));
+    let end = wp.wrapping_add(4 * groups);
+    // SAFETY: the block reads `4 * groups <= w.len()` bytes from `w` (LDR, any alignment) and
+    // `32 * groups <= 2 * lanes.len()` bytes from `lanes` (LDM, word-aligned: checked above), in
+    // order, never past either; it writes only the registers it declares (the pointers and bounds
+    // are consumed, r0-r3 are clobbered) and 8 bytes below the stack pointer, which it pops
+    // before it ends; it sets flags, which are not declared preserved.
+    unsafe {
+        asm!(
+            "str {t}, [sp, #-4]!",
+            "str {w}, [sp, #-4]!",
+            "cmp {wp}, {w}",
+            "beq 2f",
+            "1:",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad {a0}, {t}, r0, {a0}",
+            "smlad {a1}, {t}, r1, {a1}",
+            "smlad {a2}, {t}, r2, {a2}",
+            "smlad {a3}, {t}, r3, {a3}",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad {a0}, {w}, r0, {a0}",
+            "smlad {a1}, {w}, r1, {a1}",
+            "smlad {a2}, {w}, r2, {a2}",
+            "smlad {a3}, {w}, r3, {a3}",
+            "ldr {t}, [sp]",
+            "cmp {wp}, {t}",
+            "bne 1b",
+            "2:",
+            "ldr {t}, [sp, #4]",
+            "cmp {wp}, {t}",
+            "beq 4f",
+            "3:",
+            ".rept 8",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad {a0}, {t}, r0, {a0}",
+            "smlad {a1}, {t}, r1, {a1}",
+            "smlad {a2}, {t}, r2, {a2}",
+            "smlad {a3}, {t}, r3, {a3}",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad {a0}, {w}, r0, {a0}",
+            "smlad {a1}, {w}, r1, {a1}",
+            "smlad {a2}, {w}, r2, {a2}",
+            "smlad {a3}, {w}, r3, {a3}",
+            ".endr",
+            "ldr {t}, [sp, #4]",
+            "cmp {wp}, {t}",
+            "bne 3b",
+            "4:",
+            "add sp, sp, #8",
+            wp = inout(reg) wp => _,
+            ep = inout(reg) lanes.as_ptr() => _,
+            w = inout(reg) mid => _,
+            t = inout(reg) end => _,
+            a0 = inout(reg) a0,
+            a1 = inout(reg) a1,
+            a2 = inout(reg) a2,
+            a3 = inout(reg) a3,
+            out("r0") _,
+            out("r1") _,
+            out("r2") _,
+            out("r3") _,
+            options(readonly),
+        )
+    };
+    ([a0, a1, a2, a3], 4 * groups)
+}
+
+/// [`crate::quant::dot4_rows`] on the DSP: `acc[r] = dot4(row r's window, lanes)` over the
+/// window's whole words, for `acc.len()` rows of `stride` bytes starting at `block[start..]`, in
+/// one block so no per-row work returns to the compiler. Returns the columns done (0, doing
+/// nothing, when `lanes` is not word-aligned, the rows do not fit in `block` or there are none).
+///
+/// Per row: zero the four accumulators (r4, r5, r8, r9), run the groups past a multiple of eight
+/// one at a time and the rest eight per trip (13 instructions per group of four columns, see
+/// [`dot4_words`]), `STM` the accumulators, step to the next row. Every register the compiler
+/// may hand out is live in the inner loop, so the loop bounds and row bookkeeping wait on the
+/// stack (six words, pushed at entry and popped at exit) and are compared against the lanes
+/// pointer, which runs over the same words for every row: three instructions of overhead per
+/// trip, about twenty per row.
+#[inline(always)]
+pub(crate) fn dot4_rows(
+    block: &[u8],
+    stride: usize,
+    start: usize,
+    width: usize,
+    lanes: &[i16],
+    acc: &mut [[i32; 4]],
+) -> usize {
+    let rows = acc.len();
+    let groups = (width / 4).min(lanes.len() / 16);
+    let fits = rows > 0
+        && 4 * groups <= stride
+        && (rows - 1)
+            .checked_mul(stride)
+            .and_then(|x| x.checked_add(start + 4 * groups))
+            .is_some_and(|end| end <= block.len());
+    if !fits || lanes.as_ptr() as usize % 4 != 0 {
+        return 0;
+    }
+    let base = lanes.as_ptr();
+    // Where the lanes pointer stands after the single-group trips and after all groups.
+    let mid = base.wrapping_add(16 * (groups % 8));
+    let end = base.wrapping_add(16 * groups);
+    let skip = stride - 4 * groups;
+    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
+    // SAFETY: row r reads bytes `start + r stride .. start + r stride + 4 groups` of `block`
+    // (checked above to lie inside it; LDR, any alignment) and the first `32 groups <=
+    // 2 lanes.len()` bytes of `lanes` (LDM, word-aligned: checked above); it writes `acc[r]`
+    // (16 bytes, STM, `[i32; 4]` is word-aligned) for each of the `rows >= 1` rows and 24 bytes
+    // below the stack pointer, popped before it ends. Registers: r0-r5, r8, r9 are declared
+    // clobbered (r0-r5 carry the inputs pushed at entry), the four allocated ones consumed; flags
+    // are not declared preserved.
+    unsafe {
+        asm!(
+            "push {{r0, r1, r2, r3, r4, r5}}",
+            "5:",
+            "movs r4, #0",
+            "movs r5, #0",
+            "mov.w r8, #0",
+            "mov.w r9, #0",
+            "ldr {ep}, [sp]",
+            "ldr {t}, [sp, #4]",
+            "cmp {ep}, {t}",
+            "beq 2f",
+            "1:",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad r4, {t}, r0, r4",
+            "smlad r5, {t}, r1, r5",
+            "smlad r8, {t}, r2, r8",
+            "smlad r9, {t}, r3, r9",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad r4, {w}, r0, r4",
+            "smlad r5, {w}, r1, r5",
+            "smlad r8, {w}, r2, r8",
+            "smlad r9, {w}, r3, r9",
+            "ldr {t}, [sp, #4]",
+            "cmp {ep}, {t}",
+            "bne 1b",
+            "2:",
+            "ldr {t}, [sp, #8]",
+            "cmp {ep}, {t}",
+            "beq 4f",
+            "3:",
+            ".rept 8",
+            "ldr {w}, [{wp}], #4",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {t}, {w}",
+            "smlad r4, {t}, r0, r4",
+            "smlad r5, {t}, r1, r5",
+            "smlad r8, {t}, r2, r8",
+            "smlad r9, {t}, r3, r9",
+            "ldm {ep}!, {{r0, r1, r2, r3}}",
+            "sxtb16 {w}, {w}, ror #8",
+            "smlad r4, {w}, r0, r4",
+            "smlad r5, {w}, r1, r5",
+            "smlad r8, {w}, r2, r8",
+            "smlad r9, {w}, r3, r9",
+            ".endr",
+            "ldr {t}, [sp, #8]",
+            "cmp {ep}, {t}",
+            "bne 3b",
+            "4:",
+            "ldr {t}, [sp, #16]",
+            "stm {t}!, {{r4, r5, r8, r9}}",
+            "str {t}, [sp, #16]",
+            "ldr {w}, [sp, #12]",
+            "add {wp}, {wp}, {w}",
+            "ldr {w}, [sp, #20]",
+            "cmp {t}, {w}",
+            "bne 5b",
+            "add sp, sp, #24",
+            wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
+            ep = out(reg) _,
+            w = out(reg) _,
+            t = out(reg) _,
+            inout("r0") base => _,
+            inout("r1") mid => _,
+            inout("r2") end => _,
+            inout("r3") skip => _,
+            inout("r4") acc.as_mut_ptr() => _,
+            inout("r5") acc_end => _,
+            out("r8") _,
+            out("r9") _,
+        )
+    };
+    4 * groups
+}
+
+/// The assembly shared by the fused row loops: `BEX_GROUP` (one group of four columns for four
+/// candidates, accumulating into r4, r5, r8, r9), `BEX_FIRST` (the same starting the sums with
+/// `SMUAD`) and `BEX_REQUANT off` (row r's four outputs from the sums, stored at `off`,
+/// `off + 4`, `off + 8`, `off + 12` bytes past the quad's output base at [sp, #28]; it steps the
+/// frame's pre, multiplier and shift pointers). Register roles as in [`dot4_rows_requant`].
+macro_rules! fused_macros {
+    () => {
+        concat!(
+            ".macro BEX_GROUP\n",
+            "ldr {w}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {t}, {w}\n",
+            "smlad r4, {t}, r0, r4\n",
+            "smlad r5, {t}, r1, r5\n",
+            "smlad r8, {t}, r2, r8\n",
+            "smlad r9, {t}, r3, r9\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad r4, {w}, r0, r4\n",
+            "smlad r5, {w}, r1, r5\n",
+            "smlad r8, {w}, r2, r8\n",
+            "smlad r9, {w}, r3, r9\n",
+            ".endm\n",
+            ".macro BEX_FIRST\n",
+            "ldr {w}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {t}, {w}\n",
+            "smuad r4, {t}, r0\n",
+            "smuad r5, {t}, r1\n",
+            "smuad r8, {t}, r2\n",
+            "smuad r9, {t}, r3\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad r4, {w}, r0, r4\n",
+            "smlad r5, {w}, r1, r5\n",
+            "smlad r8, {w}, r2, r8\n",
+            "smlad r9, {w}, r3, r9\n",
+            ".endm\n",
+            ".macro BEX_REQUANT off\n",
+            "ldr {t}, [sp, #16]\n",
+            "ldr r0, [{t}], #4\n",
+            "str {t}, [sp, #16]\n",
+            "ldr {t}, [sp, #20]\n",
+            "ldr r1, [{t}], #4\n",
+            "str {t}, [sp, #20]\n",
+            "ldr {t}, [sp, #24]\n",
+            "ldrsb r2, [{t}], #1\n",
+            "str {t}, [sp, #24]\n",
+            "rsbs r2, r2, #0\n",
+            "mvn r3, #254\n",
+            "lsls r3, r3, r2\n",
+            "asrs r3, r3, #1\n",
+            "lsls r0, r0, #1\n",
+            "ldr {ep}, [sp, #28]\n",
+            "add.w {w}, r0, r4, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off)]\n",
+            "add.w {w}, r0, r5, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off + 4)]\n",
+            "add.w {w}, r0, r8, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off + 8)]\n",
+            "add.w {w}, r0, r9, lsl #1\n",
+            "smmlar {w}, {w}, r1, r3\n",
+            "asr {w}, {w}, r2\n",
+            "ssat {w}, #8, {w}\n",
+            "strh {w}, [{ep}, #(\\off + 12)]\n",
+            ".endm\n",
+        )
+    };
+}
+
+/// The quad loop of the fused row loops around a `BEX_ROW off` macro the caller defines: four
+/// rows with their outputs at halfwords `[0, 8, 1, 9][j] + 2 c` of the quad (bytes 0, 16, 2,
+/// 18), then the quad base steps 32 bytes, until it reaches the end at [sp, #32].
+macro_rules! fused_quads {
+    () => {
+        concat!(
+            "sub sp, sp, #40\n",
+            "stm sp, {{r0, r1, r2, r3, r4, r5, r8, r9}}\n",
+            "str {t}, [sp, #32]\n",
+            "5:\n",
+            "BEX_ROW 0\n",
+            "BEX_ROW 16\n",
+            "BEX_ROW 2\n",
+            "BEX_ROW 18\n",
+            "ldr {t}, [sp, #28]\n",
+            "adds {t}, {t}, #32\n",
+            "str {t}, [sp, #28]\n",
+            "ldr {w}, [sp, #32]\n",
+            "cmp {t}, {w}\n",
+            "bne 5b\n",
+            "add sp, sp, #40\n",
+            ".purgem BEX_ROW\n",
+            ".purgem BEX_REQUANT\n",
+            ".purgem BEX_FIRST\n",
+            ".purgem BEX_GROUP\n",
+        )
+    };
+}
+
+/// [`dot4_rows`] fused with [`crate::quant::FastRow`]'s requantisation, for layers whose every
+/// row is in its domain ([`crate::weights::QLayer`]'s `all_rows_fast`): row `r`'s four sums
+/// `a_c` become `ssat8(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored straight into
+/// `out` in the [`crate::quant::lane`] layout, so accumulators never go through memory.
+///
+/// `pre` holds each row's `bias (+ state part)` as 4 little-endian bytes, `multipliers` the Q31
+/// multipliers likewise, `shifts` the shift bytes (-20..=-1); `out` gets 16 halfwords per four
+/// rows. Rows go four at a time (`rows % 4 == 0`), each with its outputs at constant offsets.
+/// Returns false, doing nothing, when a precondition fails (the caller then takes the portable
+/// path): rows a positive multiple of 4, every slice long enough, `lanes` word-aligned and
+/// covering the window's whole words, the window either two words (the first layer's action
+/// columns, run straight-line without loop bookkeeping) or a multiple of eight words (hidden
+/// widths that are multiples of 32, run eight words per loop trip).
+///
+/// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, bytes from one row's window end to the next row's start, the pre,
+/// multiplier and shift pointers, the current quad's output base and the output end.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+pub(crate) fn dot4_rows_requant(
+    block: &[u8],
+    stride: usize,
+    start: usize,
+    width: usize,
+    lanes: &[i16],
+    pre: &[u8],
+    multipliers: &[u8],
+    shifts: &[u8],
+    out: &mut [i16],
+) -> bool {
+    let rows = shifts.len();
+    let groups = width / 4;
+    // Two words (the first layer's action window) or whole trips of eight.
+    let shape = groups == 2 || (groups > 0 && groups % 8 == 0);
+    let fits = shape
+        && rows > 0
+        && rows % 4 == 0
+        && width % 4 == 0
+        && 16 * groups <= lanes.len()
+        && 4 * groups <= stride
+        && pre.len() >= 4 * rows
+        && multipliers.len() >= 4 * rows
+        && out.len() >= 4 * rows
+        && (rows - 1)
+            .checked_mul(stride)
+            .and_then(|x| x.checked_add(start + 4 * groups))
+            .is_some_and(|end| end <= block.len());
+    if !fits || lanes.as_ptr() as usize % 4 != 0 {
+        return false;
+    }
+    let base = lanes.as_ptr();
+    let end = base.wrapping_add(16 * groups);
+    let skip = stride - 4 * groups;
+    let out_end = out.as_mut_ptr().wrapping_add(4 * rows);
+    // SAFETY: row r reads bytes `start + r stride .. + 4 groups` of `block` (inside it, checked
+    // above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of `lanes` (LDM,
+    // word-aligned: checked above), `pre[4r..4r + 4]`, `multipliers[4r..4r + 4]` (LDR) and
+    // `shifts[r]`, all in bounds (checked above), and writes the 4 halfwords of row r inside
+    // `out[..4 rows]` (STRH at 0-30 bytes from its quad's base, which steps 32 bytes per four
+    // rows). The frame is 40 bytes below the stack pointer, released before the block ends.
+    // Registers: r0-r5, r8, r9 are declared clobbered (they carry the inputs stored to the frame
+    // at entry), the four allocated ones consumed; flags are not declared preserved. The
+    // assembler macros are purged at the end, so every copy of the block defines its own.
+    unsafe {
+        if groups == 2 {
+            asm!(
+                fused_macros!(),
+                ".macro BEX_ROW off",
+                "ldr {ep}, [sp]",
+                "BEX_FIRST",
+                "BEX_GROUP",
+                "ldr {t}, [sp, #12]",
+                "add {wp}, {wp}, {t}",
+                "BEX_REQUANT \\off",
+                ".endm",
+                fused_quads!(),
+                wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
+                ep = out(reg) _,
+                w = out(reg) _,
+                t = inout(reg) out_end => _,
+                inout("r0") base => _,
+                inout("r1") 0usize => _,
+                inout("r2") end => _,
+                inout("r3") skip => _,
+                inout("r4") pre.as_ptr() => _,
+                inout("r5") multipliers.as_ptr() => _,
+                inout("r8") shifts.as_ptr() => _,
+                inout("r9") out.as_mut_ptr() => _,
+            )
+        } else {
+            asm!(
+                fused_macros!(),
+                ".macro BEX_ROW off",
+                "movs r4, #0",
+                "movs r5, #0",
+                "mov.w r8, #0",
+                "mov.w r9, #0",
+                "ldr {ep}, [sp]",
+                "3:",
+                ".rept 8",
+                "BEX_GROUP",
+                ".endr",
+                "ldr {t}, [sp, #8]",
+                "cmp {ep}, {t}",
+                "bne 3b",
+                "ldr {t}, [sp, #12]",
+                "add {wp}, {wp}, {t}",
+                "BEX_REQUANT \\off",
+                ".endm",
+                fused_quads!(),
+                wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
+                ep = out(reg) _,
+                w = out(reg) _,
+                t = inout(reg) out_end => _,
+                inout("r0") base => _,
+                inout("r1") 0usize => _,
+                inout("r2") end => _,
+                inout("r3") skip => _,
+                inout("r4") pre.as_ptr() => _,
+                inout("r5") multipliers.as_ptr() => _,
+                inout("r8") shifts.as_ptr() => _,
+                inout("r9") out.as_mut_ptr() => _,
+            )
+        }
+    };
+    true
+}
+
+/// [`dot4_rows_requant`] with the rows' `bias + state part` as `i32`s in RAM (the ensemble's
+/// first layer) instead of the file's bias bytes.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(crate) fn dot4_rows_requant_folded(
+    block: &[u8],
+    stride: usize,
+    start: usize,
+    width: usize,
+    lanes: &[i16],
+    pre: &[i32],
+    multipliers: &[u8],
+    shifts: &[u8],
+    out: &mut [i16],
+) -> bool {
+    // SAFETY: the bytes of `pre`'s `4 pre.len()` initialised bytes, borrowed for the same
+    // lifetime; `u8` has no alignment or validity requirement.
+    let bytes = unsafe { core::slice::from_raw_parts(pre.as_ptr().cast::<u8>(), 4 * pre.len()) };
+    dot4_rows_requant(
+        block,
+        stride,
+        start,
+        width,
+        lanes,
+        bytes,
+        multipliers,
+        shifts,
+        out,
+    )
+}
+
+/// Four rows against one input (the actor's matrix-vector products): `acc[r] = row r . x` over
+/// the first `4 groups` columns, for `acc.len()` rows (a multiple of 4) of `stride` bytes, `ext`
+/// holding `x` widened: per group of four columns the words `[x[k], x[k+2]]`, `[x[k+1],
+/// x[k+3]]` ([`crate::quant::widen`]). Returns the columns done (0 when a precondition fails:
+/// rows a positive multiple of four, the rows inside `block`, `ext` word-aligned).
+///
+/// Per group: one `LDRD` of the input pair, then per row `LDR`, `SXTB16`, `SMLAD`,
+/// `SXTB16 ROR 8`, `SMLAD` (21 instructions per 16 MACs); rows 1 and 3 are addressed from rows
+/// 0 and 2 by the stride register. The group loop's bound and the block bookkeeping wait on the
+/// stack (five words), as in [`dot4_rows`].
+#[inline(never)]
+pub(crate) fn dot_rows4(
+    block: &[u8],
+    stride: usize,
+    width: usize,
+    ext: &[i16],
+    acc: &mut [i32],
+) -> usize {
+    let rows = acc.len();
+    let groups = (width / 4).min(ext.len() / 4);
+    let fits = groups > 0
+        && ext.as_ptr() as usize % 4 == 0
+        && rows > 0
+        && rows % 4 == 0
+        && 4 * groups <= stride
+        && (rows - 1)
+            .checked_mul(stride)
+            .and_then(|x| x.checked_add(4 * groups))
+            .is_some_and(|end| end <= block.len());
+    if !fits {
+        return 0;
+    }
+    let ext_end = ext.as_ptr().wrapping_add(4 * groups);
+    // From one block's row 0 (or 2) after its groups to the next block's.
+    let skip = 4 * stride - 4 * groups;
+    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
+    // SAFETY: block b reads bytes `4b stride + j stride .. + 4 groups` (j < 4) of `block`, inside
+    // it (checked above; LDR, any alignment), and the first `8 groups` bytes of `ext` (LDRD,
+    // word-aligned: checked above); it writes `acc[4b..4b + 4]` (STM, `i32`s are word-aligned) for
+    // each of the `rows / 4 >= 1` blocks, and 20 bytes below the stack pointer, released before
+    // it ends. Registers: r0-r5, r8, r9 are declared clobbered (r0-r4 carry inputs stored to the
+    // frame at entry), the allocated ones consumed or (the stride) only read; flags are not
+    // declared preserved.
+    unsafe {
+        asm!(
+            "sub sp, sp, #20",
+            "stm sp, {{r0, r1, r2, r3, r4}}",
+            "5:",
+            "movs r4, #0",
+            "movs r5, #0",
+            "mov.w r8, #0",
+            "mov.w r9, #0",
+            "ldr {xp}, [sp]",
+            "add {q}, {p}, {s}, lsl #1",
+            "1:",
+            "ldrd r0, r1, [{xp}], #8",
+            "ldr r2, [{p}, {s}]",
+            "sxtb16 r3, r2",
+            "smlad r5, r3, r0, r5",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r5, r2, r1, r5",
+            "ldr r2, [{p}], #4",
+            "sxtb16 r3, r2",
+            "smlad r4, r3, r0, r4",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r4, r2, r1, r4",
+            "ldr r2, [{q}, {s}]",
+            "sxtb16 r3, r2",
+            "smlad r9, r3, r0, r9",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r9, r2, r1, r9",
+            "ldr r2, [{q}], #4",
+            "sxtb16 r3, r2",
+            "smlad r8, r3, r0, r8",
+            "sxtb16 r2, r2, ror #8",
+            "smlad r8, r2, r1, r8",
+            "ldr r2, [sp, #4]",
+            "cmp {xp}, r2",
+            "bne 1b",
+            "ldr r2, [sp, #8]",
+            "stm r2!, {{r4, r5, r8, r9}}",
+            "str r2, [sp, #8]",
+            "ldr r3, [sp, #12]",
+            "add {p}, {p}, r3",
+            "ldr r3, [sp, #16]",
+            "cmp r2, r3",
+            "bne 5b",
+            "add sp, sp, #20",
+            p = inout(reg) block.as_ptr() => _,
+            q = out(reg) _,
+            s = in(reg) stride,
+            xp = out(reg) _,
+            inout("r0") ext.as_ptr() => _,
+            inout("r1") ext_end => _,
+            inout("r2") acc.as_mut_ptr() => _,
+            inout("r3") skip => _,
+            inout("r4") acc_end => _,
+            out("r5") _,
+            out("r8") _,
+            out("r9") _,
+        )
+    };
+    4 * groups
 }
