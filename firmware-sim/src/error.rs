@@ -17,7 +17,8 @@ pub enum ExitCode {
     Failure = 1,
     /// Command-line usage error (clap's own code).
     Usage = 2,
-    /// The weights file is not a valid bex model (or exceeds the host controller's capacities).
+    /// The weights file is missing, unreadable, larger than `--max-model-bytes`, not a valid bex
+    /// model, or exceeds the host controller's capacities.
     InvalidModel = 3,
     /// The model's observation or action dimension differs from the task's.
     TaskMismatch = 4,
@@ -41,7 +42,7 @@ impl ExitCode {
 /// A failure that stops a run before it produces a report.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    /// The weights file could not be read at all.
+    /// The weights file could not be read at all, or is larger than `--max-model-bytes`.
     #[error("cannot read the model file {path}: {source}")]
     ReadModel {
         /// The file.
@@ -134,12 +135,13 @@ impl SimError {
     /// The exit code this failure maps to.
     pub fn exit_code(&self) -> ExitCode {
         match self {
-            Self::InvalidModel { .. } | Self::Capacity { .. } => ExitCode::InvalidModel,
+            Self::ReadModel { .. } | Self::InvalidModel { .. } | Self::Capacity { .. } => {
+                ExitCode::InvalidModel
+            }
             Self::TaskMismatch { .. } => ExitCode::TaskMismatch,
             Self::PilUnavailable(_) => ExitCode::PilUnavailable,
             Self::Interrupted => ExitCode::Interrupted,
-            Self::ReadModel { .. }
-            | Self::NoEnsemble { .. }
+            Self::NoEnsemble { .. }
             | Self::Task(_)
             | Self::Tick { .. }
             | Self::Pil(_)

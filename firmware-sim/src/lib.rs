@@ -26,7 +26,9 @@ pub mod synthetic;
 pub use error::{ExitCode, SimError};
 pub use report::{Report, Verdict};
 
-use bex_core::export::{ActionMap, FloatPolicy, compare_actions, float_policy_path, write_atomic};
+use bex_core::export::{
+    ActionMap, FloatPolicy, compare_actions, float_policy_path, read_bounded, write_atomic,
+};
 use bex_core::{HostController, Mode, Model};
 use closed_loop::{Episode, Float, Native, run_episode};
 use report::{EpisodeRow, FloatSummary, ModelSummary, NativeSummary, PilSummary, TaskSummary};
@@ -70,8 +72,9 @@ impl From<ModeArg> for Mode {
     name = "firmware-sim",
     version,
     about = "Run a bex weights file in closed loop with MuJoCo: per-tick latency against the control period, and returns",
-    after_help = "Exit codes: 0 ok; 1 other failure; 2 usage; 3 invalid model file; 4 model dims do not fit the task; \
-                  5 deadline missed; 6 PIL tools missing; 7 PIL disagrees with native; 130 interrupted."
+    after_help = "Exit codes: 0 ok; 1 other failure; 2 usage; 3 model file missing, unreadable, too large or invalid; \
+                  4 model dims do not fit the task; 5 deadline missed; 6 PIL tools missing; 7 PIL disagrees with native; \
+                  130 interrupted. A closed stdout is not a failure: the report file is written first."
 )]
 pub struct Args {
     /// The weights file (from `bex export`).
@@ -93,7 +96,7 @@ pub struct Args {
     #[arg(long)]
     pub report: Option<PathBuf>,
     /// Per-tick deadline in microseconds; defaults to the task's control period.
-    #[arg(long)]
+    #[arg(long, value_parser = positive_finite)]
     pub deadline_us: Option<f64>,
     /// Stop each episode after this many ticks (default: the task's time limit).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
@@ -109,8 +112,22 @@ pub struct Args {
     #[arg(long, requires = "pil")]
     pub firmware: Option<PathBuf>,
     /// MCU clock for the implied time of the PIL instruction counts, MHz.
-    #[arg(long, default_value_t = 168.0)]
+    #[arg(long, default_value_t = 168.0, value_parser = positive_finite)]
     pub mcu_mhz: f64,
+    /// Refuse a model file larger than this many bytes before reading it whole (default 16 MiB,
+    /// more than any microcontroller's flash).
+    #[arg(long, default_value_t = 16 << 20)]
+    pub max_model_bytes: u64,
+}
+
+/// A flag that must be a positive finite number (NaN, infinities, zero and negatives mean nothing
+/// as a deadline or a clock).
+fn positive_finite(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        Ok(_) => Err(format!("`{s}` is not a positive finite number")),
+        Err(e) => Err(format!("`{s}`: {e}")),
+    }
 }
 
 /// Runs the simulation `args` describe; with `--compare`, loads the float policy first.
@@ -127,6 +144,9 @@ pub fn run(args: &Args) -> Result<Report, SimError> {
     }
 }
 
+/// The largest float policy file read: f32 weights, four times an int8 file's, with room to spare.
+const MAX_FLOAT_POLICY_BYTES: u64 = 256 << 20;
+
 /// The float policy file `bex export` writes beside the weights file.
 pub fn load_float_policy(path: &Path) -> Result<FloatPolicy, SimError> {
     let fail = |message: String| SimError::Compare {
@@ -140,7 +160,7 @@ pub fn load_float_policy(path: &Path) -> Result<FloatPolicy, SimError> {
             float_policy_path(Path::new("hopper.bexq")).display()
         )));
     }
-    let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
+    let bytes = read_bounded(path, MAX_FLOAT_POLICY_BYTES).map_err(|e| fail(e.to_string()))?;
     FloatPolicy::from_bytes(&bytes).map_err(|e| fail(e.to_string()))
 }
 
@@ -148,7 +168,7 @@ pub fn load_float_policy(path: &Path) -> Result<FloatPolicy, SimError> {
 /// load the model, fit it to the task, run it natively, then on the emulated MCU and the float
 /// policy where asked, and report.
 pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Report, SimError> {
-    let bytes = read_model_file(&args.model)?;
+    let bytes = read_model_file(&args.model, args.max_model_bytes)?;
     let model = Model::from_bytes(&bytes).map_err(|source| SimError::InvalidModel {
         path: args.model.clone(),
         source,
@@ -165,8 +185,9 @@ pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Re
     Ok(report(args, &bytes, &model, &setup, &episodes, pil, float))
 }
 
-fn read_model_file(path: &Path) -> Result<Vec<u8>, SimError> {
-    std::fs::read(path).map_err(|source| SimError::ReadModel {
+/// The weights file, refused past `limit` bytes (or endless) before it is read whole.
+fn read_model_file(path: &Path, limit: u64) -> Result<Vec<u8>, SimError> {
+    read_bounded(path, limit).map_err(|source| SimError::ReadModel {
         path: path.to_path_buf(),
         source,
     })
@@ -179,7 +200,10 @@ struct Setup {
     mode: Mode,
     max_steps: usize,
     deadline_us: f64,
-    seeds: Vec<u64>,
+    /// Episode k's seed is `first_seed + k`, drawn as the episodes run: nothing is allocated per
+    /// episode up front, whatever `--episodes` says.
+    first_seed: u64,
+    episodes: u64,
 }
 
 impl Setup {
@@ -218,9 +242,8 @@ impl Setup {
                 .max_steps
                 .map_or(info.max_episode_steps, |m| m as usize),
             deadline_us: args.deadline_us.unwrap_or(info.dt * 1e6),
-            seeds: (0..args.episodes)
-                .map(|k| args.seed.wrapping_add(k))
-                .collect(),
+            first_seed: args.seed,
+            episodes: args.episodes,
             task,
             task_id,
             mode,
@@ -229,11 +252,11 @@ impl Setup {
 
     /// One episode per seed under `policy`.
     fn run_all(&mut self, policy: &mut dyn closed_loop::Policy) -> Result<Vec<Episode>, SimError> {
-        let max_steps = self.max_steps;
-        self.seeds
-            .iter()
+        let (max_steps, first_seed) = (self.max_steps, self.first_seed);
+        (0..self.episodes)
+            .map(|k| first_seed.wrapping_add(k))
             .enumerate()
-            .map(|(i, &seed)| run_episode(&mut self.task, policy, i, seed, max_steps))
+            .map(|(i, seed)| run_episode(&mut self.task, policy, i, seed, max_steps))
             .collect()
     }
 

@@ -177,7 +177,8 @@ fn bounded_mode_needs_the_ensemble() {
 #[test]
 fn missing_model_file_is_one_clear_sentence() {
     let out = sim(&["--model", "/nonexistent/model.bexq"]);
-    assert_eq!(out.status.code(), Some(1));
+    // 3: every problem with the --model file has one code (the README's exit-code table).
+    assert_eq!(out.status.code(), Some(3));
     assert!(
         stderr(&out).contains("cannot read the model file /nonexistent/model.bexq"),
         "{}",

@@ -588,6 +588,18 @@ impl Config {
                 "`auto` or a finite number",
             )?;
         }
+        // exp(log std) must be a positive finite f32: beyond +-88 it is inf or 0.
+        for (key, value) in [
+            ("log_std_min", self.log_std_min),
+            ("log_std_max", self.log_std_max),
+        ] {
+            check(
+                (-88.0..=88.0).contains(&value),
+                key,
+                value,
+                "finite, in [-88, 88] (exp of it must fit an f32)",
+            )?;
+        }
         check(
             self.log_std_min < self.log_std_max,
             "log_std_min",

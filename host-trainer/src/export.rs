@@ -398,7 +398,8 @@ pub fn read_calibration(path: &Path, obs_dim: usize) -> Result<Vec<f32>, ExportE
         path: path.to_path_buf(),
         message,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))?;
+    let text = crate::preflight::read_text_bounded(path, crate::preflight::MAX_TEXT_INPUT)
+        .map_err(|e| fail(e.to_string()))?;
     let mut rows = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();

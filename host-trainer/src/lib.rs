@@ -27,7 +27,7 @@
 //!
 //! | stage | module | owns |
 //! |---|---|---|
-//! | configure | [`config`] | every hyper-parameter, as TOML key and flag; validation |
+//! | configure | [`config`], [`budget`] | every hyper-parameter, as TOML key and flag; validation; the memory a config needs, refused before anything is allocated |
 //! | environment | [`tasks`] | the `bex-tasks` crate: the 14 Gymnasium tasks |
 //! | networks | [`nn`] | flat-buffer MLPs, their Adam, the run's seeded streams |
 //! | agent | [`sac`] | the actor, twin critics, temperature and SAC's update (SB3's order) |
@@ -41,9 +41,10 @@
 //! | many runs | [`sweep`] | study files, a local pool, Slurm job arrays, status from the markers |
 //! | reporting | [`plot`], [`table`], [`compare`] | learning curves, the paper's Table 1, method vs baseline with intervals |
 //! | deployment | [`export`] | a run -> `.bexq` (int8) and `.bexf` (float) via `bex_core::export` |
-//! | command line | [`cli`] | one module per `bex` subcommand |
+//! | command line | [`cli`], [`preflight`] | one module per `bex` subcommand; output paths checked and inputs read with a bound before any work |
 //!
 //! `ARCHITECTURE.md` at the project root draws the crates and the path to the robot.
+pub mod budget;
 pub mod cli;
 pub mod compare;
 pub mod config;
@@ -54,6 +55,7 @@ pub mod metrics;
 pub mod mve;
 pub mod nn;
 pub mod plot;
+pub mod preflight;
 pub mod replay;
 pub mod run;
 pub mod sac;

@@ -1,12 +1,15 @@
 //! `bex`: the researcher's command line (train, evaluate, plot, tabulate, export, check tasks).
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use std::process::ExitCode;
 
 #[derive(Parser)]
 #[command(
     name = "bex",
     version,
-    about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller"
+    about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller",
+    after_help = "Exit codes: 0 ok; 1 error (one line on stderr, never a backtrace); 2 usage; \
+                  141 stdout closed early (SIGPIPE, after every output file was written)."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -37,8 +40,32 @@ enum Command {
     Sweep(bex::cli::sweep::Sweep),
 }
 
-fn main() -> Result<()> {
-    match Cli::parse().command {
+fn main() -> ExitCode {
+    quiet_on_closed_stdout();
+    let cli = Cli::parse();
+    match run(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // Display, not Debug: with RUST_BACKTRACE set, anyhow's Debug prints a stack trace,
+            // and a user's mistake is a message, not a bug.
+            eprintln!("bex: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Restores the default action of SIGPIPE (Rust ignores it, so a `println!` into a closed pipe
+/// panics): `bex table | head -1` then ends quietly as other Unix tools do. Every command writes
+/// its output files before it prints, so a closed stdout never costs a file.
+fn quiet_on_closed_stdout() {
+    // SAFETY: called first in main, before any thread starts; SIG_DFL is a valid disposition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+fn run(command: Command) -> Result<()> {
+    match command {
         Command::Rollout(args) => bex::cli::rollout::run(args),
         Command::Train(args) => bex::cli::train::run(*args),
         Command::Eval(args) => bex::cli::eval::run(args),

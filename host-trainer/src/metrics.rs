@@ -152,14 +152,20 @@ pub fn mean_std(values: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
-/// Appends rows to a run's `metrics.csv`, flushing each so a killed run loses none.
+/// Appends rows to a run's `metrics.csv`, flushing each so a killed run loses none. It keeps a
+/// copy of what the file holds, which every checkpoint carries, so a resumed run can put back
+/// exactly the rows its checkpoint had seen whatever happened to the file in between.
 pub struct MetricsWriter {
     file: File,
+    written: Vec<u8>,
 }
 
 impl MetricsWriter {
     /// Opens (creating with a header if needed) and cuts the file to `keep_bytes` when given: rows
-    /// written after the checkpoint a run resumes from would otherwise appear twice.
+    /// written after the checkpoint a run resumes from would otherwise appear twice. A file that
+    /// no longer holds those bytes as rows (emptied, shortened, overwritten) is an error: growing
+    /// it back would write a file `bex table` cannot read. [`MetricsWriter::restore`] repairs it
+    /// from a checkpoint's copy instead.
     pub fn open(path: &Path, keep_bytes: Option<u64>) -> io::Result<Self> {
         let mut file = OpenOptions::new()
             .create(true)
@@ -167,24 +173,62 @@ impl MetricsWriter {
             .write(true)
             .truncate(false)
             .open(path)?;
-        match keep_bytes {
-            Some(len) => file.set_len(len)?,
-            None => file.set_len(0)?,
-        }
+        let written = match keep_bytes {
+            Some(len) => {
+                let prefix = read_prefix(&mut file, len)?;
+                if !is_rows(&prefix, len) {
+                    return Err(io::Error::new(
+                        io::ErrorKind::InvalidData,
+                        format!(
+                            "does not match the checkpoint the run resumes from (which had seen \
+                             {len} bytes of rows): it was emptied, shortened or edited since; \
+                             put the file back or start the run again"
+                        ),
+                    ));
+                }
+                file.set_len(len)?;
+                prefix
+            }
+            None => {
+                file.set_len(0)?;
+                Vec::new()
+            }
+        };
         file.seek(SeekFrom::End(0))?;
-        let mut writer = Self { file };
-        if writer.bytes_written()? == 0 {
-            let mut csv = csv::Writer::from_writer(Vec::new());
-            csv.write_record(HEADER)?;
-            writer.append(&csv.into_inner().map_err(|e| e.into_error())?)?;
+        let mut writer = Self { file, written };
+        if writer.written.is_empty() {
+            writer.append(&header_bytes()?)?;
         }
         Ok(writer)
+    }
+
+    /// Opens the file for a run resuming from a checkpoint that carried `saved`, the file's bytes
+    /// when it was taken: the file is cut back to them when it still starts with them, and else
+    /// rewritten with them (atomically). Returns whether it had to be rewritten.
+    pub fn restore(path: &Path, saved: &[u8]) -> io::Result<(Self, bool)> {
+        let len = saved.len() as u64;
+        let matches = match File::open(path) {
+            Ok(mut file) => read_prefix(&mut file, len)? == saved,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => false,
+            Err(e) => return Err(e),
+        };
+        if !matches {
+            crate::export::write_atomic(path, saved)?;
+        }
+        Ok((Self::open(path, Some(len))?, !matches))
     }
 
     fn append(&mut self, bytes: &[u8]) -> io::Result<()> {
         self.file.write_all(bytes)?;
         self.file.flush()?;
-        self.file.sync_data()
+        self.file.sync_data()?;
+        self.written.extend_from_slice(bytes);
+        Ok(())
+    }
+
+    /// The file's bytes as written so far (carried by checkpoints).
+    pub fn contents(&self) -> &[u8] {
+        &self.written
     }
 
     pub fn write(&mut self, row: &Row) -> io::Result<()> {
@@ -198,8 +242,34 @@ impl MetricsWriter {
 
     /// Bytes written so far (saved in checkpoints).
     pub fn bytes_written(&self) -> io::Result<u64> {
-        Ok(self.file.metadata()?.len())
+        Ok(self.written.len() as u64)
     }
+}
+
+/// The header line as the file starts with it.
+fn header_bytes() -> io::Result<Vec<u8>> {
+    let mut csv = csv::Writer::from_writer(Vec::new());
+    csv.write_record(HEADER)?;
+    csv.into_inner().map_err(|e| e.into_error())
+}
+
+/// Up to `len` bytes from the start of `file` (fewer when it is shorter).
+fn read_prefix(file: &mut File, len: u64) -> io::Result<Vec<u8>> {
+    use std::io::Read;
+    file.seek(SeekFrom::Start(0))?;
+    let mut prefix = Vec::new();
+    file.take(len).read_to_end(&mut prefix)?;
+    Ok(prefix)
+}
+
+/// Whether `prefix` is `len` bytes of a metrics file cut at a row boundary: the header, then
+/// whole lines of text.
+fn is_rows(prefix: &[u8], len: u64) -> bool {
+    let header = header_bytes().unwrap_or_default();
+    prefix.len() as u64 == len
+        && prefix.starts_with(&header)
+        && prefix.ends_with(b"\n")
+        && !prefix.contains(&0)
 }
 
 /// The column names, in order.
@@ -266,9 +336,22 @@ mod tests {
             (Some(10.0), Some(2.0))
         );
         // Resuming from a checkpoint taken after the first row drops the second.
+        let saved = writer.contents()[..kept as usize].to_vec();
         drop(writer);
         MetricsWriter::open(&path, Some(kept)).unwrap();
-        assert_eq!(read(&path).unwrap(), vec![first]);
+        assert_eq!(read(&path).unwrap(), vec![first.clone()]);
+        // Emptied or shortened since the checkpoint: refused without the checkpoint's copy, put
+        // back exactly with it; never padded with NULs.
+        for damaged in [&b""[..], &saved[..saved.len() - 5]] {
+            std::fs::write(&path, damaged).unwrap();
+            let err = MetricsWriter::open(&path, Some(kept)).err().unwrap();
+            assert!(err.to_string().contains("checkpoint"), "{err}");
+            let (writer, rewritten) = MetricsWriter::restore(&path, &saved).unwrap();
+            assert!(rewritten);
+            assert_eq!(writer.contents(), &saved[..]);
+            assert_eq!(std::fs::read(&path).unwrap(), saved);
+            assert_eq!(read(&path).unwrap(), vec![first.clone()]);
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

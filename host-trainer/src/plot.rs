@@ -107,9 +107,15 @@ pub fn load_run(dir: &Path) -> Result<RunCurve, CurvesError> {
         path: config_path.clone(),
         reason,
     };
-    let config: toml::Table = text
-        .parse()
-        .map_err(|e| malformed(format!("not TOML ({e})")))?;
+    let config: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+        // toml's message draws the line and a caret over several lines: one line for the user.
+        let message = e
+            .to_string()
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ");
+        malformed(format!("not TOML ({message})"))
+    })?;
     let key = |name: &str| {
         config
             .get(name)
@@ -266,6 +272,10 @@ pub fn plot(runs: &[RunCurve], out: &Path) -> Result<(), CurvesError> {
     if !matches!(format.as_deref(), Some("png" | "svg")) {
         return Err(CurvesError::UnknownFormat(out.to_path_buf()));
     }
+    crate::preflight::output_path(out).map_err(|source| CurvesError::Io {
+        path: out.to_path_buf(),
+        source,
+    })?;
     if runs.is_empty() {
         return Err(CurvesError::Empty);
     }
@@ -330,20 +340,17 @@ fn draw<DB: DrawingBackend>(
     for (area, task) in root.split_evenly(grid).iter().zip(tasks) {
         let mut lines: Vec<&GroupCurve> = groups.iter().filter(|g| g.task == *task).collect();
         lines.sort_by_key(|g| method_name(&g.algo));
-        let points = lines.iter().flat_map(|g| g.points.iter());
-        let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
-        for &(step, mean, std) in points {
-            x_max = x_max.max(step as f64);
-            y_min = y_min.min(mean - std);
-            y_max = y_max.max(mean + std);
-        }
-        let pad = ((y_max - y_min) * 0.05).max(1.0);
+        let x_max = lines
+            .iter()
+            .flat_map(|g| g.points.iter())
+            .fold(1.0f64, |x, &(step, _, _)| x.max(step as f64));
+        let (y_lo, y_hi) = y_axis(&lines).map_err(|reason| format!("{task}: {reason}"))?;
         let mut chart = ChartBuilder::on(area)
             .caption(*task, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(64)
-            .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))
+            .build_cartesian_2d(0.0..x_max, y_lo..y_hi)
             .map_err(err)?;
         chart
             .configure_mesh()
@@ -389,6 +396,31 @@ fn draw<DB: DrawingBackend>(
             .map_err(err)?;
     }
     Ok(())
+}
+
+/// The widest evaluation return an axis may span. plotters computes its tick marks from the range,
+/// and a range whose width overflows an f64 (returns near +-1e308, a mean or spread over seeds
+/// that overflows) makes that search loop for ever; such a curve is an error instead.
+const MAX_AXIS_SPAN: f64 = 1e300;
+
+/// The y range of one panel: every band (mean +- std over seeds) with 5 % padding, or why the
+/// values cannot be drawn.
+fn y_axis(lines: &[&GroupCurve]) -> Result<(f64, f64), String> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &(_, mean, std) in lines.iter().flat_map(|g| g.points.iter()) {
+        lo = lo.min(mean - std);
+        hi = hi.max(mean + std);
+    }
+    let pad = ((hi - lo) * 0.05).max(1.0);
+    let (lo, hi) = (lo - pad, hi + pad);
+    if lo.is_finite() && hi.is_finite() && hi - lo <= MAX_AXIS_SPAN {
+        Ok((lo, hi))
+    } else {
+        Err(format!(
+            "evaluation returns (mean +- std over seeds) from {lo:e} to {hi:e} span more than \
+             an axis can draw ({MAX_AXIS_SPAN:e})"
+        ))
+    }
 }
 
 /// 1.2e6 as "1.2M", 50000 as "50k": the paper's axes count millions of steps.

@@ -107,6 +107,10 @@ impl RunDir {
         if held != 0 {
             return Err(RunError::InUse(path.to_path_buf()));
         }
+        // Holding the lock, no other process can be writing here: any temporary file is left
+        // from a process killed mid-write (a checkpoint's holds the whole replay buffer).
+        remove_temporaries(path)?;
+        remove_temporaries(&path.join("checkpoints"))?;
         Ok(Self {
             path: path.to_path_buf(),
             _lock: lock,
@@ -136,6 +140,19 @@ impl RunDir {
     /// Marks the run finished; written last, after the final checkpoint.
     pub fn mark_done(&self) -> Result<(), RunError> {
         write_atomic(&self.path.join("DONE"), b"")
+    }
+
+    /// Removes the run's folder when it holds no checkpoint and no evaluation row yet (a start
+    /// that failed before training did anything); returns whether it did.
+    pub fn remove_if_unstarted(self) -> Result<bool, RunError> {
+        let rows = fs::read(self.metrics_path())
+            .map(|m| m.iter().filter(|&&b| b == b'\n').count())
+            .unwrap_or(0);
+        if self.latest_checkpoint()?.is_some() || rows > 1 {
+            return Ok(false);
+        }
+        fs::remove_dir_all(&self.path).map_err(io_at(&self.path))?;
+        Ok(true)
     }
 
     /// The path a checkpoint at `step` is written to.
@@ -191,6 +208,32 @@ fn model_checkpoint_path(dir: &Path, step: u64) -> PathBuf {
 fn is_temporary(path: &Path) -> bool {
     path.file_name()
         .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+}
+
+/// Whether `path` is a file an atomic write left behind: `.<name>.tmp-<pid>` (checkpoints,
+/// config, `DONE`) or `<name>.tmp` (the ensemble's files).
+fn is_left_over(path: &Path) -> bool {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    (name.starts_with('.') && name.contains(".tmp")) || name.ends_with(".tmp")
+}
+
+/// Removes the left-over temporary files directly in `dir` (a missing folder has none).
+fn remove_temporaries(dir: &Path) -> Result<(), RunError> {
+    let entries = match fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io_at(dir)(e)),
+    };
+    for entry in entries {
+        let path = entry.map_err(io_at(dir))?.path();
+        if is_left_over(&path) && path.is_file() {
+            fs::remove_file(&path).map_err(io_at(&path))?;
+        }
+    }
+    Ok(())
 }
 
 fn read_config(dir: &Path) -> Result<Config, RunError> {

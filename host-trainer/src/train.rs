@@ -36,6 +36,8 @@ pub enum TrainError {
     Exploration(#[from] ExplorationError),
     #[error(transparent)]
     ValueExpansion(#[from] MveError),
+    #[error(transparent)]
+    Budget(#[from] crate::budget::BudgetError),
     #[error("non-finite {what} at step {step}: training diverged")]
     Diverged { what: &'static str, step: u64 },
 }
@@ -128,6 +130,7 @@ impl Trainer {
     pub fn new(config: &Config, device: Device) -> Result<Self, TrainError> {
         let task = tasks::make(&config.task)?;
         let info = task.info().clone();
+        crate::budget::check(config, info.obs_dim, info.action_dim)?;
         let agent = Sac::new(
             info.obs_dim,
             info.action_dim,
@@ -531,15 +534,16 @@ impl<'a> Session<'a> {
         let mut trainer = Trainer::new(&config, options.device)?;
         let (mut evaluations, mut next_checkpoint, mut metrics_bytes) =
             (0, config.checkpoint_every, None);
+        let mut saved_metrics = None;
         if let Some(path) = run.latest_checkpoint()? {
             let file = CheckpointFile::read(&path, options.device)?;
             let state = trainer.restore(run, &file)?;
             evaluations = state.evaluations;
             next_checkpoint = state.next_checkpoint;
             metrics_bytes = Some(state.metrics_bytes);
+            saved_metrics = saved_metrics_rows(&file, state.metrics_bytes)?;
         }
-        let metrics = MetricsWriter::open(&run.metrics_path(), metrics_bytes)
-            .map_err(|e| metrics_error(run, e))?;
+        let metrics = open_metrics(run, metrics_bytes, saved_metrics, options.progress)?;
         let eval_task = tasks::make(&config.task)?;
         let bar = progress_bar(options.progress, &config, trainer.step);
         let window_start = (Instant::now(), trainer.step);
@@ -602,12 +606,14 @@ impl<'a> Session<'a> {
             .metrics
             .bytes_written()
             .map_err(|e| metrics_error(self.run, e))?;
-        let tensors = self.trainer.checkpoint(
+        let mut tensors = self.trainer.checkpoint(
             self.run,
             self.evaluations,
             self.next_checkpoint,
             metrics_bytes,
         )?;
+        // The rows so far, so a resume can put back a damaged metrics.csv exactly.
+        tensors.push(("metrics".into(), bytes_tensor(self.metrics.contents())));
         self.run.save_checkpoint(self.trainer.step, &tensors)?;
         Ok(())
     }
@@ -626,6 +632,49 @@ impl<'a> Session<'a> {
             last_eval: self.last_eval,
         })
     }
+}
+
+/// The copy of `metrics.csv` a checkpoint carries (checkpoints written before it carried one
+/// have none; their runs resume only onto an intact file).
+fn saved_metrics_rows(file: &CheckpointFile, len: u64) -> Result<Option<Vec<u8>>, TrainError> {
+    let Some(tensor) = file.get("metrics") else {
+        return Ok(None);
+    };
+    let rows = tensor_bytes(&tensor).map_err(|e| file.corrupt(format!("`metrics`: {e}")))?;
+    if rows.len() as u64 != len {
+        return Err(file
+            .corrupt(format!(
+                "`metrics` holds {} bytes, the state says {len}",
+                rows.len()
+            ))
+            .into());
+    }
+    Ok(Some(rows))
+}
+
+/// `metrics.csv` opened for appending, holding exactly the rows the checkpoint had seen.
+fn open_metrics(
+    run: &RunDir,
+    keep_bytes: Option<u64>,
+    saved: Option<Vec<u8>>,
+    progress: Progress,
+) -> Result<MetricsWriter, TrainError> {
+    let path = run.metrics_path();
+    let writer = match saved {
+        Some(rows) => {
+            let (writer, rewritten) =
+                MetricsWriter::restore(&path, &rows).map_err(|e| metrics_error(run, e))?;
+            if rewritten && progress != Progress::Silent {
+                eprintln!(
+                    "{}: did not match the checkpoint; restored its rows from the checkpoint",
+                    path.display()
+                );
+            }
+            writer
+        }
+        None => MetricsWriter::open(&path, keep_bytes).map_err(|e| metrics_error(run, e))?,
+    };
+    Ok(writer)
 }
 
 fn metrics_error(run: &RunDir, source: std::io::Error) -> TrainError {

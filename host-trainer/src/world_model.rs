@@ -588,7 +588,14 @@ impl Ensemble {
             reason,
         };
         let loaded = Tensor::load_multi_with_device(path, self.device)
-            .map_err(|e| fail(format!("cannot be read ({e})")))?;
+            // libtorch appends its C++ frames to the message: the first line is the reason.
+            .map_err(|e| {
+                let message = e.to_string();
+                fail(format!(
+                    "cannot be read ({})",
+                    message.lines().next().unwrap_or_default()
+                ))
+            })?;
         let mut restored = Vec::new();
         for (name, current) in self.named_tensors() {
             let found = loaded

@@ -1,6 +1,6 @@
 //! The host side of the weights file (feature `std`): float networks, the quantizer and the writer,
 //! and what the exporter and firmware-sim share (the action map, the float policy file, the
-//! quantised-vs-float comparison, the atomic file write).
+//! quantised-vs-float comparison, the atomic file write, the bounded file read).
 //!
 //! Owns the one writer of the format [`crate::weights`] reads: [`build`] calibrates activation
 //! scales on observations from the replay buffer, quantises the actor and the ensemble (int8
@@ -11,6 +11,7 @@
 
 mod action;
 mod atomic;
+mod bounded;
 mod compare;
 mod float;
 mod policy;
@@ -19,6 +20,7 @@ mod random;
 
 pub use action::ActionMap;
 pub use atomic::{replace_atomic, write_atomic};
+pub use bounded::read_bounded;
 pub use compare::{ActionError, compare_actions};
 pub use float::{FloatActor, FloatEnsemble, FloatLayer, FloatMlp};
 pub use policy::{FLOAT_FORMAT_VERSION, FLOAT_MAGIC, FloatPolicy, float_policy_path};

@@ -58,6 +58,10 @@ pub fn run(args: Args) -> Result<()> {
         "--out {}: .bexf is the float policy's extension; name the weights file e.g. model.bexq",
         args.out.display()
     );
+    // Every output path first: a mistake in --report must not leave the .bexq written.
+    for path in [&args.out, &float_out].into_iter().chain(&args.report) {
+        crate::preflight::output_path(path)?;
+    }
     let parts =
         crate::export::parts_from_run(&args.run, args.checkpoint.as_deref(), args.actor_only)?;
     let calibration = match &args.calibration {
@@ -78,12 +82,16 @@ pub fn run(args: Args) -> Result<()> {
         },
     };
     let exported = export(&parts, &options)?;
+    let report = args
+        .report
+        .as_ref()
+        .map(|path| serde_json::to_vec_pretty(&exported).map(|json| (path, json)))
+        .transpose()?;
     write_atomic(&args.out, &exported.bytes)
         .with_context(|| format!("cannot write {}", args.out.display()))?;
     write_atomic(&float_out, &exported.float_policy.to_bytes())
         .with_context(|| format!("cannot write {}", float_out.display()))?;
-    if let Some(path) = &args.report {
-        let json = serde_json::to_vec_pretty(&exported)?;
+    if let Some((path, json)) = report {
         write_atomic(path, &json).with_context(|| format!("cannot write {}", path.display()))?;
     }
     println!("{exported}");

@@ -65,9 +65,14 @@ pub fn run(args: Args) -> Result<()> {
     }
 }
 
+/// A whole input file, refused past [`crate::preflight::MAX_TEXT_INPUT`] bytes.
+fn read_input(path: &Path, what: &str) -> Result<String> {
+    crate::preflight::read_text_bounded(path, crate::preflight::MAX_TEXT_INPUT)
+        .map_err(|e| anyhow!("could not read {what} {}: {e}", path.display()))
+}
+
 fn read_state(path: &Path) -> Result<State> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow!("could not read the state file {}: {e}", path.display()))?;
+    let text = read_input(path, "the state file")?;
     serde_json::from_str(&text).map_err(|e| {
         anyhow!(
             "{} is not a state file {{\"qpos\": [...], \"qvel\": [...]}}: {e}",
@@ -77,8 +82,7 @@ fn read_state(path: &Path) -> Result<State> {
 }
 
 fn read_actions(path: &Path, width: usize, id: &str) -> Result<Vec<Vec<f32>>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow!("could not read the actions file {}: {e}", path.display()))?;
+    let text = read_input(path, "the actions file")?;
     let mut actions = Vec::new();
     for (number, line) in text
         .lines()

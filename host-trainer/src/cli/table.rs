@@ -23,11 +23,15 @@ pub fn run(args: Args) -> Result<()> {
     if args.last == 0 {
         bail!("--last must be at least 1 evaluation");
     }
+    if let Some(path) = &args.csv {
+        crate::preflight::output_path(path)?;
+    }
     let runs = args.runs.load()?;
     let cells = table::cells(&runs, args.last)?;
-    print!("{}", table::markdown(&cells, args.rows));
+    // The file first: a closed stdout ends the process at the print.
     if let Some(path) = &args.csv {
         table::write_csv(&cells, path)?;
     }
+    print!("{}", table::markdown(&cells, args.rows));
     Ok(())
 }

@@ -59,7 +59,7 @@ fn resolve(args: &Args) -> Result<Config> {
     let mut config = Config::with_preset(args.preset);
     let mut steps_given = args.overrides.steps.is_some();
     if let Some(path) = &args.config {
-        let text = std::fs::read_to_string(path)
+        let text = crate::preflight::read_text_bounded(path, crate::preflight::MAX_TEXT_INPUT)
             .with_context(|| format!("cannot read config file {}", path.display()))?;
         config = config.merge_toml(&text, &path.display().to_string())?;
         steps_given |= text
@@ -76,6 +76,8 @@ fn resolve(args: &Args) -> Result<Config> {
              refuse it: {why}"
         );
     }
+    // Before the run folder exists: a config that cannot fit leaves nothing behind.
+    crate::budget::check(&config, task.info().obs_dim, task.info().action_dim)?;
     Ok(config)
 }
 
@@ -91,12 +93,13 @@ pub fn run(args: Args) -> Result<()> {
         .clone()
         .unwrap_or_else(|| format!("{}-{}-s{}", config.task, config.algo, config.seed));
     let path = args.runs_dir.join(name);
-    let run = if args.resume && path.exists() {
+    let fresh = !(args.resume && path.exists());
+    let run = if fresh {
+        RunDir::create(&path, &config)?
+    } else {
         let given = (args.preset.is_some() || args.config.is_some() || !args.overrides.is_empty())
             .then_some(&config);
         RunDir::open(&path, given)?
-    } else {
-        RunDir::create(&path, &config)?
     };
     let progress = if args.quiet {
         Progress::Lines
@@ -112,7 +115,16 @@ pub fn run(args: Args) -> Result<()> {
         progress,
         stop_after: args.stop_after,
     };
-    match train::train(&run, &options)? {
+    let outcome = match train::train(&run, &options) {
+        Ok(outcome) => outcome,
+        // A folder this command made and that holds nothing yet would only block the next start.
+        Err(e) if fresh => {
+            run.remove_if_unstarted()?;
+            return Err(e.into());
+        }
+        Err(e) => return Err(e.into()),
+    };
+    match outcome {
         Outcome::Finished { step, last_eval } => {
             let eval = last_eval
                 .map(|r| format!(", last evaluation {r:.1}"))
