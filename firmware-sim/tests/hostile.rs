@@ -330,3 +330,60 @@ fn concurrent_and_killed_writers_leave_a_complete_report_or_none() {
         }
     }
 }
+
+#[test]
+fn the_readme_exit_code_table_and_help_agree() {
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md"))
+        .expect("the workspace README");
+    let section = readme
+        .split("\n## Exit codes\n")
+        .nth(1)
+        .expect("an `## Exit codes` section");
+    let section = section.split("\n## ").next().unwrap_or_default();
+    // The table's firmware-sim column: codes whose cell is not empty and not "never".
+    let table: Vec<u32> = section
+        .lines()
+        .filter_map(|line| {
+            let cells: Vec<String> = line
+                .replace("\\|", "")
+                .split('|')
+                .map(|c| c.trim().to_string())
+                .collect();
+            let code = cells.get(1)?.parse::<u32>().ok()?;
+            let cell = cells.get(3)?;
+            (!cell.is_empty() && !cell.starts_with("never")).then_some(code)
+        })
+        .collect();
+    let out = sim(&["--help"]);
+    let help = String::from_utf8(out.stdout).unwrap();
+    let list = help
+        .split("Exit codes:")
+        .nth(1)
+        .expect("--help lists its exit codes");
+    let listed: Vec<u32> = list
+        .split(';')
+        .map_while(|item| {
+            let digits: String = item
+                .trim()
+                .chars()
+                .take_while(char::is_ascii_digit)
+                .collect();
+            digits.parse().ok()
+        })
+        .collect();
+    assert_eq!(listed, table, "{help}");
+    // Every code the program can return is in both.
+    let codes = [
+        ExitCode::Ok,
+        ExitCode::Failure,
+        ExitCode::Usage,
+        ExitCode::InvalidModel,
+        ExitCode::TaskMismatch,
+        ExitCode::DeadlineMissed,
+        ExitCode::PilUnavailable,
+        ExitCode::PilMismatch,
+        ExitCode::Interrupted,
+    ];
+    let codes: Vec<u32> = codes.iter().map(|c| u32::from(c.code())).collect();
+    assert_eq!(listed, codes);
+}

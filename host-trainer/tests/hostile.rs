@@ -733,3 +733,111 @@ fn user_errors_print_no_backtrace_even_with_rust_backtrace_set() {
     let usage = bex(&["train", "--steps", "many"], &dir);
     assert_eq!(usage.status.code(), Some(2), "{}", stderr(&usage));
 }
+
+/// The exit codes the README's table gives a program (`column` 1: bex, 2: firmware-sim).
+fn readme_exit_codes(column: usize) -> Vec<u32> {
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md"))
+        .expect("the workspace README");
+    let section = readme
+        .split("\n## Exit codes\n")
+        .nth(1)
+        .expect("an `## Exit codes` section");
+    let section = section.split("\n## ").next().unwrap_or_default();
+    section
+        .lines()
+        .filter_map(|line| {
+            let cells: Vec<String> = line
+                .replace("\\|", "")
+                .split('|')
+                .map(|c| c.trim().to_string())
+                .collect();
+            let code = cells.get(1)?.parse::<u32>().ok()?;
+            (!cells.get(column + 1)?.is_empty()).then_some(code)
+        })
+        .collect()
+}
+
+/// The exit codes `--help` lists after "Exit codes:".
+fn help_exit_codes(help: &str) -> Vec<u32> {
+    let list = help
+        .split("Exit codes:")
+        .nth(1)
+        .expect("--help lists its exit codes");
+    list.split(';')
+        .map_while(|item| {
+            let digits: String = item
+                .trim()
+                .chars()
+                .take_while(char::is_ascii_digit)
+                .collect();
+            digits.parse().ok()
+        })
+        .collect()
+}
+
+#[test]
+fn the_readme_exit_code_table_and_help_agree() {
+    let out = bex(&["--help"], Path::new("."));
+    assert!(out.status.success());
+    let help = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(help_exit_codes(&help), readme_exit_codes(1), "{help}");
+}
+
+#[test]
+fn huge_counts_are_refused_before_anything_is_allocated() {
+    let dir = Scratch::new("counts");
+    let max = "18446744073709551615";
+    let cases: [(&[&str], &str); 4] = [
+        (
+            &[
+                "bench",
+                "env",
+                "--task",
+                "InvertedPendulum-v4",
+                "--steps",
+                max,
+            ],
+            "--steps must be in",
+        ),
+        (
+            &[
+                "bench",
+                "train",
+                "--task",
+                "InvertedPendulum-v4",
+                "--warmup",
+                max,
+            ],
+            "overflows",
+        ),
+        (
+            &[
+                "train",
+                "--task",
+                "InvertedPendulum-v4",
+                "--threads",
+                "100000",
+            ],
+            "--threads",
+        ),
+        (
+            &[
+                "train",
+                "--task",
+                "InvertedPendulum-v4",
+                "--steps",
+                max,
+                "--buffer-size",
+                max,
+            ],
+            "this run needs about",
+        ),
+    ];
+    for (args, expected) in cases {
+        let out = bex(args, &dir);
+        assert_refused(&out, &format!("{args:?}"), expected);
+    }
+    let run = dir.run_copy("ip");
+    let out = bex(&["table", "--runs", s(&run), "--last", max], &dir);
+    assert!(out.status.success(), "{}", stderr(&out));
+}

@@ -43,6 +43,9 @@ pub fn run(bench: Bench) -> Result<()> {
     }
 }
 
+/// The most task steps one timed run may take (their actions are drawn up front).
+const MAX_STEPS: usize = 10_000_000;
+
 /// One task's measurement.
 struct EnvRow {
     id: &'static str,
@@ -52,7 +55,11 @@ struct EnvRow {
 }
 
 fn env(args: EnvArgs) -> Result<()> {
-    anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
+    // The random actions are drawn before timing starts, so --steps is held in memory.
+    anyhow::ensure!(
+        (1..=MAX_STEPS).contains(&args.steps),
+        "--steps must be in [1, {MAX_STEPS}]"
+    );
     anyhow::ensure!(args.repeats > 0, "--repeats must be at least 1");
     let ids: Vec<String> = if args.tasks.is_empty() {
         tasks::ids().iter().map(|&id| id.to_owned()).collect()

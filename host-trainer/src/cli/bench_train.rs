@@ -53,7 +53,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let config = Config {
             task: args.task.clone(),
             algo,
-            steps: args.warmup + args.steps,
+            steps: args
+                .warmup
+                .checked_add(args.steps)
+                .ok_or_else(|| anyhow::anyhow!("--warmup plus --steps overflows"))?,
             ..Config::default()
         };
         let mut trainer = Trainer::new(&config, device)?;

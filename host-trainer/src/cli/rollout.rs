@@ -34,9 +34,9 @@ pub struct Args {
 /// The state file: qpos and qvel as Gymnasium's `set_state` takes them.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct State {
-    qpos: Vec<f64>,
-    qvel: Vec<f64>,
+pub struct State {
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -72,17 +72,27 @@ fn read_input(path: &Path, what: &str) -> Result<String> {
 }
 
 fn read_state(path: &Path) -> Result<State> {
-    let text = read_input(path, "the state file")?;
-    serde_json::from_str(&text).map_err(|e| {
-        anyhow!(
-            "{} is not a state file {{\"qpos\": [...], \"qvel\": [...]}}: {e}",
-            path.display()
-        )
-    })
+    parse_state(
+        &read_input(path, "the state file")?,
+        &path.display().to_string(),
+    )
 }
 
 fn read_actions(path: &Path, width: usize, id: &str) -> Result<Vec<Vec<f32>>> {
     let text = read_input(path, "the actions file")?;
+    parse_actions(&text, &path.display().to_string(), width, id)
+}
+
+/// A state file's text (`source` names it in errors); public for the fuzz target.
+pub fn parse_state(text: &str, source: &str) -> Result<State> {
+    serde_json::from_str(text).map_err(|e| {
+        anyhow!("{source} is not a state file {{\"qpos\": [...], \"qvel\": [...]}}: {e}")
+    })
+}
+
+/// An actions file's text: one action of `width` finite values per non-empty line (`source`
+/// names the file and `id` the task in errors); public for the fuzz target.
+pub fn parse_actions(text: &str, source: &str, width: usize, id: &str) -> Result<Vec<Vec<f32>>> {
     let mut actions = Vec::new();
     for (number, line) in text
         .lines()
@@ -101,17 +111,13 @@ fn read_actions(path: &Path, width: usize, id: &str) -> Result<Vec<Vec<f32>>> {
                     .ok()
                     .filter(|v| v.is_finite())
                     .ok_or_else(|| {
-                        anyhow!(
-                            "{} line {number}: '{value}' is not a finite number",
-                            path.display()
-                        )
+                        anyhow!("{source} line {number}: '{value}' is not a finite number")
                     })
             })
             .collect::<Result<Vec<f32>>>()?;
         if action.len() != width {
             bail!(
-                "{} line {number}: {id} takes actions of {width} values, got {}",
-                path.display(),
+                "{source} line {number}: {id} takes actions of {width} values, got {}",
                 action.len()
             );
         }

@@ -82,7 +82,10 @@ fn resolve(args: &Args) -> Result<Config> {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    anyhow::ensure!(args.threads >= 1, "--threads must be at least 1");
+    anyhow::ensure!(
+        (1..=1024).contains(&args.threads),
+        "--threads must be in [1, 1024]"
+    );
     let device = parse_device(&args.device)?;
     train::tune_allocator();
     tch::set_num_threads(args.threads);
