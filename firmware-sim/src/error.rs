@@ -17,7 +17,8 @@ pub enum ExitCode {
     Failure = 1,
     /// Command-line usage error (clap's own code).
     Usage = 2,
-    /// The weights file is not a valid bex model (or exceeds the host controller's capacities).
+    /// The weights file is missing, unreadable, larger than `--max-model-bytes`, not a valid bex
+    /// model, or exceeds the host controller's capacities.
     InvalidModel = 3,
     /// The model's observation or action dimension differs from the task's.
     TaskMismatch = 4,
@@ -44,7 +45,7 @@ pub enum SimError {
     /// Flags that cannot be used together.
     #[error("{0}")]
     Usage(String),
-    /// The weights file could not be read at all.
+    /// The weights file could not be read at all, or is larger than `--max-model-bytes`.
     #[error("cannot read the model file {path}: {source}")]
     ReadModel {
         /// The file.
@@ -137,13 +138,14 @@ impl SimError {
     /// The exit code this failure maps to.
     pub fn exit_code(&self) -> ExitCode {
         match self {
-            Self::InvalidModel { .. } | Self::Capacity { .. } => ExitCode::InvalidModel,
+            Self::ReadModel { .. } | Self::InvalidModel { .. } | Self::Capacity { .. } => {
+                ExitCode::InvalidModel
+            }
             Self::TaskMismatch { .. } => ExitCode::TaskMismatch,
             Self::PilUnavailable(_) => ExitCode::PilUnavailable,
             Self::Interrupted => ExitCode::Interrupted,
             Self::Usage(_) => ExitCode::Usage,
-            Self::ReadModel { .. }
-            | Self::NoEnsemble { .. }
+            Self::NoEnsemble { .. }
             | Self::Task(_)
             | Self::Tick { .. }
             | Self::Pil(_)
