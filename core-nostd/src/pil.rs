@@ -1,6 +1,8 @@
 //! The processor-in-the-loop (PIL) protocol between a host simulator and the firmware.
 //!
-//! Owns the wire format only; the firmware (`core-nostd/firmware`, binary `pil`) serves it and
+//! Owns the wire format and, in [`serve`], the firmware's loop over it (one request, one tick,
+//! one answer); the firmwares (`core-nostd/firmware`, binaries `pil` and `pil-uart`, and the
+//! board's in `core-nostd/board-stm32f4`) run that loop over their own transport and
 //! firmware-sim's host side drives it. It must never depend on how bytes are transported.
 //!
 //! **Transport.** Build the server around a weights file, then run it under QEMU with
@@ -41,6 +43,8 @@
 
 use crate::controller::Mode;
 use serde::{Deserialize, Serialize};
+
+pub mod serve;
 
 /// Request FIFO, read by the firmware (relative to QEMU's working directory).
 pub const OBS_PATH: &str = "bex-obs.fifo";
@@ -90,7 +94,8 @@ pub enum Response {
     Action {
         /// Action in env units, `A` values.
         action: heapless::Vec<f32, MAX_VALUES>,
-        /// Instructions `act` executed (SysTick under `-icount shift=0`).
+        /// What the firmware's clock counted over `act`: instructions under QEMU (SysTick with
+        /// `-icount shift=0`), core clock cycles on a board (the DWT cycle counter).
         instructions: u64,
     },
     /// The tick failed; see [`crate::Error::code`] and [`FRAME_ERROR`].

@@ -1,13 +1,16 @@
 //! Example Cortex-M4 firmware for `bex-core`, run under QEMU's `mps2-an386` board.
 //!
 //! Owns what a board support layer would: the embedded model, the instruction counter (SysTick),
-//! stack painting, semihosting file I/O and the panic handler. The core itself stays free of all
-//! of it (and of `unsafe`); the unsafe here is the semihosting calls and the stack scan.
+//! UART0, stack painting, semihosting file I/O and the panic handler. The core itself stays free
+//! of all of it (and of `unsafe`); the unsafe here is the semihosting calls, the UART's registers
+//! and the stack scan. The PIL loop itself is the core's ([`bex_core::pil::serve`]), shared with
+//! the board firmware in `core-nostd/board-stm32f4`.
 //!
 //! Binaries:
 //! - `bench`: a fixed benchmark of ticks in both modes, results printed over semihosting
 //!   (parsed by `scripts/bench-core.sh`);
-//! - `pil`: the processor-in-the-loop server of [`bex_core::pil`];
+//! - `pil`: the processor-in-the-loop server of [`bex_core::pil`] over two semihosting FIFOs;
+//! - `pil-uart`: the same server over UART0 (QEMU `-serial pty`), the transport a board uses;
 //! - `mathbench`: libm vs micromath `exp`/`tanh`, accuracy and instructions per call.
 //!
 //! Build and run (from this folder; `BEX_MODEL` is a weights file, relative to this folder or
@@ -21,9 +24,12 @@
 //!
 //! (`cargo run --release --bin bench` does both: the runner is set in `.cargo/config.toml`.)
 //! The PIL server is the same with `--bin pil`, started in a directory holding the two FIFOs
-//! named in [`bex_core::pil`].
+//! named in [`bex_core::pil`]; `--bin pil-uart` with `-serial pty` added to QEMU's command line
+//! (QEMU prints the pseudo-terminal it opened: `char device redirected to /dev/pts/N`).
 #![no_std]
 
+use bex_core::Model;
+use bex_core::pil::serve::{Clock, Link, LinkError, Served, Server};
 use core::sync::atomic::{AtomicU32, Ordering};
 use cortex_m::peripheral::SYST;
 use cortex_m::peripheral::syst::SystClkSource;
@@ -117,6 +123,153 @@ pub mod counter {
     pub fn instructions_per_count() -> u64 {
         let (nops, counts) = sled_counts();
         (nops + counts / 2).checked_div(counts).unwrap_or(1)
+    }
+}
+
+/// [`counter`] as the PIL server's clock: instructions (SysTick counts times the instructions
+/// one count stands for).
+pub struct Instructions {
+    per_count: u64,
+}
+
+impl Instructions {
+    /// Starts SysTick and measures the instructions per count.
+    pub fn start(syst: SYST) -> Self {
+        counter::start(syst);
+        Self {
+            per_count: counter::instructions_per_count(),
+        }
+    }
+}
+
+impl Clock for Instructions {
+    fn now(&mut self) -> u64 {
+        counter::now() * self.per_count
+    }
+}
+
+/// Serves [`MODEL`] over `link` with [`bex_core::pil::serve`] until the host sends `Stop`
+/// (exit status 0) or the stream breaks (a message, then a non-zero status).
+pub fn serve(link: &mut impl Link) -> ! {
+    let Some(peripherals) = cortex_m::Peripherals::take() else {
+        exit(false)
+    };
+    let mut clock = Instructions::start(peripherals.SYST);
+    let model = match Model::from_bytes(MODEL) {
+        Ok(m) => m,
+        Err(e) => {
+            hprintln!("bex-pil error: {}", e);
+            exit(false)
+        }
+    };
+    let Some((controller, server)) = cortex_m::singleton!(
+        : (Option<Ctl>, Server) = (Ctl::new(model, 0).ok(), Server::new())
+    ) else {
+        exit(false)
+    };
+    let Some(controller) = controller.as_mut() else {
+        hprintln!("bex-pil error: the model does not fit the controller");
+        exit(false)
+    };
+    loop {
+        match server.serve_one(controller, link, &mut clock) {
+            Served::Answered => {}
+            Served::Stop => exit(true),
+            Served::Broken(e) => {
+                hprintln!("bex-pil error: broken frame stream ({})", e);
+                exit(false)
+            }
+            Served::Link(LinkError::Closed) => {
+                hprintln!("bex-pil error: request stream closed without Stop");
+                exit(false)
+            }
+            Served::Link(LinkError::Line) => {
+                hprintln!("bex-pil error: the link failed");
+                exit(false)
+            }
+        }
+    }
+}
+
+/// The two semihosting FIFOs of the `pil` binary as a [`Link`].
+pub struct Fifos {
+    /// Opened for reading: the host's requests.
+    pub requests: host::File,
+    /// Opened for writing: our responses.
+    pub responses: host::File,
+}
+
+impl Link for Fifos {
+    fn read_exact(&mut self, buf: &mut [u8]) -> Result<(), LinkError> {
+        self.requests.read_exact(buf).ok_or(LinkError::Closed)
+    }
+    fn write_all(&mut self, buf: &[u8]) -> Result<(), LinkError> {
+        self.responses.write_all(buf).ok_or(LinkError::Closed)
+    }
+}
+
+/// UART0 of `mps2-an386`, an ARM CMSDK APB UART: polled, one byte at a time.
+pub mod uart {
+    use bex_core::pil::serve::{Link, LinkError};
+
+    /// UART0's registers (the AN386 memory map; QEMU connects it to the first `-serial`).
+    const BASE: usize = 0x4000_4000;
+    const DATA: usize = BASE;
+    const STATE: usize = BASE + 0x04;
+    const CTRL: usize = BASE + 0x08;
+    const BAUDDIV: usize = BASE + 0x10;
+    const STATE_TX_FULL: u32 = 1 << 0;
+    const STATE_RX_FULL: u32 = 1 << 1;
+    const STATE_RX_OVERRUN: u32 = 1 << 3;
+    const CTRL_TX_RX_ENABLE: u32 = 0b11;
+
+    fn read(register: usize) -> u32 {
+        // SAFETY: an aligned device register of UART0, always mapped on this machine.
+        unsafe { core::ptr::read_volatile(register as *const u32) }
+    }
+
+    fn write(register: usize, value: u32) {
+        // SAFETY: as in `read`; the UART has no other owner in these binaries.
+        unsafe { core::ptr::write_volatile(register as *mut u32, value) }
+    }
+
+    /// UART0, enabled for both directions.
+    pub struct Uart0(());
+
+    impl Uart0 {
+        /// Enables the transmitter and receiver. The baud divisor is the smallest the CMSDK UART
+        /// accepts (16); QEMU does not model the line rate.
+        pub fn enable() -> Self {
+            write(BAUDDIV, 16);
+            write(CTRL, CTRL_TX_RX_ENABLE);
+            Self(())
+        }
+    }
+
+    impl Link for Uart0 {
+        fn read_exact(&mut self, buf: &mut [u8]) -> Result<(), LinkError> {
+            for byte in buf {
+                loop {
+                    let state = read(STATE);
+                    if state & STATE_RX_OVERRUN != 0 {
+                        return Err(LinkError::Line);
+                    }
+                    if state & STATE_RX_FULL != 0 {
+                        break;
+                    }
+                }
+                *byte = read(DATA) as u8;
+            }
+            Ok(())
+        }
+
+        fn write_all(&mut self, buf: &[u8]) -> Result<(), LinkError> {
+            for &byte in buf {
+                while read(STATE) & STATE_TX_FULL != 0 {}
+                write(DATA, u32::from(byte));
+            }
+            Ok(())
+        }
     }
 }
 
