@@ -25,8 +25,15 @@ pub enum ExitCode {
     DeadlineMissed = 5,
     /// The processor-in-the-loop tools (QEMU, the Cortex-M target) are missing.
     PilUnavailable = 6,
-    /// The emulated firmware's actions or returns differ from the native controller's.
+    /// The emulated firmware's (or the board's, with `--hil`) actions or returns differ from the
+    /// native controller's.
     PilMismatch = 7,
+    /// `--hil`: the serial device is missing, busy, not permitted, or was lost during the run.
+    SerialDevice = 8,
+    /// `--hil`: the board did not answer a request within the timeout (no answer, or a late one).
+    HilTimeout = 9,
+    /// `--hil`: the board's answer is not a valid frame (garbage, or the wrong answer).
+    HilFrame = 10,
     /// Stopped by Ctrl-C (128 + SIGINT, as shells report it).
     Interrupted = 130,
 }
@@ -109,6 +116,28 @@ pub enum SimError {
     /// The PIL session failed (QEMU exited, the firmware answered an error, a frame was bad).
     #[error("processor-in-the-loop: {0}")]
     Pil(String),
+    /// `--hil`: the serial device cannot be used.
+    #[error("{0}")]
+    SerialDevice(String),
+    /// `--hil`: no answer within the timeout.
+    #[error("hardware-in-the-loop: the board did not answer {at} within {timeout_ms} ms")]
+    HilTimeout {
+        /// Which request: "tick 3 of episode 0", "Reset before episode 1".
+        at: String,
+        /// The timeout (`--hil-timeout-ms`).
+        timeout_ms: u64,
+    },
+    /// `--hil`: the answer is not a frame of the protocol.
+    #[error("hardware-in-the-loop: framing error in the answer to {at}: {detail}")]
+    HilFrame {
+        /// Which request.
+        at: String,
+        /// What is wrong with the bytes.
+        detail: String,
+    },
+    /// `--hil`: the board answered, but not as this run needs (another model, a rejected tick).
+    #[error("hardware-in-the-loop: {0}")]
+    Hil(String),
     /// `--compare`: the float policy file could not be read or does not fit the model.
     #[error("cannot use the float policy {path}: {message}")]
     Compare {
@@ -137,12 +166,16 @@ impl SimError {
             Self::InvalidModel { .. } | Self::Capacity { .. } => ExitCode::InvalidModel,
             Self::TaskMismatch { .. } => ExitCode::TaskMismatch,
             Self::PilUnavailable(_) => ExitCode::PilUnavailable,
+            Self::SerialDevice(_) => ExitCode::SerialDevice,
+            Self::HilTimeout { .. } => ExitCode::HilTimeout,
+            Self::HilFrame { .. } => ExitCode::HilFrame,
             Self::Interrupted => ExitCode::Interrupted,
             Self::ReadModel { .. }
             | Self::NoEnsemble { .. }
             | Self::Task(_)
             | Self::Tick { .. }
             | Self::Pil(_)
+            | Self::Hil(_)
             | Self::Compare { .. }
             | Self::WriteReport { .. } => ExitCode::Failure,
         }
@@ -155,7 +188,7 @@ mod tests {
 
     #[test]
     fn exit_codes_are_distinct() {
-        let codes: [ExitCode; 9] = [
+        let codes: [ExitCode; 12] = [
             Ok,
             Failure,
             Usage,
@@ -164,6 +197,9 @@ mod tests {
             DeadlineMissed,
             PilUnavailable,
             PilMismatch,
+            SerialDevice,
+            HilTimeout,
+            HilFrame,
             Interrupted,
         ];
         let mut numbers: Vec<u8> = codes.iter().map(|c| c.code()).collect();

@@ -18,6 +18,7 @@
 
 pub mod closed_loop;
 pub mod error;
+pub mod hil;
 pub mod pil;
 pub mod report;
 pub mod stats;
@@ -71,7 +72,8 @@ impl From<ModeArg> for Mode {
     version,
     about = "Run a bex weights file in closed loop with MuJoCo: per-tick latency against the control period, and returns",
     after_help = "Exit codes: 0 ok; 1 other failure; 2 usage; 3 invalid model file; 4 model dims do not fit the task; \
-                  5 deadline missed; 6 PIL tools missing; 7 PIL disagrees with native; 130 interrupted."
+                  5 deadline missed; 6 PIL tools missing; 7 PIL or board disagrees with native; 8 serial device missing, \
+                  busy or lost; 9 board did not answer in time; 10 framing error in the board's answer; 130 interrupted."
 )]
 pub struct Args {
     /// The weights file (from `bex export`).
@@ -108,9 +110,18 @@ pub struct Args {
     /// A prebuilt PIL firmware image (default: build one embedding --model).
     #[arg(long, requires = "pil")]
     pub firmware: Option<PathBuf>,
-    /// MCU clock for the implied time of the PIL instruction counts, MHz.
+    /// MCU clock for the implied time of the PIL instruction counts and the board's cycle counts, MHz.
     #[arg(long, default_value_t = 168.0)]
     pub mcu_mhz: f64,
+    /// Also run the controller on a board at this serial device (hardware in the loop).
+    #[arg(long, value_name = "DEVICE")]
+    pub hil: Option<PathBuf>,
+    /// The board's serial line rate (its firmware's BEX_BAUD).
+    #[arg(long, default_value_t = hil::DEFAULT_BAUD, value_parser = hil::parse_baud, requires = "hil")]
+    pub baud: u32,
+    /// Longest wait for one answer from the board, milliseconds.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..), requires = "hil")]
+    pub hil_timeout_ms: u64,
 }
 
 /// Runs the simulation `args` describe; with `--compare`, loads the float policy first.
@@ -159,10 +170,14 @@ pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Re
         setup.mode,
     ))?;
     let pil = args.pil.then(|| run_pil(args, &mut setup)).transpose()?;
+    let hil = hil::HilOptions::from_args(args)
+        .map(|options| hil::run(&options, &mut setup, &episodes))
+        .transpose()?;
     let float = float
         .map(|(policy, source)| compare_float(&mut setup, policy, source, &model, &episodes, args))
         .transpose()?;
-    Ok(report(args, &bytes, &model, &setup, &episodes, pil, float))
+    let report = report(args, &bytes, &model, &setup, &episodes, pil, float);
+    Ok(Report { hil, ..report })
 }
 
 fn read_model_file(path: &Path) -> Result<Vec<u8>, SimError> {
@@ -326,6 +341,7 @@ fn report(
             latency_us: summary(&native_us),
         },
         pil: pil_summary,
+        hil: None,
         float: float.map(|(_, summary)| summary),
     }
 }

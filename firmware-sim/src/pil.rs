@@ -85,6 +85,12 @@ pub fn check_qemu() -> Result<PathBuf, SimError> {
 /// Builds the PIL firmware with `model` embedded (`BEX_MODEL`), in its own target directory,
 /// and returns the image's path. Cargo rebuilds only what the model change requires.
 pub fn build_firmware(model: &Path) -> Result<PathBuf, SimError> {
+    build_image(model, FIRMWARE_BIN)
+}
+
+/// Builds binary `bin` of the firmware crate (`pil`, or `pil-uart`, the same server on UART0)
+/// with `model` embedded, as [`build_firmware`] does.
+pub fn build_image(model: &Path, bin: &str) -> Result<PathBuf, SimError> {
     let crate_dir = Path::new(FIRMWARE_CRATE);
     if !crate_dir.join("Cargo.toml").is_file() {
         return Err(SimError::Pil(format!(
@@ -114,7 +120,7 @@ pub fn build_firmware(model: &Path) -> Result<PathBuf, SimError> {
             "--target",
             TARGET,
             "--bin",
-            FIRMWARE_BIN,
+            bin,
             "--target-dir",
         ])
         .arg(&target_dir)
@@ -142,7 +148,7 @@ pub fn build_firmware(model: &Path) -> Result<PathBuf, SimError> {
             tail(&stderr, 30)
         )));
     }
-    let image = target_dir.join(TARGET).join("release").join(FIRMWARE_BIN);
+    let image = target_dir.join(TARGET).join("release").join(bin);
     if image.is_file() {
         Ok(image)
     } else {
@@ -160,7 +166,7 @@ fn tail(text: &str, lines: usize) -> String {
 }
 
 /// What an error code from the firmware means (`bex_core::Error::code`, `pil::FRAME_ERROR`).
-fn describe_firmware_error(code: u8) -> &'static str {
+pub(crate) fn describe_firmware_error(code: u8) -> &'static str {
     match code {
         1 => "invalid weights file",
         2 => "model exceeds the firmware's capacities",

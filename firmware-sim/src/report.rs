@@ -29,6 +29,8 @@ pub struct Report {
     pub native: NativeSummary,
     /// The emulated firmware's cost, with `--pil`.
     pub pil: Option<PilSummary>,
+    /// The board's cost and the serial round trip, with `--hil`.
+    pub hil: Option<HilSummary>,
     /// The float policy on the same seeds and observations, with `--compare`.
     pub float: Option<FloatSummary>,
 }
@@ -115,6 +117,36 @@ pub struct PilSummary {
     pub returns_equal: bool,
 }
 
+/// The real board's cost, the serial link's, and the board's agreement with the native controller.
+#[derive(Clone, Debug, Serialize)]
+pub struct HilSummary {
+    /// The serial device.
+    pub device: String,
+    /// Its line rate.
+    pub baud: u32,
+    /// The board's core clock the cycle counts are converted with, MHz (`--mcu-mhz`).
+    pub mcu_mhz: f64,
+    /// Core cycles per tick the board counted around `Controller::act` (DWT cycle counter;
+    /// instructions when the board is QEMU).
+    pub cycles: Summary,
+    /// `cycles / mcu_mhz`: the tick's compute time on the board, microseconds.
+    pub board_us: Summary,
+    /// Host-measured time from sending a tick's observation to having its action, microseconds:
+    /// the board's compute plus both frames on the line plus the USB and OS latency.
+    pub round_trip_us: Summary,
+    /// Ticks whose on-board time is over the deadline.
+    pub missed_ticks: usize,
+    /// Ticks whose round trip is over the deadline (what a controller on the host side of this
+    /// serial link would miss; not part of the verdict).
+    pub round_trips_over_deadline: usize,
+    /// Each episode's return with the board in the loop.
+    pub returns: Vec<f64>,
+    /// Ticks whose action differs in any bit from the native controller's.
+    pub action_mismatches: usize,
+    /// Every episode's board return equals its native return exactly.
+    pub returns_equal: bool,
+}
+
 /// The float policy against the quantised one.
 #[derive(Clone, Debug, Serialize)]
 pub struct FloatSummary {
@@ -146,53 +178,73 @@ impl Report {
         mean(self.episodes.iter().map(|e| e.ret))
     }
 
-    /// Exit code: the PIL disagreeing with native is worse than a missed deadline. The deadline
-    /// is judged on the emulated MCU with `--pil`, on the host otherwise.
+    /// Exit code: the PIL or the board disagreeing with native is worse than a missed deadline.
+    /// The deadline is judged on the board with `--hil`, else on the emulated MCU with `--pil`,
+    /// on the host otherwise.
     pub fn verdict(&self) -> Verdict {
-        if let Some(pil) = &self.pil {
-            if pil.action_mismatches > 0 || !pil.returns_equal {
-                return Verdict {
-                    code: ExitCode::PilMismatch,
-                    message: Some(format!(
-                        "the emulated firmware disagrees with the native controller: {} ticks with different \
-                         actions, returns {}",
-                        pil.action_mismatches,
-                        if pil.returns_equal {
-                            "equal"
-                        } else {
-                            "different"
-                        }
-                    )),
-                };
-            }
-            if pil.missed_ticks > 0 {
-                return Verdict {
-                    code: ExitCode::DeadlineMissed,
-                    message: Some(format!(
-                        "missed the {:.0} us deadline on {} of {} ticks at {} MHz (max {:.0} us)",
-                        self.deadline_us,
-                        pil.missed_ticks,
-                        pil.implied_us.count,
-                        pil.mcu_mhz,
-                        pil.implied_us.max
-                    )),
-                };
-            }
-        } else if self.native.missed_ticks > 0 {
-            return Verdict {
-                code: ExitCode::DeadlineMissed,
-                message: Some(format!(
+        let fail = |code, message: String| Verdict {
+            code,
+            message: Some(message),
+        };
+        let equal = |yes: bool| if yes { "equal" } else { "different" };
+        if let Some(hil) = self
+            .hil
+            .as_ref()
+            .filter(|h| h.action_mismatches > 0 || !h.returns_equal)
+        {
+            return fail(
+                ExitCode::PilMismatch,
+                format!(
+                    "the board disagrees with the native controller: {} ticks with different actions, returns {}",
+                    hil.action_mismatches,
+                    equal(hil.returns_equal)
+                ),
+            );
+        }
+        if let Some(pil) = self
+            .pil
+            .as_ref()
+            .filter(|p| p.action_mismatches > 0 || !p.returns_equal)
+        {
+            return fail(
+                ExitCode::PilMismatch,
+                format!(
+                    "the emulated firmware disagrees with the native controller: {} ticks with different \
+                     actions, returns {}",
+                    pil.action_mismatches,
+                    equal(pil.returns_equal)
+                ),
+            );
+        }
+        let missed = match (&self.hil, &self.pil) {
+            (Some(hil), _) => (hil.missed_ticks > 0).then(|| {
+                format!(
+                    "missed the {:.0} us deadline on {} of {} ticks on the board at {} MHz (max {:.0} us)",
+                    self.deadline_us, hil.missed_ticks, hil.board_us.count, hil.mcu_mhz, hil.board_us.max
+                )
+            }),
+            (None, Some(pil)) => (pil.missed_ticks > 0).then(|| {
+                format!(
+                    "missed the {:.0} us deadline on {} of {} ticks at {} MHz (max {:.0} us)",
+                    self.deadline_us, pil.missed_ticks, pil.implied_us.count, pil.mcu_mhz, pil.implied_us.max
+                )
+            }),
+            (None, None) => (self.native.missed_ticks > 0).then(|| {
+                format!(
                     "missed the {:.0} us deadline on {} of {} ticks on this host (max {:.1} us)",
                     self.deadline_us,
                     self.native.missed_ticks,
                     self.native.latency_us.count,
                     self.native.latency_us.max
-                )),
-            };
-        }
-        Verdict {
-            code: ExitCode::Ok,
-            message: None,
+                )
+            }),
+        };
+        match missed {
+            Some(message) => fail(ExitCode::DeadlineMissed, message),
+            None => Verdict {
+                code: ExitCode::Ok,
+                message: None,
+            },
         }
     }
 }
@@ -252,6 +304,9 @@ impl fmt::Display for Report {
         if self.pil.is_some() {
             write!(f, " {:>13}", "pil return")?;
         }
+        if self.hil.is_some() {
+            write!(f, " {:>13}", "board return")?;
+        }
         if self.float.is_some() {
             write!(f, " {:>13}", "float return")?;
         }
@@ -264,6 +319,9 @@ impl fmt::Display for Report {
                 e.seed, e.steps, e.ret
             )?;
             if let Some(r) = e.pil_return {
+                write!(f, " {r:>13.2}")?;
+            }
+            if let Some(r) = self.hil.as_ref().and_then(|h| h.returns.get(i)) {
                 write!(f, " {r:>13.2}")?;
             }
             if let Some(r) = e.float_return {
@@ -285,6 +343,9 @@ impl fmt::Display for Report {
                 " {:>13.2}",
                 mean(self.episodes.iter().filter_map(|e| e.pil_return))
             )?;
+        }
+        if let Some(hil) = &self.hil {
+            write!(f, " {:>13.2}", mean(hil.returns.iter().copied()))?;
         }
         if let Some(float) = &self.float {
             write!(f, " {:>13.2}", float.mean_return)?;
@@ -338,6 +399,47 @@ impl fmt::Display for Report {
                     "DIFFERENT"
                 },
                 p.action_mismatches
+            )?;
+        }
+        if let Some(h) = &self.hil {
+            let c = &h.cycles;
+            writeln!(
+                f,
+                "{:<26} {:>10.0} {:>10.0} {:>10.0}",
+                "board, cycles", c.p50, c.p99, c.max
+            )?;
+            let t = &h.board_us;
+            writeln!(
+                f,
+                "{:<26} {:>10.1} {:>10.1} {:>10.1} {:>10.0} {:>14}",
+                format!("board, us at {} MHz", h.mcu_mhz),
+                t.p50,
+                t.p99,
+                t.max,
+                self.deadline_us,
+                format!("{}/{}", h.missed_ticks, t.count)
+            )?;
+            let r = &h.round_trip_us;
+            writeln!(
+                f,
+                "{:<26} {:>10.1} {:>10.1} {:>10.1} {:>10.0} {:>14}",
+                format!("round trip, us ({} Bd)", h.baud),
+                r.p50,
+                r.p99,
+                r.max,
+                self.deadline_us,
+                format!("({}/{})", h.round_trips_over_deadline, r.count)
+            )?;
+            writeln!(
+                f,
+                "board ({}) vs native: {} ({} ticks with different actions)",
+                h.device,
+                if h.returns_equal && h.action_mismatches == 0 {
+                    "identical"
+                } else {
+                    "DIFFERENT"
+                },
+                h.action_mismatches
             )?;
         }
         if let Some(fl) = &self.float {
