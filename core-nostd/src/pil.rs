@@ -24,6 +24,10 @@
 //! QEMU's own stdout carries only diagnostics (`bex-pil error: ...`); its exit status is 0 after
 //! `Stop` and non-zero otherwise.
 //!
+//! Over a serial line (binary `pil-uart` under QEMU with `-serial pty`, or a board's UART, e.g.
+//! `core-nostd/board-stm32f4` on the ST-LINK's virtual COM port) the same frames travel in the
+//! same order on the one byte stream; `firmware-sim --hil <device>` is the host side.
+//!
 //! **Frames.** Each message is a 4-byte little-endian length `L` (`1 <= L <= MAX_FRAME`)
 //! followed by `L` bytes of postcard encoding of a [`Request`] (host -> firmware) or a
 //! [`Response`] (firmware -> host). Use [`encode`] and [`decode`] on both sides.

@@ -13,7 +13,8 @@
 //! ```
 //!
 //! Modules: [`closed_loop`] (episodes, the native and float policies), [`pil`] (QEMU and the
-//! FIFOs), [`report`] (JSON and the table), [`stats`] (percentiles), [`error`] (exit codes).
+//! FIFOs), [`hil`] (`--hil`: a board on a serial port), [`report`] (JSON and the table),
+//! [`stats`] (percentiles), [`error`] (exit codes).
 //! The library never exits the process or prints the report itself; the binary does.
 
 pub mod closed_loop;
