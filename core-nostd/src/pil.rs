@@ -1,6 +1,8 @@
 //! The processor-in-the-loop (PIL) protocol between a host simulator and the firmware.
 //!
-//! Owns the wire format only; the firmware (`core-nostd/firmware`, binary `pil`) serves it and
+//! Owns the wire format and, in [`serve`], the firmware's loop over it (one request, one tick,
+//! one answer); the firmwares (`core-nostd/firmware`, binaries `pil` and `pil-uart`, and the
+//! board's in `core-nostd/board-stm32f4`) run that loop over their own transport and
 //! firmware-sim's host side drives it. It must never depend on how bytes are transported.
 //!
 //! **Transport.** Build the server around a weights file, then run it under QEMU with
@@ -22,6 +24,10 @@
 //! QEMU's own stdout carries only diagnostics (`bex-pil error: ...`); its exit status is 0 after
 //! `Stop` and non-zero otherwise.
 //!
+//! Over a serial line (binary `pil-uart` under QEMU with `-serial pty`, or a board's UART, e.g.
+//! `core-nostd/board-stm32f4` on the ST-LINK's virtual COM port) the same frames travel in the
+//! same order on the one byte stream; `firmware-sim --hil <device>` is the host side.
+//!
 //! **Frames.** Each message is a 4-byte little-endian length `L` (`1 <= L <= MAX_FRAME`)
 //! followed by `L` bytes of postcard encoding of a [`Request`] (host -> firmware) or a
 //! [`Response`] (firmware -> host). Use [`encode`] and [`decode`] on both sides.
@@ -41,6 +47,8 @@
 
 use crate::controller::Mode;
 use serde::{Deserialize, Serialize};
+
+pub mod serve;
 
 /// Request FIFO, read by the firmware (relative to QEMU's working directory).
 pub const OBS_PATH: &str = "bex-obs.fifo";
@@ -90,7 +98,8 @@ pub enum Response {
     Action {
         /// Action in env units, `A` values.
         action: heapless::Vec<f32, MAX_VALUES>,
-        /// Instructions `act` executed (SysTick under `-icount shift=0`).
+        /// What the firmware's clock counted over `act`: instructions under QEMU (SysTick with
+        /// `-icount shift=0`), core clock cycles on a board (the DWT cycle counter).
         instructions: u64,
     },
     /// The tick failed; see [`crate::Error::code`] and [`FRAME_ERROR`].

@@ -13,11 +13,13 @@
 //! ```
 //!
 //! Modules: [`closed_loop`] (episodes, the native and float policies), [`pil`] (QEMU and the
-//! FIFOs), [`report`] (JSON and the table), [`stats`] (percentiles), [`error`] (exit codes).
+//! FIFOs), [`hil`] (`--hil`: a board on a serial port), [`report`] (JSON and the table),
+//! [`stats`] (percentiles), [`error`] (exit codes).
 //! The library never exits the process or prints the report itself; the binary does.
 
 pub mod closed_loop;
 pub mod error;
+pub mod hil;
 pub mod pil;
 pub mod report;
 pub mod stats;
@@ -75,7 +77,8 @@ impl From<ModeArg> for Mode {
     version,
     about = "Run a bex weights file in closed loop with MuJoCo: per-tick latency against the control period, and returns",
     after_help = "Exit codes: 0 ok; 1 other failure; 2 usage; 3 model file missing, unreadable, too large or invalid; \
-                  4 model dims do not fit the task; 5 deadline missed; 6 PIL tools missing; 7 PIL disagrees with native; \
+                  4 model dims do not fit the task; 5 deadline missed; 6 PIL tools missing; 7 PIL or board disagrees with native; \
+                  8 serial device missing, busy or lost; 9 board did not answer in time; 10 framing error in the board's answer; \
                   130 interrupted. A closed stdout is not a failure: the report file is written first."
 )]
 pub struct Args {
@@ -115,13 +118,22 @@ pub struct Args {
     /// A prebuilt PIL firmware image (default: build one embedding --model).
     #[arg(long, requires = "pil")]
     pub firmware: Option<PathBuf>,
-    /// MCU clock for the implied time of the PIL instruction counts, MHz.
+    /// MCU clock for the implied time of the PIL instruction counts and the board's cycle counts, MHz.
     #[arg(long, default_value_t = 168.0, value_parser = positive_finite)]
     pub mcu_mhz: f64,
     /// Refuse a model file larger than this many bytes before reading it whole (default 16 MiB,
     /// more than any microcontroller's flash).
     #[arg(long, default_value_t = 16 << 20)]
     pub max_model_bytes: u64,
+    /// Also run the controller on a board at this serial device (hardware in the loop).
+    #[arg(long, value_name = "DEVICE")]
+    pub hil: Option<PathBuf>,
+    /// The board's serial line rate (its firmware's BEX_BAUD).
+    #[arg(long, default_value_t = hil::DEFAULT_BAUD, value_parser = hil::parse_baud, requires = "hil")]
+    pub baud: u32,
+    /// Longest wait for one answer from the board, milliseconds.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..), requires = "hil")]
+    pub hil_timeout_ms: u64,
 }
 
 /// A flag that must be a positive finite number (NaN, infinities, zero and negatives mean nothing
@@ -194,12 +206,15 @@ pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Re
     let candidates = (!native.candidates.is_empty())
         .then(|| CandidateCounts::of(&native.candidates, model.selection().candidates));
     let pil = args.pil.then(|| run_pil(args, &mut setup)).transpose()?;
+    let hil = hil::HilOptions::from_args(args)
+        .map(|options| hil::run(&options, &mut setup, &episodes))
+        .transpose()?;
     let float = float
         .map(|(policy, source)| compare_float(&mut setup, policy, source, &model, &episodes, args))
         .transpose()?;
     let mut report = report(args, &bytes, &model, &setup, &episodes, pil, float);
     report.native.candidates = candidates;
-    Ok(report)
+    Ok(Report { hil, ..report })
 }
 
 /// The weights file, refused past `limit` bytes (or endless) before it is read whole.
@@ -367,6 +382,7 @@ fn report(
             candidates: None,
         },
         pil: pil_summary,
+        hil: None,
         float: float.map(|(_, summary)| summary),
     }
 }
