@@ -102,6 +102,8 @@ collect_one() {
 case ${1:-} in
   list) list "${2:-all}" ;;
   run)
+    # Stopping this script stops its runs (they resume from their last checkpoint next time).
+    trap 'trap - INT TERM; kill 0' INT TERM
     BIN=$(bin); export BIN runs eval_flags
     export -f one collect_one
     list "${2:-all}" | xargs -P "$jobs" -L 1 bash -c 'one "$@"' _
