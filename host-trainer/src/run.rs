@@ -65,14 +65,34 @@ pub struct RunDir {
 
 impl RunDir {
     /// Creates `path` for a new run with `config`; an existing directory is never reused.
+    /// The folder is assembled beside `path` and renamed into place, so a process killed while
+    /// creating it leaves either nothing or a run with its config, never a folder that neither a
+    /// fresh start nor `--resume` accepts.
     pub fn create(path: &Path, config: &Config) -> Result<Self, RunError> {
         if path.exists() {
             return Err(RunError::Exists(path.to_path_buf()));
         }
-        fs::create_dir_all(path.join("checkpoints")).map_err(io_at(path))?;
-        let run = Self::lock(path)?;
-        write_atomic(&run.config_path(), config.to_toml().as_bytes())?;
-        Ok(run)
+        let name = path
+            .file_name()
+            .ok_or_else(|| RunError::NotARun(path.to_path_buf()))?;
+        let staging = path.with_file_name(format!(
+            ".{}.tmp-{}",
+            name.to_string_lossy(),
+            std::process::id()
+        ));
+        let _ = fs::remove_dir_all(&staging);
+        fs::create_dir_all(staging.join("checkpoints")).map_err(io_at(path))?;
+        let staged = write_atomic(&staging.join("config.toml"), config.to_toml().as_bytes())
+            .and_then(|()| fs::rename(&staging, path).map_err(io_at(path)));
+        if let Err(e) = staged {
+            let _ = fs::remove_dir_all(&staging);
+            return Err(if path.exists() {
+                RunError::Exists(path.to_path_buf())
+            } else {
+                e
+            });
+        }
+        Self::lock(path)
     }
 
     /// Opens an existing run, checking that `expected` (when given) is the config it was started with.
@@ -349,11 +369,27 @@ pub struct LoadedRun {
 /// Reads only; a run being trained can be loaded (the checkpoint files are written atomically).
 pub fn load_run(dir: &Path, checkpoint: Option<&Path>) -> Result<LoadedRun, RunError> {
     let config = read_config(dir)?;
-    let path = match checkpoint {
-        Some(p) => p.to_path_buf(),
-        None => latest_checkpoint(dir)?.ok_or_else(|| RunError::NoCheckpoint(dir.to_path_buf()))?,
-    };
-    let file = CheckpointFile::read(&path, Device::Cpu)?;
+    if let Some(path) = checkpoint {
+        return load_checkpoint(dir, config, path);
+    }
+    // A trainer writing this run replaces its latest checkpoint and then deletes the older pair,
+    // possibly between our reading the checkpoint and its ensemble file: then load the new latest.
+    let mut attempts = 0;
+    loop {
+        let path =
+            latest_checkpoint(dir)?.ok_or_else(|| RunError::NoCheckpoint(dir.to_path_buf()))?;
+        match load_checkpoint(dir, config.clone(), &path) {
+            Err(_) if attempts < 3 && latest_checkpoint(dir)?.as_ref() != Some(&path) => {
+                attempts += 1;
+            }
+            loaded => return loaded,
+        }
+    }
+}
+
+/// [`load_run`] from the checkpoint at `path`.
+fn load_checkpoint(dir: &Path, config: Config, path: &Path) -> Result<LoadedRun, RunError> {
+    let file = CheckpointFile::read(path, Device::Cpu)?;
     let state = crate::train::CheckpointState::decode(&file)?;
     let task = crate::tasks::make(&config.task).map_err(|e| file.corrupt(e.to_string()))?;
     let (obs_dim, action_dim) = (task.info().obs_dim, task.info().action_dim);

@@ -386,7 +386,7 @@ fn a_failing_run_is_retried_once_then_marked_failed_with_its_log() {
     assert!(run.join("FAILED").exists());
     let log = fs::read_to_string(run.join("train.log")).unwrap();
     assert_eq!(
-        log.matches("Error: checkpoint").count(),
+        log.matches("bex: checkpoint").count(),
         2,
         "two attempts: {log}"
     );

@@ -70,14 +70,14 @@ fn resolve(args: &Args) -> Result<Config> {
     config.finish_preset(args.preset, steps_given);
     config.validate()?;
     let task = crate::tasks::make(&config.task)?;
+    // Before the run folder exists: a config that cannot fit leaves nothing behind.
+    crate::budget::check(&config, task.info().obs_dim, task.info().action_dim)?;
     if let Err(why) = crate::export::check_exportable(&config, task.info()) {
         eprintln!(
             "bex train: warning: this run will not fit the on-robot core, so `bex export` will \
              refuse it: {why}"
         );
     }
-    // Before the run folder exists: a config that cannot fit leaves nothing behind.
-    crate::budget::check(&config, task.info().obs_dim, task.info().action_dim)?;
     Ok(config)
 }
 
