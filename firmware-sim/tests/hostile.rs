@@ -382,6 +382,9 @@ fn the_readme_exit_code_table_and_help_agree() {
         ExitCode::DeadlineMissed,
         ExitCode::PilUnavailable,
         ExitCode::PilMismatch,
+        ExitCode::SerialDevice,
+        ExitCode::HilTimeout,
+        ExitCode::HilFrame,
         ExitCode::Interrupted,
     ];
     let codes: Vec<u32> = codes.iter().map(|c| u32::from(c.code())).collect();
