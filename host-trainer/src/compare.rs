@@ -95,18 +95,22 @@ pub fn load(paths: &[PathBuf]) -> Result<(Vec<Run>, Vec<PathBuf>), CompareError>
     Ok((runs, pending))
 }
 
-fn load_run(dir: &Path) -> Result<Run, CompareError> {
-    let config_path = dir.join("config.toml");
-    let text = std::fs::read_to_string(&config_path).map_err(|source| CompareError::Io {
-        path: config_path.clone(),
+/// A run's `config.toml` as a TOML table (any version's keys: nothing is validated here).
+fn read_config(dir: &Path) -> Result<toml::Table, CompareError> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path).map_err(|source| CompareError::Io {
+        path: path.clone(),
         source,
     })?;
-    let config: toml::Table =
-        text.parse()
-            .map_err(|e: toml::de::Error| CompareError::Malformed {
-                path: config_path.clone(),
-                reason: e.message().to_string(),
-            })?;
+    text.parse()
+        .map_err(|e: toml::de::Error| CompareError::Malformed {
+            path,
+            reason: e.message().to_string(),
+        })
+}
+
+fn load_run(dir: &Path) -> Result<Run, CompareError> {
+    let config = read_config(dir)?;
     let metrics_path = dir.join("metrics.csv");
     let rows = metrics::read(&metrics_path).map_err(|e| CompareError::Malformed {
         path: metrics_path,
@@ -216,21 +220,10 @@ pub fn groups(runs: &[Run]) -> Vec<Group> {
 /// its task and algo (`sac-be draws=1`), as [`groups`] splits them, so `bex table` and `bex plot`
 /// never average different settings together.
 pub fn label_settings(curves: &mut [crate::plot::RunCurve]) -> Result<(), CompareError> {
-    let mut configs = Vec::with_capacity(curves.len());
-    for curve in curves.iter() {
-        let path = curve.dir.join("config.toml");
-        let text = std::fs::read_to_string(&path).map_err(|source| CompareError::Io {
-            path: path.clone(),
-            source,
-        })?;
-        let table: toml::Table =
-            text.parse()
-                .map_err(|e: toml::de::Error| CompareError::Malformed {
-                    path: path.clone(),
-                    reason: e.message().to_string(),
-                })?;
-        configs.push(table);
-    }
+    let configs = curves
+        .iter()
+        .map(|curve| read_config(&curve.dir))
+        .collect::<Result<Vec<_>, _>>()?;
     let mut by_method: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
     for (i, curve) in curves.iter().enumerate() {
         by_method
