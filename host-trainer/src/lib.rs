@@ -52,6 +52,7 @@ pub mod eval;
 pub mod exploration;
 pub mod export;
 pub mod metrics;
+pub mod multi;
 pub mod mve;
 pub mod nn;
 pub mod plot;

@@ -59,7 +59,9 @@ impl Params {
         Self::from_flat(flat, shapes.iter().map(|(s, _)| s.clone()).collect())
     }
 
-    fn from_flat(flat: Tensor, shapes: Vec<Vec<i64>>) -> Self {
+    /// Parameters over an existing buffer, laid out as `shapes` one after another (leaves are views
+    /// into `flat` that require gradients).
+    pub fn from_flat(flat: Tensor, shapes: Vec<Vec<i64>>) -> Self {
         let mut offset = 0;
         let leaves = tch::no_grad(|| {
             shapes
@@ -164,7 +166,7 @@ pub fn gradients(loss: &Tensor, params: &mut [&mut Params]) {
         let flat: Vec<Tensor> = grads
             .by_ref()
             .take(p.leaves.len())
-            .map(|g| g.view(-1))
+            .map(|g| g.reshape(-1))
             .collect();
         let _ = Tensor::cat_out(&p.grad, &flat, 0);
     }

@@ -162,7 +162,7 @@ impl ReplayBuffer {
     }
 
     /// Splits gathered rows `[.., width]` into a [`Batch`] of views.
-    fn split(&self, rows: &Tensor) -> Batch {
+    pub fn split(&self, rows: &Tensor) -> Batch {
         let (d, a) = (self.obs_dim as i64, self.action_dim as i64);
         let last = rows.dim() as i64 - 1;
         Batch {
@@ -205,14 +205,20 @@ impl Sampler {
         }
     }
 
-    /// Draws rows uniformly with replacement. Panics on an empty buffer (a loop bug, not user input).
-    pub fn sample(&mut self, buffer: &ReplayBuffer, rng: &mut Rng) -> Batch {
+    /// Draws the rows [`Sampler::sample`] would into `rows` (`[members * batch_size, width]`,
+    /// contiguous), e.g. one seed's slice of a multi-seed batch.
+    pub fn sample_into(&mut self, buffer: &ReplayBuffer, rng: &mut Rng, rows: &Tensor) {
         assert!(!buffer.is_empty(), "sampling from an empty replay buffer");
         for i in self.indices.iter_mut() {
             *i = rng.random_range(0..buffer.len) as i64;
         }
         self.index.copy_(&Tensor::from_slice(&self.indices));
-        let _ = buffer.data.index_select_out(&self.rows, 0, &self.index);
+        let _ = buffer.data.index_select_out(rows, 0, &self.index);
+    }
+
+    /// Draws rows uniformly with replacement. Panics on an empty buffer (a loop bug, not user input).
+    pub fn sample(&mut self, buffer: &ReplayBuffer, rng: &mut Rng) -> Batch {
+        self.sample_into(buffer, rng, &self.rows.shallow_clone());
         if self.members == 1 {
             buffer.split(&self.rows)
         } else {

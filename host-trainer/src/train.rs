@@ -38,6 +38,8 @@ pub enum TrainError {
     ValueExpansion(#[from] MveError),
     #[error(transparent)]
     Budget(#[from] crate::budget::BudgetError),
+    #[error(transparent)]
+    Multi(#[from] crate::multi::MultiError),
     #[error("non-finite {what} at step {step}: training diverged")]
     Diverged { what: &'static str, step: u64 },
 }
@@ -45,7 +47,7 @@ pub enum TrainError {
 /// Seeds of independent random streams derived from the run seed. Every random number of a run
 /// comes from one of these (never from torch's global generator), and the evolving ones are saved
 /// in every checkpoint, so a run is a function of its config on any device and resumes exactly.
-mod stream {
+pub mod stream {
     /// The agent's initial weights.
     pub const INIT: u64 = 1;
     /// Random actions before learning, policy noise, replay sampling, resets.

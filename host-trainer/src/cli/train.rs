@@ -40,6 +40,11 @@ pub struct Args {
     /// start again with --resume).
     #[arg(long)]
     stop_after: Option<u64>,
+    /// Train these seeds (comma-separated) as independent runs in this one process, the networks
+    /// stacked so each kernel does every seed's work; each run is <runs-dir>/<task>-<algo>-s<seed>,
+    /// what `--seed <seed>` writes (`sac` only).
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["name", "seed"])]
+    seeds: Vec<u64>,
     #[command(flatten)]
     overrides: Overrides,
 }
@@ -51,6 +56,73 @@ pub fn parse_device(name: &str) -> Result<tch::Device> {
         "cuda" if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
         "cuda" => anyhow::bail!("--device cuda: this libtorch has no usable CUDA device"),
         other => anyhow::bail!("unknown device `{other}`; use cpu or cuda"),
+    }
+}
+
+/// The run at `path`: opened with --resume when it exists (checked against the given config),
+/// created otherwise.
+fn open_or_create(args: &Args, path: &std::path::Path, config: &Config) -> Result<RunDir> {
+    Ok(if args.resume && path.exists() {
+        let given = (args.preset.is_some() || args.config.is_some() || !args.overrides.is_empty())
+            .then_some(config);
+        RunDir::open(path, given)?
+    } else {
+        RunDir::create(path, config)?
+    })
+}
+
+/// `--seeds`: one run per seed, trained together by `multi`.
+fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
+    let mut seen = std::collections::BTreeSet::new();
+    anyhow::ensure!(
+        args.seeds.iter().all(|s| seen.insert(*s)),
+        "--seeds lists a seed twice"
+    );
+    let mut runs = Vec::with_capacity(args.seeds.len());
+    for &seed in &args.seeds {
+        let config = Config {
+            seed,
+            ..config.clone()
+        };
+        let name = format!("{}-{}-s{seed}", config.task, config.algo);
+        runs.push(open_or_create(args, &args.runs_dir.join(name), &config)?);
+    }
+    let paths: Vec<_> = runs.iter().map(|r| r.path().to_path_buf()).collect();
+    let options = Options {
+        device,
+        progress: if args.quiet {
+            Progress::Lines
+        } else {
+            Progress::Silent
+        },
+        stop_after: args.stop_after,
+    };
+    crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
+        .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
+    let outcomes = crate::multi::train_seeds(runs, &options)?;
+    for (path, outcome) in paths.iter().zip(outcomes) {
+        report(path, outcome);
+    }
+    Ok(())
+}
+
+fn report(path: &std::path::Path, outcome: Outcome) {
+    match outcome {
+        Outcome::Finished { step, last_eval } => {
+            let eval = last_eval
+                .map(|r| format!(", last evaluation {r:.1}"))
+                .unwrap_or_default();
+            eprintln!("{}: finished {step} steps{eval}", path.display());
+        }
+        Outcome::Stopped { step } if crate::stop::requested() => eprintln!(
+            "{}: stopped by a signal at step {step}; continue with --resume",
+            path.display()
+        ),
+        Outcome::Stopped { step } => eprintln!(
+            "{}: stopped at step {step}; continue with --resume",
+            path.display()
+        ),
+        Outcome::AlreadyDone => eprintln!("{}: already finished (DONE exists)", path.display()),
     }
 }
 
@@ -91,6 +163,9 @@ pub fn run(args: Args) -> Result<()> {
     tch::set_num_threads(args.threads);
     tch::set_num_interop_threads(1);
     let config = resolve(&args)?;
+    if !args.seeds.is_empty() {
+        return run_seeds(&args, &config, device);
+    }
     let name = args
         .name
         .clone()

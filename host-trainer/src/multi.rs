@@ -1,0 +1,847 @@
+//! Many seeds of one SAC config in one process (`bex train --seeds 0,1,2,3`).
+//!
+//! K independent runs share nothing but their tensors' storage: the K actors are one stacked
+//! network (weights `[K, out, in]`, one `baddbmm` per layer for all seeds), the 2K twin critics
+//! another (`[2K, in, out]`, seed k owns members 2k and 2k + 1), and one Adam step updates every
+//! seed's parameters (Adam is elementwise, so one optimiser over the union is K optimisers). Each
+//! seed keeps its own task, replay buffer, random streams, temperature, metrics and run directory,
+//! and draws its random numbers in the order a single run does, so its run directory is what
+//! `bex train --seed k` writes: the same `config.toml`, `metrics.csv` rows, checkpoints (single-run
+//! layout; `bex train --resume` of one seed continues it), `DONE`.
+//!
+//! Each seed's losses are computed on its own slices, so its gradient is its single run's; acting
+//! and evaluation use the seed's own weights with the single run's kernels. Whether the stacked
+//! matmuls round exactly as the single run's is up to the BLAS (the test `multi` checks seed k
+//! against a single run of seed k bit for bit on this build; see the README).
+//!
+//! Scope: `sac` (model-free). A multi-seed resume needs every seed's latest checkpoint at the same
+//! step (always true for tasks without termination, e.g. HalfCheetah and Swimmer); otherwise each
+//! run resumes alone.
+use std::time::Instant;
+
+use rand::{Rng as _, RngCore};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{Algo, Config};
+use crate::eval::{self, ActionMap, f32s};
+use crate::metrics::{MetricsWriter, Window};
+use crate::nn::{self, Adam, Params, Rng};
+use crate::replay::{ReplayBuffer, Sampler};
+use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor};
+use crate::sac::{self, Actor, Losses, Sac, Temperature};
+use crate::tasks::{self, Task};
+use crate::train::{CheckpointState, Options, Outcome, Progress, TrainError, stream};
+
+/// Why seeds cannot train together, one sentence each.
+#[derive(Debug, thiserror::Error)]
+pub enum MultiError {
+    #[error("--seeds trains `sac` only; train {0} one seed per process")]
+    Algo(Algo),
+    #[error("--seeds needs at least one seed")]
+    NoSeeds,
+    #[error("the runs of --seeds differ in more than the seed: {0}")]
+    Configs(String),
+    #[error(
+        "the seeds' latest checkpoints are at different steps ({0}); resume each run alone with `bex train --resume`"
+    )]
+    Misaligned(String),
+    #[error("some of the seeds' runs are finished and some are not ({0}); resume the others alone")]
+    PartlyDone(String),
+}
+
+/// How the K seeds' slices sit in a stacked buffer: each leaf has leading dimension `group * K`,
+/// seed k owning rows `group * k .. group * (k + 1)`; seed k's slices, flattened and concatenated
+/// leaf by leaf, are its single-run buffer.
+struct Layout {
+    shapes: Vec<Vec<i64>>,
+    group: i64,
+}
+
+impl Layout {
+    fn views(&self, flat: &Tensor) -> Vec<Tensor> {
+        let mut offset = 0;
+        self.shapes
+            .iter()
+            .map(|shape| {
+                let n: i64 = shape.iter().product();
+                let view = flat.narrow(0, offset, n).view(shape.as_slice());
+                offset += n;
+                view
+            })
+            .collect()
+    }
+
+    /// Seed `k`'s single-run buffer (a copy).
+    fn seed(&self, flat: &Tensor, k: usize) -> Tensor {
+        let g = self.group;
+        let parts: Vec<Tensor> = self
+            .views(flat)
+            .iter()
+            .map(|v| v.narrow(0, g * k as i64, g).reshape([-1]))
+            .collect();
+        Tensor::cat(&parts, 0)
+    }
+
+    /// Overwrites seed `k`'s slices from its single-run buffer.
+    fn set_seed(&self, flat: &Tensor, k: usize, single: &Tensor) -> Result<(), String> {
+        let g = self.group;
+        let views = self.views(flat);
+        let expected: i64 =
+            views.iter().map(|v| v.numel() as i64).sum::<i64>() / (self.shapes[0][0] / g);
+        if single.size() != [expected] {
+            return Err(format!(
+                "expected [{expected}] values, found {:?}",
+                single.size()
+            ));
+        }
+        let mut offset = 0;
+        tch::no_grad(|| {
+            for v in &views {
+                let mut slice = v.narrow(0, g * k as i64, g);
+                let n = slice.numel() as i64;
+                slice.copy_(&single.narrow(0, offset, n).view(slice.size().as_slice()));
+                offset += n;
+            }
+        });
+        Ok(())
+    }
+}
+
+/// One stacked network with its optimiser.
+struct Stacked {
+    params: Params,
+    layout: Layout,
+    adam: Adam,
+}
+
+impl Stacked {
+    /// Stacks per-seed leaves: `leaf(k, i)` is seed k's leaf i, stacked along a new first axis
+    /// (`group` = 0: actor leaves `[out, in]`, `[out]` become `[K, out, in]`, `[K, 1, out]`) or
+    /// concatenated along the existing one (critic leaves `[2, ...]` become `[2K, ...]`).
+    fn new(per_seed: &[&Params], concat: bool, lr: f64) -> Self {
+        let leaves = per_seed[0].leaves().len();
+        let mut shapes = Vec::with_capacity(leaves);
+        let mut flat = Vec::with_capacity(leaves);
+        for i in 0..leaves {
+            let parts: Vec<Tensor> = per_seed
+                .iter()
+                .map(|p| {
+                    let leaf = p.leaves()[i].detach();
+                    match (concat, leaf.dim()) {
+                        (true, _) => leaf,
+                        (false, 1) => leaf.view([1, 1, -1]),
+                        (false, _) => leaf.unsqueeze(0),
+                    }
+                })
+                .collect();
+            let stacked = Tensor::cat(&parts, 0);
+            shapes.push(stacked.size());
+            flat.push(stacked.reshape([-1]));
+        }
+        let params = Params::from_flat(Tensor::cat(&flat, 0), shapes.clone());
+        let adam = Adam::new(&params, lr);
+        let group = if concat {
+            per_seed[0].leaves()[0].size()[0]
+        } else {
+            1
+        };
+        Self {
+            params,
+            layout: Layout { shapes, group },
+            adam,
+        }
+    }
+}
+
+/// `[K, B, in]` through the stacked actors, each layer `x W_k^T + b_k` as the single run's
+/// `linear`, ReLU between layers.
+fn actor_forward(actor: &Params, x: &Tensor) -> Tensor {
+    let leaves = actor.leaves();
+    let layers = leaves.len() / 2;
+    let mut h = x.shallow_clone();
+    for i in 0..layers {
+        h = leaves[2 * i + 1].baddbmm(&h, &leaves[2 * i].transpose(1, 2), 1, 1);
+        if i + 1 < layers {
+            h = h.relu();
+        }
+    }
+    h
+}
+
+/// `[2K, B, in]` through the stacked critics (nn's `StackedMlp::forward`).
+fn critic_forward(critics: &Params, x: &Tensor) -> Tensor {
+    let leaves = critics.leaves();
+    let layers = leaves.len() / 2;
+    let mut h = x.shallow_clone();
+    for i in 0..layers {
+        h = leaves[2 * i + 1].baddbmm(&h, &leaves[2 * i], 1, 1);
+        if i + 1 < layers {
+            h = h.relu();
+        }
+    }
+    h
+}
+
+/// `[K, B, F]` to `[2K, B, F]`: each seed's rows for both of its critics.
+fn twice(x: &Tensor) -> Tensor {
+    let s = x.size();
+    x.unsqueeze(1)
+        .expand([s[0], 2, s[1], s[2]], false)
+        .reshape([2 * s[0], s[1], s[2]])
+}
+
+/// min(Q1, Q2) per seed: `[2K, B, 1]` to `[K, B, 1]`.
+fn min_pair(q: &Tensor) -> Tensor {
+    let s = q.size();
+    q.view([s[0] / 2, 2, s[1], s[2]]).min_dim(1, false).0
+}
+
+/// One seed: its run, task, data, streams and bookkeeping (what `train::Session` and `Trainer`
+/// hold for a single run, minus the networks).
+struct Seat {
+    config: Config,
+    run: RunDir,
+    task: Task,
+    eval_task: Task,
+    action_map: ActionMap,
+    replay: ReplayBuffer,
+    sampler: Sampler,
+    rng: Rng,
+    select_rng: bex_core::Rng,
+    model_rng: Rng,
+    temperature: Temperature,
+    obs: Option<Vec<f32>>,
+    episode_return: f64,
+    step: u64,
+    episodes: u64,
+    window: Window,
+    /// Opened once the checkpoint (if any) says how much of the file to keep.
+    metrics: Option<MetricsWriter>,
+    evaluations: u64,
+    next_checkpoint: u64,
+    last_eval: Option<f64>,
+    window_start: (Instant, u64),
+}
+
+/// K seeds of one config, trained together.
+struct Multi {
+    seats: Vec<Seat>,
+    actor: Stacked,
+    critic: Stacked,
+    critic_target: Stacked,
+    /// A single-run actor the evaluation and export copy one seed's weights into.
+    scratch_actor: Actor,
+    action_dim: usize,
+    log_std: (f64, f64),
+    gamma: f64,
+    tau: f64,
+    device: Device,
+    /// `[K, B, width]`: seed k's minibatch rows in slice k.
+    rows: Tensor,
+    progress: Progress,
+}
+
+/// Trains the runs in `runs` (one per seed, configs equal but for the seed; fresh or resumed from
+/// checkpoints at one step) together to their `steps`.
+pub fn train_seeds(runs: Vec<RunDir>, options: &Options) -> Result<Vec<Outcome>, TrainError> {
+    let done: Vec<bool> = runs.iter().map(RunDir::is_done).collect();
+    if done.iter().all(|&d| d) {
+        return Ok(vec![Outcome::AlreadyDone; runs.len()]);
+    }
+    if done.iter().any(|&d| d) {
+        let which: Vec<String> = runs
+            .iter()
+            .zip(&done)
+            .map(|(r, d)| {
+                format!(
+                    "{}: {}",
+                    r.path().display(),
+                    if *d { "done" } else { "not" }
+                )
+            })
+            .collect();
+        return Err(multi(MultiError::PartlyDone(which.join(", "))));
+    }
+    let mut m = Multi::open(runs, options)?;
+    let steps = m.seats[0].config.steps;
+    let started_at = m.seats[0].step;
+    while m.seats[0].step < steps {
+        if options
+            .stop_after
+            .is_some_and(|n| m.seats[0].step - started_at >= n)
+        {
+            return Ok(m
+                .seats
+                .iter()
+                .map(|s| Outcome::Stopped { step: s.step })
+                .collect());
+        }
+        // A stop request (see `stop`) ends the invocation once every seed sits at an episode end,
+        // each with a checkpoint there (as a single run does).
+        if crate::stop::requested() && m.seats.iter().all(|s| s.obs.is_none()) {
+            if m.seats[0].step > started_at {
+                for k in 0..m.seats.len() {
+                    m.save_checkpoint(k)?;
+                }
+            }
+            return Ok(m
+                .seats
+                .iter()
+                .map(|s| Outcome::Stopped { step: s.step })
+                .collect());
+        }
+        m.step()?;
+        for k in 0..m.seats.len() {
+            m.evaluate_if_due(k)?;
+            m.checkpoint_if_due(k)?;
+        }
+    }
+    m.finish()
+}
+
+fn multi(e: MultiError) -> TrainError {
+    TrainError::Multi(e)
+}
+
+impl Multi {
+    fn open(runs: Vec<RunDir>, options: &Options) -> Result<Self, TrainError> {
+        if runs.is_empty() {
+            return Err(multi(MultiError::NoSeeds));
+        }
+        let device = options.device;
+        let configs = runs
+            .iter()
+            .map(RunDir::config)
+            .collect::<Result<Vec<_>, _>>()?;
+        let first = &configs[0];
+        if first.algo != Algo::Sac {
+            return Err(multi(MultiError::Algo(first.algo)));
+        }
+        for c in &configs[1..] {
+            let differences: Vec<String> = c
+                .differences(&Config {
+                    seed: c.seed,
+                    ..first.clone()
+                })
+                .into_iter()
+                .collect();
+            if !differences.is_empty() {
+                return Err(multi(MultiError::Configs(differences.join("; "))));
+            }
+        }
+        // Each seed's networks exactly as its single run initialises them, then stacked.
+        let mut agents = Vec::with_capacity(runs.len());
+        let mut seats = Vec::with_capacity(runs.len());
+        for (run, config) in runs.into_iter().zip(configs) {
+            let task = tasks::make(&config.task)?;
+            let info = task.info().clone();
+            let agent = Sac::new(
+                info.obs_dim,
+                info.action_dim,
+                &config,
+                &mut nn::rng(config.seed, stream::INIT),
+                device,
+            );
+            let capacity = config.buffer_size.min(config.steps as usize);
+            let replay = ReplayBuffer::new(capacity, info.obs_dim, info.action_dim, device);
+            let sampler = Sampler::new(&replay, config.batch_size);
+            seats.push(Seat {
+                eval_task: tasks::make(&config.task)?,
+                action_map: ActionMap::new(&info),
+                replay,
+                sampler,
+                rng: nn::rng(config.seed, stream::TRAIN),
+                select_rng: bex_core::Rng::new(config.seed ^ stream::SELECT),
+                model_rng: nn::rng(config.seed, stream::MODEL),
+                temperature: agent.temperature.clone(),
+                obs: None,
+                episode_return: 0.0,
+                step: 0,
+                episodes: 0,
+                window: Window::default(),
+                metrics: None,
+                evaluations: 0,
+                next_checkpoint: config.checkpoint_every,
+                last_eval: None,
+                window_start: (Instant::now(), 0),
+                task,
+                run,
+                config,
+            });
+            agents.push(agent);
+        }
+        let lr = seats[0].config.learning_rate;
+        let actors: Vec<&Params> = agents.iter().map(|a| &a.actor.net.params).collect();
+        let actor = Stacked::new(&actors, false, lr);
+        let critics: Vec<&Params> = agents.iter().map(|a| &a.critics.online.params).collect();
+        let critic = Stacked::new(&critics, true, lr);
+        let targets: Vec<&Params> = agents.iter().map(|a| &a.critics.target.params).collect();
+        let critic_target = Stacked::new(&targets, true, 0.0);
+        critic_target.params.set_trainable(false);
+        let first = &seats[0].config;
+        let action_dim = agents[0].actor.action_dim();
+        let width = 2 * agents[0].actor.obs_dim() + action_dim + 2;
+        let k = seats.len() as i64;
+        let rows = Tensor::zeros(
+            [k, first.batch_size as i64, width as i64],
+            (Kind::Float, device),
+        );
+        let scratch_actor = agents.pop().expect("at least one seed").actor;
+        let mut m = Self {
+            actor,
+            critic,
+            critic_target,
+            scratch_actor,
+            action_dim,
+            log_std: (first.log_std_min, first.log_std_max),
+            gamma: first.gamma,
+            tau: first.tau,
+            device,
+            rows,
+            progress: options.progress,
+            seats,
+        };
+        let kept = m.restore_all(device)?;
+        for (seat, keep) in m.seats.iter_mut().zip(kept) {
+            seat.metrics = Some(
+                MetricsWriter::open(&seat.run.metrics_path(), keep)
+                    .map_err(|e| metrics_error(&seat.run, e))?,
+            );
+        }
+        Ok(m)
+    }
+
+    /// Restores every seed from its latest checkpoint (all at one step), if any has one; returns
+    /// how much of each metrics file the checkpoints had seen.
+    fn restore_all(&mut self, device: Device) -> Result<Vec<Option<u64>>, TrainError> {
+        let latest = self
+            .seats
+            .iter()
+            .map(|s| s.run.latest_checkpoint())
+            .collect::<Result<Vec<_>, _>>()?;
+        if latest.iter().all(Option::is_none) {
+            return Ok(vec![None; self.seats.len()]);
+        }
+        let mut steps = Vec::new();
+        let mut adam_steps = Vec::new();
+        let mut kept = Vec::new();
+        for (k, path) in latest.iter().enumerate() {
+            let Some(path) = path else {
+                steps.push(None);
+                kept.push(None);
+                continue;
+            };
+            let file = CheckpointFile::read(path, device)?;
+            let state = CheckpointState::decode(&file)?;
+            steps.push(Some(state.step));
+            kept.push(Some(state.metrics_bytes));
+            adam_steps.push(state.adam_steps);
+            self.restore(k, &file, &state)?;
+        }
+        if steps.windows(2).any(|w| w[0] != w[1]) || adam_steps.windows(2).any(|w| w[0] != w[1]) {
+            let listed: Vec<String> = self
+                .seats
+                .iter()
+                .zip(&steps)
+                .map(|(s, step)| match step {
+                    Some(step) => format!("{}: {step}", s.run.path().display()),
+                    None => format!("{}: none", s.run.path().display()),
+                })
+                .collect();
+            return Err(multi(MultiError::Misaligned(listed.join(", "))));
+        }
+        // One optimiser step count for all seeds: aligned seeds have equal counts.
+        let (a, c) = adam_steps[0];
+        self.actor.adam.set_steps(a);
+        self.critic.adam.set_steps(c);
+        Ok(kept)
+    }
+
+    /// Seed `k` from a checkpoint a single run (or this trainer) wrote.
+    fn restore(
+        &mut self,
+        k: usize,
+        file: &CheckpointFile,
+        state: &CheckpointState,
+    ) -> Result<(), TrainError> {
+        let corrupt = |e: String| file.corrupt(e);
+        let put = |stack: &Stacked, flat: &Tensor, name: &str| -> Result<(), TrainError> {
+            stack
+                .layout
+                .set_seed(flat, k, &file.need(name)?)
+                .map_err(|e| corrupt(format!("`{name}`: {e}")))?;
+            Ok(())
+        };
+        let (am, av, _) = self.actor.adam.state();
+        let (cm, cv, _) = self.critic.adam.state();
+        put(&self.actor, self.actor.params.flat(), "actor")?;
+        put(&self.critic, self.critic.params.flat(), "critic")?;
+        put(
+            &self.critic_target,
+            self.critic_target.params.flat(),
+            "critic_target",
+        )?;
+        put(&self.actor, &am, "actor_adam_m")?;
+        put(&self.actor, &av, "actor_adam_v")?;
+        put(&self.critic, &cm, "critic_adam_m")?;
+        put(&self.critic, &cv, "critic_adam_v")?;
+        let seat = &mut self.seats[k];
+        seat.temperature = state.temperature.clone();
+        seat.replay
+            .restore(&file.need("replay")?, state.replay_cursor)
+            .map_err(|e| corrupt(e.to_string()))?;
+        seat.rng = state.rng.clone();
+        seat.select_rng = bex_core::Rng::from_state(state.select_rng).ok_or_else(|| {
+            corrupt("select_rng: the all-zero state is not a generator state".into())
+        })?;
+        seat.model_rng = state.model_rng.clone();
+        seat.step = state.step;
+        seat.episodes = state.episodes;
+        seat.window = state.window.clone();
+        seat.obs = None;
+        seat.episode_return = 0.0;
+        seat.evaluations = state.evaluations;
+        seat.next_checkpoint = state.next_checkpoint;
+        seat.window_start = (Instant::now(), state.step);
+        Ok(())
+    }
+
+    /// One environment step of every seed, then (past learning_starts) G stacked gradient steps.
+    fn step(&mut self) -> Result<(), TrainError> {
+        let mut ends = Vec::with_capacity(self.seats.len());
+        for k in 0..self.seats.len() {
+            let obs = match self.seats[k].obs.take() {
+                Some(obs) => obs,
+                None => {
+                    let seat = &mut self.seats[k];
+                    f32s(&seat.task.reset(Some(seat.rng.next_u64())))
+                }
+            };
+            let action: Vec<f32> = if self.seats[k].step < self.seats[k].config.learning_starts {
+                let seat = &mut self.seats[k];
+                (0..self.action_dim)
+                    .map(|_| seat.rng.random_range(-1.0f32..1.0))
+                    .collect()
+            } else {
+                self.act(k, &obs)
+            };
+            let seat = &mut self.seats[k];
+            let step = seat.task.step(&seat.action_map.to_env(&action))?;
+            let next_obs = f32s(&step.obs);
+            seat.replay.push(
+                &obs,
+                &action,
+                step.reward as f32,
+                step.terminated,
+                &next_obs,
+            );
+            seat.step += 1;
+            seat.episode_return += step.reward;
+            ends.push((step.terminated || step.truncated, next_obs));
+        }
+        let (step, config) = (self.seats[0].step, &self.seats[0].config);
+        if step > config.learning_starts {
+            for _ in 0..config.updates_per_step {
+                let losses = self.update();
+                for (seat, losses) in self.seats.iter_mut().zip(&losses) {
+                    if !losses.critic.is_finite() || !losses.actor.is_finite() {
+                        return Err(TrainError::Diverged {
+                            what: "loss",
+                            step: seat.step,
+                        });
+                    }
+                    seat.window.add_update(losses);
+                }
+            }
+        }
+        for (seat, (ended, next_obs)) in self.seats.iter_mut().zip(ends) {
+            if ended {
+                seat.episodes += 1;
+                seat.window.add_episode(seat.episode_return);
+                seat.episode_return = 0.0;
+            } else {
+                seat.obs = Some(next_obs);
+            }
+        }
+        Ok(())
+    }
+
+    /// Seed `k`'s training action for `obs`, with its single run's kernels (`linear` per layer).
+    fn act(&mut self, k: usize, obs: &[f32]) -> Vec<f32> {
+        let seat = &mut self.seats[k];
+        let eps = nn::normal(&mut seat.rng, 1, self.action_dim, self.device);
+        let action = tch::no_grad(|| {
+            let leaves = self.actor.params.leaves();
+            let layers = leaves.len() / 2;
+            let k = k as i64;
+            let mut h = Tensor::from_slice(obs).view([1, -1]).to_device(self.device);
+            for i in 0..layers {
+                h = h.linear(
+                    &leaves[2 * i].get(k),
+                    Some(&leaves[2 * i + 1].get(k).view([-1])),
+                );
+                if i + 1 < layers {
+                    h = h.relu();
+                }
+            }
+            let (mu, log_std) = self.gaussian(&h);
+            sac::squash(&mu, &log_std, &eps).0
+        });
+        nn::to_vec(&action)
+    }
+
+    /// (mu, clamped log sigma) from the actor's output.
+    fn gaussian(&self, out: &Tensor) -> (Tensor, Tensor) {
+        let a = self.action_dim as i64;
+        let mu = out.narrow(-1, 0, a);
+        let log_std = out.narrow(-1, a, a).clamp(self.log_std.0, self.log_std.1);
+        (mu, log_std)
+    }
+
+    /// One gradient step of every seed, in `Sac::update_with_target`'s order, each seed's losses
+    /// on its own slices.
+    fn update(&mut self) -> Vec<Losses> {
+        let kk = self.seats.len();
+        let (b, a) = (self.seats[0].config.batch_size, self.action_dim);
+        // Each seed's draws in its single run's order: minibatch, noise at s, noise at s'.
+        let mut eps_pi = vec![0f32; kk * b * a];
+        let mut eps_next = vec![0f32; kk * b * a];
+        for (k, seat) in self.seats.iter_mut().enumerate() {
+            seat.sampler
+                .sample_into(&seat.replay, &mut seat.rng, &self.rows.get(k as i64));
+            nn::fill_normal(&mut seat.rng, &mut eps_pi[k * b * a..][..b * a]);
+            nn::fill_normal(&mut seat.rng, &mut eps_next[k * b * a..][..b * a]);
+        }
+        let shape = [kk as i64, b as i64, a as i64];
+        let eps_pi = Tensor::from_slice(&eps_pi)
+            .view(shape)
+            .to_device(self.device);
+        let eps_next = Tensor::from_slice(&eps_next)
+            .view(shape)
+            .to_device(self.device);
+        let batch = self.seats[0].replay.split(&self.rows);
+
+        // 1. Fresh actions at s.
+        let (mu, log_std) = self.gaussian(&actor_forward(&self.actor.params, &batch.obs));
+        let (pi_action, pi_log_prob) = sac::squash(&mu, &log_std, &eps_pi);
+
+        // 2. Temperatures, each on its own seed's log-probabilities.
+        let mut alphas = Vec::with_capacity(kk);
+        let mut alpha_losses = Vec::with_capacity(kk);
+        for (k, seat) in self.seats.iter_mut().enumerate() {
+            alphas.push(seat.temperature.alpha());
+            let mean = pi_log_prob
+                .get(k as i64)
+                .detach()
+                .mean(Kind::Float)
+                .double_value(&[]);
+            alpha_losses.push(seat.temperature.update(mean));
+        }
+
+        // 3. Critics on the one-step soft target.
+        let targets: Vec<Tensor> = tch::no_grad(|| {
+            let (mu, log_std) = self.gaussian(&actor_forward(&self.actor.params, &batch.next_obs));
+            let (next_action, next_log_prob) = sac::squash(&mu, &log_std, &eps_next);
+            let next_min_q = min_pair(&critic_forward(
+                &self.critic_target.params,
+                &twice(&Tensor::cat(&[&batch.next_obs, &next_action], -1)),
+            ));
+            (0..kk as i64)
+                .map(|k| {
+                    sac::soft_target(
+                        &batch.rewards.get(k),
+                        &batch.terminated.get(k),
+                        &next_min_q.get(k),
+                        &next_log_prob.get(k),
+                        alphas[k as usize],
+                        self.gamma,
+                    )
+                })
+                .collect()
+        });
+        let q = critic_forward(&self.critic.params, &twice(&batch.obs_actions));
+        let critic_losses: Vec<Tensor> = targets
+            .iter()
+            .enumerate()
+            .map(|(k, target)| {
+                (q.narrow(0, 2 * k as i64, 2) - target.unsqueeze(0))
+                    .square()
+                    .mean(Kind::Float)
+            })
+            .collect();
+        let total = sum(&critic_losses);
+        self.critic.params.gradient(&total);
+        self.critic.adam.step(&mut self.critic.params);
+
+        // 4. Actors through frozen critics.
+        self.critic.params.set_trainable(false);
+        let min_q_pi = min_pair(&critic_forward(
+            &self.critic.params,
+            &twice(&Tensor::cat(&[&batch.obs, &pi_action], -1)),
+        ));
+        let actor_losses: Vec<Tensor> = (0..kk)
+            .map(|k| {
+                (pi_log_prob.get(k as i64) * alphas[k] - min_q_pi.get(k as i64)).mean(Kind::Float)
+            })
+            .collect();
+        let total = sum(&actor_losses);
+        self.actor.params.gradient(&total);
+        self.actor.adam.step(&mut self.actor.params);
+        self.critic.params.set_trainable(true);
+
+        // 5. Target critics follow slowly.
+        self.critic_target
+            .params
+            .polyak_towards(&self.critic.params, self.tau);
+
+        (0..kk)
+            .map(|k| Losses {
+                critic: critic_losses[k].double_value(&[]),
+                actor: actor_losses[k].double_value(&[]),
+                alpha: alphas[k],
+                alpha_loss: alpha_losses[k],
+            })
+            .collect()
+    }
+
+    /// Seed `k`'s actor as a single-run `Actor` (in the scratch actor).
+    fn seed_actor(&mut self, k: usize) -> &Actor {
+        let flat = self.actor.layout.seed(self.actor.params.flat(), k);
+        self.scratch_actor
+            .net
+            .params
+            .load(&flat)
+            .expect("a seed's slices have the single actor's length");
+        &self.scratch_actor
+    }
+
+    /// `train::Session::evaluate_if_due` for seed `k`.
+    fn evaluate_if_due(&mut self, k: usize) -> Result<(), TrainError> {
+        let (step, every) = (self.seats[k].step, self.seats[k].config.eval_every);
+        if !step.is_multiple_of(every) {
+            return Ok(());
+        }
+        let (since, from_step) = self.seats[k].window_start;
+        let steps_per_s = (step - from_step) as f64 / since.elapsed().as_secs_f64();
+        let (seed, evaluations) = (self.seats[k].config.seed, self.seats[k].evaluations);
+        let episodes = self.seats[k].config.eval_episodes;
+        let mut eval_task = tasks::make(&self.seats[k].config.task)?;
+        std::mem::swap(&mut eval_task, &mut self.seats[k].eval_task);
+        let returns = eval::evaluate(
+            self.seed_actor(k),
+            &mut eval_task,
+            episodes,
+            eval::eval_seed(seed, evaluations),
+        );
+        let seat = &mut self.seats[k];
+        seat.eval_task = eval_task;
+        let row = seat.window.take(step, &returns?, steps_per_s);
+        seat.metrics
+            .as_mut()
+            .expect("opened in Multi::open")
+            .write(&row)
+            .map_err(|e| metrics_error(&seat.run, e))?;
+        seat.evaluations += 1;
+        seat.last_eval = Some(row.eval_return_mean);
+        if self.progress != Progress::Silent {
+            eprintln!(
+                "s{seed} step {} eval {:.1} ± {:.1}  ({:.0} steps/s)",
+                row.step, row.eval_return_mean, row.eval_return_std, row.steps_per_s
+            );
+        }
+        seat.window_start = (Instant::now(), step);
+        Ok(())
+    }
+
+    /// `train::Session::checkpoint_if_due` for seed `k`.
+    fn checkpoint_if_due(&mut self, k: usize) -> Result<(), TrainError> {
+        let seat = &self.seats[k];
+        let finished = seat.step == seat.config.steps;
+        if seat.obs.is_none() && (seat.step >= seat.next_checkpoint || finished) {
+            let every = seat.config.checkpoint_every;
+            self.seats[k].next_checkpoint = (seat.step / every + 1) * every;
+            self.save_checkpoint(k)?;
+        }
+        Ok(())
+    }
+
+    /// Seed `k`'s checkpoint, in the single run's layout and tensor order.
+    fn save_checkpoint(&mut self, k: usize) -> Result<(), TrainError> {
+        let (am, av, a_steps) = self.actor.adam.state();
+        let (cm, cv, c_steps) = self.critic.adam.state();
+        let seed = |s: &Stacked, flat: &Tensor| s.layout.seed(flat, k);
+        let mut tensors: Vec<(String, Tensor)> = vec![
+            ("actor".into(), seed(&self.actor, self.actor.params.flat())),
+            (
+                "critic".into(),
+                seed(&self.critic, self.critic.params.flat()),
+            ),
+            (
+                "critic_target".into(),
+                seed(&self.critic_target, self.critic_target.params.flat()),
+            ),
+            ("actor_adam_m".into(), seed(&self.actor, &am)),
+            ("actor_adam_v".into(), seed(&self.actor, &av)),
+            ("critic_adam_m".into(), seed(&self.critic, &cm)),
+            ("critic_adam_v".into(), seed(&self.critic, &cv)),
+        ];
+        let seat = &self.seats[k];
+        let metrics_bytes = seat
+            .metrics
+            .as_ref()
+            .expect("opened in Multi::open")
+            .bytes_written()
+            .map_err(|e| metrics_error(&seat.run, e))?;
+        let state = CheckpointState {
+            step: seat.step,
+            episodes: seat.episodes,
+            evaluations: seat.evaluations,
+            next_checkpoint: seat.next_checkpoint,
+            rng: seat.rng.clone(),
+            select_rng: seat.select_rng.state(),
+            model_rng: seat.model_rng.clone(),
+            temperature: seat.temperature.clone(),
+            adam_steps: (a_steps, c_steps),
+            replay_cursor: seat.replay.cursor(),
+            window: seat.window.clone(),
+            metrics_bytes,
+        };
+        let json = serde_json::to_vec(&state).expect("checkpoint state serialises");
+        tensors.push(("replay".into(), seat.replay.rows()));
+        tensors.push(("state".into(), bytes_tensor(&json)));
+        seat.run.save_checkpoint(seat.step, &tensors)?;
+        Ok(())
+    }
+
+    /// `train::Session::finish` for every seed.
+    fn finish(mut self) -> Result<Vec<Outcome>, TrainError> {
+        let mut outcomes = Vec::with_capacity(self.seats.len());
+        for k in 0..self.seats.len() {
+            if self.seats[k].obs.is_some() {
+                self.seats[k].obs = None;
+                self.save_checkpoint(k)?;
+            }
+            let seat = &self.seats[k];
+            seat.run.mark_done()?;
+            outcomes.push(Outcome::Finished {
+                step: seat.step,
+                last_eval: seat.last_eval,
+            });
+        }
+        Ok(outcomes)
+    }
+}
+
+/// The sum of the seeds' losses (out of place: each seed's loss is read after the backward pass).
+fn sum(losses: &[Tensor]) -> Tensor {
+    losses[1..]
+        .iter()
+        .fold(losses[0].shallow_clone(), |total, l| total + l)
+}
+
+fn metrics_error(run: &RunDir, source: std::io::Error) -> TrainError {
+    TrainError::Run(RunError::Io {
+        path: run.metrics_path(),
+        source,
+    })
+}

@@ -1,0 +1,127 @@
+"""Stable-Baselines3 SAC, default hyper-parameters, for the comparisons with bex.
+
+  sb3_sac.py bench  --task T --warmup W --steps N --threads K
+      prints "sb3 <env steps/s>": env steps per second of SAC's training loop over N steps, timed
+      after W warm-up steps (learning starts at SB3's default 100), as `bex bench train` measures.
+  sb3_sac.py anchor --task T --seed S --steps N --out DIR [--eval-every 5000] [--eval-episodes 10]
+      trains SAC for N steps and writes DIR/metrics.csv (step,eval_return_mean,eval_return_std,
+      steps_per_s): every eval-every steps, the mean and population std of the returns of
+      eval-episodes deterministic episodes on a separate environment. The file is rewritten
+      atomically after each evaluation; DIR/DONE is written at the end.
+
+Run through scripts/bench-vs-sb3.sh or scripts/sb3-anchor.sh, which make the pinned venv.
+"""
+
+import argparse
+import csv
+import os
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+def bench(args):
+    torch.set_num_threads(args.threads)
+    model = SAC("MlpPolicy", gym.make(args.task), seed=0, device="cpu", verbose=0)
+    model.learn(total_timesteps=args.warmup)
+    start = time.perf_counter()
+    model.learn(total_timesteps=args.steps, reset_num_timesteps=False)
+    seconds = time.perf_counter() - start
+    print(f"sb3 {args.steps / seconds:.2f}")
+
+
+def evaluate(model, env, episodes, seed):
+    """Returns of `episodes` deterministic episodes; episode k resets with seed + k."""
+    returns = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        total, done = 0.0, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return np.asarray(returns)
+
+
+class Evaluations(BaseCallback):
+    """Every `every` steps: deterministic episodes, one metrics.csv row, the file replaced atomically."""
+
+    def __init__(self, args):
+        super().__init__()
+        self.args = args
+        self.env = gym.make(args.task)
+        self.rows = []
+        self.window = (time.perf_counter(), 0)
+
+    def _on_step(self):
+        step = self.num_timesteps
+        if step % self.args.eval_every != 0:
+            return True
+        since, from_step = self.window
+        steps_per_s = (step - from_step) / (time.perf_counter() - since)
+        # Evaluation seeds: disjoint from the training seed's resets, one range per evaluation.
+        seed = 1_000_000 * (self.args.seed + 1) + 1_000 * len(self.rows)
+        returns = evaluate(self.model, self.env, self.args.eval_episodes, seed)
+        self.rows.append((step, returns.mean(), returns.std(), steps_per_s))
+        path = os.path.join(self.args.out, "metrics.csv")
+        tmp = path + ".tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["step", "eval_return_mean", "eval_return_std", "steps_per_s"])
+            for row in self.rows:
+                w.writerow([row[0], f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.3f}"])
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        print(f"step {step} eval {returns.mean():.1f} ± {returns.std():.1f}", file=sys.stderr)
+        self.window = (time.perf_counter(), step)
+        return True
+
+
+def anchor(args):
+    if os.path.exists(os.path.join(args.out, "metrics.csv")):
+        sys.exit(f"sb3-anchor: {args.out} already holds a metrics.csv; choose another folder")
+    os.makedirs(args.out, exist_ok=True)
+    torch.set_num_threads(args.threads)
+    model = SAC("MlpPolicy", gym.make(args.task), seed=args.seed, device="cpu", verbose=0)
+    model.learn(total_timesteps=args.steps, callback=Evaluations(args))
+    open(os.path.join(args.out, "DONE"), "w").close()
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="mode", required=True)
+    b = sub.add_parser("bench")
+    b.add_argument("--task", default="HalfCheetah-v4")
+    b.add_argument("--warmup", type=int, default=500)
+    b.add_argument("--steps", type=int, default=1000)
+    b.add_argument("--threads", type=int, default=2)
+    a = sub.add_parser("anchor")
+    a.add_argument("--task", default="HalfCheetah-v4")
+    a.add_argument("--seed", type=int, required=True)
+    a.add_argument("--steps", type=int, required=True)
+    a.add_argument("--out", required=True)
+    a.add_argument("--eval-every", type=int, default=5000)
+    a.add_argument("--eval-episodes", type=int, default=10)
+    a.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    for name in ("steps", "threads", "eval_every", "eval_episodes"):
+        if getattr(args, name, 1) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be at least 1")
+    if args.mode == "bench":
+        if args.warmup < 101:
+            parser.error("--warmup must be above 100 (SB3's learning_starts) so updates are timed")
+        bench(args)
+    else:
+        anchor(args)
+
+
+if __name__ == "__main__":
+    main()
