@@ -54,7 +54,7 @@ if missing:
 base = rates["sb3-sac"]
 print(f"{task}, {steps} timed env steps, {threads} threads, {reps} interleaved repetitions")
 print(f"| {'trainer':<14} | {'min steps/s':>11} | {'median steps/s':>14} | {'median / SB3':>12} | {'min / SB3':>9} |")
-print(f"|{'-' * 16}|{'-' * 13}:|{'-' * 16}:|{'-' * 14}:|{'-' * 11}:|")
+print(f"|{'-' * 16}|{'-' * 12}:|{'-' * 15}:|{'-' * 13}:|{'-' * 10}:|")
 for n in names:
     r = rates[n]
     print(f"| {n:<14} | {min(r):>11.1f} | {statistics.median(r):>14.1f} | "
