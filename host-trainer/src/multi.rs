@@ -30,7 +30,7 @@ use crate::replay::{ReplayBuffer, Sampler};
 use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor};
 use crate::sac::{self, Actor, Losses, Sac, Temperature};
 use crate::tasks::{self, Task};
-use crate::train::{CheckpointState, Options, Outcome, Progress, TrainError, stream};
+use crate::train::{self, CheckpointState, Options, Outcome, Progress, TrainError, stream};
 
 /// Why seeds cannot train together, one sentence each.
 #[derive(Debug, thiserror::Error)]
@@ -347,7 +347,7 @@ impl Multi {
             let sampler = Sampler::new(&replay, config.batch_size);
             seats.push(Seat {
                 eval_task: tasks::make(&config.task)?,
-                action_map: ActionMap::new(&info),
+                action_map: eval::action_map(&info),
                 replay,
                 sampler,
                 rng: nn::rng(config.seed, stream::TRAIN),
@@ -402,25 +402,26 @@ impl Multi {
             seats,
         };
         let kept = m.restore_all(device)?;
-        for (seat, keep) in m.seats.iter_mut().zip(kept) {
-            seat.metrics = Some(
-                MetricsWriter::open(&seat.run.metrics_path(), keep)
-                    .map_err(|e| metrics_error(&seat.run, e))?,
-            );
+        for (seat, (keep, saved)) in m.seats.iter_mut().zip(kept) {
+            seat.metrics = Some(train::open_metrics(&seat.run, keep, saved, m.progress)?);
         }
         Ok(m)
     }
 
     /// Restores every seed from its latest checkpoint (all at one step), if any has one; returns
-    /// how much of each metrics file the checkpoints had seen.
-    fn restore_all(&mut self, device: Device) -> Result<Vec<Option<u64>>, TrainError> {
+    /// how much of each metrics file the checkpoints had seen, and the rows they carry.
+    #[allow(clippy::type_complexity)]
+    fn restore_all(
+        &mut self,
+        device: Device,
+    ) -> Result<Vec<(Option<u64>, Option<Vec<u8>>)>, TrainError> {
         let latest = self
             .seats
             .iter()
             .map(|s| s.run.latest_checkpoint())
             .collect::<Result<Vec<_>, _>>()?;
         if latest.iter().all(Option::is_none) {
-            return Ok(vec![None; self.seats.len()]);
+            return Ok(vec![(None, None); self.seats.len()]);
         }
         let mut steps = Vec::new();
         let mut adam_steps = Vec::new();
@@ -428,13 +429,14 @@ impl Multi {
         for (k, path) in latest.iter().enumerate() {
             let Some(path) = path else {
                 steps.push(None);
-                kept.push(None);
+                kept.push((None, None));
                 continue;
             };
             let file = CheckpointFile::read(path, device)?;
             let state = CheckpointState::decode(&file)?;
             steps.push(Some(state.step));
-            kept.push(Some(state.metrics_bytes));
+            let saved = train::saved_metrics_rows(&file, state.metrics_bytes)?;
+            kept.push((Some(state.metrics_bytes), saved));
             adam_steps.push(state.adam_steps);
             self.restore(k, &file, &state)?;
         }
@@ -809,6 +811,9 @@ impl Multi {
         let json = serde_json::to_vec(&state).expect("checkpoint state serialises");
         tensors.push(("replay".into(), seat.replay.rows()));
         tensors.push(("state".into(), bytes_tensor(&json)));
+        let metrics = seat.metrics.as_ref().expect("opened in Multi::open");
+        // The rows so far, as a single run's checkpoint carries them.
+        tensors.push(("metrics".into(), bytes_tensor(metrics.contents())));
         seat.run.save_checkpoint(seat.step, &tensors)?;
         Ok(())
     }

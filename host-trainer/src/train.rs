@@ -638,7 +638,10 @@ impl<'a> Session<'a> {
 
 /// The copy of `metrics.csv` a checkpoint carries (checkpoints written before it carried one
 /// have none; their runs resume only onto an intact file).
-fn saved_metrics_rows(file: &CheckpointFile, len: u64) -> Result<Option<Vec<u8>>, TrainError> {
+pub(crate) fn saved_metrics_rows(
+    file: &CheckpointFile,
+    len: u64,
+) -> Result<Option<Vec<u8>>, TrainError> {
     let Some(tensor) = file.get("metrics") else {
         return Ok(None);
     };
@@ -655,7 +658,7 @@ fn saved_metrics_rows(file: &CheckpointFile, len: u64) -> Result<Option<Vec<u8>>
 }
 
 /// `metrics.csv` opened for appending, holding exactly the rows the checkpoint had seen.
-fn open_metrics(
+pub(crate) fn open_metrics(
     run: &RunDir,
     keep_bytes: Option<u64>,
     saved: Option<Vec<u8>>,

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use bex::config::{Config, Layers};
 use bex::metrics;
 use bex::multi::train_seeds;
-use bex::run::{RunDir, load_run};
+use bex::run::{CheckpointFile, RunDir, load_run};
 use bex::train::{Options, Outcome, Progress, train};
 use tch::Device;
 
@@ -97,9 +97,40 @@ fn each_seed_of_a_multi_seed_process_equals_its_single_run_and_resumes_exactly()
         assert_eq!(curve(&whole.join(&name)), expected, "seed {seed}: metrics");
         assert_eq!(curve(&killed.join(&name)), expected, "seed {seed}: resumed");
         let a = load_run(&single, None).unwrap();
+        let last = |dir: &Path| {
+            let path = RunDir::open(dir, None)
+                .unwrap()
+                .latest_checkpoint()
+                .unwrap();
+            CheckpointFile::read(&path.unwrap(), Device::Cpu).unwrap()
+        };
+        let expected_file = last(&single);
         for multi in [whole.join(&name), killed.join(&name)] {
             let b = load_run(&multi, None).unwrap();
             assert_eq!(b.step, 1_150);
+            // Every tensor of the final checkpoint; `state` and `metrics` hold the wall-clock rate.
+            let file = last(&multi);
+            for tensor in [
+                "actor",
+                "critic",
+                "critic_target",
+                "actor_adam_m",
+                "actor_adam_v",
+                "critic_adam_m",
+                "critic_adam_v",
+                "replay",
+            ] {
+                let (x, y) = (
+                    expected_file.need(tensor).unwrap(),
+                    file.need(tensor).unwrap(),
+                );
+                assert!(
+                    x.equal(&y),
+                    "seed {seed}: `{tensor}` of {}",
+                    multi.display()
+                );
+            }
+            assert!(file.get("state").is_some() && file.get("metrics").is_some());
             assert!(
                 a.actor.net.params.flat().equal(b.actor.net.params.flat()),
                 "seed {seed}: final actor of {}",
