@@ -78,15 +78,33 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
         args.seeds.iter().all(|s| seen.insert(*s)),
         "--seeds lists a seed twice"
     );
+    if config.algo != crate::config::Algo::Sac {
+        return Err(crate::multi::MultiError::Algo(config.algo).into());
+    }
     let mut runs = Vec::with_capacity(args.seeds.len());
     for &seed in &args.seeds {
         let config = Config {
             seed,
             ..config.clone()
         };
-        let name = format!("{}-{}-s{seed}", config.task, config.algo);
-        runs.push(open_or_create(args, &args.runs_dir.join(name), &config)?);
+        let path = args
+            .runs_dir
+            .join(format!("{}-{}-s{seed}", config.task, config.algo));
+        let fresh = !(args.resume && path.exists());
+        match open_or_create(args, &path, &config) {
+            Ok(run) => runs.push((run, fresh)),
+            Err(e) => {
+                // The folders this command made for the other seeds would only block the next start.
+                for (run, fresh) in runs {
+                    if fresh {
+                        run.remove_if_unstarted()?;
+                    }
+                }
+                return Err(e);
+            }
+        }
     }
+    let runs: Vec<RunDir> = runs.into_iter().map(|(run, _)| run).collect();
     let paths: Vec<_> = runs.iter().map(|r| r.path().to_path_buf()).collect();
     let options = Options {
         device,
