@@ -755,6 +755,18 @@ mod tests {
         }
     }
 
+    /// An ensemble of `small_config()` members for the D-dimensional test system.
+    fn small_ensemble() -> Ensemble {
+        Ensemble::new(
+            D as usize,
+            A as usize,
+            &small_config(),
+            &mut nn::rng(0, 0),
+            Device::Cpu,
+        )
+        .unwrap()
+    }
+
     /// s' = s + 0.1 (K s + L a), r = c.s + e.a: a known linear system on leading shape `shape`.
     fn linear_system(obs: &Tensor, act: &Tensor) -> (Tensor, Tensor) {
         let opts = (Kind::Float, Device::Cpu);
@@ -792,14 +804,7 @@ mod tests {
     #[test]
     fn ensemble_learns_a_linear_system_and_disagrees_more_off_distribution() {
         tch::manual_seed(0);
-        let mut ensemble = Ensemble::new(
-            D as usize,
-            A as usize,
-            &small_config(),
-            &mut nn::rng(0, 0),
-            Device::Cpu,
-        )
-        .unwrap();
+        let mut ensemble = small_ensemble();
         let obs = uniform(&[512, D], -1.0, 1.0);
         let act = uniform(&[512, A], -1.0, 1.0);
         let (next, rew) = linear_system(&obs, &act);
@@ -936,14 +941,7 @@ mod tests {
 
     #[test]
     fn mismatched_shapes_are_rejected() {
-        let mut ensemble = Ensemble::new(
-            D as usize,
-            A as usize,
-            &small_config(),
-            &mut nn::rng(0, 0),
-            Device::Cpu,
-        )
-        .unwrap();
+        let mut ensemble = small_ensemble();
         let obs = uniform(&[5, 8, D], -1.0, 1.0);
         let wrong_act = uniform(&[5, 8, A + 1], -1.0, 1.0);
         let rew = uniform(&[5, 8, 1], -1.0, 1.0);
@@ -987,14 +985,7 @@ mod tests {
     #[test]
     fn step_is_the_chosen_members_prediction_in_raw_units() {
         tch::manual_seed(3);
-        let mut ensemble = Ensemble::new(
-            D as usize,
-            A as usize,
-            &small_config(),
-            &mut nn::rng(0, 0),
-            Device::Cpu,
-        )
-        .unwrap();
+        let mut ensemble = small_ensemble();
         train_on_linear_system(&mut ensemble, 20);
         let obs = uniform(&[4, D], -1.0, 1.0);
         let act = uniform(&[4, A], -1.0, 1.0);
@@ -1017,14 +1008,7 @@ mod tests {
     #[test]
     fn export_matches_the_batched_forward_pass() {
         tch::manual_seed(4);
-        let mut ensemble = Ensemble::new(
-            D as usize,
-            A as usize,
-            &small_config(),
-            &mut nn::rng(0, 0),
-            Device::Cpu,
-        )
-        .unwrap();
+        let mut ensemble = small_ensemble();
         train_on_linear_system(&mut ensemble, 20);
         let exported = ensemble.export().unwrap();
         let obs = [0.3f32, -0.2, 0.9];
