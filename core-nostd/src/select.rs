@@ -337,7 +337,7 @@ pub fn bounded(
 }
 
 /// Squared L2 distance of one candidate to the policy mean (step 5's criterion).
-fn closest_to_mean_distance(candidate: &[f32], mean: &[f32]) -> f32 {
+pub fn closest_to_mean_distance(candidate: &[f32], mean: &[f32]) -> f32 {
     candidate
         .iter()
         .zip(mean)

@@ -256,13 +256,9 @@ impl Explorer {
         );
         let others = (u.len() - 1).max(1) as f32;
         let a = self.action_dim;
+        // Step 5's own criterion, as a Euclidean distance.
         let distance = |n: usize| {
-            self.candidates[n * a..][..a]
-                .iter()
-                .zip(&self.mean)
-                .map(|(x, m)| (x - m) * (x - m))
-                .sum::<f32>()
-                .sqrt()
+            select::closest_to_mean_distance(&self.candidates[n * a..][..a], &self.mean).sqrt()
         };
         Choice {
             index,
