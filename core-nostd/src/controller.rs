@@ -204,6 +204,9 @@ pub struct Controller<
     /// [`Self::act_within`], in its clock's units (0 until measured).
     group_cost: u64,
     select_cost: u64,
+    /// The last tick's `N'` and executed candidate (see [`Self::last_selection`]).
+    scored: usize,
+    chosen: Option<usize>,
     action: [f32; ACTIONS],
 }
 
@@ -255,6 +258,23 @@ pub struct BoundedTick<'a> {
     pub action: &'a [f32],
     /// `N'`, the candidates the ensemble scored and the rule chose among (0: the policy mean).
     pub candidates: usize,
+}
+
+/// What the last bounded tick chose from ([`Controller::last_selection`]): the view a host needs
+/// to measure the int8 selection against a float reference on the same draws.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TickSelection<'a> {
+    /// The `N'` scored candidates, `N' x A` row-major, in `[-1, 1]` (before the action map).
+    pub candidates: &'a [f32],
+    /// Their uncertainties `u_n`, `N'` values.
+    pub uncertainty: &'a [f32],
+    /// `tanh(mu)`, the point the paper's rule stays close to, `A` values.
+    pub mean: &'a [f32],
+    /// `log pi(a_n | s)` (the authors' rule only; zeros otherwise), `N'` values.
+    pub log_pi: &'a [f32],
+    /// The index of the executed candidate; `None` when the tick executed the policy mean
+    /// (`N' = 0`, or a [`Mode::Mean`] tick).
+    pub chosen: Option<usize>,
 }
 
 /// Generous capacities for running on a host (firmware-sim, tests): obs 128, hidden 256,
@@ -354,6 +374,8 @@ impl<
             actor_fast,
             group_cost: 0,
             select_cost: 0,
+            scored: 0,
+            chosen: None,
             action: [0.0; ACTIONS],
         })
     }
@@ -361,6 +383,23 @@ impl<
     /// The model this controller runs.
     pub fn model(&self) -> &Model<'m> {
         &self.model
+    }
+
+    /// The candidates, uncertainties and choice of the last tick (empty, `None` after a
+    /// [`Mode::Mean`] tick or before the first).
+    pub fn last_selection(&self) -> TickSelection<'_> {
+        let a = self.model.action_dim();
+        TickSelection {
+            candidates: self
+                .candidates
+                .as_flattened()
+                .get(..self.scored * a)
+                .unwrap_or(&[]),
+            uncertainty: self.uncertainty.get(..self.scored).unwrap_or(&[]),
+            mean: self.mean_action.get(..a).unwrap_or(&[]),
+            log_pi: self.log_pi.get(..self.scored).unwrap_or(&[]),
+            chosen: self.chosen,
+        }
     }
 
     /// The PRNG (export its state for checkpoints; replace it to resume).
@@ -418,6 +457,7 @@ impl<
             return Err(Error::NoEnsemble);
         }
         let mut deadline = deadline;
+        (self.scored, self.chosen) = (0, None);
         let t0 = deadline.as_mut().map_or(0, |dl| (dl.clock)());
         self.policy(obs, deadline.is_some());
         let mut last_check = None;
@@ -431,6 +471,7 @@ impl<
                 } else {
                     last_check = Some(last);
                     let index = self.select(used)?;
+                    (self.scored, self.chosen) = (used, Some(index));
                     let mut chosen = [0.0; ACTIONS];
                     let packed = self
                         .candidates

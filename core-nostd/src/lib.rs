@@ -65,7 +65,7 @@ pub mod weights;
 pub mod export;
 
 pub use controller::{
-    BoundedTick, Capacities, Controller, Deadline, Error, HostController, Mode,
+    BoundedTick, Capacities, Controller, Deadline, Error, HostController, Mode, TickSelection,
     squashed_log_density, squashed_sample,
 };
 pub use rng::Rng;

@@ -13,8 +13,9 @@ use crate::config::{Config, SelectionArgs};
 use crate::tasks::TaskInfo;
 use crate::world_model::ExportedEnsemble;
 use bex_core::export::{
-    ActionError, BuildError, FloatActor, FloatPolicy, ModelSpec, QuantReport, build,
-    compare_actions,
+    ACTION_ERROR_TARGET, ActionError, BuildError, FloatActor, FloatPolicy, ModelSpec, QuantReport,
+    SAME_CANDIDATE_TARGET, SPEARMAN_TARGET, SelectionFidelity, build, compare_actions,
+    compare_selection,
 };
 use bex_core::weights::MAX_HIDDEN_LAYERS;
 use bex_core::{HostController, Model, Rng, SelectionParams};
@@ -27,6 +28,9 @@ pub use bex_core::export::{float_policy_path, replace_atomic, write_atomic};
 
 /// Held-out states at most (they are only measured on, so a thousand is plenty).
 pub const MAX_HELD_OUT: usize = 1024;
+/// Held-out states the bounded selection is measured on at most (each costs `N x M` float
+/// ensemble passes).
+pub const MAX_FIDELITY_STATES: usize = 256;
 /// Fewest replay states an export accepts (calibrating on fewer says nothing about the robot).
 pub const MIN_STATES: usize = 10;
 /// Seed of the shuffle that splits replay states into calibration and held-out sets.
@@ -169,6 +173,40 @@ pub struct Exported {
     pub calibration: QuantReport,
     /// Quantised vs float deterministic action on states the calibration did not see.
     pub held_out: ActionError,
+    /// Int8 vs float bounded selection on held-out states, same draws (`None`: actor only).
+    pub selection_fidelity: Option<SelectionFidelity>,
+}
+
+impl Exported {
+    /// One sentence per measured number that misses its target (the robot would act or explore
+    /// differently from the trained policy); empty when the file is as faithful as float.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut warnings = Vec::new();
+        let error = self.held_out.action_max_range_fraction;
+        if error > ACTION_ERROR_TARGET {
+            warnings.push(format!(
+                "the int8 action is up to {:.1} % of the action range from the float one on held-out states (target < {:.0} %)",
+                100.0 * error,
+                100.0 * ACTION_ERROR_TARGET
+            ));
+        }
+        if let Some(f) = &self.selection_fidelity {
+            if f.spearman_median < SPEARMAN_TARGET {
+                warnings.push(format!(
+                    "int8 uncertainty ranks the candidates unlike float: median Spearman {:.3} (target >= {SPEARMAN_TARGET})",
+                    f.spearman_median
+                ));
+            }
+            if f.same_candidate < SAME_CANDIDATE_TARGET {
+                warnings.push(format!(
+                    "int8 bounded selection executes the float rule's candidate on only {:.1} % of held-out states (target >= {:.0} %)",
+                    100.0 * f.same_candidate,
+                    100.0 * SAME_CANDIDATE_TARGET
+                ));
+            }
+        }
+        warnings
+    }
 }
 
 /// Options of one export.
@@ -307,8 +345,17 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         .capacities
         .check(&model, built.bytes.len())
         .map_err(ExportError::Capacity)?;
-    let held_out = compare_actions(&model, &parts.actor, &actions, &held_out)
-        .map_err(|e| ExportError::Capacity(format!("the host controller cannot run it: {e}")))?;
+    let cannot_run = |e| ExportError::Capacity(format!("the host controller cannot run it: {e}"));
+    let selection_fidelity = match ensemble {
+        Some(e) => {
+            let rows = (held_out.len() / d).min(MAX_FIDELITY_STATES);
+            let states = &held_out[..rows * d];
+            Some(compare_selection(&model, &parts.actor, &e.ensemble, states).map_err(cannot_run)?)
+        }
+        None => None,
+    };
+    let held_out =
+        compare_actions(&model, &parts.actor, &actions, &held_out).map_err(cannot_run)?;
     let (actor_hidden, members, ensemble_hidden) = (
         model.actor_hidden().collect(),
         model.members(),
@@ -327,6 +374,7 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         selection,
         calibration: built.report,
         held_out,
+        selection_fidelity,
         bytes: built.bytes,
         float_policy: FloatPolicy {
             task: info.id.to_string(),
@@ -481,9 +529,29 @@ impl fmt::Display for Exported {
         let h = &self.held_out;
         write!(
             f,
-            "action (env units): max |err| {:.5}, rms {:.5}, over {} held-out states",
-            h.action_max_abs_error, h.action_rms_error, h.samples
-        )
+            "action (env units): max |err| {:.5} ({:.2} % of the range), rms {:.5}, over {} held-out states",
+            h.action_max_abs_error,
+            100.0 * h.action_max_range_fraction,
+            h.action_rms_error,
+            h.samples
+        )?;
+        if let Some(s) = &self.selection_fidelity {
+            write!(
+                f,
+                "\nbounded selection, int8 vs float on the same draws, {} held-out states x {} candidates:\
+                 \n  ensemble u on the same candidates: Spearman median {:.3} (10th percentile {:.3}); \
+                 same candidate with the float ensemble {:.1} %\
+                 \n  whole tick (float actor, ensemble and rule): same candidate {:.1} %, Spearman median {:.3}",
+                s.states,
+                s.candidates,
+                s.spearman_median,
+                s.spearman_p10,
+                100.0 * s.same_candidate_ensemble,
+                100.0 * s.same_candidate,
+                s.spearman_pipeline_median,
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -550,6 +618,30 @@ mod tests {
             "{}",
             exported.held_out.action_max_abs_error
         );
+        // An int8 copy of its own random networks selects as float does, and says nothing.
+        let fidelity = exported.selection_fidelity.unwrap();
+        assert_eq!((fidelity.states, fidelity.candidates), (40, 16));
+        assert!(fidelity.meets_targets(), "{fidelity:?}");
+        assert_eq!(exported.warnings(), Vec::<String>::new());
+        let shown = exported.to_string();
+        assert!(shown.contains("same candidate"), "{shown}");
+    }
+
+    #[test]
+    fn a_file_less_faithful_than_float_is_named_in_warnings() {
+        let mut exported = export(&parts(60), &ExportOptions::default()).unwrap();
+        exported.held_out.action_max_range_fraction = 0.075;
+        if let Some(f) = exported.selection_fidelity.as_mut() {
+            (f.spearman_median, f.same_candidate) = (0.5, 0.6);
+        }
+        let warnings = exported.warnings().join("\n");
+        for expected in [
+            "7.5 % of the action range",
+            "median Spearman 0.500",
+            "only 60.0 %",
+        ] {
+            assert!(warnings.contains(expected), "{warnings}");
+        }
     }
 
     #[test]
@@ -573,6 +665,7 @@ mod tests {
         };
         let exported = export(&parts(50), &options).unwrap();
         assert_eq!(Model::from_bytes(&exported.bytes).unwrap().members(), 0);
+        assert_eq!(exported.selection_fidelity, None);
         assert!(
             exported.bytes.len()
                 < export(&parts(50), &ExportOptions::default())

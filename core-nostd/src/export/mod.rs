@@ -1,6 +1,6 @@
 //! The host side of the weights file (feature `std`): float networks, the quantizer and the writer,
 //! and what the exporter and firmware-sim share (the action map, the float policy file, the
-//! quantised-vs-float comparison, the atomic file write, the bounded file read).
+//! quantised-vs-float comparisons of actions and of bounded selection, the atomic file write, the bounded file read).
 //!
 //! Owns the one writer of the format [`crate::weights`] reads: [`build`] calibrates activation
 //! scales on observations from the replay buffer, quantises the actor and the ensemble (int8
@@ -13,6 +13,7 @@ mod action;
 mod atomic;
 mod bounded;
 mod compare;
+mod fidelity;
 mod float;
 mod policy;
 mod quantize;
@@ -21,7 +22,10 @@ mod random;
 pub use action::ActionMap;
 pub use atomic::{replace_atomic, write_atomic};
 pub use bounded::read_bounded;
-pub use compare::{ActionError, compare_actions};
+pub use compare::{ACTION_ERROR_TARGET, ActionError, compare_actions};
+pub use fidelity::{
+    SAME_CANDIDATE_TARGET, SPEARMAN_TARGET, SelectionFidelity, compare_selection, spearman_rho,
+};
 pub use float::{FloatActor, FloatEnsemble, FloatLayer, FloatMlp};
 pub use policy::{FLOAT_FORMAT_VERSION, FLOAT_MAGIC, FloatPolicy, float_policy_path};
 pub use quantize::{LayerError, QuantReport};

@@ -1,13 +1,24 @@
 //! Post-training quantisation of the float networks into the weights format, and its report.
 //!
-//! Scheme (TFLite int8): weights symmetric per output row (`s_w = max|row| / 127`); activations
-//! int8 with a per-layer scale and zero point calibrated on the calibration set (post-ReLU
-//! `[0, max]` onto `[-128, 127]`); biases int32 in units of `s_in s_w` with the input zero point
-//! folded in; requantisation multiplier `s_in s_w / s_out` as Q31 plus shift. Inputs are signed
-//! with zero point 0: the actor's raw observation through a per-dimension affine onto
-//! `[-1, 1]` over the calibration range widened by [`INPUT_HEADROOM`] (folded into the first
-//! layer's weights and bias, so the float network is unchanged); the ensemble's z-scored state and
-//! action with one scale covering both. Output layers are dequantised straight from int32.
+//! Scheme (TFLite int8, with per-channel activation scales): weights symmetric per output row
+//! (`s_w = max|row| / 127`); every post-ReLU activation int8 with zero point -128 and a scale of
+//! its own *per channel*, calibrated on the calibration set (`[0, max_j]` onto `[-128, 127]`);
+//! biases int32 in units of `s_w` with the input zero point folded in; requantisation multiplier
+//! `s_w / s_out[row]` as Q31 plus shift. A channel's scale is folded into the next layer's weight
+//! column (`W'[i][j] = W[i][j] s_j`), so every layer's int8 input has unit scale and the format
+//! needs nothing new: per-row multipliers are what carry the per-channel output scales.
+//!
+//! Why per channel: with one scale per layer, the largest activation of any unit over the
+//! calibration set sets the step for all of them (a trained 256-256 actor's second layer peaks
+//! near 10 while most units stay under 2), and the rounding of 256 coarse activations adds up in
+//! the head: the deterministic action of trained policies was off by 7-10 % of the action range.
+//!
+//! Inputs are signed with zero point 0, per dimension: the actor's raw observation through an
+//! affine onto `[-1, 1]` over the calibration range widened by [`INPUT_HEADROOM`]; the ensemble's
+//! z-scored state dimensions over `[-h_k, h_k]` (`h_k` the largest calibration |z| widened the
+//! same way, at least 1) and its actions over their exact range `[-1, 1]`. Each dimension's
+//! affine is folded into the first layer's weights (and, for the actor's offset, its bias), so
+//! the float networks are unchanged. Output layers are dequantised straight from int32.
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::{BuildError, Built, ModelSpec};
@@ -164,12 +175,11 @@ fn quantise_rows(weights: &[f64], in_dim: usize) -> (Vec<u8>, Vec<f64>) {
     (q, scales)
 }
 
-/// `round(b / (s_in s_w)) - zp_in * sum(w_q)` per row, checked to fit an i32.
+/// `round(b / s_w) - zp_in * sum(w_q)` per row (unit input scale), checked to fit an i32.
 fn quantise_bias(
     bias: &[f64],
     wq: &[u8],
     in_dim: usize,
-    s_in: f64,
     row_scales: &[f64],
     zp_in: i8,
     what: &'static str,
@@ -179,7 +189,7 @@ fn quantise_bias(
         .zip(row_scales)
         .map(|((b, row), s_w)| {
             let sum: i64 = row.iter().map(|&w| i64::from(w as i8)).sum();
-            let q = (b / (s_in * s_w)).round() - (i64::from(zp_in) * sum) as f64;
+            let q = (b / s_w).round() - (i64::from(zp_in) * sum) as f64;
             if q.abs() < f64::from(i32::MAX) {
                 Ok(q as i32)
             } else {
@@ -198,7 +208,7 @@ struct LayerBytes {
     bias: Vec<u8>,
     multiplier: Vec<u8>,
     shift: Vec<u8>,
-    /// Head layers: `s_in s_w` per row.
+    /// Head layers: `s_w` per row.
     scale: Vec<u8>,
 }
 
@@ -211,21 +221,21 @@ impl LayerBytes {
         }
     }
 
-    /// Appends one member's hidden layer (`w`, `b` as f64) requantised from `s_in` to `s_out`.
+    /// Appends one member's hidden layer (`w`, `b` as f64, its input scales already folded into
+    /// `w`'s columns) requantised to the per-row output scales `s_out`.
     fn push_hidden(
         &mut self,
         w: &[f64],
         b: &[f64],
-        s_in: f64,
         zp_in: i8,
-        s_out: f64,
+        s_out: &[f64],
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
         let (wq, scales) = quantise_rows(w, in_dim);
-        let bias = quantise_bias(b, &wq, in_dim, s_in, &scales, zp_in, what)?;
-        for s_w in &scales {
-            let (m, shift) = quantize_multiplier(s_in * s_w / s_out, what)?;
+        let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
+        for (s_w, s_out) in scales.iter().zip(s_out) {
+            let (m, shift) = quantize_multiplier(s_w / s_out, what)?;
             self.multiplier.extend(m.to_le_bytes());
             self.shift.push(shift as u8);
         }
@@ -234,20 +244,20 @@ impl LayerBytes {
         Ok(())
     }
 
-    /// Appends one member's output layer, dequantised by `s_in s_w` per row.
+    /// Appends one member's output layer (input scales folded into `w`), dequantised by `s_w`
+    /// per row.
     fn push_head(
         &mut self,
         w: &[f64],
         b: &[f64],
-        s_in: f64,
         zp_in: i8,
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
         let (wq, scales) = quantise_rows(w, in_dim);
-        let bias = quantise_bias(b, &wq, in_dim, s_in, &scales, zp_in, what)?;
+        let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         self.scale
-            .extend(f32_bytes(scales.iter().map(|s_w| (s_in * s_w) as f32)));
+            .extend(f32_bytes(scales.iter().map(|&s_w| s_w as f32)));
         self.weights.extend(wq);
         self.bias.extend(i32_bytes(bias));
         Ok(())
@@ -276,14 +286,39 @@ impl LayerBytes {
     }
 }
 
-fn widen(layer: &FloatLayer) -> (Vec<f64>, Vec<f64>) {
-    (
-        layer.weights.iter().map(|&w| f64::from(w)).collect(),
-        layer.bias.iter().map(|&b| f64::from(b)).collect(),
-    )
+/// `layer`'s weights and bias in f64, each weight column `j` multiplied by `input_scales[j]`
+/// (the real value of one step of input `j`), so the layer takes unit-scale int8 inputs.
+fn folded(layer: &FloatLayer, input_scales: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let weights = layer
+        .weights
+        .chunks_exact(layer.in_dim)
+        .flat_map(|row| row.iter().zip(input_scales).map(|(&w, s)| f64::from(w) * s))
+        .collect();
+    (weights, layer.bias.iter().map(|&b| f64::from(b)).collect())
 }
 
-/// Scale of a post-ReLU activation whose calibrated maximum is `max`.
+/// Per-channel scales of post-ReLU activations whose calibrated maxima are `max`.
+fn relu_scales(max: &[f32]) -> Vec<f64> {
+    max.iter().map(|&m| relu_scale(m)).collect()
+}
+
+/// One scale for every channel: that of the layer's largest calibrated activation.
+fn layer_scales(max: &[f32]) -> Vec<f64> {
+    let layer = max.iter().copied().fold(0.0f32, f32::max);
+    vec![relu_scale(layer); max.len()]
+}
+
+/// The real value of int8 activation `q` of a channel with scale `s` (zero point -128).
+fn dequantised(s: f64, q: i8) -> f32 {
+    (s * (f64::from(q) - f64::from(RELU_ZERO_POINT))) as f32
+}
+
+/// Elementwise maximum of `acc` and `x`.
+fn track_max(acc: &mut [f32], x: &[f32]) {
+    acc.iter_mut().zip(x).for_each(|(m, v)| *m = m.max(*v));
+}
+
+/// Scale of a post-ReLU activation channel whose calibrated maximum is `max`.
 fn relu_scale(max: f32) -> f64 {
     if max > 0.0 {
         f64::from(max) / 255.0
@@ -483,8 +518,8 @@ struct ActorBytes {
     offset: Vec<u8>,
     gain: Vec<u8>,
     trunk: Vec<LayerBytes>,
-    /// Output scale of every trunk layer.
-    trunk_scales: Vec<f64>,
+    /// Per-channel output scales of every trunk layer.
+    trunk_scales: Vec<Vec<f64>>,
     mean: LayerBytes,
     log_std: LayerBytes,
 }
@@ -513,46 +548,57 @@ impl ActorBytes {
                     .max(f64::from(MIN_HALF_RANGE))
             })
             .collect();
-        let s_input = 1.0 / 127.0;
+        // One int8 step of input k is half_k / 127.
+        let input_scales: Vec<f64> = half.iter().map(|h| h / 127.0).collect();
 
-        // Calibrated maximum of every trunk activation.
-        let mut max_act = vec![0.0f32; actor.trunk.layers.len()];
+        // Calibrated maximum of every trunk activation channel.
+        let mut max_act: Vec<Vec<f32>> = actor
+            .trunk
+            .layers
+            .iter()
+            .map(|l| vec![0.0; l.out_dim])
+            .collect();
         for row in rows {
             let mut x = row.to_vec();
             for (layer, m) in actor.trunk.layers.iter().zip(&mut max_act) {
                 x = layer.forward(&x);
                 relu(&mut x);
-                *m = x.iter().fold(*m, |m, v| m.max(*v));
+                track_max(m, &x);
             }
         }
-        let trunk_scales: Vec<f64> = max_act.iter().map(|&m| relu_scale(m)).collect();
+        // One scale per layer for the actor: per-channel scales measured no better on trained
+        // actors' deterministic action and clip more often on states past the calibration set.
+        let trunk_scales: Vec<Vec<f64>> = max_act.iter().map(|m| layer_scales(m)).collect();
 
         let mut trunk = Vec::new();
-        let (mut s_in, mut zp_in) = (s_input, 0i8);
-        for (i, (layer, &s_out)) in actor.trunk.layers.iter().zip(&trunk_scales).enumerate() {
-            let (mut w, mut b) = widen(layer);
+        let (mut s_in, mut zp_in) = (&input_scales, 0i8);
+        for (i, (layer, s_out)) in actor.trunk.layers.iter().zip(&trunk_scales).enumerate() {
+            let (w, mut b) = folded(layer, s_in);
             if i == 0 {
-                // x = centre + half * x', so W x + b = (W diag(half)) x' + (b + W centre).
-                for (row, bias) in w.chunks_exact_mut(d).zip(&mut b) {
-                    *bias += row.iter().zip(&centre).map(|(w, c)| w * c).sum::<f64>();
-                    row.iter_mut().zip(&half).for_each(|(w, h)| *w *= h);
+                // x = centre + half * q / 127, so W x + b = W' q + (b + W centre).
+                for (row, bias) in layer.weights.chunks_exact(d).zip(&mut b) {
+                    *bias += row
+                        .iter()
+                        .zip(&centre)
+                        .map(|(&w, c)| f64::from(w) * c)
+                        .sum::<f64>();
                 }
             }
             let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim);
-            bytes.push_hidden(&w, &b, s_in, zp_in, s_out, "actor trunk")?;
+            bytes.push_hidden(&w, &b, zp_in, s_out, "actor trunk")?;
             trunk.push(bytes);
             (s_in, zp_in) = (s_out, RELU_ZERO_POINT);
         }
         let head = |layer: &FloatLayer, what| {
-            let (w, b) = widen(layer);
+            let (w, b) = folded(layer, s_in);
             let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim);
-            bytes.push_head(&w, &b, s_in, zp_in, what).map(|()| bytes)
+            bytes.push_head(&w, &b, zp_in, what).map(|()| bytes)
         };
         let mean = head(&actor.mean, "actor mean head")?;
         let log_std = head(&actor.log_std, "actor log_std head")?;
         Ok(Self {
             offset: f32_bytes(centre.iter().map(|&c| c as f32)),
-            gain: f32_bytes(half.iter().map(|&h| (1.0 / (h * s_input)) as f32)),
+            gain: f32_bytes(input_scales.iter().map(|&s| (1.0 / s) as f32)),
             trunk,
             trunk_scales,
             mean,
@@ -598,7 +644,7 @@ impl ActorBytes {
             let mut xq = vec![0i8; d];
             quantise_input(&q.input, 0, row, &mut xq);
             let mut x = row.to_vec();
-            for ((layer, qlayer), (err, &s_out)) in spec
+            for ((layer, qlayer), (err, s_out)) in spec
                 .actor
                 .trunk
                 .layers
@@ -610,11 +656,8 @@ impl ActorBytes {
                 relu(&mut x);
                 let mut yq = vec![0i8; layer.out_dim];
                 qlayer.forward(0, &xq, &mut vec![0; layer.out_dim], &mut [], false, &mut yq);
-                for (f, &qv) in x.iter().zip(&yq) {
-                    err.add(
-                        (s_out * (f64::from(qv) - f64::from(RELU_ZERO_POINT))) as f32,
-                        *f,
-                    );
+                for ((f, &qv), &s) in x.iter().zip(&yq).zip(s_out) {
+                    err.add(dequantised(s, qv), *f);
                 }
                 xq = yq;
             }
@@ -680,8 +723,8 @@ struct EnsembleBytes {
     offset: Vec<u8>,
     gain: Vec<u8>,
     hidden: Vec<LayerBytes>,
-    /// `[layer][member]` output scale of every hidden layer.
-    hidden_scales: Vec<Vec<f64>>,
+    /// `[layer][member]` per-channel output scales of every hidden layer.
+    hidden_scales: Vec<Vec<Vec<f64>>>,
     output: LayerBytes,
 }
 
@@ -693,24 +736,37 @@ impl EnsembleBytes {
     ) -> Result<Self, BuildError> {
         let (d, a) = (spec.obs_dim, spec.action_dim);
         let depth = ensemble.members[0].layers.len() - 1;
-        // One input scale for z-scored state and action together (actions span [-1, 1]).
-        let max_input = inputs
+        // Per input dimension: z-scored states over their widened calibration range (at least
+        // one standard deviation), actions over exactly [-1, 1].
+        let mut max_z = vec![0.0f32; d];
+        for raw in inputs {
+            let z = normalised(spec, raw);
+            max_z
+                .iter_mut()
+                .zip(&z)
+                .for_each(|(m, v)| *m = m.max(v.abs()));
+        }
+        let input_scales: Vec<f64> = max_z
             .iter()
-            .flat_map(|raw| normalised(spec, raw))
-            .fold(1.0f32, |m, v| m.max(v.abs()));
-        let s_input = f64::from(max_input * INPUT_HEADROOM) / 127.0;
-        let mut max_act = vec![vec![0.0f32; ensemble.members.len()]; depth];
+            .map(|&m| f64::from((m * INPUT_HEADROOM).max(1.0)) / 127.0)
+            .chain(core::iter::repeat_n(1.0 / 127.0, a))
+            .collect();
+        let members = ensemble.members.len();
+        let mut max_act: Vec<Vec<Vec<f32>>> = ensemble.members[0].layers[..depth]
+            .iter()
+            .map(|l| vec![vec![0.0; l.out_dim]; members])
+            .collect();
         for raw in inputs {
             let x = normalised(spec, raw);
             for (m, member) in ensemble.members.iter().enumerate() {
                 for (l, y) in member.forward_trace(&x).iter().take(depth).enumerate() {
-                    max_act[l][m] = y.iter().fold(max_act[l][m], |acc, v| acc.max(*v));
+                    track_max(&mut max_act[l][m], y);
                 }
             }
         }
-        let hidden_scales: Vec<Vec<f64>> = max_act
+        let hidden_scales: Vec<Vec<Vec<f64>>> = max_act
             .iter()
-            .map(|per| per.iter().map(|&m| relu_scale(m)).collect())
+            .map(|per| per.iter().map(|m| relu_scales(m)).collect())
             .collect();
         let first = &ensemble.members[0].layers;
         let mut hidden: Vec<LayerBytes> = first[..depth]
@@ -719,15 +775,15 @@ impl EnsembleBytes {
             .collect();
         let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim);
         for (m, member) in ensemble.members.iter().enumerate() {
-            let (mut s_in, mut zp_in) = (s_input, 0i8);
+            let (mut s_in, mut zp_in) = (&input_scales, 0i8);
             for (l, layer) in member.layers[..depth].iter().enumerate() {
-                let (w, b) = widen(layer);
-                let s_out = hidden_scales[l][m];
-                hidden[l].push_hidden(&w, &b, s_in, zp_in, s_out, "ensemble hidden layer")?;
+                let (w, b) = folded(layer, s_in);
+                let s_out = &hidden_scales[l][m];
+                hidden[l].push_hidden(&w, &b, zp_in, s_out, "ensemble hidden layer")?;
                 (s_in, zp_in) = (s_out, RELU_ZERO_POINT);
             }
-            let (w, b) = widen(&member.layers[depth]);
-            output.push_head(&w, &b, s_in, zp_in, "ensemble output layer")?;
+            let (w, b) = folded(&member.layers[depth], s_in);
+            output.push_head(&w, &b, zp_in, "ensemble output layer")?;
         }
         let offset = f32_bytes(
             spec.obs_mean
@@ -735,11 +791,14 @@ impl EnsembleBytes {
                 .copied()
                 .chain(core::iter::repeat_n(0.0, a)),
         );
+        // q_k = (x_k - offset_k) * gain_k: the z-score and the step in one affine.
         let gain = f32_bytes(
             spec.obs_std
                 .iter()
-                .map(|s| (1.0 / (f64::from(*s) * s_input)) as f32)
-                .chain(core::iter::repeat_n((1.0 / s_input) as f32, a)),
+                .map(|&s| f64::from(s))
+                .chain(core::iter::repeat_n(1.0, a))
+                .zip(&input_scales)
+                .map(|(std, step)| (1.0 / (std * step)) as f32),
         );
         debug_assert_eq!(offset.len(), 4 * (d + a));
         Ok(Self {
@@ -794,12 +853,9 @@ impl EnsembleBytes {
                 for (l, (qlayer, err)) in q.hidden.iter().zip(&mut hidden_err).enumerate() {
                     let mut yq = vec![0i8; usize::from(qlayer.out_dim)];
                     qlayer.forward(m, &xq, &mut vec![0; yq.len()], &mut [], false, &mut yq);
-                    let s_out = self.hidden_scales[l][m];
-                    for (f, &qv) in trace[l].iter().zip(&yq) {
-                        err.add(
-                            (s_out * (f64::from(qv) - f64::from(RELU_ZERO_POINT))) as f32,
-                            *f,
-                        );
+                    let s_out = &self.hidden_scales[l][m];
+                    for ((f, &qv), &s) in trace[l].iter().zip(&yq).zip(s_out) {
+                        err.add(dequantised(s, qv), *f);
                     }
                     xq = yq;
                 }

@@ -95,6 +95,9 @@ pub fn run(args: Args) -> Result<()> {
         write_atomic(path, &json).with_context(|| format!("cannot write {}", path.display()))?;
     }
     println!("{exported}");
+    for warning in exported.warnings() {
+        eprintln!("WARNING: {warning}");
+    }
     println!(
         "wrote {} and its float policy {}",
         args.out.display(),

@@ -1,0 +1,272 @@
+//! Is the int8 bounded selection as faithful as float? The quantised controller against the f32
+//! actor and ensemble it was built from, on the same candidate noise and the same selection
+//! draws: one measurement, used by the exporter on held-out replay states.
+//!
+//! Per state, the controller's PRNG is copied before its tick, so the float reference draws the
+//! same `eps` for its candidates `tanh(mu_f + sigma_f eps)` and then the same selection draws.
+//! Two numbers say whether the robot explores as the trainer does:
+//! - the Spearman rank correlation of the int8 `u_n` against the f32 ensemble's `u_n` on the same
+//!   `N` candidates (the int8 tick's), median over states: the ensemble's own fidelity (the
+//!   Gibbs weights depend on `u` through its ranks and gaps);
+//! - the rate at which the int8 tick executes the same candidate index as the float pipeline
+//!   (float actor, float ensemble, float rule, same draws): the whole tick's fidelity, the
+//!   actor's error included.
+//!
+//! Two more separate the causes: the same rate with the float rule run on the int8 tick's own
+//! candidates (the ensemble alone), and the Spearman correlation of the float pipeline's `u`
+//! (on its own candidates) against the int8 `u`.
+
+use super::float::{FloatActor, FloatEnsemble};
+use crate::controller::{Error, HostController, Mode, squashed_log_density, squashed_sample};
+use crate::select::{self, SelectionRule};
+use crate::weights::Model;
+use serde::Serialize;
+use std::boxed::Box;
+use std::vec;
+use std::vec::Vec;
+
+/// Median Spearman correlation below which an export warns.
+pub const SPEARMAN_TARGET: f32 = 0.95;
+/// Same-candidate rate below which an export warns.
+pub const SAME_CANDIDATE_TARGET: f32 = 0.90;
+/// Seed of the controller's PRNG during the measurement.
+const SEED: u64 = 0xF1DE_11A7;
+
+/// How closely int8 bounded selection follows the float rule.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SelectionFidelity {
+    /// States measured.
+    pub states: usize,
+    /// Candidates per state (`N`).
+    pub candidates: usize,
+    /// Median over states of Spearman's rank correlation of int8 `u` against f32 `u` on the
+    /// same candidates.
+    pub spearman_median: f32,
+    /// Its 10th percentile over states (the bad tail).
+    pub spearman_p10: f32,
+    /// Fraction of states where the int8 tick and the float pipeline execute the same candidate.
+    pub same_candidate: f32,
+    /// The same with the float rule on the int8 candidates (the ensemble's share alone).
+    pub same_candidate_ensemble: f32,
+    /// Median Spearman correlation of the float pipeline's `u` (its own candidates) against int8.
+    pub spearman_pipeline_median: f32,
+}
+
+impl SelectionFidelity {
+    /// Whether both numbers reach their targets.
+    pub fn meets_targets(&self) -> bool {
+        self.spearman_median >= SPEARMAN_TARGET && self.same_candidate >= SAME_CANDIDATE_TARGET
+    }
+}
+
+/// Measures `model`'s bounded selection against `actor` and `ensemble` (the float networks it was
+/// quantised from) on every row of `states` (`K x D`, row-major, `K >= 1`). The model must hold
+/// an ensemble.
+pub fn compare_selection(
+    model: &Model<'_>,
+    actor: &FloatActor,
+    ensemble: &FloatEnsemble,
+    states: &[f32],
+) -> Result<SelectionFidelity, Error> {
+    let (d, a) = (model.obs_dim(), model.action_dim());
+    let params = model.selection();
+    let n = usize::from(params.candidates);
+    let m = ensemble.members.len();
+    let (obs_mean, obs_std): (Vec<f32>, Vec<f32>) = (
+        model.obs_mean().iter().collect(),
+        model.obs_std().iter().collect(),
+    );
+    let mut controller = Box::new(HostController::new(model.clone(), SEED)?);
+    let (mut spearman, mut spearman_pipeline) = (Vec::new(), Vec::new());
+    let (mut same, mut same_ensemble) = (0usize, 0usize);
+    let (mut eps, mut candidates, mut log_pi) = (vec![0.0; a], vec![0.0; n * a], vec![0.0; n]);
+    let (mut u_float, mut u_same) = (vec![0.0; n], vec![0.0; n]);
+    let mut predictions = vec![0.0; m * d];
+    // The f32 ensemble's u of `candidates` (`N x A`) at `obs`.
+    let mut score = |obs: &[f32], candidates: &[f32], u: &mut [f32]| -> Result<(), Error> {
+        let z = obs
+            .iter()
+            .zip(obs_mean.iter().zip(&obs_std))
+            .map(|(s, (mean, std))| (s - mean) / std);
+        let mut input: Vec<f32> = z.chain(core::iter::repeat_n(0.0, a)).collect();
+        for (candidate, u) in candidates.chunks_exact(a).zip(u) {
+            input[d..].copy_from_slice(candidate);
+            for (out, member) in predictions.chunks_exact_mut(d).zip(&ensemble.members) {
+                out.copy_from_slice(&member.forward(&input));
+            }
+            select::uncertainty(&predictions, m, 1, d, core::slice::from_mut(u))?;
+        }
+        Ok(())
+    };
+    for obs in states.chunks_exact(d) {
+        let rng_before = controller.rng_mut().clone();
+        controller.act(obs, Mode::Bounded)?;
+        let tick = controller.last_selection();
+
+        // The float pipeline on the same draws: candidates, u, then steps 3-5.
+        let mut rng = rng_before;
+        let (mu, log_std) = actor.forward(obs);
+        let sigma: Vec<f32> = log_std.iter().map(|l| libm::expf(*l)).collect();
+        let mean: Vec<f32> = mu.iter().map(|x| libm::tanhf(*x)).collect();
+        for (candidate, log_pi) in candidates.chunks_exact_mut(a).zip(&mut log_pi) {
+            eps.iter_mut().for_each(|e| *e = rng.normal());
+            squashed_sample(&mu, &sigma, &eps, candidate);
+            *log_pi = squashed_log_density(&sigma, &eps, candidate);
+        }
+        let selection_draws = rng.clone();
+        score(obs, &candidates, &mut u_float)?;
+        let chosen = select_float(&params, &candidates, a, &mean, &u_float, &log_pi, &mut rng)?;
+        same += usize::from(tick.chosen == Some(chosen));
+        spearman_pipeline.push(spearman_rho(tick.uncertainty, &u_float));
+
+        // The float ensemble on the int8 tick's own candidates, mean and log-densities: the
+        // ensemble's share alone.
+        let (own, u_own) = (tick.candidates, &mut u_same[..tick.uncertainty.len()]);
+        score(obs, own, u_own)?;
+        let mut rng = selection_draws;
+        let alone = select_float(&params, own, a, tick.mean, u_own, tick.log_pi, &mut rng)?;
+        same_ensemble += usize::from(tick.chosen == Some(alone));
+        spearman.push(spearman_rho(tick.uncertainty, u_own));
+    }
+    let states = spearman.len();
+    spearman.sort_by(f32::total_cmp);
+    spearman_pipeline.sort_by(f32::total_cmp);
+    let rate = |k: usize| k as f32 / states.max(1) as f32;
+    Ok(SelectionFidelity {
+        states,
+        candidates: n,
+        spearman_median: quantile(&spearman, 0.5),
+        spearman_p10: quantile(&spearman, 0.1),
+        same_candidate: rate(same),
+        same_candidate_ensemble: rate(same_ensemble),
+        spearman_pipeline_median: quantile(&spearman_pipeline, 0.5),
+    })
+}
+
+/// Steps 3-5 of the model's rule in float, from the candidates' `u` (and `log_pi`).
+fn select_float(
+    params: &crate::SelectionParams,
+    candidates: &[f32],
+    a: usize,
+    mean: &[f32],
+    u: &[f32],
+    log_pi: &[f32],
+    rng: &mut crate::Rng,
+) -> Result<usize, Error> {
+    let mut scratch = vec![0.0; u.len()];
+    Ok(match params.rule {
+        SelectionRule::Paper => select::bounded(candidates, a, mean, u, params, rng, &mut scratch)?,
+        SelectionRule::Authors => select::authors(log_pi, u, params.mix, rng, &mut scratch)?,
+    })
+}
+
+/// The `q`-quantile of sorted `xs` (nearest rank below; 0 for none).
+fn quantile(sorted: &[f32], q: f32) -> f32 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let at = ((sorted.len() - 1) as f32 * q).floor() as usize;
+    sorted[at]
+}
+
+/// Spearman's rho of `x` against `y` (the Pearson correlation of their ranks, ties averaged);
+/// 1 when both are constant, 0 when one alone is. Compares the common prefix.
+pub fn spearman_rho(x: &[f32], y: &[f32]) -> f32 {
+    let n = x.len().min(y.len());
+    let (rx, ry) = (ranks(&x[..n]), ranks(&y[..n]));
+    let mean = (n as f64 + 1.0) / 2.0;
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (a, b) in rx.iter().zip(&ry) {
+        let (a, b) = (a - mean, b - mean);
+        sxy += a * b;
+        sxx += a * a;
+        syy += b * b;
+    }
+    match (sxx > 0.0, syy > 0.0) {
+        (true, true) => (sxy / (sxx * syy).sqrt()) as f32,
+        (false, false) => 1.0,
+        _ => 0.0,
+    }
+}
+
+/// 1-based ranks, ties given their average rank.
+fn ranks(xs: &[f32]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..xs.len()).collect();
+    order.sort_by(|&i, &j| xs[i].total_cmp(&xs[j]));
+    let mut ranks = vec![0.0; xs.len()];
+    let mut start = 0;
+    while start < order.len() {
+        let mut end = start + 1;
+        while end < order.len() && xs[order[end]] == xs[order[start]] {
+            end += 1;
+        }
+        let rank = (start + end + 1) as f64 / 2.0;
+        for &i in &order[start..end] {
+            ranks[i] = rank;
+        }
+        start = end;
+    }
+    ranks
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::export::{ModelSpec, build};
+    use crate::{Rng, SelectionParams};
+
+    #[test]
+    fn spearman_is_one_for_monotone_minus_one_for_reversed_and_averages_ties() {
+        let x = [0.1, 0.5, 0.2, 0.9];
+        assert_eq!(spearman_rho(&x, &[1.0, 50.0, 4.0, 81.0]), 1.0);
+        assert_eq!(spearman_rho(&x, &[-1.0, -5.0, -2.0, -9.0]), -1.0);
+        assert_eq!(ranks(&[3.0, 1.0, 3.0, 2.0]), [3.5, 1.0, 3.5, 2.0]);
+        // By the textbook formula: d^2 sums to 4 over n = 5, so rho = 1 - 6 * 4 / (5 * 24) = 0.8.
+        let rho = spearman_rho(&[1.0, 2.0, 3.0, 4.0, 5.0], &[2.0, 1.0, 4.0, 3.0, 5.0]);
+        assert!((rho - 0.8).abs() < 1e-6, "{rho}");
+        assert_eq!(spearman_rho(&[1.0, 1.0], &[1.0, 1.0]), 1.0);
+        assert_eq!(spearman_rho(&[1.0, 1.0], &[1.0, 2.0]), 0.0);
+    }
+
+    fn model_of(actor: &FloatActor, ensemble: &FloatEnsemble, calibration: &[f32]) -> Vec<u8> {
+        let (zeros, ones) = ([0.0; 5], [1.0; 5]);
+        let spec = ModelSpec {
+            task: "t",
+            obs_dim: 5,
+            action_dim: 2,
+            actor,
+            ensemble: Some(ensemble),
+            obs_mean: &zeros,
+            obs_std: &ones,
+            delta_mean: &zeros,
+            delta_std: &ones,
+            action_scale: &[1.0; 2],
+            action_bias: &[0.0; 2],
+            selection: SelectionParams {
+                candidates: 16,
+                ..SelectionParams::default()
+            },
+            calibration,
+        };
+        build(&spec).unwrap().bytes
+    }
+
+    #[test]
+    fn an_int8_copy_of_its_own_networks_is_faithful_and_other_networks_are_not() {
+        let mut rng = Rng::new(11);
+        let actor = FloatActor::random(5, &[32, 32], 2, &mut rng);
+        let ensemble = FloatEnsemble::random(4, 5, &[32, 32], 2, &mut rng);
+        let states: Vec<f32> = (0..64 * 5).map(|_| rng.normal()).collect();
+        let bytes = model_of(&actor, &ensemble, &states);
+        let model = Model::from_bytes(&bytes).unwrap();
+        let own = compare_selection(&model, &actor, &ensemble, &states).unwrap();
+        assert_eq!((own.states, own.candidates), (64, 16));
+        assert!(own.meets_targets(), "{own:?}");
+
+        // An unrelated float ensemble ranks the candidates differently: the measurement sees it.
+        let other = FloatEnsemble::random(4, 5, &[32, 32], 2, &mut rng);
+        let wrong = compare_selection(&model, &actor, &other, &states).unwrap();
+        assert!(wrong.spearman_median < 0.5, "{wrong:?}");
+        assert!(!wrong.meets_targets(), "{wrong:?}");
+    }
+}
