@@ -1,7 +1,10 @@
 //! Writes a weights file of randomly initialised networks (for benchmarks and on-target tests).
 //!
 //! `cargo run -p bex-core --features std --example make_model -- OUT [obs=17] [actions=6]
-//! [hidden=64] [layers=2] [members=5] [candidates=32] [draws=5] [seed=1]`
+//! [hidden=64] [model_hidden=HIDDEN] [layers=2] [members=5] [candidates=32] [draws=5] [seed=1]`
+//!
+//! `hidden` is the actor's width, `model_hidden` each ensemble member's (default: the same);
+//! `bex export`'s defaults are `hidden=256 model_hidden=128`.
 //!
 //! Calibration observations are standard normal; the quantisation report goes to stderr.
 
@@ -22,17 +25,18 @@ fn main() -> ExitCode {
 
 fn run() -> Result<(), String> {
     let mut args = std::env::args().skip(1);
-    let out = args.next().ok_or("usage: make_model OUT [obs=17] [actions=6] [hidden=64] [layers=2] [members=5] [candidates=32] [draws=5] [seed=1]")?;
+    let out = args.next().ok_or("usage: make_model OUT [obs=17] [actions=6] [hidden=64] [model_hidden=HIDDEN] [layers=2] [members=5] [candidates=32] [draws=5] [seed=1]")?;
     let (
         mut obs,
         mut actions,
         mut hidden,
+        mut model_hidden,
         mut layers,
         mut members,
         mut candidates,
         mut draws,
         mut seed,
-    ) = (17, 6, 64, 2, 5, 32, 5, 1);
+    ) = (17, 6, 64, None, 2, 5, 32, 5, 1);
     for arg in args {
         let (key, value) = arg
             .split_once('=')
@@ -44,6 +48,7 @@ fn run() -> Result<(), String> {
             "obs" => obs = value,
             "actions" => actions = value,
             "hidden" => hidden = value,
+            "model_hidden" => model_hidden = Some(value),
             "layers" => layers = value,
             "members" => members = value,
             "candidates" => candidates = value,
@@ -54,9 +59,10 @@ fn run() -> Result<(), String> {
     }
     let mut rng = Rng::new(seed as u64);
     let widths = vec![hidden; layers];
+    let model_widths = vec![model_hidden.unwrap_or(hidden); layers];
     let actor = FloatActor::random(obs, &widths, actions, &mut rng);
-    let ensemble =
-        (members > 0).then(|| FloatEnsemble::random(members, obs, &widths, actions, &mut rng));
+    let ensemble = (members > 0)
+        .then(|| FloatEnsemble::random(members, obs, &model_widths, actions, &mut rng));
     let calibration: Vec<f32> = (0..512 * obs).map(|_| rng.normal()).collect();
     let (zeros, ones) = (vec![0.0; obs], vec![1.0; obs]);
     let selection = SelectionParams {
