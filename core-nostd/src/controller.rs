@@ -132,6 +132,7 @@ const HALF_LN_TAU: f32 = 0.918_938_5;
 
 /// SAC's squashed Gaussian sample: `action_k = tanh(mu_k + sigma_k eps_k)` (the candidates of
 /// bounded exploration, given the standard-normal draws `eps`).
+#[inline(never)]
 pub fn squashed_sample(mu: &[f32], sigma: &[f32], eps: &[f32], action: &mut [f32]) {
     for (((c, mu), sigma), eps) in action.iter_mut().zip(mu).zip(sigma).zip(eps) {
         *c = math::tanh(mu + sigma * eps);
@@ -142,6 +143,7 @@ pub fn squashed_sample(mu: &[f32], sigma: &[f32], eps: &[f32], action: &mut [f32
 /// the tanh correction, with SB3's `1e-6` inside the log, summed over the action dims. The
 /// authors' rule weighs candidates by it; it must equal the trainer's `squash` on the same
 /// draws (host-trainer's `sac` tests check that).
+#[inline(never)]
 pub fn squashed_log_density(sigma: &[f32], eps: &[f32], action: &[f32]) -> f32 {
     let mut density = 0.0;
     for ((sigma, eps), c) in sigma.iter().zip(eps).zip(action) {
@@ -218,6 +220,21 @@ impl<const H: usize> Lanes<H> {
     }
     fn all_mut(&mut self) -> &mut [i16] {
         self.0.as_flattened_mut()
+    }
+}
+
+/// Writes four candidates' quantised actions into `lanes`, the [`lane`] layout of `width`
+/// columns: action `k` of candidate `c` at column `first + k`, every other column zero. Out of
+/// line so the loops are not unrolled over the action dims at every use.
+#[inline(never)]
+fn action_lanes(inputs: [&[i8]; 4], first: usize, width: usize, lanes: &mut [i16]) {
+    lanes.fill(0);
+    for (c, input) in inputs.iter().enumerate() {
+        for (k, &q) in input.iter().enumerate() {
+            if let Some(slot) = lanes.get_mut(lane(first + k, c, width)) {
+                *slot = i16::from(q);
+            }
+        }
     }
 }
 
@@ -368,6 +385,16 @@ impl<
         &mut self.rng
     }
 
+    /// The model's `D` and `A`, which [`Self::new`] checked against `OBS` and `ACTIONS`: the
+    /// `min`s change nothing but let the compiler see it, so the tick's slices carry no panic
+    /// path (and no `core::fmt` with it).
+    fn dims(&self) -> (usize, usize) {
+        (
+            self.model.obs_dim().min(OBS),
+            self.model.action_dim().min(ACTIONS),
+        )
+    }
+
     /// One control tick: the action for `obs` (raw observation, `D` values), in env units.
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<&[f32], Error> {
         let mut unlimited = Deadline::unlimited();
@@ -404,7 +431,7 @@ impl<
         obs: &[f32],
         deadline: Option<&mut Deadline<C>>,
     ) -> Result<BoundedTick<'_>, Error> {
-        let (d, a) = (self.model.obs_dim(), self.model.action_dim());
+        let (d, a) = self.dims();
         if obs.len() != d {
             return Err(Error::ObservationLength {
                 expected: d,
@@ -466,22 +493,23 @@ impl<
     /// The int8 actor: `mu`, `tanh(mu)` and (for bounded mode) `sigma = exp(clamp(log_std))`.
     fn policy(&mut self, obs: &[f32], with_sigma: bool) {
         let actor = &self.model.p.actor;
-        let (d, a) = (self.model.obs_dim(), self.model.action_dim());
+        let (d, a) = self.dims();
         quantise_input(&actor.input, 0, obs, &mut self.input[..d]);
         let (mut x, mut y) = (&mut self.ping, &mut self.pong);
-        let mut width = d;
-        for (i, layer) in actor.trunk.iter().enumerate() {
-            let out = usize::from(layer.out_dim);
+        let mut width = 0;
+        for (i, (layer, &fast)) in actor.trunk.iter().zip(&self.actor_fast).enumerate() {
+            let out = usize::from(layer.out_dim).min(HIDDEN);
             let input: &[i8] = if i == 0 {
                 &self.input[..d]
             } else {
                 &x[..width]
             };
-            let (ext, fast) = (self.lanes[0].all_mut(), self.actor_fast[i]);
+            let ext = self.lanes[0].all_mut();
             layer.forward(0, input, &mut self.acc, ext, fast, &mut y[..out]);
             core::mem::swap(&mut x, &mut y);
             width = out;
         }
+        // The reader rejects an actor without hidden layers, so `width` is the last one's.
         let features = &x[..width];
         actor.mean.forward(0, features, &mut self.mu[..a]);
         for (m, mu) in self.mean_action.iter_mut().zip(&self.mu[..a]) {
@@ -499,10 +527,14 @@ impl<
     /// authors' rule (SB3's squashed-Gaussian density, with its `1e-6` inside the log).
     /// Candidates are stored packed, `A` values each, in the `CANDIDATES x ACTIONS` buffer.
     fn sample_candidates(&mut self) -> usize {
-        let a = self.model.action_dim();
+        let (_, a) = self.dims();
         let n = usize::from(self.model.selection().candidates);
         let with_log_pi = self.model.selection().rule == SelectionRule::Authors;
-        let packed = self.candidates.as_flattened_mut().chunks_exact_mut(a);
+        // A >= 1 (the reader's check): `max` only spares `chunks_exact_mut` its panic path.
+        let packed = self
+            .candidates
+            .as_flattened_mut()
+            .chunks_exact_mut(a.max(1));
         let mut eps = [0.0f32; ACTIONS];
         for (candidate, log_pi) in packed.zip(self.log_pi.iter_mut()).take(n) {
             let eps = &mut eps[..a];
@@ -529,11 +561,11 @@ impl<
         deadline: &mut Deadline<C>,
         t0: u64,
     ) -> Result<(usize, u64), Error> {
-        let (d, a) = (self.model.obs_dim(), self.model.action_dim());
+        let (d, a) = self.dims();
         let ensemble = self.model.p.ensemble.as_ref().ok_or(Error::NoEnsemble)?;
         let first = ensemble.hidden.first().ok_or(Error::NoEnsemble)?;
         let m = usize::from(ensemble.members);
-        let first_width = usize::from(first.out_dim);
+        let first_width = usize::from(first.out_dim).min(HIDDEN);
         quantise_input(&ensemble.input, 0, obs, &mut self.input[..d]);
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
             let ext = self.lanes[0].all_mut();
@@ -574,15 +606,8 @@ impl<
                 let [x, y] = &mut self.lanes;
                 // The action lanes go in `y`, which the first layer does not write.
                 let actions = y.all_mut().get_mut(..4 * width).unwrap_or(&mut []);
-                actions.fill(0);
-                for (c, input) in self.action_input.iter().enumerate() {
-                    for (k, &q) in input[..a].iter().enumerate() {
-                        let column = d + k - window.start;
-                        if let Some(slot) = actions.get_mut(lane(column, c, width)) {
-                            *slot = i16::from(q);
-                        }
-                    }
-                }
+                let inputs = self.action_input.each_ref().map(|input| &input[..a]);
+                action_lanes(inputs, d - window.start, width, actions);
                 let state = self.state_acc.get(member).map(|s| &s[..first_width]);
                 let io = (&*actions, x.all_mut());
                 let acc = &mut self.acc4;
@@ -621,7 +646,7 @@ impl<
     /// Steps 3-5 (or the authors' rule): the index of the executed candidate.
     fn select(&mut self, n: usize) -> Result<usize, Error> {
         let params = self.model.selection();
-        let a = self.model.action_dim();
+        let ((_, a), n) = (self.dims(), n.min(CANDIDATES));
         let u = &self.uncertainty[..n];
         let index = match params.rule {
             SelectionRule::Paper => {

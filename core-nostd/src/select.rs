@@ -177,6 +177,8 @@ fn check_scratch(slice_len: usize, needed: usize) -> Result<(), SelectError> {
     }
 }
 
+// Out of line, like the other shared helpers here: one copy, not one unrolled loop per caller.
+#[inline(never)]
 fn check_finite(what: &'static str, xs: &[f32]) -> Result<(), SelectError> {
     if xs.iter().all(|x| x.is_finite()) {
         Ok(())
@@ -206,6 +208,7 @@ fn check_mix(b: f32) -> Result<(), SelectError> {
 /// `predictions` holds member `m`'s normalised predicted delta for candidate `n`; the variance is
 /// the population variance across the `members` (divisor `M`), computed in two passes (mean, then
 /// squared deviations) so it stays accurate when the deltas are large and close together.
+#[inline(never)]
 pub fn uncertainty(
     predictions: &[f32],
     members: usize,
@@ -231,12 +234,15 @@ pub fn uncertainty(
     for (n, u) in out.iter_mut().enumerate() {
         let mut total = 0.0f32;
         for d in 0..state_dim {
-            let at = |m: usize| predictions[(m * candidates + n) * state_dim + d];
-            let mean = (0..members).map(at).sum::<f32>() * inv_m;
-            let var = (0..members)
-                .map(|m| (at(m) - mean) * (at(m) - mean))
-                .sum::<f32>()
-                * inv_m;
+            // Member m's value is at (m * candidates + n) * state_dim + d: a strided walk, which
+            // has no index to check (the length is checked above) and so no panic path.
+            let first = predictions.get(n * state_dim + d..).unwrap_or(&[]);
+            let column = first
+                .iter()
+                .step_by((candidates * state_dim).max(1))
+                .take(members);
+            let mean = column.clone().sum::<f32>() * inv_m;
+            let var = column.map(|x| (x - mean) * (x - mean)).sum::<f32>() * inv_m;
             total += var;
         }
         *u = total;
@@ -322,8 +328,12 @@ pub fn bounded(
     let mut best: Option<(f32, usize)> = None;
     for _ in 0..params.draws {
         let drawn = draw(probs, rng);
-        let distance =
-            closest_to_mean_distance(&candidates[drawn * action_dim..][..action_dim], mean);
+        // `drawn < n` and the length is checked above, so this is the whole candidate.
+        let candidate = candidates
+            .get(drawn * action_dim..)
+            .and_then(|c| c.get(..action_dim))
+            .unwrap_or(&[]);
+        let distance = closest_to_mean_distance(candidate, mean);
         let better = match best {
             None => true,
             Some((d, i)) => distance < d || (distance == d && drawn < i),
@@ -425,6 +435,7 @@ pub fn q_uncertainty(
 
 /// Numerically stable softmax of finite logits, in place: the largest term is `exp(0) = 1`, so
 /// the normaliser is in `[1, N]` and nothing overflows or divides by zero.
+#[inline(never)]
 fn softmax_in_place(x: &mut [f32]) {
     let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0f32;
@@ -441,6 +452,7 @@ fn softmax_in_place(x: &mut [f32]) {
 /// One index drawn from the probabilities `p` (non-negative, summing to about 1), by inverting
 /// the cumulative sum; rounding that leaves the uniform past the last partial sum falls back to
 /// the last index with non-zero probability.
+#[inline(never)]
 fn draw(p: &[f32], rng: &mut Rng) -> usize {
     let total: f32 = p.iter().sum();
     let r = rng.uniform() * total;
