@@ -16,12 +16,14 @@
 //! micromath's few saved instructions on `tanh`/`ln`/`sqrt` are noise next to the int8 layers
 //! (thousands of instructions per tick), while its errors are up to a million times larger.
 
-#[inline]
+// `tanh` and `exp` stay out of line: inlined, LLVM copies libm's kernels into every loop over
+// the action dims (kilobytes of flash for a call's few instructions).
+#[inline(never)]
 pub(crate) fn tanh(x: f32) -> f32 {
     libm::tanhf(x)
 }
 
-#[inline]
+#[inline(never)]
 pub(crate) fn exp(x: f32) -> f32 {
     libm::expf(x)
 }

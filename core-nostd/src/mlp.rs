@@ -17,6 +17,7 @@ use core::ops::Range;
 
 /// Quantises `x` with the input's per-dimension affine, starting at dimension `first`:
 /// `clamp(round((x - offset) * gain), -127, 127)`.
+#[inline(never)]
 pub(crate) fn quantise_input(input: &InputQuant<'_>, first: usize, x: &[f32], out: &mut [i8]) {
     let offsets = input
         .offset
@@ -265,6 +266,7 @@ impl QLayer<'_> {
 
     /// Adds `member`'s biases to its state-part accumulators `acc` (once per tick, for a first
     /// layer whose [`Self::all_rows_fast`] holds: its fast path then reads them as they are).
+    #[inline(never)]
     pub(crate) fn fold_biases(&self, member: usize, acc: &mut [i32]) {
         let o = usize::from(self.out_dim);
         for (a, b) in acc.iter_mut().zip(member_rows(self.bias.0, member, o)) {
@@ -290,6 +292,7 @@ impl QLayer<'_> {
     /// the controller gives it: zero point -128, right shifts of 1 to 20, and
     /// `|bias| + in_dim 2^14 < FAST_ROW_LIMIT`, so both a row's state-part sum `pre` and its dot
     /// product stay under the limit. Checked once per controller, not per row per tick.
+    #[inline(never)]
     pub(crate) fn all_rows_fast(&self) -> bool {
         let reach = i64::from(self.in_dim) << 14;
         self.output_zero_point == -128
@@ -312,6 +315,7 @@ impl QLayer<'_> {
     /// `all_fast` ([`Self::all_rows_fast`]) holds every row takes [`FastRow`]'s exact shortcut,
     /// and `pre` must then already hold the biases too ([`Self::fold_biases`]), as the fast path
     /// adds nothing else.
+    #[inline(never)]
     pub(crate) fn forward4(
         &self,
         member: usize,

@@ -179,7 +179,10 @@ pub fn dot4(w: &[u8], lanes: &[i16]) -> [i32; 4] {
 /// the whole loop over rows is one assembly block; elsewhere, and for the plain tail columns,
 /// [`dot4`]'s portable loop. Rows past the end of `block` come out zero (a valid model never
 /// has them).
-#[inline(always)]
+// On the DSP the assembly loop (2.4 KiB) is kept once, shared by the hidden layers' fallback and
+// the output head, rather than copied into both.
+#[cfg_attr(all(feature = "dsp", target_arch = "arm"), inline(never))]
+#[cfg_attr(not(all(feature = "dsp", target_arch = "arm")), inline(always))]
 pub fn dot4_rows(
     block: &[u8],
     stride: usize,

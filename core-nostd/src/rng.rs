@@ -93,6 +93,7 @@ impl Rng {
     /// only (no trigonometry, whose `libm` kernels run in double precision, which a Cortex-M4F
     /// emulates in software). One of each accepted pair is returned, so the state holds no
     /// cached spare and [`Rng::state`] is complete; a pair is accepted with probability pi/4.
+    #[inline(never)]
     pub fn normal(&mut self) -> f32 {
         loop {
             let u = 2.0 * self.uniform() - 1.0;

@@ -129,6 +129,7 @@ impl<'a> F32s<'a> {
             .get(4 * i..4 * i + 4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
     }
+    #[inline(never)]
     fn check(&self, what: &'static str, len: usize) -> Result<(), FormatError> {
         if self.0.len() != 4 * len {
             return Err(FormatError::Inconsistent { what });
