@@ -11,7 +11,9 @@
 //!   (parsed by `scripts/bench-core.sh`);
 //! - `pil`: the processor-in-the-loop server of [`bex_core::pil`] over two semihosting FIFOs;
 //! - `pil-uart`: the same server over UART0 (QEMU `-serial pty`), the transport a board uses;
-//! - `mathbench`: libm vs micromath `exp`/`tanh`, accuracy and instructions per call.
+//! - `mathbench`: libm vs micromath `exp`/`tanh`, accuracy and instructions per call;
+//! - `controller`: what a robot runs, one `Controller::act` per tick between a sensor and an
+//!   actuator block in memory, with no formatting anywhere (the 32 KiB code budget's reference).
 //!
 //! Build and run (from this folder; `BEX_MODEL` is a weights file, relative to this folder or
 //! absolute, e.g. made with `cargo run -p bex-core --features std --example make_model -- out.bexq`):
@@ -56,10 +58,63 @@ pub fn exit(success: bool) -> ! {
     }
 }
 
+/// Names where it happened, without `core::fmt`: the panic's message is never read, so nothing is
+/// formatted for it. bex-core has no panic path, so in the `controller` binary (which formats
+/// nothing else either) this handler is not even linked; it catches the other binaries' own.
 #[panic_handler]
 fn panic(info: &core::panic::PanicInfo) -> ! {
-    hprintln!("panic: {}", info);
+    match info.location() {
+        Some(at) => {
+            say::text(b"panic at ");
+            say::text(at.file().as_bytes());
+            say::text(b":");
+            say::decimal(at.line());
+            say::text(b"\n");
+        }
+        None => say::text(b"panic\n"),
+    }
     exit(false)
+}
+
+/// Semihosting output without `core::fmt` (which would be most of a controller firmware's code):
+/// bytes, decimal and hexadecimal numbers, each written as it is.
+pub mod say {
+    /// Writes `bytes` to the host's standard output (nothing when the host has none).
+    #[inline(never)]
+    pub fn text(bytes: &[u8]) {
+        if let Ok(mut out) = cortex_m_semihosting::hio::hstdout() {
+            let _ = out.write_all(bytes);
+        }
+    }
+
+    /// Writes `value` in decimal.
+    pub fn decimal(mut value: u32) {
+        let mut digits = [0u8; 10];
+        let mut at = digits.len();
+        loop {
+            at -= 1;
+            digits[at] = b'0' + (value % 10) as u8;
+            value /= 10;
+            if value == 0 {
+                break;
+            }
+        }
+        text(&digits[at..]);
+    }
+
+    /// Writes `value` as `0x` and eight hexadecimal digits.
+    pub fn hex(value: u32) {
+        let mut digits = *b"0x00000000";
+        for (i, d) in digits[2..].iter_mut().enumerate() {
+            let nibble = (value >> (28 - 4 * i)) as u8 & 0xF;
+            *d = if nibble < 10 {
+                b'0' + nibble
+            } else {
+                b'a' + nibble - 10
+            };
+        }
+        text(&digits);
+    }
 }
 
 /// Instruction counting with SysTick.
