@@ -21,6 +21,8 @@
 //! every shift in range, so the forward passes can index it without checks failing. This module
 //! must never trust a length it has not checked. The writer is [`crate::export::build`] (feature `std`).
 
+mod decode;
+
 use crate::crc::crc32;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::select::{SelectError, SelectionParams};
@@ -363,8 +365,7 @@ impl<'a> Model<'a> {
     /// Reads and validates a weights file without copying it.
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Self, FormatError> {
         let payload = unframe(bytes, MAGIC, FORMAT_VERSION)?;
-        let (p, rest): (Payload<'a>, _) =
-            postcard::take_from_bytes(payload).map_err(|_| FormatError::Malformed)?;
+        let (p, rest) = decode::payload(payload).ok_or(FormatError::Malformed)?;
         if !rest.is_empty() {
             return Err(inconsistent("bytes after the postcard payload"));
         }
