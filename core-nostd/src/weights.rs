@@ -19,7 +19,8 @@
 //! The reader is total: every byte string yields a [`Model`] or a [`FormatError`], never a panic,
 //! and a `Model` that exists has every array of the length its dims imply, every float finite and
 //! every shift in range, so the forward passes can index it without checks failing. This module
-//! must never trust a length it has not checked. The writer is [`crate::export::build`] (feature `std`).
+//! must never trust a length it has not checked. The payload's postcard bytes are read by
+//! `weights/decode.rs`, postcard's decoding written out for this one type. The writer is [`crate::export::build`] (feature `std`).
 
 mod decode;
 
