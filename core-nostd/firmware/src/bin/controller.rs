@@ -82,19 +82,10 @@ mod board {
 fn fail(what: &[u8], error: Error) -> ! {
     say::text(b"bex-controller error: ");
     say::text(what);
-    // Codes are single digits (`Error::code`: 1 to 6).
-    say::text(&[
-        b' ',
-        b'(',
-        b'c',
-        b'o',
-        b'd',
-        b'e',
-        b' ',
-        b'0' + error.code() % 10,
-        b')',
-        b'\n',
-    ]);
+    say::text(b" (code ");
+    // One digit: `Error::code` is 1 to 6.
+    say::text(&[b'0' + error.code() % 10]);
+    say::text(b")\n");
     exit(false)
 }
 
