@@ -19,7 +19,10 @@
 //! The reader is total: every byte string yields a [`Model`] or a [`FormatError`], never a panic,
 //! and a `Model` that exists has every array of the length its dims imply, every float finite and
 //! every shift in range, so the forward passes can index it without checks failing. This module
-//! must never trust a length it has not checked. The writer is [`crate::export::build`] (feature `std`).
+//! must never trust a length it has not checked. The payload's postcard bytes are read by
+//! `weights/decode.rs`, postcard's decoding written out for this one type. The writer is [`crate::export::build`] (feature `std`).
+
+mod decode;
 
 use crate::crc::crc32;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
@@ -129,6 +132,7 @@ impl<'a> F32s<'a> {
             .get(4 * i..4 * i + 4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
     }
+    #[inline(never)]
     fn check(&self, what: &'static str, len: usize) -> Result<(), FormatError> {
         if self.0.len() != 4 * len {
             return Err(FormatError::Inconsistent { what });
@@ -362,8 +366,7 @@ impl<'a> Model<'a> {
     /// Reads and validates a weights file without copying it.
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Self, FormatError> {
         let payload = unframe(bytes, MAGIC, FORMAT_VERSION)?;
-        let (p, rest): (Payload<'a>, _) =
-            postcard::take_from_bytes(payload).map_err(|_| FormatError::Malformed)?;
+        let (p, rest) = decode::payload(payload).ok_or(FormatError::Malformed)?;
         if !rest.is_empty() {
             return Err(inconsistent("bytes after the postcard payload"));
         }
