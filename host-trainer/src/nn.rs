@@ -172,6 +172,16 @@ pub fn gradients(loss: &Tensor, params: &mut [&mut Params]) {
     }
 }
 
+/// One gradient step on `loss`: one backward pass into every set's gradient buffer, then each
+/// set's optimiser step.
+pub fn descend(loss: &Tensor, sets: Vec<(&mut Params, &mut Adam)>) {
+    let (mut params, adams): (Vec<&mut Params>, Vec<&mut Adam>) = sets.into_iter().unzip();
+    gradients(loss, &mut params);
+    for (p, adam) in params.into_iter().zip(adams) {
+        adam.step(p);
+    }
+}
+
 /// Adam (Kingma & Ba) on one flat buffer, written out so each step is a fixed sequence of in-place
 /// ops; numerically PyTorch's `torch.optim.Adam` (eps outside the square root, bias-corrected).
 pub struct Adam {
@@ -374,34 +384,13 @@ impl StackedMlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let leaves = self.params.leaves();
-        let layers = leaves.len() / 2;
-        let mut h = x.shallow_clone();
-        for i in 0..layers {
-            h = leaves[2 * i + 1].baddbmm(&h, &leaves[2 * i], 1, 1);
-            if i + 1 < layers {
-                h = h.relu();
-            }
-        }
-        h
+        stacked_forward(self.params.leaves(), x)
     }
 
     /// Member `k` alone: `x[1, B, in]` -> `[1, B, out]`, the same arithmetic as its slice of
     /// [`StackedMlp::forward`].
     pub fn forward_member(&self, x: &Tensor, k: usize) -> Tensor {
-        let leaves = self.params.leaves();
-        let layers = leaves.len() / 2;
-        let k = k as i64;
-        let mut h = x.shallow_clone();
-        for i in 0..layers {
-            h = leaves[2 * i + 1]
-                .narrow(0, k, 1)
-                .baddbmm(&h, &leaves[2 * i].narrow(0, k, 1), 1, 1);
-            if i + 1 < layers {
-                h = h.relu();
-            }
-        }
-        h
+        stacked_forward(&members(self.params.leaves(), k as i64, 1), x)
     }
 
     /// The members' layer weights `[K, in, out]`, first layer first (biases excluded).
@@ -424,6 +413,26 @@ impl StackedMlp {
             dims: self.dims.clone(),
         }
     }
+}
+
+/// A stacked network's forward pass: `leaves` alternate layer weights `[K, in, out]` and biases
+/// `[K, 1, out]` (a [`StackedMlp`]'s, or a slice of them, see [`members`]), `x[K, B, in]` ->
+/// `[K, B, out]`, one `baddbmm` per layer, ReLU between layers.
+pub fn stacked_forward(leaves: &[Tensor], x: &Tensor) -> Tensor {
+    let layers = leaves.len() / 2;
+    let mut h = x.shallow_clone();
+    for i in 0..layers {
+        h = leaves[2 * i + 1].baddbmm(&h, &leaves[2 * i], 1, 1);
+        if i + 1 < layers {
+            h = h.relu();
+        }
+    }
+    h
+}
+
+/// Members `first .. first + n` of stacked leaves (views along the leading axis).
+pub fn members(leaves: &[Tensor], first: i64, n: i64) -> Vec<Tensor> {
+    leaves.iter().map(|l| l.narrow(0, first, n)).collect()
 }
 
 /// A tensor's values as a host `Vec<f32>`, in row-major order.

@@ -48,6 +48,21 @@ pub struct Candidates {
     pub log_pi: Tensor,
 }
 
+impl Candidates {
+    /// a_n = tanh(mu + sigma eps_n) for the rows of `eps[N, A]`, around one state's Gaussian
+    /// `mu`, `log_std` (`[1, A]`).
+    pub fn around(mu: &Tensor, log_std: &Tensor, eps: &Tensor) -> Self {
+        let n = eps.size()[0];
+        let (mu_n, log_std_n) = (mu.expand([n, -1], false), log_std.expand([n, -1], false));
+        let (actions, log_pi) = squash(&mu_n, &log_std_n, eps);
+        Candidates {
+            actions,
+            mean: mu.tanh().view(-1),
+            log_pi: log_pi.view(-1),
+        }
+    }
+}
+
 impl Actor {
     pub fn new(
         obs_dim: usize,
@@ -117,16 +132,7 @@ impl Actor {
         let eps = nn::normal(rng, n, self.action_dim, self.device);
         tch::no_grad(|| {
             let (mu, log_std) = self.gaussian(&self.row(obs));
-            let (mu_n, log_std_n) = (
-                mu.expand([n as i64, -1], false),
-                log_std.expand([n as i64, -1], false),
-            );
-            let (actions, log_pi) = squash(&mu_n, &log_std_n, &eps);
-            Candidates {
-                actions,
-                mean: mu.tanh().view(-1),
-                log_pi: log_pi.view(-1),
-            }
+            Candidates::around(&mu, &log_std, &eps)
         })
     }
 

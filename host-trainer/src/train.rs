@@ -13,13 +13,13 @@ use tch::{Device, Tensor};
 
 use crate::config::{Config, Exploration};
 use crate::eval::{self, ActionMap, f32s};
-use crate::exploration::{ExplorationError, Explorer};
+use crate::exploration::{Choice, ExplorationError, Explorer};
 use crate::metrics::{MetricsWriter, Row, Window};
 use crate::mve::{self, MveError, RealTransitions};
 use crate::nn::{self, Rng};
 use crate::replay::{ReplayBuffer, Sampler};
 use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor, tensor_bytes};
-use crate::sac::{CriticTarget, Sac};
+use crate::sac::{Candidates, CriticTarget, Sac};
 use crate::tasks::{self, Task, TaskError};
 use crate::world_model::{Ensemble, WorldModelError};
 
@@ -99,13 +99,101 @@ pub struct StepOutcome {
     pub episode_return: Option<f64>,
 }
 
-/// The world model and what drives it: bootstrap minibatches, the selection buffers, core-nostd's
-/// generator.
-struct ModelParts {
-    ensemble: Ensemble,
-    sampler: Sampler,
+/// The world model and what drives it: bootstrap minibatches and the selection buffers.
+pub(crate) struct ModelParts {
+    pub(crate) ensemble: Ensemble,
+    pub(crate) sampler: Sampler,
     /// Candidate selection, for the algos that explore with the model (BE, QU).
-    explorer: Option<Explorer>,
+    pub(crate) explorer: Option<Explorer>,
+}
+
+impl ModelParts {
+    /// A run's fresh ensemble (from its MODEL_INIT stream) and the rest, for the algos that have
+    /// one.
+    pub(crate) fn new(
+        config: &Config,
+        replay: &ReplayBuffer,
+        device: Device,
+    ) -> Result<Option<Self>, TrainError> {
+        if !config.algo.uses_model() {
+            return Ok(None);
+        }
+        let ensemble = Ensemble::new(
+            replay.obs_dim(),
+            replay.action_dim(),
+            &config.world_model(),
+            &mut nn::rng(config.seed, stream::MODEL_INIT),
+            device,
+        )?;
+        let sampler = Sampler::stacked(replay, config.members, config.model_batch_size);
+        let explorer = match config.algo.exploration() {
+            Exploration::Policy => None,
+            _ => Some(Explorer::new(config.selection_params(), &ensemble)?),
+        };
+        Ok(Some(Self {
+            ensemble,
+            sampler,
+            explorer,
+        }))
+    }
+
+    /// The explorer, once the ensemble has had a gradient step (before, it knows nothing).
+    pub(crate) fn ready_explorer(&mut self) -> Option<(&mut Explorer, &Ensemble)> {
+        let ensemble = &self.ensemble;
+        self.explorer
+            .as_mut()
+            .filter(|_| ensemble.updates() > 0)
+            .map(|explorer| (explorer, ensemble))
+    }
+
+    /// Whether the normaliser is due a refresh after `step` (learning starts at `learning_starts`,
+    /// then every `normaliser_refresh_every` steps).
+    pub(crate) fn refresh_due(config: &Config, step: u64) -> bool {
+        (step - config.learning_starts - 1).is_multiple_of(config.normaliser_refresh_every)
+    }
+}
+
+/// One observation's candidates to the executed one (BE: Gibbs draws, closest to the mean; QU:
+/// argmax of normalised min Q + beta u). `min_q` maps the `[N, D + A]` pairs to the critics'
+/// min(Q1, Q2) `[N, 1]` (read by QU only).
+pub(crate) fn choose(
+    config: &Config,
+    explorer: &mut Explorer,
+    ensemble: &Ensemble,
+    obs: &[f32],
+    candidates: &Candidates,
+    select_rng: &mut bex_core::Rng,
+    min_q: impl FnOnce(&Tensor) -> Tensor,
+) -> Result<Choice, TrainError> {
+    let state = Tensor::from_slice(obs).to_device(ensemble.device());
+    Ok(if config.algo.exploration() == Exploration::Bounded {
+        explorer.bounded(
+            ensemble,
+            &state,
+            &candidates.actions,
+            &candidates.mean,
+            &candidates.log_pi,
+            select_rng,
+        )?
+    } else {
+        let n = config.candidates as i64;
+        let pairs = Tensor::cat(
+            &[
+                &state.view([1, -1]).expand([n, -1], false),
+                &candidates.actions,
+            ],
+            -1,
+        );
+        let min_q = tch::no_grad(|| min_q(&pairs)).view(-1);
+        explorer.q_uncertainty(
+            ensemble,
+            &state,
+            &candidates.actions,
+            &candidates.mean,
+            &min_q,
+            &config.qu(),
+        )?
+    })
 }
 
 /// The agent, its data and its environment.
@@ -144,27 +232,7 @@ impl Trainer {
         let capacity = config.buffer_size.min(config.steps as usize);
         let replay = ReplayBuffer::new(capacity, info.obs_dim, info.action_dim, device);
         let sampler = Sampler::new(&replay, config.batch_size);
-        let model = if config.algo.uses_model() {
-            let ensemble = Ensemble::new(
-                info.obs_dim,
-                info.action_dim,
-                &config.world_model(),
-                &mut nn::rng(config.seed, stream::MODEL_INIT),
-                device,
-            )?;
-            let sampler = Sampler::stacked(&replay, config.members, config.model_batch_size);
-            let explorer = match config.algo.exploration() {
-                Exploration::Policy => None,
-                _ => Some(Explorer::new(config.selection_params(), &ensemble)?),
-            };
-            Some(ModelParts {
-                ensemble,
-                sampler,
-                explorer,
-            })
-        } else {
-            None
-        };
+        let model = ModelParts::new(config, &replay, device)?;
         Ok(Self {
             config: config.clone(),
             agent,
@@ -250,11 +318,7 @@ impl Trainer {
     /// min Q + beta u). An ensemble that has not had a gradient step yet (the first step after
     /// `learning_starts`) knows nothing, so that step takes a plain policy sample.
     fn explore(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
-        let Some(ModelParts {
-            ensemble,
-            explorer: Some(explorer),
-            ..
-        }) = self.model.as_mut().filter(|m| m.ensemble.updates() > 0)
+        let Some((explorer, ensemble)) = self.model.as_mut().and_then(ModelParts::ready_explorer)
         else {
             return Ok(self.agent.actor.act(obs, &mut self.rng));
         };
@@ -262,35 +326,16 @@ impl Trainer {
             .agent
             .actor
             .candidates(obs, self.config.candidates, &mut self.rng);
-        let state = Tensor::from_slice(obs).to_device(self.agent.device());
-        let choice = if self.config.algo.exploration() == Exploration::Bounded {
-            explorer.bounded(
-                ensemble,
-                &state,
-                &candidates.actions,
-                &candidates.mean,
-                &candidates.log_pi,
-                &mut self.select_rng,
-            )?
-        } else {
-            let n = self.config.candidates as i64;
-            let pairs = Tensor::cat(
-                &[
-                    &state.view([1, -1]).expand([n, -1], false),
-                    &candidates.actions,
-                ],
-                -1,
-            );
-            let min_q = tch::no_grad(|| self.agent.critics.min_q(&pairs)).view(-1);
-            explorer.q_uncertainty(
-                ensemble,
-                &state,
-                &candidates.actions,
-                &candidates.mean,
-                &min_q,
-                &self.config.qu(),
-            )?
-        };
+        let critics = &self.agent.critics;
+        let choice = choose(
+            &self.config,
+            explorer,
+            ensemble,
+            obs,
+            &candidates,
+            &mut self.select_rng,
+            |pairs| critics.min_q(pairs),
+        )?;
         self.window.add_choice(&choice);
         Ok(nn::to_vec(&candidates.actions.get(choice.index as i64)))
     }
@@ -301,8 +346,7 @@ impl Trainer {
         let Some(model) = self.model.as_mut() else {
             return Ok(());
         };
-        let since_start = self.step - self.config.learning_starts - 1;
-        if since_start.is_multiple_of(self.config.normaliser_refresh_every) {
+        if ModelParts::refresh_due(&self.config, self.step) {
             model
                 .ensemble
                 .refresh_normaliser(&self.replay.states(), &self.replay.next_states())?;

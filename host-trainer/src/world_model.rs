@@ -347,6 +347,23 @@ impl Ensemble {
         rew: &Tensor,
         next_obs: &Tensor,
     ) -> Result<ModelStats, WorldModelError> {
+        let (inputs, targets) = self.training_pair(obs, act, rew, next_obs)?;
+        let out = self.net.forward(&inputs);
+        let bounds = self.bounds.as_ref().map(|b| b.params.leaves());
+        let (loss, stats) = self.objective(&out, self.net.params.leaves(), bounds, &targets)?;
+        nn::descend(&loss, self.trained_mut());
+        Ok(stats)
+    }
+
+    /// The members' normalised inputs `[M, B, D + A]` and targets `[M, B, D + 1]` (normalised
+    /// delta, raw reward) for [`Ensemble::update`]'s minibatches.
+    pub(crate) fn training_pair(
+        &self,
+        obs: &Tensor,
+        act: &Tensor,
+        rew: &Tensor,
+        next_obs: &Tensor,
+    ) -> Result<(Tensor, Tensor), WorldModelError> {
         let (m, d, a) = (
             self.config.members as i64,
             self.obs_dim as i64,
@@ -367,8 +384,26 @@ impl Ensemble {
             &[delta, rew.to_device(self.device).to_kind(Kind::Float)],
             -1,
         );
-        let (mean, logvar) = self.forward(&inputs);
-        let sq_err = (&mean - &targets).square();
+        Ok((inputs, targets))
+    }
+
+    /// The minimised loss of one gradient step and what it measured, from the members' raw output
+    /// `out[M, B, head]` on [`Ensemble::training_pair`]'s inputs, their trained leaves (the
+    /// network's, then the bounds', as [`Ensemble::trained_mut`] orders them: this ensemble's own,
+    /// or its members' slices of a stack of several ensembles) and the targets.
+    pub(crate) fn objective(
+        &self,
+        out: &Tensor,
+        net: &[Tensor],
+        bounds: Option<&[Tensor]>,
+        targets: &Tensor,
+    ) -> Result<(Tensor, ModelStats), WorldModelError> {
+        let d = self.obs_dim as i64;
+        let (mean, logvar) = self.split_head(
+            out.shallow_clone(),
+            bounds.map(|b| (b[0].shallow_clone(), b[1].shallow_clone())),
+        );
+        let sq_err = (&mean - targets).square();
 
         // Members are independent: sum their per-member mean losses so each member's gradient
         // does not shrink with M (PETS/MBPO do the same).
@@ -381,15 +416,16 @@ impl Ensemble {
             None => sq_err.mean_dim([1i64, 2].as_slice(), false, Kind::Float),
         }
         .sum(Kind::Float);
+        // After the fit, in this order: autograd sums a leaf's gradients in the order their ops
+        // were recorded, and the bounds' gradient has three terms.
         let mut penalties = Vec::new();
-        if let Some(bounds) = &self.bounds {
+        if let Some(b) = bounds {
             penalties.push(
-                (bounds.max().sum(Kind::Float) - bounds.min().sum(Kind::Float))
-                    * self.config.logvar_bound_weight,
+                (b[0].sum(Kind::Float) - b[1].sum(Kind::Float)) * self.config.logvar_bound_weight,
             );
         }
         if self.config.weight_decay > 0.0 {
-            for w in self.net.weights() {
+            for w in net.iter().step_by(2) {
                 penalties.push(w.square().sum(Kind::Float) * (0.5 * self.config.weight_decay));
             }
         }
@@ -399,23 +435,24 @@ impl Ensemble {
         if !loss_value.is_finite() {
             return Err(WorldModelError::Diverged(loss_value));
         }
-        // One backward pass fills both flat gradient buffers; each has its own Adam (elementwise,
-        // so two optimisers over two buffers are one over their union).
-        match &mut self.bounds {
-            Some(bounds) => {
-                nn::gradients(&loss, &mut [&mut self.net.params, &mut bounds.params]);
-                bounds.adam.step(&mut bounds.params);
-            }
-            None => nn::gradients(&loss, &mut [&mut self.net.params]),
-        }
-        self.adam.step(&mut self.net.params);
-
         let _guard = tch::no_grad_guard();
-        Ok(ModelStats {
+        let stats = ModelStats {
             loss: loss_value,
             delta_mse: sq_err.narrow(2, 0, d).mean(Kind::Float).double_value(&[]),
             reward_mse: sq_err.narrow(2, d, 1).mean(Kind::Float).double_value(&[]),
-        })
+        };
+        Ok((loss, stats))
+    }
+
+    /// The trained parameter sets, each with its own Adam (elementwise, so optimisers over
+    /// separate buffers are one over their union): the members' network, then (probabilistic
+    /// head) the learnt log-variance bounds.
+    pub(crate) fn trained_mut(&mut self) -> Vec<(&mut Params, &mut Adam)> {
+        let mut sets = vec![(&mut self.net.params, &mut self.adam)];
+        if let Some(bounds) = &mut self.bounds {
+            sets.push((&mut bounds.params, &mut bounds.adam));
+        }
+        sets
     }
 
     /// Every member's mean normalised delta for each (obs, act) pair: `obs[B, D]`, `act[B, A]`
