@@ -1,22 +1,31 @@
-//! Many seeds of one SAC config in one process (`bex train --seeds 0,1,2,3`).
+//! Many seeds of one config in one process (`bex train --seeds 0,1,2,3`).
 //!
 //! K independent runs share nothing but their tensors' storage: the K actors are one stacked
 //! network (weights `[K, out, in]`, one `baddbmm` per layer for all seeds), the 2K twin critics
 //! another (`[2K, in, out]`, seed k owns members 2k and 2k + 1), and one Adam step updates every
-//! seed's parameters (Adam is elementwise, so one optimiser over the union is K optimisers). Each
-//! seed keeps its own task, replay buffer, random streams, temperature, metrics and run directory,
-//! and draws its random numbers in the order a single run does, so its run directory is what
-//! `bex train --seed k` writes: the same `config.toml`, `metrics.csv` rows, checkpoints (single-run
-//! layout; `bex train --resume` of one seed continues it), `DONE`.
+//! seed's parameters (Adam is elementwise, so one optimiser over the union is K optimisers). With
+//! a world model (`sac-be`, `sac-qu`) the K ensembles of M members are one stacked ensemble of
+//! K M members (seed k owns members kM .. (k + 1)M; network and log-variance bounds each stacked
+//! with their own Adam), trained in one step, each seed on its own bootstrap minibatches. Each
+//! seed keeps its own task, replay buffer, random streams, temperature, normaliser, candidate
+//! selection, metrics and run directory, and draws its random numbers in the order a single run
+//! does, so its run directory is what `bex train --seed k` writes: the same `config.toml`,
+//! `metrics.csv` rows, checkpoints (single-run layout, `model-*.pt` included; `bex train --resume`
+//! of one seed continues it), `DONE`.
 //!
-//! Each seed's losses are computed on its own slices, so its gradient is its single run's; acting
-//! and evaluation use the seed's own weights with the single run's kernels. Whether the stacked
-//! matmuls round exactly as the single run's is up to the BLAS (the test `multi` checks seed k
-//! against a single run of seed k bit for bit on this build; see the README).
+//! Each seed's losses are computed on its own slices, so its gradient is its single run's; acting,
+//! selection and evaluation use the seed's own weights with the single run's kernels (each seed's
+//! single-run [`Ensemble`] holds its normaliser and a copy of its members, refreshed from the stack
+//! after each environment step's model steps, and selects and writes `model-*.pt` with the single
+//! run's code). Whether
+//! the stacked matmuls round exactly as the single run's is up to the BLAS (the test `multi` checks
+//! seed k against a single run of seed k bit for bit on this build for `sac`, `sac-be` and
+//! `sac-qu`; see the README).
 //!
-//! Scope: `sac` (model-free). A multi-seed resume needs every seed's latest checkpoint at the same
-//! step (always true for tasks without termination, e.g. HalfCheetah and Swimmer); otherwise each
-//! run resumes alone.
+//! Scope: the model-free critic targets (`sac`, `sac-be`, `sac-qu`; value expansion trains one
+//! seed per process). A multi-seed resume needs every seed's latest checkpoint at the same step
+//! (always true for tasks without termination, e.g. HalfCheetah and Swimmer); otherwise each run
+//! resumes alone.
 use std::time::Instant;
 
 use rand::{Rng as _, RngCore};
@@ -28,14 +37,18 @@ use crate::metrics::{MetricsWriter, Window};
 use crate::nn::{self, Adam, Params, Rng};
 use crate::replay::{ReplayBuffer, Sampler};
 use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor};
-use crate::sac::{self, Actor, Losses, Sac, Temperature};
+use crate::sac::{self, Actor, Candidates, Losses, Sac, Temperature};
 use crate::tasks::{self, Task};
-use crate::train::{self, CheckpointState, Options, Outcome, Progress, TrainError, stream};
+use crate::train::{
+    self, CheckpointState, ModelParts, Options, Outcome, Progress, TrainError, stream,
+};
+#[cfg(doc)]
+use crate::world_model::Ensemble;
 
 /// Why seeds cannot train together, one sentence each.
 #[derive(Debug, thiserror::Error)]
 pub enum MultiError {
-    #[error("--seeds trains `sac` only; train {0} one seed per process")]
+    #[error("--seeds trains `sac`, `sac-be` and `sac-qu`; train {0} one seed per process")]
     Algo(Algo),
     #[error("--seeds needs at least one seed")]
     NoSeeds,
@@ -47,6 +60,11 @@ pub enum MultiError {
     Misaligned(String),
     #[error("some of the seeds' runs are finished and some are not ({0}); resume the others alone")]
     PartlyDone(String),
+}
+
+/// Whether `--seeds` can train `algo` (the algos whose critic target is SAC's own).
+pub fn supports(algo: Algo) -> bool {
+    !algo.uses_value_expansion()
 }
 
 /// How the K seeds' slices sit in a stacked buffer: each leaf has leading dimension `group * K`,
@@ -151,6 +169,30 @@ impl Stacked {
             adam,
         }
     }
+
+    /// Writes seed `k`'s values (and with `moments` its Adam moments) into a single run's `params`
+    /// and `adam`, and the shared step count.
+    fn copy_out(&self, k: usize, params: &mut Params, adam: &mut Adam, moments: bool) {
+        params
+            .load(&self.layout.seed(self.params.flat(), k))
+            .expect("a seed's slices have the single run's length");
+        let (m, v, steps) = self.adam.state();
+        if moments {
+            adam.load_state(&self.layout.seed(&m, k), &self.layout.seed(&v, k), steps)
+                .expect("a seed's moments have the single run's length");
+        } else {
+            adam.set_steps(steps);
+        }
+    }
+
+    /// Overwrites seed `k`'s values and Adam moments from a single run's.
+    fn copy_in(&self, k: usize, params: &Params, adam: &Adam) -> Result<(), String> {
+        let (m, v, _) = self.adam.state();
+        let (single_m, single_v, _) = adam.state();
+        self.layout.set_seed(self.params.flat(), k, params.flat())?;
+        self.layout.set_seed(&m, k, &single_m)?;
+        self.layout.set_seed(&v, k, &single_v)
+    }
 }
 
 /// `[K, B, in]` through the stacked actors, each layer `x W_k^T + b_k` as the single run's
@@ -161,20 +203,6 @@ fn actor_forward(actor: &Params, x: &Tensor) -> Tensor {
     let mut h = x.shallow_clone();
     for i in 0..layers {
         h = leaves[2 * i + 1].baddbmm(&h, &leaves[2 * i].transpose(1, 2), 1, 1);
-        if i + 1 < layers {
-            h = h.relu();
-        }
-    }
-    h
-}
-
-/// `[2K, B, in]` through the stacked critics (nn's `StackedMlp::forward`).
-fn critic_forward(critics: &Params, x: &Tensor) -> Tensor {
-    let leaves = critics.leaves();
-    let layers = leaves.len() / 2;
-    let mut h = x.shallow_clone();
-    for i in 0..layers {
-        h = leaves[2 * i + 1].baddbmm(&h, &leaves[2 * i], 1, 1);
         if i + 1 < layers {
             h = h.relu();
         }
@@ -209,6 +237,8 @@ struct Seat {
     rng: Rng,
     select_rng: bex_core::Rng,
     model_rng: Rng,
+    /// The seed's world model as its single run holds it (the algos that have one).
+    model: Option<ModelParts>,
     temperature: Temperature,
     obs: Option<Vec<f32>>,
     episode_return: f64,
@@ -229,6 +259,11 @@ struct Multi {
     actor: Stacked,
     critic: Stacked,
     critic_target: Stacked,
+    /// The seeds' ensembles' trained sets, each stacked (`Ensemble::trained_mut`'s order: the
+    /// members' network, then the log-variance bounds); empty without a world model.
+    models: Vec<Stacked>,
+    /// M, the members of each seed's ensemble.
+    members: i64,
     /// A single-run actor the evaluation and export copy one seed's weights into.
     scratch_actor: Actor,
     action_dim: usize,
@@ -314,7 +349,7 @@ impl Multi {
             .map(RunDir::config)
             .collect::<Result<Vec<_>, _>>()?;
         let first = &configs[0];
-        if first.algo != Algo::Sac {
+        if !supports(first.algo) {
             return Err(multi(MultiError::Algo(first.algo)));
         }
         for c in &configs[1..] {
@@ -345,7 +380,9 @@ impl Multi {
             let capacity = config.buffer_size.min(config.steps as usize);
             let replay = ReplayBuffer::new(capacity, info.obs_dim, info.action_dim, device);
             let sampler = Sampler::new(&replay, config.batch_size);
+            let model = ModelParts::new(&config, &replay, device)?;
             seats.push(Seat {
+                model,
                 eval_task: tasks::make(&config.task)?,
                 action_map: eval::action_map(&info),
                 replay,
@@ -378,6 +415,21 @@ impl Multi {
         let targets: Vec<&Params> = agents.iter().map(|a| &a.critics.target.params).collect();
         let critic_target = Stacked::new(&targets, true, 0.0);
         critic_target.params.set_trainable(false);
+        let (model_lr, members) = (
+            seats[0].config.world_model().lr,
+            seats[0].config.members as i64,
+        );
+        let mut ensembles: Vec<_> = seats
+            .iter_mut()
+            .filter_map(|s| s.model.as_mut())
+            .map(|m| m.ensemble.trained_mut())
+            .collect();
+        let models: Vec<Stacked> = (0..ensembles.first().map_or(0, Vec::len))
+            .map(|j| {
+                let sets: Vec<&Params> = ensembles.iter_mut().map(|e| &*e[j].0).collect();
+                Stacked::new(&sets, true, model_lr)
+            })
+            .collect();
         let first = &seats[0].config;
         let action_dim = agents[0].actor.action_dim();
         let width = 2 * agents[0].actor.obs_dim() + action_dim + 2;
@@ -391,6 +443,8 @@ impl Multi {
             actor,
             critic,
             critic_target,
+            models,
+            members,
             scratch_actor,
             action_dim,
             log_std: (first.log_std_min, first.log_std_max),
@@ -437,8 +491,12 @@ impl Multi {
             steps.push(Some(state.step));
             let saved = train::saved_metrics_rows(&file, state.metrics_bytes)?;
             kept.push((Some(state.metrics_bytes), saved));
-            adam_steps.push(state.adam_steps);
             self.restore(k, &file, &state)?;
+            let model_steps = self.seats[k]
+                .model
+                .as_ref()
+                .map_or(0, |m| m.ensemble.updates());
+            adam_steps.push((state.adam_steps, model_steps));
         }
         if steps.windows(2).any(|w| w[0] != w[1]) || adam_steps.windows(2).any(|w| w[0] != w[1]) {
             let listed: Vec<String> = self
@@ -453,9 +511,12 @@ impl Multi {
             return Err(multi(MultiError::Misaligned(listed.join(", "))));
         }
         // One optimiser step count for all seeds: aligned seeds have equal counts.
-        let (a, c) = adam_steps[0];
+        let ((a, c), model_steps) = adam_steps[0];
         self.actor.adam.set_steps(a);
         self.critic.adam.set_steps(c);
+        for stack in &mut self.models {
+            stack.adam.set_steps(model_steps);
+        }
         Ok(kept)
     }
 
@@ -497,6 +558,16 @@ impl Multi {
             corrupt("select_rng: the all-zero state is not a generator state".into())
         })?;
         seat.model_rng = state.model_rng.clone();
+        if let Some(model) = seat.model.as_mut() {
+            model
+                .ensemble
+                .load(&seat.run.model_checkpoint_path(state.step))?;
+            for (stack, (params, adam)) in self.models.iter().zip(model.ensemble.trained_mut()) {
+                stack
+                    .copy_in(k, params, adam)
+                    .map_err(|e| file.corrupt(format!("world model: {e}")))?;
+            }
+        }
         seat.step = state.step;
         seat.episodes = state.episodes;
         seat.window = state.window.clone();
@@ -525,7 +596,7 @@ impl Multi {
                     .map(|_| seat.rng.random_range(-1.0f32..1.0))
                     .collect()
             } else {
-                self.act(k, &obs)
+                self.explore(k, &obs)?
             };
             let seat = &mut self.seats[k];
             let step = seat.task.step(&seat.action_map.to_env(&action))?;
@@ -543,7 +614,9 @@ impl Multi {
         }
         let (step, config) = (self.seats[0].step, &self.seats[0].config);
         if step > config.learning_starts {
-            for _ in 0..config.updates_per_step {
+            let updates = config.updates_per_step;
+            self.learn_models()?;
+            for _ in 0..updates {
                 let losses = self.update();
                 for (seat, losses) in self.seats.iter_mut().zip(&losses) {
                     if !losses.critic.is_finite() || !losses.actor.is_finite() {
@@ -568,36 +641,126 @@ impl Multi {
         Ok(())
     }
 
-    /// Seed `k`'s training action for `obs`, with its single run's kernels (`linear` per layer).
-    fn act(&mut self, k: usize, obs: &[f32]) -> Vec<f32> {
+    /// Seed `k`'s training action for `obs` (`Trainer::explore`): a policy sample, or with a
+    /// world model that has had a gradient step one of N candidates chosen by it.
+    fn explore(&mut self, k: usize, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
+        let (device, action_dim, log_std) = (self.device, self.action_dim, self.log_std);
         let seat = &mut self.seats[k];
-        let eps = nn::normal(&mut seat.rng, 1, self.action_dim, self.device);
-        let action = tch::no_grad(|| {
-            let leaves = self.actor.params.leaves();
-            let layers = leaves.len() / 2;
-            let k = k as i64;
-            let mut h = Tensor::from_slice(obs).view([1, -1]).to_device(self.device);
-            for i in 0..layers {
-                h = h.linear(
-                    &leaves[2 * i].get(k),
-                    Some(&leaves[2 * i + 1].get(k).view([-1])),
-                );
-                if i + 1 < layers {
-                    h = h.relu();
-                }
-            }
-            let (mu, log_std) = self.gaussian(&h);
-            sac::squash(&mu, &log_std, &eps).0
+        let policy = || seed_gaussian(&self.actor.params, k, obs, device, action_dim, log_std);
+        let Some((explorer, ensemble)) = seat.model.as_mut().and_then(ModelParts::ready_explorer)
+        else {
+            let eps = nn::normal(&mut seat.rng, 1, action_dim, device);
+            let action = tch::no_grad(|| {
+                let (mu, log_std) = policy();
+                sac::squash(&mu, &log_std, &eps).0
+            });
+            return Ok(nn::to_vec(&action));
+        };
+        let eps = nn::normal(&mut seat.rng, seat.config.candidates, action_dim, device);
+        let candidates = tch::no_grad(|| {
+            let (mu, log_std) = policy();
+            Candidates::around(&mu, &log_std, &eps)
         });
-        nn::to_vec(&action)
+        // Seed k's twin critics, as `Critics::min_q` runs them.
+        let critics = nn::members(self.critic.params.leaves(), 2 * k as i64, 2);
+        let min_q = |pairs: &Tensor| {
+            let s = pairs.size();
+            nn::stacked_forward(&critics, &pairs.unsqueeze(0).expand([2, s[0], s[1]], false))
+                .min_dim(0, false)
+                .0
+        };
+        let choice = train::choose(
+            &seat.config,
+            explorer,
+            ensemble,
+            obs,
+            &candidates,
+            &mut seat.select_rng,
+            min_q,
+        )?;
+        seat.window.add_choice(&choice);
+        Ok(nn::to_vec(&candidates.actions.get(choice.index as i64)))
+    }
+
+    /// Every seed's ensemble steps for this environment step (`Trainer::learn_model`): the
+    /// normalisers refreshed when due, then per step each seed's bootstrap minibatches through the
+    /// one stacked ensemble, each seed's loss on its own members, one Adam step over all; then
+    /// each seed's single-run ensemble refreshed from the stack (selection reads it next).
+    fn learn_models(&mut self) -> Result<(), TrainError> {
+        if self.models.is_empty() {
+            return Ok(());
+        }
+        let config = &self.seats[0].config;
+        let (step, updates) = (self.seats[0].step, config.model_updates_per_step);
+        if ModelParts::refresh_due(config, step) {
+            for seat in &mut self.seats {
+                let model = seat.model.as_mut().expect("every seed has a world model");
+                model
+                    .ensemble
+                    .refresh_normaliser(&seat.replay.states(), &seat.replay.next_states())?;
+            }
+        }
+        let m = self.members;
+        for _ in 0..updates {
+            let mut pairs = Vec::with_capacity(self.seats.len());
+            for seat in &mut self.seats {
+                let model = seat.model.as_mut().expect("every seed has a world model");
+                let batch = model.sampler.sample(&seat.replay, &mut seat.rng);
+                pairs.push(model.ensemble.training_pair(
+                    &batch.obs,
+                    &batch.actions,
+                    &batch.rewards,
+                    &batch.next_obs,
+                )?);
+            }
+            let inputs: Vec<&Tensor> = pairs.iter().map(|(inputs, _)| inputs).collect();
+            let out = nn::stacked_forward(self.models[0].params.leaves(), &Tensor::cat(&inputs, 0));
+            let mut losses = Vec::with_capacity(self.seats.len());
+            for (k, (seat, (_, targets))) in self.seats.iter_mut().zip(&pairs).enumerate() {
+                let first = k as i64 * m;
+                let net = nn::members(self.models[0].params.leaves(), first, m);
+                let bounds = self
+                    .models
+                    .get(1)
+                    .map(|b| nn::members(b.params.leaves(), first, m));
+                let model = seat.model.as_ref().expect("every seed has a world model");
+                let (loss, stats) = model.ensemble.objective(
+                    &out.narrow(0, first, m),
+                    &net,
+                    bounds.as_deref(),
+                    targets,
+                )?;
+                seat.window.add_model_update(stats.loss);
+                losses.push(loss);
+            }
+            nn::descend(
+                &sum(&losses),
+                self.models
+                    .iter_mut()
+                    .map(|s| (&mut s.params, &mut s.adam))
+                    .collect(),
+            );
+        }
+        for k in 0..self.seats.len() {
+            self.mirror_model(k, false);
+        }
+        Ok(())
+    }
+
+    /// Seed `k`'s single-run ensemble set to its members in the stack (with `moments`, their Adam
+    /// moments too, for its checkpoint file).
+    fn mirror_model(&mut self, k: usize, moments: bool) {
+        let Some(model) = self.seats[k].model.as_mut() else {
+            return;
+        };
+        for (stack, (params, adam)) in self.models.iter().zip(model.ensemble.trained_mut()) {
+            stack.copy_out(k, params, adam, moments);
+        }
     }
 
     /// (mu, clamped log sigma) from the actor's output.
     fn gaussian(&self, out: &Tensor) -> (Tensor, Tensor) {
-        let a = self.action_dim as i64;
-        let mu = out.narrow(-1, 0, a);
-        let log_std = out.narrow(-1, a, a).clamp(self.log_std.0, self.log_std.1);
-        (mu, log_std)
+        gaussian(out, self.action_dim, self.log_std)
     }
 
     /// One gradient step of every seed, in `Sac::update_with_target`'s order, each seed's losses
@@ -644,8 +807,8 @@ impl Multi {
         let targets: Vec<Tensor> = tch::no_grad(|| {
             let (mu, log_std) = self.gaussian(&actor_forward(&self.actor.params, &batch.next_obs));
             let (next_action, next_log_prob) = sac::squash(&mu, &log_std, &eps_next);
-            let next_min_q = min_pair(&critic_forward(
-                &self.critic_target.params,
+            let next_min_q = min_pair(&nn::stacked_forward(
+                self.critic_target.params.leaves(),
                 &twice(&Tensor::cat(&[&batch.next_obs, &next_action], -1)),
             ));
             (0..kk as i64)
@@ -661,7 +824,7 @@ impl Multi {
                 })
                 .collect()
         });
-        let q = critic_forward(&self.critic.params, &twice(&batch.obs_actions));
+        let q = nn::stacked_forward(self.critic.params.leaves(), &twice(&batch.obs_actions));
         let critic_losses: Vec<Tensor> = targets
             .iter()
             .enumerate()
@@ -677,8 +840,8 @@ impl Multi {
 
         // 4. Actors through frozen critics.
         self.critic.params.set_trainable(false);
-        let min_q_pi = min_pair(&critic_forward(
-            &self.critic.params,
+        let min_q_pi = min_pair(&nn::stacked_forward(
+            self.critic.params.leaves(),
             &twice(&Tensor::cat(&[&batch.obs, &pi_action], -1)),
         ));
         let actor_losses: Vec<Tensor> = (0..kk)
@@ -769,6 +932,14 @@ impl Multi {
 
     /// Seed `k`'s checkpoint, in the single run's layout and tensor order.
     fn save_checkpoint(&mut self, k: usize) -> Result<(), TrainError> {
+        // The ensemble's own file first, as `Trainer::checkpoint` writes it.
+        self.mirror_model(k, true);
+        if let Some(model) = &self.seats[k].model {
+            let seat = &self.seats[k];
+            model
+                .ensemble
+                .save(&seat.run.model_checkpoint_path(seat.step))?;
+        }
         let (am, av, a_steps) = self.actor.adam.state();
         let (cm, cv, c_steps) = self.critic.adam.state();
         let seed = |s: &Stacked, flat: &Tensor| s.layout.seed(flat, k);
@@ -835,6 +1006,39 @@ impl Multi {
         }
         Ok(outcomes)
     }
+}
+
+/// (mu, log sigma clamped to `log_std`) from actor outputs.
+fn gaussian(out: &Tensor, action_dim: usize, log_std: (f64, f64)) -> (Tensor, Tensor) {
+    let a = action_dim as i64;
+    let mu = out.narrow(-1, 0, a);
+    (mu, out.narrow(-1, a, a).clamp(log_std.0, log_std.1))
+}
+
+/// Seed `k`'s (mu, clamped log sigma) for one observation, with its single run's kernels
+/// (`linear` per layer).
+fn seed_gaussian(
+    actor: &Params,
+    k: usize,
+    obs: &[f32],
+    device: Device,
+    action_dim: usize,
+    log_std: (f64, f64),
+) -> (Tensor, Tensor) {
+    let leaves = actor.leaves();
+    let layers = leaves.len() / 2;
+    let k = k as i64;
+    let mut h = Tensor::from_slice(obs).view([1, -1]).to_device(device);
+    for i in 0..layers {
+        h = h.linear(
+            &leaves[2 * i].get(k),
+            Some(&leaves[2 * i + 1].get(k).view([-1])),
+        );
+        if i + 1 < layers {
+            h = h.relu();
+        }
+    }
+    gaussian(&h, action_dim, log_std)
 }
 
 /// The sum of the seeds' losses (out of place: each seed's loss is read after the backward pass).

@@ -1,13 +1,13 @@
-//! `bex train --seeds`: seed k of a K-seed process writes what a single run of seed k writes, and
-//! a killed multi-seed process resumes exactly.
+//! `bex train --seeds` (`sac`, `sac-be`, `sac-qu`): seed k of a K-seed process writes what a single
+//! run of seed k writes, and a killed multi-seed process resumes exactly.
 use std::path::{Path, PathBuf};
 
-use bex::config::{Config, Layers};
+use bex::config::{Algo, Config, Layers, Normalisation};
 use bex::metrics;
 use bex::multi::train_seeds;
 use bex::run::{CheckpointFile, RunDir, load_run};
 use bex::train::{Options, Outcome, Progress, train};
-use tch::Device;
+use tch::{Device, Tensor};
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("bex-multi-{}-{name}", std::process::id()));
@@ -58,87 +58,166 @@ fn create(dir: &Path, seeds: &[u64]) -> Vec<RunDir> {
         .collect()
 }
 
-#[test]
-fn each_seed_of_a_multi_seed_process_equals_its_single_run_and_resumes_exactly() {
+/// With a world model: tiny ensembles and few candidates, the normaliser refreshed before and
+/// after the resume point.
+fn with_model(seed: u64, algo: Algo) -> Config {
+    Config {
+        algo,
+        members: 3,
+        model_hidden: Layers(vec![16, 16]),
+        model_batch_size: 16,
+        normaliser_refresh_every: 200,
+        candidates: 8,
+        ..small(seed)
+    }
+}
+
+/// The tensors of the final checkpoint pair that must match: the agent's and replay (`state` and
+/// `metrics` hold the wall-clock rate), and every tensor of the ensemble's file.
+fn final_checkpoint(dir: &Path) -> Vec<(String, Tensor)> {
+    let run = RunDir::open(dir, None).unwrap();
+    let path = run.latest_checkpoint().unwrap().unwrap();
+    let file = CheckpointFile::read(&path, Device::Cpu).unwrap();
+    assert!(file.get("state").is_some() && file.get("metrics").is_some());
+    let mut tensors: Vec<(String, Tensor)> = [
+        "actor",
+        "critic",
+        "critic_target",
+        "actor_adam_m",
+        "actor_adam_v",
+        "critic_adam_m",
+        "critic_adam_v",
+        "replay",
+    ]
+    .iter()
+    .map(|name| (name.to_string(), file.need(name).unwrap()))
+    .collect();
+    let model = run.model_checkpoint_path(load_run(dir, None).unwrap().step);
+    if model.exists() {
+        let mut named = Tensor::load_multi(&model).unwrap();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        tensors.extend(named.into_iter().map(|(n, t)| (format!("model/{n}"), t)));
+    }
+    tensors
+}
+
+/// Seed k of `seeds` trained in one process (uninterrupted, and killed at 1 100 steps and resumed
+/// from the checkpoint at 1 000) equals a single run of seed k: every metrics column but the rate,
+/// every tensor of the final checkpoints; and `bex train --resume` of one seed's multi-seed
+/// checkpoint continues it as its single run does.
+fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config, seeds: &[u64]) {
     tch::set_num_threads(1);
-    let root = scratch("equal");
-    let seeds = [3, 8];
+    let root = scratch(name);
+    let create = |dir: &Path| -> Vec<RunDir> {
+        seeds
+            .iter()
+            .map(|&s| RunDir::create(&dir.join(format!("s{s}")), &config(s)).unwrap())
+            .collect()
+    };
 
     let whole = root.join("whole");
-    let outcomes = train_seeds(create(&whole, &seeds), &options(None)).unwrap();
+    let outcomes = train_seeds(create(&whole), &options(None)).unwrap();
     assert!(
         outcomes
             .iter()
             .all(|o| matches!(o, Outcome::Finished { step: 1_150, .. }))
     );
 
-    // Killed after 1 100 steps (last checkpoint at the episode end at 1 000), then resumed.
     let killed = root.join("killed");
-    let outcomes = train_seeds(create(&killed, &seeds), &options(Some(1_100))).unwrap();
+    let outcomes = train_seeds(create(&killed), &options(Some(1_100))).unwrap();
     assert!(
         outcomes
             .iter()
             .all(|o| *o == Outcome::Stopped { step: 1_100 })
     );
+    // One seed's run, as the kill left it, resumed alone by the single-run trainer.
+    let alone = root.join(format!("alone-s{}", seeds[0]));
+    copy_dir(&killed.join(format!("s{}", seeds[0])), &alone);
+    train(&RunDir::open(&alone, None).unwrap(), &options(None)).unwrap();
     let reopened: Vec<RunDir> = seeds
         .iter()
         .map(|s| RunDir::open(&killed.join(format!("s{s}")), None).unwrap())
         .collect();
     train_seeds(reopened, &options(None)).unwrap();
 
-    for &seed in &seeds {
+    for &seed in seeds {
         let single = root.join(format!("single-s{seed}"));
-        let run = RunDir::create(&single, &small(seed)).unwrap();
+        let run = RunDir::create(&single, &config(seed)).unwrap();
         train(&run, &options(None)).unwrap();
         drop(run);
-        let name = format!("s{seed}");
         let expected = curve(&single);
         assert_eq!(expected.len(), 4);
-        assert_eq!(curve(&whole.join(&name)), expected, "seed {seed}: metrics");
-        assert_eq!(curve(&killed.join(&name)), expected, "seed {seed}: resumed");
-        let a = load_run(&single, None).unwrap();
-        let last = |dir: &Path| {
-            let path = RunDir::open(dir, None)
-                .unwrap()
-                .latest_checkpoint()
-                .unwrap();
-            CheckpointFile::read(&path.unwrap(), Device::Cpu).unwrap()
-        };
-        let expected_file = last(&single);
-        for multi in [whole.join(&name), killed.join(&name)] {
-            let b = load_run(&multi, None).unwrap();
-            assert_eq!(b.step, 1_150);
-            // Every tensor of the final checkpoint; `state` and `metrics` hold the wall-clock rate.
-            let file = last(&multi);
-            for tensor in [
-                "actor",
-                "critic",
-                "critic_target",
-                "actor_adam_m",
-                "actor_adam_v",
-                "critic_adam_m",
-                "critic_adam_v",
-                "replay",
-            ] {
-                let (x, y) = (
-                    expected_file.need(tensor).unwrap(),
-                    file.need(tensor).unwrap(),
-                );
-                assert!(
-                    x.equal(&y),
-                    "seed {seed}: `{tensor}` of {}",
-                    multi.display()
-                );
-            }
-            assert!(file.get("state").is_some() && file.get("metrics").is_some());
+        if config(seed).algo != Algo::Sac {
+            // The rows check the model's loss and the selection's diagnostics too.
             assert!(
-                a.actor.net.params.flat().equal(b.actor.net.params.flat()),
-                "seed {seed}: final actor of {}",
-                multi.display()
+                expected
+                    .iter()
+                    .all(|r| r.model_loss.is_some() && r.u_percentile.is_some())
             );
+        }
+        let expected_tensors = final_checkpoint(&single);
+        let mut dirs = vec![
+            whole.join(format!("s{seed}")),
+            killed.join(format!("s{seed}")),
+        ];
+        if seed == seeds[0] {
+            dirs.push(alone.clone());
+        }
+        for dir in dirs {
+            assert_eq!(curve(&dir), expected, "seed {seed}: {}", dir.display());
+            assert_eq!(load_run(&dir, None).unwrap().step, 1_150);
+            let got = final_checkpoint(&dir);
+            assert_eq!(got.len(), expected_tensors.len(), "{}", dir.display());
+            for ((name, x), (got_name, y)) in expected_tensors.iter().zip(&got) {
+                assert_eq!(name, got_name);
+                assert!(x.equal(y), "seed {seed}: `{name}` of {}", dir.display());
+            }
         }
     }
     std::fs::remove_dir_all(&root).unwrap();
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let path = entry.unwrap().path();
+        let target = to.join(path.file_name().unwrap());
+        if path.is_dir() {
+            copy_dir(&path, &target);
+        } else {
+            std::fs::copy(&path, &target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn sac_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
+    multi_seed_runs_equal_single_runs("sac", small, &[3, 8]);
+}
+
+#[test]
+fn sac_be_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
+    multi_seed_runs_equal_single_runs("be", |s| with_model(s, Algo::SacBe), &[3, 8]);
+}
+
+#[test]
+fn sac_be_z_score_single_draw_seeds_equal_their_single_runs() {
+    let config = |s| Config {
+        normalisation: Normalisation::ZScore,
+        draws: 1,
+        ..with_model(s, Algo::SacBe)
+    };
+    multi_seed_runs_equal_single_runs("be-z1", config, &[5, 6]);
+}
+
+#[test]
+fn sac_qu_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
+    // Two model steps per env step: the stacked ensemble's step runs in a loop too.
+    let config = |s| Config {
+        model_updates_per_step: 2,
+        ..with_model(s, Algo::SacQu)
+    };
+    multi_seed_runs_equal_single_runs("qu", config, &[3, 8]);
 }
 
 #[test]
@@ -152,12 +231,12 @@ fn seeds_with_different_configs_or_algos_are_refused() {
     runs.push(RunDir::create(&root.join("s2"), &other).unwrap());
     let err = train_seeds(runs, &options(None)).unwrap_err().to_string();
     assert!(err.contains("batch_size"), "{err}");
-    let be = Config {
-        algo: bex::config::Algo::SacBe,
+    let mve = Config {
+        algo: Algo::SacMve,
         ..small(4)
     };
-    let runs = vec![RunDir::create(&root.join("be"), &be).unwrap()];
+    let runs = vec![RunDir::create(&root.join("mve"), &mve).unwrap()];
     let err = train_seeds(runs, &options(None)).unwrap_err().to_string();
-    assert!(err.contains("sac"), "{err}");
+    assert!(err.contains("sac-mve one seed per process"), "{err}");
     std::fs::remove_dir_all(&root).unwrap();
 }

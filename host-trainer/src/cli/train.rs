@@ -42,7 +42,7 @@ pub struct Args {
     stop_after: Option<u64>,
     /// Train these seeds (comma-separated) as independent runs in this one process, the networks
     /// stacked so each kernel does every seed's work; each run is <runs-dir>/<task>-<algo>-s<seed>,
-    /// what `--seed <seed>` writes (`sac` only).
+    /// what `--seed <seed>` writes (`sac`, `sac-be`, `sac-qu`).
     #[arg(long, value_delimiter = ',', conflicts_with_all = ["name", "seed"])]
     seeds: Vec<u64>,
     #[command(flatten)]
@@ -78,7 +78,7 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
         args.seeds.iter().all(|s| seen.insert(*s)),
         "--seeds lists a seed twice"
     );
-    if config.algo != crate::config::Algo::Sac {
+    if !crate::multi::supports(config.algo) {
         return Err(crate::multi::MultiError::Algo(config.algo).into());
     }
     let mut runs = Vec::with_capacity(args.seeds.len());
