@@ -334,6 +334,25 @@ pub fn train_seeds(runs: Vec<RunDir>, options: &Options) -> Result<Vec<Outcome>,
     m.finish()
 }
 
+/// Seconds that `steps` environment steps of every seed take after `warmup` steps (`bex bench
+/// train --seeds`): `train_seeds`'s loop without its evaluations and checkpoints.
+pub fn time_steps(
+    runs: Vec<RunDir>,
+    options: &Options,
+    warmup: u64,
+    steps: u64,
+) -> Result<f64, TrainError> {
+    let mut m = Multi::open(runs, options)?;
+    for _ in 0..warmup {
+        m.step()?;
+    }
+    let start = Instant::now();
+    for _ in 0..steps {
+        m.step()?;
+    }
+    Ok(start.elapsed().as_secs_f64())
+}
+
 fn multi(e: MultiError) -> TrainError {
     TrainError::Multi(e)
 }

@@ -1,13 +1,17 @@
 //! `bex bench train`: environment steps per second of each algo's training loop, as a table.
 //!
 //! Measured after a warm-up (learning started, buffers and allocator warm), one gradient step per
-//! environment step, no evaluation or checkpoints: the loop of `bex train` and nothing else.
+//! environment step, no evaluation or checkpoints: the loop of `bex train` and nothing else. With
+//! `--seeds K` the loop of `bex train --seeds 0,..,K-1` (seeds 0 to K - 1 in one process, in
+//! run folders under the temporary directory that are removed after), its rate in environment
+//! steps of all seeds together.
 use std::time::Instant;
 
 use anyhow::Result;
 
 use crate::config::{Algo, Config};
-use crate::train::{self, Trainer};
+use crate::run::RunDir;
+use crate::train::{self, Options, Progress, Trainer};
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
@@ -29,12 +33,15 @@ pub struct TrainArgs {
     /// cpu, or cuda where libtorch has CUDA.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Seeds trained together in one process, as `bex train --seeds` does (1: `bex train`).
+    #[arg(long, default_value_t = 1)]
+    seeds: u64,
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
     anyhow::ensure!(
-        args.steps >= 1 && args.threads >= 1,
-        "--steps and --threads must be at least 1"
+        args.steps >= 1 && args.threads >= 1 && args.seeds >= 1,
+        "--steps, --threads and --seeds must be at least 1"
     );
     let device = super::train::parse_device(&args.device)?;
     train::tune_allocator();
@@ -45,9 +52,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
     } else {
         args.algos.clone()
     };
+    if args.seeds > 1
+        && let Some(algo) = algos.iter().find(|a| !crate::multi::supports(**a))
+    {
+        return Err(crate::multi::MultiError::Algo(*algo).into());
+    }
     println!(
-        "{:<16} {:<12} {:>8} {:>12} {:>14}",
-        "task", "algo", "threads", "env steps/s", "ms per step"
+        "{:<16} {:<12} {:>8} {:>12} {:>14} {:>6}",
+        "task", "algo", "threads", "env steps/s", "ms per step", "seeds"
     );
     for algo in algos {
         let config = Config {
@@ -59,23 +71,60 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 .ok_or_else(|| anyhow::anyhow!("--warmup plus --steps overflows"))?,
             ..Config::default()
         };
-        let mut trainer = Trainer::new(&config, device)?;
-        for _ in 0..args.warmup {
-            trainer.step()?;
-        }
-        let start = Instant::now();
-        for _ in 0..args.steps {
-            trainer.step()?;
-        }
-        let seconds = start.elapsed().as_secs_f64();
+        let seconds = if args.seeds == 1 {
+            let mut trainer = Trainer::new(&config, device)?;
+            for _ in 0..args.warmup {
+                trainer.step()?;
+            }
+            let start = Instant::now();
+            for _ in 0..args.steps {
+                trainer.step()?;
+            }
+            start.elapsed().as_secs_f64()
+        } else {
+            time_seeds(&config, args.seeds, device, args.warmup, args.steps)?
+        };
+        let seed_steps = (args.steps * args.seeds) as f64;
         println!(
-            "{:<16} {:<12} {:>8} {:>12.1} {:>14.2}",
+            "{:<16} {:<12} {:>8} {:>12.1} {:>14.2} {:>6}",
             args.task,
             algo.name(),
             args.threads,
-            args.steps as f64 / seconds,
-            1e3 * seconds / args.steps as f64
+            seed_steps / seconds,
+            1e3 * seconds / args.steps as f64,
+            args.seeds
         );
     }
     Ok(())
+}
+
+/// Seconds of `steps` steps of seeds 0 to `seeds` - 1 of `config` in one process, after `warmup`.
+fn time_seeds(
+    config: &Config,
+    seeds: u64,
+    device: tch::Device,
+    warmup: u64,
+    steps: u64,
+) -> Result<f64> {
+    let root =
+        std::env::temp_dir().join(format!("bex-bench-{}-{}", std::process::id(), config.algo));
+    let runs = (0..seeds)
+        .map(|seed| {
+            let config = Config {
+                seed,
+                ..config.clone()
+            };
+            RunDir::create(&root.join(format!("s{seed}")), &config)
+        })
+        .collect::<Result<Vec<_>, _>>();
+    let options = Options {
+        device,
+        progress: Progress::Silent,
+        stop_after: None,
+    };
+    let seconds = runs
+        .map_err(anyhow::Error::from)
+        .and_then(|runs| Ok(crate::multi::time_steps(runs, &options, warmup, steps)?));
+    let _ = std::fs::remove_dir_all(&root);
+    seconds
 }
