@@ -788,7 +788,11 @@ fn the_readme_exit_code_table_and_help_agree() {
 fn huge_counts_are_refused_before_anything_is_allocated() {
     let dir = Scratch::new("counts");
     let max = "18446744073709551615";
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 5] = [
+        (
+            &["bench", "train", "--algo", "sac", "--seeds", max],
+            "--seeds must be in",
+        ),
         (
             &[
                 "bench",

@@ -13,6 +13,9 @@ use crate::config::{Algo, Config};
 use crate::run::RunDir;
 use crate::train::{self, Options, Progress, Trainer};
 
+/// The most seeds one benchmark process trains together (each has its own run folder).
+const MAX_SEEDS: u64 = 1024;
+
 #[derive(clap::Args)]
 pub struct TrainArgs {
     /// Task to train on.
@@ -40,8 +43,12 @@ pub struct TrainArgs {
 
 pub fn run(args: TrainArgs) -> Result<()> {
     anyhow::ensure!(
-        args.steps >= 1 && args.threads >= 1 && args.seeds >= 1,
-        "--steps, --threads and --seeds must be at least 1"
+        args.steps >= 1 && args.threads >= 1,
+        "--steps and --threads must be at least 1"
+    );
+    anyhow::ensure!(
+        (1..=MAX_SEEDS).contains(&args.seeds),
+        "--seeds must be in [1, {MAX_SEEDS}]"
     );
     let device = super::train::parse_device(&args.device)?;
     train::tune_allocator();
@@ -84,7 +91,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         } else {
             time_seeds(&config, args.seeds, device, args.warmup, args.steps)?
         };
-        let seed_steps = (args.steps * args.seeds) as f64;
+        let seed_steps = args.steps as f64 * args.seeds as f64;
         println!(
             "{:<16} {:<12} {:>8} {:>12.1} {:>14.2} {:>6}",
             args.task,
