@@ -732,25 +732,11 @@ mod tests {
         let actor = FloatActor::random(d, &[16, 16], a, &mut rng);
         let ensemble = FloatEnsemble::random(3, d, &[16, 16], a, &mut rng);
         let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
-        let (zeros, ones) = ([0.0; 7], [1.0; 7]);
-        let spec = ModelSpec {
-            task: "t",
-            obs_dim: d,
-            action_dim: a,
-            actor: &actor,
-            ensemble: Some(&ensemble),
-            obs_mean: &zeros,
-            obs_std: &ones,
-            delta_mean: &zeros,
-            delta_std: &ones,
-            action_scale: &[1.0; 3],
-            action_bias: &[0.0; 3],
-            selection: SelectionParams {
-                candidates: 10,
-                ..SelectionParams::default()
-            },
-            calibration: &calibration,
+        let selection = SelectionParams {
+            candidates: 10,
+            ..SelectionParams::default()
         };
+        let spec = ModelSpec::unit("t", &actor, Some(&ensemble), selection, &calibration);
         build(&spec).unwrap().bytes
     }
 

@@ -551,22 +551,8 @@ mod tests {
         let actor = FloatActor::random(d, &[h], a, &mut rng);
         let ensemble = FloatEnsemble::random(3, d, &[h, h], a, &mut rng);
         let calibration: vec::Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
-        let (zeros, ones) = (vec![0.0; d], vec![1.0; d]);
-        let spec = ModelSpec {
-            task: "t",
-            obs_dim: d,
-            action_dim: a,
-            actor: &actor,
-            ensemble: Some(&ensemble),
-            obs_mean: &zeros,
-            obs_std: &ones,
-            delta_mean: &zeros,
-            delta_std: &ones,
-            action_scale: &[1.0; 3],
-            action_bias: &[0.0; 3],
-            selection: SelectionParams::default(),
-            calibration: &calibration,
-        };
+        let selection = SelectionParams::default();
+        let spec = ModelSpec::unit("t", &actor, Some(&ensemble), selection, &calibration);
         let bytes = build(&spec).unwrap().bytes;
         let model = Model::from_bytes(&bytes).unwrap();
         let e = model.p.ensemble.as_ref().unwrap();

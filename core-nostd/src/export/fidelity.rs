@@ -229,25 +229,11 @@ mod tests {
     }
 
     fn model_of(actor: &FloatActor, ensemble: &FloatEnsemble, calibration: &[f32]) -> Vec<u8> {
-        let (zeros, ones) = ([0.0; 5], [1.0; 5]);
-        let spec = ModelSpec {
-            task: "t",
-            obs_dim: 5,
-            action_dim: 2,
-            actor,
-            ensemble: Some(ensemble),
-            obs_mean: &zeros,
-            obs_std: &ones,
-            delta_mean: &zeros,
-            delta_std: &ones,
-            action_scale: &[1.0; 2],
-            action_bias: &[0.0; 2],
-            selection: SelectionParams {
-                candidates: 16,
-                ..SelectionParams::default()
-            },
-            calibration,
+        let selection = SelectionParams {
+            candidates: 16,
+            ..SelectionParams::default()
         };
+        let spec = ModelSpec::unit("t", actor, Some(ensemble), selection, calibration);
         build(&spec).unwrap().bytes
     }
 

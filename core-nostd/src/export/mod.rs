@@ -65,6 +65,38 @@ pub struct ModelSpec<'a> {
     pub calibration: &'a [f32],
 }
 
+#[cfg(test)]
+impl<'a> ModelSpec<'a> {
+    /// The unit-tests' spec: dims from `actor`, zero means, unit deviations, actions in
+    /// `[-1, 1]` (at most 16 observation or action values).
+    pub(crate) fn unit(
+        task: &'a str,
+        actor: &'a FloatActor,
+        ensemble: Option<&'a FloatEnsemble>,
+        selection: SelectionParams,
+        calibration: &'a [f32],
+    ) -> Self {
+        const ZEROS: [f32; 16] = [0.0; 16];
+        const ONES: [f32; 16] = [1.0; 16];
+        let (d, a) = (actor.obs_dim(), actor.mean.out_dim);
+        Self {
+            task,
+            obs_dim: d,
+            action_dim: a,
+            actor,
+            ensemble,
+            obs_mean: &ZEROS[..d],
+            obs_std: &ONES[..d],
+            delta_mean: &ZEROS[..d],
+            delta_std: &ONES[..d],
+            action_scale: &ONES[..a],
+            action_bias: &ZEROS[..a],
+            selection,
+            calibration,
+        }
+    }
+}
+
 /// A written weights file and its measured quantisation error.
 #[derive(Clone, Debug)]
 pub struct Built {

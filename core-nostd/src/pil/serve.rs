@@ -188,22 +188,8 @@ mod tests {
     fn model_bytes() -> Vec<u8> {
         let mut rng = Rng::new(3);
         let actor = FloatActor::random(4, &[8], 2, &mut rng);
-        let (zeros, ones) = ([0.0; 4], [1.0; 4]);
-        let spec = ModelSpec {
-            task: "Test-v0",
-            obs_dim: 4,
-            action_dim: 2,
-            actor: &actor,
-            ensemble: None,
-            obs_mean: &zeros,
-            obs_std: &ones,
-            delta_mean: &zeros,
-            delta_std: &ones,
-            action_scale: &[1.0; 2],
-            action_bias: &[0.0; 2],
-            selection: SelectionParams::default(),
-            calibration: &[0.5; 4 * 4],
-        };
+        let selection = SelectionParams::default();
+        let spec = ModelSpec::unit("Test-v0", &actor, None, selection, &[0.5; 4 * 4]);
         build(&spec).unwrap().bytes
     }
 

@@ -212,27 +212,14 @@ mod tests {
             let actor = FloatActor::random(d, &[8, 8, 8], a, &mut rng);
             let ensemble = FloatEnsemble::random(members.max(1), d, &[8], a, &mut rng);
             let calibration: Vec<f32> = (0..32 * d).map(|_| rng.normal()).collect();
-            let (zeros, ones) = ([0.0; 5], [1.0; 5]);
-            let spec = ModelSpec {
-                task: "décodé",
-                obs_dim: d,
-                action_dim: a,
-                actor: &actor,
-                ensemble: (members > 0).then_some(&ensemble),
-                obs_mean: &zeros,
-                obs_std: &ones,
-                delta_mean: &zeros,
-                delta_std: &ones,
-                action_scale: &[1.0; 2],
-                action_bias: &[0.0; 2],
-                selection: SelectionParams {
-                    candidates: 300,
-                    normalisation: Normalisation::ZScore,
-                    rule,
-                    ..SelectionParams::default()
-                },
-                calibration: &calibration,
+            let selection = SelectionParams {
+                candidates: 300,
+                normalisation: Normalisation::ZScore,
+                rule,
+                ..SelectionParams::default()
             };
+            let ensemble = (members > 0).then_some(&ensemble);
+            let spec = ModelSpec::unit("décodé", &actor, ensemble, selection, &calibration);
             files.push(build(&spec).unwrap().bytes);
         }
         files.iter().map(|f| f[HEADER_LEN..].to_vec()).collect()
