@@ -57,6 +57,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
     bex_core::export::write_atomic(path, bytes).map_err(io_at(path))
 }
 
+/// How long taking a run's lock retries (a status probe's shared lock is microseconds long; a
+/// training process holds it for good).
+const LOCK_PATIENCE: std::time::Duration = std::time::Duration::from_millis(200);
+
 /// An open run directory whose lock this process holds.
 pub struct RunDir {
     path: PathBuf,
@@ -122,10 +126,19 @@ impl RunDir {
             .truncate(false)
             .open(&lock_path)
             .map_err(io_at(&lock_path))?;
-        // SAFETY: flock on a file descriptor this function owns; no memory is involved.
-        let held = unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-        if held != 0 {
-            return Err(RunError::InUse(path.to_path_buf()));
+        // `bex sweep status` probes LOCK with a shared lock held for microseconds; a trainer
+        // starting at that instant retries for up to LOCK_PATIENCE before calling the run in use.
+        let started = std::time::Instant::now();
+        loop {
+            // SAFETY: flock on a file descriptor this function owns; no memory is involved.
+            let held = unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+            if held == 0 {
+                break;
+            }
+            if started.elapsed() >= LOCK_PATIENCE {
+                return Err(RunError::InUse(path.to_path_buf()));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
         }
         // Holding the lock, no other process can be writing here: any temporary file is left
         // from a process killed mid-write (a checkpoint's holds the whole replay buffer).

@@ -190,6 +190,27 @@ fn every_algo_and_random_flag_resumes_exactly() {
 }
 
 #[test]
+fn a_status_probe_holding_the_lock_briefly_does_not_fail_a_starting_trainer() {
+    use std::os::fd::AsRawFd;
+    let root = scratch("probe");
+    let dir = root.join("run");
+    drop(RunDir::create(&dir, &small()).unwrap());
+    // What `bex sweep status` does, but held for 50 ms instead of microseconds.
+    let probe = std::fs::File::open(dir.join("LOCK")).unwrap();
+    // SAFETY: flock on a descriptor this test owns.
+    assert_eq!(
+        unsafe { libc::flock(probe.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) },
+        0
+    );
+    let release = std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        drop(probe);
+    });
+    assert!(RunDir::open(&dir, None).is_ok());
+    release.join().unwrap();
+}
+
+#[test]
 fn existing_run_directory_is_never_reused_or_shared() {
     let root = scratch("guard");
     let dir = root.join("run");
