@@ -244,24 +244,30 @@ pub fn method_name(algo: &str) -> (usize, String) {
 }
 
 /// The paper's colours where it has them (SAC red, BE blue, QU grey; Figures 5-6), MVE variants
-/// in darker shades of the same.
-fn method_colour(algo: &str) -> RGBColor {
-    match algo {
+/// in darker shades of the same; `None` for any other label (an ablation's settings).
+fn method_colour(algo: &str) -> Option<RGBColor> {
+    Some(match algo {
         "sac" => RGBColor(214, 39, 40),
         "sac-be" => RGBColor(31, 119, 180),
         "sac-qu" => RGBColor(127, 127, 127),
         "sac-mve" => RGBColor(140, 20, 20),
         "sac-mve-be" => RGBColor(10, 50, 120),
         "sac-mve-qu" => RGBColor(40, 40, 40),
-        other => {
-            let hash = other.bytes().fold(0usize, |h, b| {
-                h.wrapping_mul(31).wrapping_add(usize::from(b))
-            });
-            let (r, g, b) = Palette99::pick(hash).to_rgba().rgb();
-            RGBColor(r, g, b)
-        }
-    }
+        _ => return None,
+    })
 }
+
+/// Colours for the other labels of a panel, in order: Tableau's qualitative palette without the
+/// paper's red, blue and grey, so no two of the first seven share a colour.
+const OTHER_COLOURS: [RGBColor; 7] = [
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
 
 /// Draws the curves of `runs` to `out` (`.png` or `.svg`, by extension), one panel per task.
 pub fn plot(runs: &[RunCurve], out: &Path) -> Result<(), CurvesError> {
@@ -361,8 +367,11 @@ fn draw<DB: DrawingBackend>(
             .light_line_style(WHITE.mix(0.0))
             .draw()
             .map_err(err)?;
+        let mut others = OTHER_COLOURS.iter().cycle();
         for group in &lines {
-            let colour = method_colour(&group.algo);
+            let colour = method_colour(&group.algo)
+                .or_else(|| others.next().copied())
+                .unwrap_or(BLACK);
             let upper = group.points.iter().map(|&(s, m, sd)| (s as f64, m + sd));
             let lower = group
                 .points
