@@ -37,18 +37,22 @@ ablation() {
   done
 }
 
+# The BE setting the ablation chose (docs/results.md), passed explicitly so each run states it.
+be_setting="--normalisation z-score --gibbs-temperature 0.25 --draws 1"
+
 comparison() {
   local n=$(steps 100000) e=$(every 5000)
   local seed algo task
+  flags() { [[ $1 == sac-be ]] && echo " $be_setting"; }
   for seed in 0 1 2 3 4; do
     for algo in sac sac-be sac-qu; do
-      echo "comparison Swimmer-v4-$algo-s$seed --task Swimmer-v4 --algo $algo --seed $seed --steps $n --eval-every $e"
+      echo "comparison Swimmer-v4-$algo-s$seed --task Swimmer-v4 --algo $algo --seed $seed --steps $n --eval-every $e$(flags $algo)"
     done
   done
   for task in HalfCheetah-v4 Hopper-v4; do
     for seed in 0 1 2; do
       for algo in sac sac-be; do
-        echo "comparison $task-$algo-s$seed --task $task --algo $algo --seed $seed --steps $n --eval-every $e"
+        echo "comparison $task-$algo-s$seed --task $task --algo $algo --seed $seed --steps $n --eval-every $e$(flags $algo)"
       done
     done
   done

@@ -75,6 +75,10 @@ pub struct SelectionParams {
     pub mix: f32,
 }
 
+/// The rule's neutral values for hand-built files and tests: N = 100, S = 5, T = 1, min-max, the
+/// paper's rule. The trainer's defaults are the ablation's choice (z-score, T = 0.25, S = 1;
+/// host-trainer's `config.rs`, docs/results.md), and every exported file stores its run's own
+/// parameters, so a robot never falls back on these.
 impl Default for SelectionParams {
     fn default() -> Self {
         Self {

@@ -393,12 +393,12 @@ config_fields! {
     selection {
     /// Action candidates sampled from the policy per step, N (the paper: 100).
     candidates: usize = 100,
-    /// Draws from the Gibbs distribution, S (the paper names it, gives no value; ours, see docs/results.md; large S stays near SAC).
-    draws: usize = 5,
-    /// Temperature T of the Gibbs distribution over normalised uncertainties (the paper's equation: 1).
-    gibbs_temperature: f64 = 1.0,
-    /// Normalisation of uncertainties over candidates: min-max, z-score, none (the paper: unnamed; ours, see docs/results.md).
-    normalisation: Normalisation = Normalisation::MinMax,
+    /// Draws from the Gibbs distribution, S (the paper names it, gives no value; ours, 1, chosen by the Swimmer ablation of docs/results.md; large S stays near SAC).
+    draws: usize = 1,
+    /// Temperature T of the Gibbs distribution over normalised uncertainties (the paper's equation: 1; ours, 0.25, chosen by the ablation of docs/results.md).
+    gibbs_temperature: f64 = 0.25,
+    /// Normalisation of uncertainties over candidates: min-max, z-score, none (the paper: unnamed; ours, z-score, chosen by the ablation of docs/results.md).
+    normalisation: Normalisation = Normalisation::ZScore,
     /// Bounded-exploration rule: paper (S draws, closest to mean) or authors (mixed softmax).
     selection: Selection = Selection::Paper,
     /// Weight b of the uncertainty softmax in the authors' rule.
