@@ -139,7 +139,13 @@ fn export_keeps_the_ensemble_and_the_runs_selection() {
         (e.members, e.ensemble_hidden.as_slice()),
         (2, &[16, 16][..])
     );
-    assert_eq!((e.selection.candidates, e.selection.draws), (8, 5));
+    // N as the run set it, S, T and the normalisation the trainer's defaults.
+    let run = Config {
+        candidates: 8,
+        ..Config::default()
+    };
+    assert_eq!(e.selection, run.selection_params());
+    assert_eq!(e.selection.candidates, 8);
 }
 
 #[test]
