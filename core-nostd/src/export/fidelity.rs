@@ -229,8 +229,12 @@ mod tests {
     }
 
     fn model_of(actor: &FloatActor, ensemble: &FloatEnsemble, calibration: &[f32]) -> Vec<u8> {
+        // Min-max pinned: its nearly uniform Gibbs weights hide small u errors. Under z-score
+        // with T = 1 the same int8 copy (Spearman 0.99) picks float's candidate only ~70 % of
+        // the time: a sharper rule is less robust to quantisation, and the export says so.
         let selection = SelectionParams {
             candidates: 16,
+            normalisation: crate::Normalisation::MinMax,
             ..SelectionParams::default()
         };
         let spec = ModelSpec::unit("t", actor, Some(ensemble), selection, calibration);
