@@ -9,9 +9,10 @@
 //! saying so).
 #![cfg(all(feature = "std", unix))]
 
+mod common;
+
 use bex_core::export::{FloatActor, FloatEnsemble, ModelSpec, build};
 use bex_core::{HostController, Mode, Model, Rng, SelectionParams};
-use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 /// The code budget of a controller firmware: 32 KiB of `.text`.
@@ -54,46 +55,12 @@ fn default_dims_model() -> Vec<u8> {
     build(&spec).expect("the default-dims model builds").bytes
 }
 
-fn target_installed() -> bool {
-    let Ok(out) = Command::new("rustc").args(["--print", "sysroot"]).output() else {
-        return false;
-    };
-    let sysroot = String::from_utf8_lossy(&out.stdout).trim().to_string();
-    Path::new(&sysroot)
-        .join("lib/rustlib/thumbv7em-none-eabihf")
-        .is_dir()
-}
-
-fn qemu_present() -> bool {
-    Command::new("qemu-system-arm")
-        .arg("--version")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success())
-}
-
 fn skip_or_fail(missing: &str) {
     if std::env::var(SKIP_SWITCH).is_ok_and(|v| v == "1") {
         eprintln!("SKIPPED controller firmware checks because {SKIP_SWITCH}=1: {missing}");
         return;
     }
     panic!("the controller firmware checks {missing}; set {SKIP_SWITCH}=1 to skip them");
-}
-
-fn build_controller(model: &Path) -> PathBuf {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware");
-    let status = Command::new(env!("CARGO"))
-        .args(["build", "--release", "--bin", "controller"])
-        .current_dir(&dir)
-        .env("BEX_MODEL", model)
-        .env("CARGO_TARGET_DIR", dir.join("target"))
-        .env_remove("RUSTFLAGS")
-        .env_remove("CARGO_ENCODED_RUSTFLAGS")
-        .status()
-        .expect("cargo runs");
-    assert!(status.success(), "building the controller firmware failed");
-    dir.join("target/thumbv7em-none-eabihf/release/controller")
 }
 
 /// The size of the section `name` of a 32-bit little-endian ELF file (what `llvm-size -A` lists).
@@ -138,7 +105,7 @@ fn host_checksums(bytes: &[u8]) -> Vec<String> {
 
 #[test]
 fn controller_firmware_fits_32_kib_and_acts_as_the_host_does() {
-    if !target_installed() {
+    if !common::firmware::target_installed() {
         return skip_or_fail(
             "need the thumbv7em-none-eabihf target (`rustup target add thumbv7em-none-eabihf`; scripts/setup.sh does it)",
         );
@@ -148,7 +115,7 @@ fn controller_firmware_fits_32_kib_and_acts_as_the_host_does() {
     std::fs::create_dir_all(&work).unwrap();
     let model_path = work.join("default-dims.bexq");
     std::fs::write(&model_path, &bytes).unwrap();
-    let elf_path = build_controller(&model_path);
+    let elf_path = common::firmware::build("controller", &model_path);
 
     let elf = std::fs::read(&elf_path).unwrap();
     let text = section_size(&elf, ".text").expect("the firmware has a .text section");
@@ -160,7 +127,7 @@ fn controller_firmware_fits_32_kib_and_acts_as_the_host_does() {
         text - TEXT_BUDGET
     );
 
-    if !qemu_present() {
+    if !common::firmware::tool_present("qemu-system-arm") {
         return skip_or_fail("need qemu-system-arm (scripts/setup.sh installs it)");
     }
     let out = Command::new("timeout")

@@ -12,44 +12,9 @@ mod common;
 use bex_core::pil::{self, ACT_PATH, MAX_FRAME, OBS_PATH, Request, Response};
 use bex_core::{HostController, Mode, Model, Rng};
 use std::io::{Read, Write};
-use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
-
-fn tool_present(name: &str) -> bool {
-    Command::new(name)
-        .arg("--version")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success())
-}
-
-fn target_installed() -> bool {
-    let Ok(out) = Command::new("rustc").args(["--print", "sysroot"]).output() else {
-        return false;
-    };
-    let sysroot = String::from_utf8_lossy(&out.stdout).trim().to_string();
-    Path::new(&sysroot)
-        .join("lib/rustlib/thumbv7em-none-eabihf")
-        .is_dir()
-}
-
-fn build_firmware(model: &Path) -> PathBuf {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware");
-    let status = Command::new(env!("CARGO"))
-        .args(["build", "--release", "--bin", "pil"])
-        .current_dir(&dir)
-        .env("BEX_MODEL", model)
-        .env("CARGO_TARGET_DIR", dir.join("target"))
-        .env_remove("RUSTFLAGS")
-        .env_remove("CARGO_ENCODED_RUSTFLAGS")
-        .status()
-        .expect("cargo runs");
-    assert!(status.success(), "building the firmware failed");
-    dir.join("target/thumbv7em-none-eabihf/release/pil")
-}
 
 fn send(obs: &mut std::fs::File, request: &Request) {
     let mut frame = [0u8; MAX_FRAME + 4];
@@ -63,7 +28,7 @@ const SKIP_SWITCH: &str = "BEX_SKIP_QEMU";
 
 #[test]
 fn qemu_and_host_actions_are_bit_identical() {
-    if !tool_present("qemu-system-arm") || !target_installed() {
+    if !common::firmware::tool_present("qemu-system-arm") || !common::firmware::target_installed() {
         let missing = "needs qemu-system-arm and `rustup target add thumbv7em-none-eabihf` (scripts/setup.sh installs both)";
         if std::env::var(SKIP_SWITCH).is_ok_and(|v| v == "1") {
             eprintln!(
@@ -81,7 +46,7 @@ fn qemu_and_host_actions_are_bit_identical() {
     std::fs::create_dir_all(&work).unwrap();
     let model_path = work.join("model.bexq");
     std::fs::write(&model_path, &bytes).unwrap();
-    let elf = build_firmware(&model_path);
+    let elf = common::firmware::build("pil", &model_path);
     for fifo in [OBS_PATH, ACT_PATH] {
         let _ = std::fs::remove_file(work.join(fifo));
         assert!(

@@ -1,6 +1,8 @@
 //! Random networks and calibration data shared by the integration tests.
 #![allow(dead_code)] // each test binary uses a different part
 
+pub mod firmware;
+
 use bex_core::Rng;
 use bex_core::SelectionParams;
 use bex_core::export::{FloatActor, FloatEnsemble, ModelSpec};
