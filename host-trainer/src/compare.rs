@@ -155,12 +155,17 @@ impl Group {
 const NOT_A_SETTING: [&str; 1] = ["seed"];
 
 /// For runs of one task and algo, each run's `key=value` list of the config values that differ
-/// between them (the seed aside), sorted by key.
+/// between them (the seed and the keys the algo never reads aside), sorted by key.
 fn settings(configs: &[&toml::Table]) -> Vec<Vec<String>> {
+    let algo: Option<crate::config::Algo> = configs
+        .first()
+        .and_then(|c| c.get("algo"))
+        .and_then(|a| a.clone().try_into().ok());
     let mut varying: Vec<&String> = configs
         .iter()
         .flat_map(|c| c.keys())
         .filter(|k| !NOT_A_SETTING.contains(&k.as_str()))
+        .filter(|k| algo.is_none_or(|a| a.reads(k)))
         .filter(|k| configs.iter().any(|c| c.get(*k) != configs[0].get(*k)))
         .collect();
     varying.sort();
@@ -543,7 +548,8 @@ mod tests {
     fn settings_that_differ_split_groups_and_seeds_do_not() {
         let runs = vec![
             run("T", "sac", 0, 5, &[1.0, 2.0]),
-            run("T", "sac", 1, 5, &[3.0, 4.0]),
+            // `sac` never reads `draws`: a run that differs only there is the same experiment.
+            run("T", "sac", 1, 1, &[3.0, 4.0]),
             run("T", "sac-be", 0, 5, &[5.0, 6.0]),
             run("T", "sac-be", 1, 5, &[7.0, 8.0]),
             run("T", "sac-be", 0, 1, &[9.0, 10.0]),

@@ -69,6 +69,29 @@ impl Algo {
         matches!(self, Algo::SacMve | Algo::SacMveBe | Algo::SacMveQu)
     }
 
+    /// Whether a run of this method reads the config key `key`. A key it never reads (`draws`
+    /// for `sac`, `horizon` for `sac-be`) is inert: runs that differ only there are one
+    /// experiment, and `bex compare` does not split them.
+    pub fn reads(self, key: &str) -> bool {
+        match key {
+            "draws" | "gibbs_temperature" | "normalisation" | "selection" | "mix" => {
+                self.exploration() == Exploration::Bounded
+            }
+            "candidates" => self.exploration() != Exploration::Policy,
+            "qu_beta" | "qu_normalisation" => self.exploration() == Exploration::QUncertainty,
+            "horizon" | "rollout_model" | "sample_transitions" | "mask_termination"
+            | "mve_td_k" => self.uses_value_expansion(),
+            "members"
+            | "model_hidden"
+            | "model_probabilistic"
+            | "model_learning_rate"
+            | "model_batch_size"
+            | "model_updates_per_step"
+            | "normaliser_refresh_every" => self.uses_model(),
+            _ => true,
+        }
+    }
+
     /// How the executed action is chosen during training.
     pub fn exploration(self) -> Exploration {
         match self {
