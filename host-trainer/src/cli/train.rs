@@ -124,6 +124,8 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
     Ok(())
 }
 
+/// One line on stderr saying how a run's invocation ended (single runs and each seed of --seeds;
+/// both write a checkpoint when a signal stops them).
 fn report(path: &std::path::Path, outcome: Outcome) {
     match outcome {
         Outcome::Finished { step, last_eval } => {
@@ -133,7 +135,7 @@ fn report(path: &std::path::Path, outcome: Outcome) {
             eprintln!("{}: finished {step} steps{eval}", path.display());
         }
         Outcome::Stopped { step } if crate::stop::requested() => eprintln!(
-            "{}: stopped by a signal at step {step}; continue with --resume",
+            "{}: stopped by a signal at step {step}, checkpoint written; continue with --resume",
             path.display()
         ),
         Outcome::Stopped { step } => eprintln!(
@@ -220,22 +222,6 @@ pub fn run(args: Args) -> Result<()> {
         }
         Err(e) => return Err(e.into()),
     };
-    match outcome {
-        Outcome::Finished { step, last_eval } => {
-            let eval = last_eval
-                .map(|r| format!(", last evaluation {r:.1}"))
-                .unwrap_or_default();
-            eprintln!("{}: finished {step} steps{eval}", path.display());
-        }
-        Outcome::Stopped { step } if crate::stop::requested() => eprintln!(
-            "{}: stopped by a signal at step {step}, checkpoint written; continue with --resume",
-            path.display()
-        ),
-        Outcome::Stopped { step } => eprintln!(
-            "{}: stopped at step {step}; continue with --resume",
-            path.display()
-        ),
-        Outcome::AlreadyDone => eprintln!("{}: already finished (DONE exists)", path.display()),
-    }
+    report(&path, outcome);
     Ok(())
 }
