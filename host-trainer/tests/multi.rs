@@ -1,20 +1,14 @@
 //! `bex train --seeds` (`sac`, `sac-be`, `sac-qu`): seed k of a K-seed process writes what a single
 //! run of seed k writes, and a killed multi-seed process resumes exactly.
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use bex::config::{Algo, Config, Layers, Normalisation};
-use bex::metrics;
 use bex::multi::train_seeds;
 use bex::run::{CheckpointFile, RunDir, load_run};
-use bex::train::{Options, Outcome, Progress, train};
+use bex::train::{Outcome, train};
 use tch::{Device, Tensor};
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bex-multi-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// Swimmer never terminates, so every seed's checkpoints fall on the same steps.
 fn small(seed: u64) -> Config {
@@ -29,26 +23,6 @@ fn small(seed: u64) -> Config {
         checkpoint_every: 500,
         ..Config::default()
     }
-}
-
-fn options(stop_after: Option<u64>) -> Options {
-    Options {
-        device: Device::Cpu,
-        progress: Progress::Silent,
-        stop_after,
-    }
-}
-
-/// Every metrics column except the wall-clock rate.
-fn curve(dir: &Path) -> Vec<metrics::Row> {
-    metrics::read(&dir.join("metrics.csv"))
-        .unwrap()
-        .into_iter()
-        .map(|row| metrics::Row {
-            steps_per_s: 0.0,
-            ..row
-        })
-        .collect()
 }
 
 fn create(dir: &Path, seeds: &[u64]) -> Vec<RunDir> {
@@ -107,7 +81,7 @@ fn final_checkpoint(dir: &Path) -> Vec<(String, Tensor)> {
 /// checkpoint continues it as its single run does.
 fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config, seeds: &[u64]) {
     tch::set_num_threads(1);
-    let root = scratch(name);
+    let root = common::scratch("multi", name);
     let create = |dir: &Path| -> Vec<RunDir> {
         seeds
             .iter()
@@ -116,7 +90,7 @@ fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config,
     };
 
     let whole = root.join("whole");
-    let outcomes = train_seeds(create(&whole), &options(None)).unwrap();
+    let outcomes = train_seeds(create(&whole), &common::options(None)).unwrap();
     assert!(
         outcomes
             .iter()
@@ -124,7 +98,7 @@ fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config,
     );
 
     let killed = root.join("killed");
-    let outcomes = train_seeds(create(&killed), &options(Some(1_100))).unwrap();
+    let outcomes = train_seeds(create(&killed), &common::options(Some(1_100))).unwrap();
     assert!(
         outcomes
             .iter()
@@ -133,19 +107,19 @@ fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config,
     // One seed's run, as the kill left it, resumed alone by the single-run trainer.
     let alone = root.join(format!("alone-s{}", seeds[0]));
     copy_dir(&killed.join(format!("s{}", seeds[0])), &alone);
-    train(&RunDir::open(&alone, None).unwrap(), &options(None)).unwrap();
+    train(&RunDir::open(&alone, None).unwrap(), &common::options(None)).unwrap();
     let reopened: Vec<RunDir> = seeds
         .iter()
         .map(|s| RunDir::open(&killed.join(format!("s{s}")), None).unwrap())
         .collect();
-    train_seeds(reopened, &options(None)).unwrap();
+    train_seeds(reopened, &common::options(None)).unwrap();
 
     for &seed in seeds {
         let single = root.join(format!("single-s{seed}"));
         let run = RunDir::create(&single, &config(seed)).unwrap();
-        train(&run, &options(None)).unwrap();
+        train(&run, &common::options(None)).unwrap();
         drop(run);
-        let expected = curve(&single);
+        let expected = common::curve(&single);
         assert_eq!(expected.len(), 4);
         if config(seed).algo != Algo::Sac {
             // The rows check the model's loss and the selection's diagnostics too.
@@ -164,7 +138,12 @@ fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config,
             dirs.push(alone.clone());
         }
         for dir in dirs {
-            assert_eq!(curve(&dir), expected, "seed {seed}: {}", dir.display());
+            assert_eq!(
+                common::curve(&dir),
+                expected,
+                "seed {seed}: {}",
+                dir.display()
+            );
             assert_eq!(load_run(&dir, None).unwrap().step, 1_150);
             let got = final_checkpoint(&dir);
             assert_eq!(got.len(), expected_tensors.len(), "{}", dir.display());
@@ -222,21 +201,25 @@ fn sac_qu_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
 
 #[test]
 fn seeds_with_different_configs_or_algos_are_refused() {
-    let root = scratch("refused");
+    let root = common::scratch("multi", "refused");
     let mut runs = create(&root, &[1]);
     let other = Config {
         batch_size: 16,
         ..small(2)
     };
     runs.push(RunDir::create(&root.join("s2"), &other).unwrap());
-    let err = train_seeds(runs, &options(None)).unwrap_err().to_string();
+    let err = train_seeds(runs, &common::options(None))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("batch_size"), "{err}");
     let mve = Config {
         algo: Algo::SacMve,
         ..small(4)
     };
     let runs = vec![RunDir::create(&root.join("mve"), &mve).unwrap()];
-    let err = train_seeds(runs, &options(None)).unwrap_err().to_string();
+    let err = train_seeds(runs, &common::options(None))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("sac-mve one seed per process"), "{err}");
     std::fs::remove_dir_all(&root).unwrap();
 }

@@ -4,27 +4,17 @@
 //! fails here first, which is the signal to re-run the committed results it affects
 //! (`scripts/evidence.sh`); re-record these fixtures with `BEX_RECORD=1 cargo test --test reproduce`
 //! only then. Runs use one torch thread, as the evidence campaign does.
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use bex::config::Config;
-use bex::metrics;
 use bex::run::RunDir;
 use bex::train::{Options, Outcome, Progress, train};
 use tch::Device;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/reproduce")
-}
-
-fn rows(path: &Path) -> Vec<metrics::Row> {
-    metrics::read(path)
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-        .into_iter()
-        .map(|row| metrics::Row {
-            steps_per_s: 0.0,
-            ..row
-        })
-        .collect()
 }
 
 fn rerun(fixture: &Path) {
@@ -52,8 +42,8 @@ fn rerun(fixture: &Path) {
     if std::env::var_os("BEX_RECORD").is_some() {
         std::fs::copy(dir.join("metrics.csv"), fixture.join("metrics.csv")).unwrap();
     }
-    let expected = rows(&fixture.join("metrics.csv"));
-    let got = rows(&dir.join("metrics.csv"));
+    let expected = common::curve(fixture);
+    let got = common::curve(&dir);
     assert_eq!(got.len(), expected.len(), "{}", fixture.display());
     for (g, e) in got.iter().zip(&expected) {
         assert_eq!(

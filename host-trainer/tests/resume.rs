@@ -1,19 +1,10 @@
 //! Runs on disk: a killed and resumed run equals an uninterrupted one; run directories are never
 //! silently reused, never shared, and a corrupt checkpoint is an error, not a panic.
-use std::path::{Path, PathBuf};
+mod common;
 
 use bex::config::{Algo, Config, Layers};
-use bex::metrics;
 use bex::run::{RunDir, RunError, load_run};
-use bex::train::{Options, Outcome, Progress, train};
-use tch::Device;
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bex-resume-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use bex::train::{Outcome, train};
 
 fn small() -> Config {
     Config {
@@ -29,35 +20,15 @@ fn small() -> Config {
     }
 }
 
-fn options(stop_after: Option<u64>) -> Options {
-    Options {
-        device: Device::Cpu,
-        progress: Progress::Silent,
-        stop_after,
-    }
-}
-
-/// Every metrics column except the wall-clock rate.
-fn curve(dir: &Path) -> Vec<metrics::Row> {
-    metrics::read(&dir.join("metrics.csv"))
-        .unwrap()
-        .into_iter()
-        .map(|row| metrics::Row {
-            steps_per_s: 0.0,
-            ..row
-        })
-        .collect()
-}
-
 /// Trains `config` once straight through and once killed at `kill_at` and resumed; both must
 /// write the same curve and end with the same actor.
 fn assert_resume_is_exact(name: &str, config: &Config, kill_at: u64) {
     tch::set_num_threads(1);
-    let root = scratch(name);
+    let root = common::scratch("resume", name);
     let whole = root.join("whole");
     let run = RunDir::create(&whole, config).unwrap();
     assert!(matches!(
-        train(&run, &options(None)).unwrap(),
+        train(&run, &common::options(None)).unwrap(),
         Outcome::Finished { .. }
     ));
     drop(run);
@@ -66,23 +37,26 @@ fn assert_resume_is_exact(name: &str, config: &Config, kill_at: u64) {
     let killed = root.join("killed");
     let run = RunDir::create(&killed, config).unwrap();
     assert_eq!(
-        train(&run, &options(Some(kill_at))).unwrap(),
+        train(&run, &common::options(Some(kill_at))).unwrap(),
         Outcome::Stopped { step: kill_at }
     );
     assert!(!run.is_done());
     drop(run);
     let run = RunDir::open(&killed, Some(config)).unwrap();
     assert!(matches!(
-        train(&run, &options(None)).unwrap(),
+        train(&run, &common::options(None)).unwrap(),
         Outcome::Finished { .. }
     ));
     assert!(run.is_done());
-    assert_eq!(train(&run, &options(None)).unwrap(), Outcome::AlreadyDone);
+    assert_eq!(
+        train(&run, &common::options(None)).unwrap(),
+        Outcome::AlreadyDone
+    );
     drop(run);
 
-    let expected = curve(&whole);
+    let expected = common::curve(&whole);
     assert_eq!(expected.len() as u64, config.steps / config.eval_every);
-    assert_eq!(curve(&killed), expected);
+    assert_eq!(common::curve(&killed), expected);
     let (a, b) = (
         load_run(&whole, None).unwrap(),
         load_run(&killed, None).unwrap(),
@@ -192,7 +166,7 @@ fn every_algo_and_random_flag_resumes_exactly() {
 #[test]
 fn a_status_probe_holding_the_lock_briefly_does_not_fail_a_starting_trainer() {
     use std::os::fd::AsRawFd;
-    let root = scratch("probe");
+    let root = common::scratch("resume", "probe");
     let dir = root.join("run");
     drop(RunDir::create(&dir, &small()).unwrap());
     // What `bex sweep status` does, but held for 50 ms instead of microseconds.
@@ -212,7 +186,7 @@ fn a_status_probe_holding_the_lock_briefly_does_not_fail_a_starting_trainer() {
 
 #[test]
 fn existing_run_directory_is_never_reused_or_shared() {
-    let root = scratch("guard");
+    let root = common::scratch("resume", "guard");
     let dir = root.join("run");
     let config = small();
     let run = RunDir::create(&dir, &config).unwrap();
@@ -234,11 +208,11 @@ fn existing_run_directory_is_never_reused_or_shared() {
 
 #[test]
 fn corrupt_checkpoint_is_a_clear_error() {
-    let root = scratch("corrupt");
+    let root = common::scratch("resume", "corrupt");
     let dir = root.join("run");
     let run = RunDir::create(&dir, &small()).unwrap();
     std::fs::write(run.checkpoint_path(300), b"not a checkpoint").unwrap();
-    let err = train(&run, &options(None)).unwrap_err();
+    let err = train(&run, &common::options(None)).unwrap_err();
     assert!(err.to_string().contains("corrupt"), "{err}");
     assert!(load_run(&dir, None).is_err());
     assert!(!run.is_done());
