@@ -2,37 +2,14 @@
 //! Models are synthetic (random weights of small shapes): these tests are about the tool, not
 //! about a trained policy (tests/e2e.rs at the workspace root covers that).
 
+mod common;
+
+use common::Scratch;
 use firmware_sim::synthetic::{Shape, model};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 const TASK: &str = "InvertedPendulum-v4";
-
-/// A private folder for one test, removed when the test ends.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("firmware-sim-cli-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-}
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 fn small_shape(task: &str) -> Shape {
     let info = bex_tasks::make(task).unwrap().info().clone();
@@ -66,7 +43,7 @@ fn stdout(out: &Output) -> String {
 
 #[test]
 fn native_run_prints_the_table_and_writes_the_report() {
-    let dir = Scratch::new("native");
+    let dir = Scratch::new("cli", "native");
     let model = write_model(&dir, TASK);
     let report = dir.join("report.json");
     let out = sim(&[
@@ -98,7 +75,7 @@ fn native_run_prints_the_table_and_writes_the_report() {
 
 #[test]
 fn truncated_model_is_rejected_as_invalid() {
-    let dir = Scratch::new("truncated");
+    let dir = Scratch::new("cli", "truncated");
     let model = write_model(&dir, TASK);
     let bytes = std::fs::read(&model).unwrap();
     std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
@@ -109,7 +86,7 @@ fn truncated_model_is_rejected_as_invalid() {
 
 #[test]
 fn bit_flipped_model_is_rejected_as_corrupt() {
-    let dir = Scratch::new("flipped");
+    let dir = Scratch::new("cli", "flipped");
     let model = write_model(&dir, TASK);
     let mut bytes = std::fs::read(&model).unwrap();
     let middle = bytes.len() / 2;
@@ -122,7 +99,7 @@ fn bit_flipped_model_is_rejected_as_corrupt() {
 
 #[test]
 fn wrong_version_model_is_rejected_with_its_version() {
-    let dir = Scratch::new("version");
+    let dir = Scratch::new("cli", "version");
     let model = write_model(&dir, TASK);
     let mut bytes = std::fs::read(&model).unwrap();
     bytes[4..6].copy_from_slice(&99u16.to_le_bytes());
@@ -134,7 +111,7 @@ fn wrong_version_model_is_rejected_with_its_version() {
 
 #[test]
 fn model_for_another_tasks_dims_is_rejected() {
-    let dir = Scratch::new("dims");
+    let dir = Scratch::new("cli", "dims");
     let model = write_model(&dir, "Hopper-v4");
     let out = sim(&["--model", model.to_str().unwrap(), "--task", TASK]);
     assert_eq!(out.status.code(), Some(4));
@@ -147,7 +124,7 @@ fn model_for_another_tasks_dims_is_rejected() {
 
 #[test]
 fn missed_deadline_exits_with_its_code_and_keeps_the_report() {
-    let dir = Scratch::new("deadline");
+    let dir = Scratch::new("cli", "deadline");
     let model = write_model(&dir, TASK);
     let report = dir.join("report.json");
     let out = sim(&[
@@ -168,7 +145,7 @@ fn missed_deadline_exits_with_its_code_and_keeps_the_report() {
 
 #[test]
 fn bounded_mode_needs_the_ensemble() {
-    let dir = Scratch::new("actor-only");
+    let dir = Scratch::new("cli", "actor-only");
     let mut shape = small_shape(TASK);
     shape.ensemble = None;
     let path = dir.join("actor.bexq");
@@ -192,7 +169,7 @@ fn missing_model_file_is_one_clear_sentence() {
 
 #[test]
 fn pil_without_qemu_says_how_to_install_it() {
-    let dir = Scratch::new("no-qemu");
+    let dir = Scratch::new("cli", "no-qemu");
     let model = write_model(&dir, TASK);
     let empty = dir.join("empty-path");
     std::fs::create_dir_all(&empty).unwrap();
@@ -217,7 +194,7 @@ fn pil_without_qemu_says_how_to_install_it() {
 
 #[test]
 fn same_seed_gives_the_same_bounded_returns() {
-    let dir = Scratch::new("seed");
+    let dir = Scratch::new("cli", "seed");
     let model = write_model(&dir, TASK);
     let run = |name: &str| {
         let report = dir.join(name);
@@ -245,7 +222,7 @@ fn same_seed_gives_the_same_bounded_returns() {
 
 #[test]
 fn pil_returns_equal_native_and_instructions_are_counted() {
-    let dir = Scratch::new("pil");
+    let dir = Scratch::new("cli", "pil");
     let model = write_model(&dir, TASK);
     let report = dir.join("report.json");
     let out = sim(&[
@@ -280,7 +257,7 @@ fn pil_returns_equal_native_and_instructions_are_counted() {
 
 #[test]
 fn compare_reads_the_float_policy_beside_the_model() {
-    let dir = Scratch::new("compare");
+    let dir = Scratch::new("cli", "compare");
     let model = write_model(&dir, TASK);
     let policy = firmware_sim::synthetic::float_policy(&small_shape(TASK), 7);
     std::fs::write(dir.join("model.bexf"), policy.to_bytes()).unwrap();
@@ -308,7 +285,7 @@ fn compare_reads_the_float_policy_beside_the_model() {
 
 #[test]
 fn compare_with_a_run_folder_says_what_it_takes() {
-    let dir = Scratch::new("compare-dir");
+    let dir = Scratch::new("cli", "compare-dir");
     let model = write_model(&dir, TASK);
     let out = sim(&[
         "--model",
@@ -326,7 +303,7 @@ fn compare_with_a_run_folder_says_what_it_takes() {
 
 #[test]
 fn a_bounded_deadline_cuts_candidates_and_reports_how_many() {
-    let dir = Scratch::new("deadline-bounded");
+    let dir = Scratch::new("cli", "deadline-bounded");
     let model = write_model(&dir, TASK);
     let report = dir.join("report.json");
     // A deadline far below one group of candidates: every tick scores none and returns the

@@ -4,8 +4,11 @@
 //! pty to check every failure a real one can show: silence, garbage, a late answer, a port that
 //! is busy or not there.
 
+mod common;
+
 use bex_core::Mode;
 use bex_core::pil::{self as wire, Request, Response};
+use common::Scratch;
 use firmware_sim::synthetic::{Shape, model};
 use nix::pty::openpty;
 use nix::sys::termios;
@@ -19,25 +22,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 const TASK: &str = "InvertedPendulum-v4";
-
-/// A private folder for one test, removed when the test ends.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("firmware-sim-hil-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 fn write_model(dir: &Path) -> PathBuf {
     let info = bex_tasks::make(TASK).unwrap().info().clone();
@@ -78,7 +62,7 @@ impl Drop for Qemu {
 
 #[test]
 fn hil_against_qemu_on_a_pty_returns_equal_native_and_counts_cycles() {
-    let dir = Scratch::new("qemu");
+    let dir = Scratch::new("hil", "qemu");
     let model = write_model(&dir.0);
     let image = firmware_sim::pil::build_image(&model, "pil-uart").expect("firmware builds");
     let mut child = Command::new(firmware_sim::pil::QEMU)
@@ -298,7 +282,7 @@ fn serve(mut master: File, script: Script, stop: &AtomicBool) {
 }
 
 fn run_against(board: &FakeBoard, timeout_ms: &str) -> Output {
-    let dir = Scratch::new(&format!("fake-{}", board.path.replace('/', "-")));
+    let dir = Scratch::new("hil", &format!("fake-{}", board.path.replace('/', "-")));
     let model = write_model(&dir.0);
     sim(&[
         "--model",
@@ -368,7 +352,7 @@ fn a_busy_port_is_one_clear_message() {
 
 #[test]
 fn a_missing_port_or_a_file_that_is_not_one_is_one_clear_message() {
-    let dir = Scratch::new("missing");
+    let dir = Scratch::new("hil", "missing");
     let model = write_model(&dir.0);
     for (device, expected) in [
         (

@@ -2,6 +2,9 @@
 //! oversized, empty, truncated and bit-flipped model files, absurd episode counts, concurrent
 //! writers of one report and kills at random moments. The contract: no panic, abort or hang;
 //! the documented exit code; a report file that is complete or absent, never partial.
+mod common;
+
+use common::Scratch;
 use firmware_sim::synthetic::{Shape, model};
 use firmware_sim::{Args, ExitCode};
 use std::os::unix::process::ExitStatusExt;
@@ -10,34 +13,6 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 const TASK: &str = "InvertedPendulum-v4";
-
-/// A private folder for one test, removed when the test ends.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Self {
-        let dir = std::env::temp_dir().join(format!(
-            "firmware-sim-hostile-{}-{name}",
-            std::process::id()
-        ));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-}
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 fn model_bytes() -> Vec<u8> {
     let info = bex_tasks::make(TASK).unwrap().info().clone();
@@ -102,7 +77,7 @@ fn assert_exit(out: &Output, code: ExitCode, what: &str) {
 
 #[test]
 fn a_closed_stdout_still_writes_the_report_and_keeps_the_exit_code() {
-    let dir = Scratch::new("pipe");
+    let dir = Scratch::new("hostile", "pipe");
     let model = write_model(&dir);
     let report = dir.join("r.json");
     let args = [
@@ -123,7 +98,7 @@ fn a_closed_stdout_still_writes_the_report_and_keeps_the_exit_code() {
 
 #[test]
 fn flags_that_cannot_mean_anything_are_usage_errors() {
-    let dir = Scratch::new("flags");
+    let dir = Scratch::new("hostile", "flags");
     let model = write_model(&dir);
     let m = model.to_str().unwrap();
     let bad: [&[&str]; 14] = [
@@ -151,7 +126,7 @@ fn flags_that_cannot_mean_anything_are_usage_errors() {
 
 #[test]
 fn unreadable_endless_oversized_and_empty_model_files_exit_3() {
-    let dir = Scratch::new("files");
+    let dir = Scratch::new("hostile", "files");
     let empty = dir.join("empty.bexq");
     std::fs::write(&empty, b"").unwrap();
     let model = write_model(&dir);
@@ -203,7 +178,7 @@ fn unreadable_endless_oversized_and_empty_model_files_exit_3() {
 
 #[test]
 fn every_truncation_and_many_bit_flips_are_errors_or_valid_runs_never_crashes() {
-    let dir = Scratch::new("mutations");
+    let dir = Scratch::new("hostile", "mutations");
     let original = model_bytes();
     let path = dir.join("m.bexq");
     let args = |extra: &[&str]| {
@@ -264,7 +239,7 @@ fn catches_sigint(pid: u32) -> bool {
 
 #[test]
 fn an_endless_episode_count_allocates_nothing_up_front_and_stops_on_ctrl_c() {
-    let dir = Scratch::new("episodes");
+    let dir = Scratch::new("hostile", "episodes");
     let model = write_model(&dir);
     for episodes in ["18446744073709551615", "1000000000000"] {
         let args = [
@@ -297,7 +272,7 @@ fn an_endless_episode_count_allocates_nothing_up_front_and_stops_on_ctrl_c() {
 
 #[test]
 fn concurrent_and_killed_writers_leave_a_complete_report_or_none() {
-    let dir = Scratch::new("writers");
+    let dir = Scratch::new("hostile", "writers");
     let model = write_model(&dir);
     let report = dir.join("r.json");
     let args = [
