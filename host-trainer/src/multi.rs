@@ -26,7 +26,7 @@
 //! seed per process). A multi-seed resume needs every seed's latest checkpoint at the same step
 //! (always true for tasks without termination, e.g. HalfCheetah and Swimmer); otherwise each run
 //! resumes alone.
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use rand::{Rng as _, RngCore};
 use tch::{Device, Kind, Tensor};
@@ -334,23 +334,25 @@ pub fn train_seeds(runs: Vec<RunDir>, options: &Options) -> Result<Vec<Outcome>,
     m.finish()
 }
 
-/// Seconds that `steps` environment steps of every seed take after `warmup` steps (`bex bench
-/// train --seeds`): `train_seeds`'s loop without its evaluations and checkpoints.
+/// Wall seconds and `cpu_clock` time that `steps` environment steps of every seed take after
+/// `warmup` steps (`bex bench train --seeds`): `train_seeds`'s loop without its evaluations and
+/// checkpoints.
 pub fn time_steps(
     runs: Vec<RunDir>,
     options: &Options,
     warmup: u64,
     steps: u64,
-) -> Result<f64, TrainError> {
+    cpu_clock: impl Fn() -> Duration,
+) -> Result<(f64, Duration), TrainError> {
     let mut m = Multi::open(runs, options)?;
     for _ in 0..warmup {
         m.step()?;
     }
-    let start = Instant::now();
+    let (start, cpu) = (Instant::now(), cpu_clock());
     for _ in 0..steps {
         m.step()?;
     }
-    Ok(start.elapsed().as_secs_f64())
+    Ok((start.elapsed().as_secs_f64(), cpu_clock() - cpu))
 }
 
 fn multi(e: MultiError) -> TrainError {

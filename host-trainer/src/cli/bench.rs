@@ -16,7 +16,8 @@ use std::time::Duration;
 pub enum Bench {
     /// Steps per second of every task next to bare MuJoCo stepping of its model.
     Env(EnvArgs),
-    /// Environment steps per second of each algo's training loop (one update per step).
+    /// Environment steps per second of each algo's training loop (one update per step, G with
+    /// `--preset paper`), with CPU time and SAC updates per second.
     Train(super::bench_train::TrainArgs),
 }
 
@@ -186,13 +187,22 @@ fn random_actions(task: &Task, steps: usize, seed: u64) -> Vec<Vec<f32>> {
 
 /// CPU time consumed by the calling thread.
 fn cpu_time() -> Duration {
+    clock(libc::CLOCK_THREAD_CPUTIME_ID)
+}
+
+/// CPU time consumed by the whole process (every torch thread included).
+pub(super) fn process_cpu_time() -> Duration {
+    clock(libc::CLOCK_PROCESS_CPUTIME_ID)
+}
+
+fn clock(id: libc::clockid_t) -> Duration {
     let mut now = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
     };
-    // SAFETY: `now` is a valid timespec to write to; CLOCK_THREAD_CPUTIME_ID exists on every
-    // Linux, so the call cannot fail.
-    let status = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) };
-    assert_eq!(status, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID) failed");
+    // SAFETY: `now` is a valid timespec to write to; both CPU-time clocks exist on every Linux,
+    // so the call cannot fail.
+    let status = unsafe { libc::clock_gettime(id, &mut now) };
+    assert_eq!(status, 0, "clock_gettime({id}) failed");
     Duration::new(now.tv_sec as u64, now.tv_nsec as u32)
 }

@@ -1,17 +1,21 @@
 //! `bex bench train`: environment steps per second of each algo's training loop, as a table.
 //!
 //! Measured after a warm-up (learning started, buffers and allocator warm), one gradient step per
-//! environment step, no evaluation or checkpoints: the loop of `bex train` and nothing else. With
+//! environment step (G of them with `--preset paper`, which also sets N, M and H as `bex train
+//! --preset paper` does; the table then gives the SAC updates per second too), no evaluation or
+//! checkpoints: the loop of `bex train` and nothing else. With
 //! `--seeds K` the loop of `bex train --seeds 0,..,K-1` (seeds 0 to K - 1 in one process, in
 //! run folders under the temporary directory that are removed after), its rate in environment
 //! steps of all seeds together.
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Result;
 
-use crate::config::{Algo, Config};
+use crate::config::{Algo, Config, Preset};
 use crate::run::RunDir;
 use crate::train::{self, Options, Progress, Trainer};
+
+use super::bench::process_cpu_time;
 
 /// The most seeds one benchmark process trains together (each has its own run folder).
 const MAX_SEEDS: u64 = 1024;
@@ -39,6 +43,10 @@ pub struct TrainArgs {
     /// Seeds trained together in one process, as `bex train --seeds` does (1: `bex train`).
     #[arg(long, default_value_t = 1)]
     seeds: u64,
+    /// Apply a named preset, as `bex train --preset` does (`paper`: N = 100, M = 5, H = 2 and
+    /// G = 10 updates of every model per env step).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
@@ -65,8 +73,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
         return Err(crate::multi::MultiError::Algo(*algo).into());
     }
     println!(
-        "{:<16} {:<12} {:>8} {:>12} {:>14} {:>6}",
-        "task", "algo", "threads", "env steps/s", "ms per step", "seeds"
+        "{:<16} {:<12} {:>8} {:>12} {:>14} {:>17} {:>10} {:>6}",
+        "task",
+        "algo",
+        "threads",
+        "env steps/s",
+        "ms per step",
+        "CPU ms/seed-step",
+        "updates/s",
+        "seeds"
     );
     for algo in algos {
         let config = Config {
@@ -76,43 +91,48 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 .warmup
                 .checked_add(args.steps)
                 .ok_or_else(|| anyhow::anyhow!("--warmup plus --steps overflows"))?,
-            ..Config::default()
+            ..Config::with_preset(args.preset)
         };
-        let seconds = if args.seeds == 1 {
+        let (seconds, cpu) = if args.seeds == 1 {
             let mut trainer = Trainer::new(&config, device)?;
             for _ in 0..args.warmup {
                 trainer.step()?;
             }
-            let start = Instant::now();
+            let (start, cpu) = (Instant::now(), process_cpu_time());
             for _ in 0..args.steps {
                 trainer.step()?;
             }
-            start.elapsed().as_secs_f64()
+            (start.elapsed().as_secs_f64(), process_cpu_time() - cpu)
         } else {
             time_seeds(&config, args.seeds, device, args.warmup, args.steps)?
         };
         let seed_steps = args.steps as f64 * args.seeds as f64;
+        // SAC's gradient updates (critics, actor and temperature together), all seeds.
+        let updates = seed_steps * config.updates_per_step as f64;
         println!(
-            "{:<16} {:<12} {:>8} {:>12.1} {:>14.2} {:>6}",
+            "{:<16} {:<12} {:>8} {:>12.1} {:>14.2} {:>17.2} {:>10.1} {:>6}",
             args.task,
             algo.name(),
             args.threads,
             seed_steps / seconds,
             1e3 * seconds / args.steps as f64,
+            1e3 * cpu.as_secs_f64() / seed_steps,
+            updates / seconds,
             args.seeds
         );
     }
     Ok(())
 }
 
-/// Seconds of `steps` steps of seeds 0 to `seeds` - 1 of `config` in one process, after `warmup`.
+/// Wall seconds and process CPU time of `steps` steps of seeds 0 to `seeds` - 1 of `config` in
+/// one process, after `warmup`.
 fn time_seeds(
     config: &Config,
     seeds: u64,
     device: tch::Device,
     warmup: u64,
     steps: u64,
-) -> Result<f64> {
+) -> Result<(f64, Duration)> {
     let root =
         std::env::temp_dir().join(format!("bex-bench-{}-{}", std::process::id(), config.algo));
     let runs = (0..seeds)
@@ -129,9 +149,15 @@ fn time_seeds(
         progress: Progress::Silent,
         stop_after: None,
     };
-    let seconds = runs
-        .map_err(anyhow::Error::from)
-        .and_then(|runs| Ok(crate::multi::time_steps(runs, &options, warmup, steps)?));
+    let seconds = runs.map_err(anyhow::Error::from).and_then(|runs| {
+        Ok(crate::multi::time_steps(
+            runs,
+            &options,
+            warmup,
+            steps,
+            process_cpu_time,
+        )?)
+    });
     let _ = std::fs::remove_dir_all(&root);
     seconds
 }
