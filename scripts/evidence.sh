@@ -7,8 +7,12 @@
 #   scripts/evidence.sh collect          copy each finished run's config.toml and metrics.csv to results/
 #
 # STUDY: ablation (Swimmer-v4: {normalisation, T} x S, 2 seeds, 50k steps), comparison (the paper's
-# rows at 100k steps), tdk (MVE with and without TD-k, HalfCheetah-v4, 2 seeds, 50k), or all (default). Seeds were fixed before any result was seen: 100, 101 for
-# the ablation, 0-4 (Swimmer) and 0-2 (HalfCheetah, Hopper) for the comparison.
+# rows at 100k steps), anchor (Stable-Baselines3 SAC, defaults, on HalfCheetah-v4 with the
+# comparison's seeds, budget and evaluation, through scripts/sb3-anchor.sh and its pinned venv),
+# tdk (MVE with and without TD-k, HalfCheetah-v4, 2 seeds, 50k), or all (default). Seeds were
+# fixed before any result was seen: 100, 101 for the ablation, 0-4 (Swimmer) and 0-2
+# (HalfCheetah, Hopper, the anchor) for the comparison. An anchor run cannot resume: a killed
+# one starts again from scratch.
 # Knobs: BEX_SCALE multiplies every step budget (e.g. 20 for the paper's 2e6 on a cluster);
 # BEX_JOBS (default 2) runs in parallel; BEX_RUNS (default runs/evidence) holds the run folders;
 # BEX_BIN is the bex binary (default: a release build of this checkout).
@@ -58,6 +62,14 @@ comparison() {
   done
 }
 
+# The external anchor: SB3 SAC on HalfCheetah-v4, lines "anchor NAME SEED STEPS EVAL_EVERY".
+anchor() {
+  local n=$(steps 100000) e=$(every 5000) seed
+  for seed in 0 1 2; do
+    echo "anchor HalfCheetah-v4-sb3-sac-s$seed $seed $n $e"
+  done
+}
+
 # MVE's TD-k (Feinberg et al.) on and off, the evidence behind its default.
 tdk() {
   local n=$(steps 50000) e=$(every 5000) seed flag
@@ -72,9 +84,10 @@ list() {
   case ${1:-all} in
     ablation) ablation ;;
     comparison) comparison ;;
+    anchor) anchor ;;
     tdk) tdk ;;
-    all) ablation; comparison; tdk ;;
-    *) echo "evidence.sh: unknown study \`$1\` (ablation, comparison, tdk, all)" >&2; exit 2 ;;
+    all) ablation; comparison; anchor; tdk ;;
+    *) echo "evidence.sh: unknown study \`$1\` (ablation, comparison, anchor, tdk, all)" >&2; exit 2 ;;
   esac
 }
 
@@ -90,8 +103,16 @@ one() { # study name flags...
   mkdir -p "$dir"
   if [[ -f $dir/$name/DONE ]]; then return 0; fi
   echo "start $study/$name" >&2
-  # A new run, or a killed one continued exactly; the flags must match the saved config.
-  "$BIN" train "$@" $eval_flags --runs-dir "$dir" --name "$name" --resume >"$dir/$name.log" 2>&1 \
+  local train
+  if [[ $study == anchor ]]; then
+    # SEED STEPS EVAL_EVERY; SB3 does not resume, so a killed run starts again.
+    rm -rf "${dir:?}/$name"
+    train=(scripts/sb3-anchor.sh "$1" "$2" "$dir/$name" "$3")
+  else
+    # A new run, or a killed one continued exactly; the flags must match the saved config.
+    train=("$BIN" train "$@" $eval_flags --runs-dir "$dir" --name "$name" --resume)
+  fi
+  "${train[@]}" >"$dir/$name.log" 2>&1 \
     && echo "done  $study/$name" >&2 && collect_one "$study" "$name" \
     || { echo "FAILED $study/$name (log: $dir/$name.log)" >&2; return 1; }
 }
@@ -118,5 +139,5 @@ case ${1:-} in
       study=$(basename "$(dirname "$dir")"); collect_one "$study" "$(basename "$dir")"
     done
     ;;
-  *) sed -n '2,16p' "$0" >&2; exit 2 ;;
+  *) sed -n '2,18p' "$0" >&2; exit 2 ;;
 esac

@@ -7,7 +7,9 @@
       trains SAC for N steps and writes DIR/metrics.csv (step,eval_return_mean,eval_return_std,
       steps_per_s): every eval-every steps, the mean and population std of the returns of
       eval-episodes deterministic episodes on a separate environment. The file is rewritten
-      atomically after each evaluation; DIR/DONE is written at the end.
+      atomically after each evaluation; DIR/DONE is written at the end. DIR/config.toml (written
+      first) names the run as `bex table`, `bex plot` and `bex compare` read it: task, algo =
+      "sb3-sac", seed, and the protocol and package versions.
 
 Run through scripts/bench-vs-sb3.sh or scripts/sb3-anchor.sh, which make the pinned venv.
 """
@@ -85,10 +87,39 @@ class Evaluations(BaseCallback):
         return True
 
 
+def write_atomically(path, text):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 def anchor(args):
     if os.path.exists(os.path.join(args.out, "metrics.csv")):
         sys.exit(f"sb3-anchor: {args.out} already holds a metrics.csv; choose another folder")
     os.makedirs(args.out, exist_ok=True)
+    import stable_baselines3
+
+    config = [
+        ("task", args.task),
+        ("algo", "sb3-sac"),
+        ("seed", args.seed),
+        ("steps", args.steps),
+        ("eval_every", args.eval_every),
+        ("eval_episodes", args.eval_episodes),
+        ("threads", args.threads),
+        ("hyper_parameters", "stable-baselines3 SAC defaults (MlpPolicy)"),
+        ("stable_baselines3", stable_baselines3.__version__),
+        ("torch", torch.__version__),
+        ("gymnasium", gym.__version__),
+    ]
+    toml = "".join(
+        f"{key} = {value}\n" if isinstance(value, int) else f'{key} = "{value}"\n'
+        for key, value in config
+    )
+    write_atomically(os.path.join(args.out, "config.toml"), toml)
     torch.set_num_threads(args.threads)
     model = SAC("MlpPolicy", gym.make(args.task), seed=args.seed, device="cpu", verbose=0)
     model.learn(total_timesteps=args.steps, callback=Evaluations(args))

@@ -575,4 +575,42 @@ mod tests {
             "{table}"
         );
     }
+
+    #[test]
+    fn the_stable_baselines3_anchor_loads_next_to_bex_runs() {
+        // What `scripts/sb3-anchor.sh` writes: a config naming task, algo and seed among SB3's
+        // own keys, and only the step, evaluation and rate columns.
+        let dir = std::env::temp_dir().join(format!("bex-compare-sb3-{}", std::process::id()));
+        let run = dir.join("HalfCheetah-v4-sb3-sac-s0");
+        std::fs::create_dir_all(&run).unwrap();
+        std::fs::write(
+            run.join("config.toml"),
+            "task = \"HalfCheetah-v4\"\nalgo = \"sb3-sac\"\nseed = 0\nstable_baselines3 = \"2.9.2\"\n",
+        )
+        .unwrap();
+        std::fs::write(
+            run.join("metrics.csv"),
+            "step,eval_return_mean,eval_return_std,steps_per_s\n5000,-1.5,0.5,80.0\n10000,120.25,3.0,79.5\n",
+        )
+        .unwrap();
+        let (runs, pending) = load(std::slice::from_ref(&dir)).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(pending.is_empty());
+        let [anchor] = &runs[..] else {
+            panic!("{runs:?}")
+        };
+        assert_eq!(
+            (anchor.task().as_str(), anchor.algo().as_str()),
+            ("HalfCheetah-v4", "sb3-sac")
+        );
+        assert_eq!(anchor.final_return(2), (-1.5 + 120.25) / 2.0);
+        assert_eq!(anchor.rows[1].train_episodes, 0);
+        assert_eq!(anchor.rows[1].critic_loss, None);
+        let groups = groups(&runs);
+        let table = markdown(&groups, "sb3-sac", 1);
+        assert!(
+            table.contains("| HalfCheetah-v4 | sb3-sac | 1 | 120.2"),
+            "{table}"
+        );
+    }
 }

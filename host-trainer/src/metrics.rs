@@ -19,7 +19,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::sac::Losses;
 
-/// One evaluation and the training window that led to it.
+/// One evaluation and the training window that led to it. The training columns may be absent
+/// when a file is read (`serde(default)`): the Stable-Baselines3 anchor's `metrics.csv`
+/// (`scripts/sb3-anchor.sh`) has only the step, the evaluation and the rate.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Row {
     /// Environment steps taken so far.
@@ -29,18 +31,25 @@ pub struct Row {
     /// Population standard deviation of those returns.
     pub eval_return_std: f64,
     /// Training episodes finished in the window.
+    #[serde(default)]
     pub train_episodes: u64,
     /// Mean return of those episodes.
+    #[serde(default)]
     pub train_return_mean: Option<f64>,
     /// Mean critic loss over the window's gradient steps.
+    #[serde(default)]
     pub critic_loss: Option<f64>,
     /// Mean actor loss.
+    #[serde(default)]
     pub actor_loss: Option<f64>,
     /// Mean entropy temperature.
+    #[serde(default)]
     pub alpha: Option<f64>,
     /// Mean temperature loss.
+    #[serde(default)]
     pub alpha_loss: Option<f64>,
     /// Mean world-model training loss (model-based algos only).
+    #[serde(default)]
     pub model_loss: Option<f64>,
     /// Mean percentile of the executed candidate's u among the N (BE and QU only).
     #[serde(default)]

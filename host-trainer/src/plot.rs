@@ -225,15 +225,18 @@ pub fn mean_and_std(values: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
-/// The paper's method names (Table 1) and a display order: model-free first, then MVE.
+/// The paper's method names (Table 1) and a display order: model-free first, then MVE, then
+/// the Stable-Baselines3 anchor.
 pub fn method_name(algo: &str) -> (usize, String) {
-    const KNOWN: [(&str, &str); 6] = [
+    const KNOWN: [(&str, &str); 7] = [
         ("sac", "SAC"),
         ("sac-be", "SAC+BE"),
         ("sac-qu", "SAC+QU"),
         ("sac-mve", "SAC+MVE"),
         ("sac-mve-be", "SAC+MVE+BE"),
         ("sac-mve-qu", "SAC+MVE+QU"),
+        // The external anchor, `scripts/sb3-anchor.sh`.
+        ("sb3-sac", "SAC (SB3)"),
     ];
     KNOWN
         .iter()
