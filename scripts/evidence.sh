@@ -5,6 +5,8 @@
 #   scripts/evidence.sh list [STUDY]     the runs, one line each: study name flags...
 #   scripts/evidence.sh run  [STUDY]     train them (finished runs are skipped, killed ones resume)
 #   scripts/evidence.sh collect          copy each finished run's config.toml and metrics.csv to results/
+#   scripts/evidence.sh report           every table and figure of docs/results.md from results/:
+#                                        the tables to stdout, the figures to docs/*.png
 #
 # STUDY: ablation (Swimmer-v4: {normalisation, T} x S, 2 seeds, 50k steps), comparison (the paper's
 # rows at 100k steps), anchor (Stable-Baselines3 SAC, defaults, on HalfCheetah-v4 with the
@@ -133,11 +135,30 @@ case ${1:-} in
     export -f one collect_one
     list "${2:-all}" | xargs -P "$jobs" -L 1 bash -c 'one "$@"' _
     ;;
+  report)
+    # From the committed results only, so it needs no run folder; a study with no finished run
+    # yet is skipped with a line saying so.
+    BIN=$(bin)
+    for study in ablation comparison tdk; do
+      if ! compgen -G "results/$study/*/metrics.csv" >/dev/null; then
+        echo "($study: no finished runs yet)"; echo; continue
+      fi
+      dirs=(results/"$study")
+      [[ $study == comparison ]] && compgen -G "results/anchor/*/metrics.csv" >/dev/null && dirs+=(results/anchor)
+      echo "## $study: bex compare --runs ${dirs[*]}"; echo
+      "$BIN" compare --runs "${dirs[@]}"; echo
+      if [[ $study == comparison ]]; then
+        echo "## $study: bex table --runs ${dirs[*]}"; echo
+        "$BIN" table --runs "${dirs[@]}"; echo
+      fi
+      "$BIN" plot --runs "${dirs[@]}" --out "docs/$study.png" >&2
+    done
+    ;;
   collect)
     for dir in "$runs"/*/*/; do
       [[ -d $dir ]] || continue
       study=$(basename "$(dirname "$dir")"); collect_one "$study" "$(basename "$dir")"
     done
     ;;
-  *) sed -n '2,18p' "$0" >&2; exit 2 ;;
+  *) sed -n '2,20p' "$0" >&2; exit 2 ;;
 esac
