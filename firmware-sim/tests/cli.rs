@@ -33,6 +33,19 @@ fn sim(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// `firmware-sim --model MODEL ARGS.. --report REPORT`, and the report it wrote (JSON null when
+/// it wrote none).
+fn sim_report(model: &Path, args: &[&str], report: &Path) -> (Output, serde_json::Value) {
+    let mut all = vec!["--model", model.to_str().unwrap()];
+    all.extend_from_slice(args);
+    all.extend(["--report", report.to_str().unwrap()]);
+    let out = sim(&all);
+    let json = std::fs::read(report)
+        .map(|bytes| serde_json::from_slice(&bytes).unwrap())
+        .unwrap_or(serde_json::Value::Null);
+    (out, json)
+}
+
 fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
@@ -45,23 +58,11 @@ fn stdout(out: &Output) -> String {
 fn native_run_prints_the_table_and_writes_the_report() {
     let dir = Scratch::new("cli", "native");
     let model = write_model(&dir, TASK);
-    let report = dir.join("report.json");
-    let out = sim(&[
-        "--model",
-        model.to_str().unwrap(),
-        "--episodes",
-        "2",
-        "--max-steps",
-        "30",
-        "--mode",
-        "bounded",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
+    let args = ["--episodes", "2", "--max-steps", "30", "--mode", "bounded"];
+    let (out, json) = sim_report(&model, &args, &dir.join("report.json"));
     assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
-    let table = String::from_utf8_lossy(&out.stdout);
+    let table = stdout(&out);
     assert!(table.contains("native, us (this host)"), "{table}");
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     let episodes = json["episodes"].as_array().unwrap();
     assert_eq!(episodes.len(), 2);
     let ticks: u64 = episodes.iter().map(|e| e["steps"].as_u64().unwrap()).sum();
@@ -126,20 +127,10 @@ fn model_for_another_tasks_dims_is_rejected() {
 fn missed_deadline_exits_with_its_code_and_keeps_the_report() {
     let dir = Scratch::new("cli", "deadline");
     let model = write_model(&dir, TASK);
-    let report = dir.join("report.json");
-    let out = sim(&[
-        "--model",
-        model.to_str().unwrap(),
-        "--max-steps",
-        "5",
-        "--deadline-us",
-        "0.001",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
+    let args = ["--max-steps", "5", "--deadline-us", "0.001"];
+    let (out, json) = sim_report(&model, &args, &dir.join("report.json"));
     assert_eq!(out.status.code(), Some(5));
     assert!(stderr(&out).contains("missed the"), "{}", stderr(&out));
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert!(json["native"]["missed_ticks"].as_u64().unwrap() >= 1);
 }
 
@@ -197,10 +188,7 @@ fn same_seed_gives_the_same_bounded_returns() {
     let dir = Scratch::new("cli", "seed");
     let model = write_model(&dir, TASK);
     let run = |name: &str| {
-        let report = dir.join(name);
-        let out = sim(&[
-            "--model",
-            model.to_str().unwrap(),
+        let args = [
             "--mode",
             "bounded",
             "--episodes",
@@ -209,12 +197,9 @@ fn same_seed_gives_the_same_bounded_returns() {
             "11",
             "--max-steps",
             "40",
-            "--report",
-            report.to_str().unwrap(),
-        ]);
+        ];
+        let (out, json) = sim_report(&model, &args, &dir.join(name));
         assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
-        let json: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
         json["episodes"].clone()
     };
     assert_eq!(run("a.json"), run("b.json"));
@@ -224,10 +209,7 @@ fn same_seed_gives_the_same_bounded_returns() {
 fn pil_returns_equal_native_and_instructions_are_counted() {
     let dir = Scratch::new("cli", "pil");
     let model = write_model(&dir, TASK);
-    let report = dir.join("report.json");
-    let out = sim(&[
-        "--model",
-        model.to_str().unwrap(),
+    let args = [
         "--episodes",
         "2",
         "--max-steps",
@@ -235,11 +217,9 @@ fn pil_returns_equal_native_and_instructions_are_counted() {
         "--mode",
         "bounded",
         "--pil",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
+    ];
+    let (out, json) = sim_report(&model, &args, &dir.join("report.json"));
     assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     for episode in json["episodes"].as_array().unwrap() {
         assert_eq!(episode["pil_return"], episode["return"]);
     }
@@ -261,19 +241,9 @@ fn compare_reads_the_float_policy_beside_the_model() {
     let model = write_model(&dir, TASK);
     let policy = firmware_sim::synthetic::float_policy(&small_shape(TASK), 7);
     std::fs::write(dir.join("model.bexf"), policy.to_bytes()).unwrap();
-    let report = dir.join("report.json");
-    let out = sim(&[
-        "--model",
-        model.to_str().unwrap(),
-        "--max-steps",
-        "20",
-        "--compare",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
+    let args = ["--max-steps", "20", "--compare"];
+    let (out, json) = sim_report(&model, &args, &dir.join("report.json"));
     assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
     let float = &json["float"];
     // Every observation of the quantised episode is compared.
     assert_eq!(float["ticks"], json["episodes"][0]["steps"], "{json}");
@@ -306,44 +276,24 @@ fn a_bounded_deadline_cuts_candidates_and_reports_how_many() {
     let dir = Scratch::new("cli", "deadline-bounded");
     let model = write_model(&dir, TASK);
     let report = dir.join("report.json");
+    let deadline = |us: &str| {
+        let args = ["--mode", "bounded", "--max-steps", "5", "--deadline-us", us];
+        sim_report(&model, &args, &report)
+    };
     // A deadline far below one group of candidates: every tick scores none and returns the
     // policy mean, within budget except for the actor itself.
-    let out = sim(&[
-        "--model",
-        model.to_str().unwrap(),
-        "--mode",
-        "bounded",
-        "--max-steps",
-        "5",
-        "--deadline-us",
-        "0.001",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
+    let (out, json) = deadline("0.001");
     assert!(
         stdout(&out).contains("candidates scored under the deadline"),
         "{}",
         stdout(&out)
     );
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     let counts = &json["native"]["candidates"];
     assert_eq!(counts["max"].as_u64(), Some(0), "{counts}");
     assert_eq!(counts["ticks"][0][1].as_u64(), Some(5), "{counts}");
     // A generous deadline scores every candidate on every tick.
-    let out = sim(&[
-        "--model",
-        model.to_str().unwrap(),
-        "--mode",
-        "bounded",
-        "--max-steps",
-        "5",
-        "--deadline-us",
-        "10000000",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
+    let (out, json) = deadline("10000000");
     assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     let counts = &json["native"]["candidates"];
     assert_eq!(counts["min"], counts["of"], "{counts}");
 }
