@@ -359,12 +359,15 @@ impl<
         }
         let mut actor_fast = [false; MAX_HIDDEN_LAYERS];
         for (fast, layer) in actor_fast.iter_mut().zip(&model.p.actor.trunk) {
-            *fast = layer.all_rows_fast();
+            *fast = layer.all_rows_fast(8);
         }
         let mut fast_layers = [false; MAX_HIDDEN_LAYERS];
         if let Some(e) = model.p.ensemble.as_ref() {
+            // Each layer's inputs are as wide as the previous layer's outputs (int8 for the first).
+            let mut input_bits = 8;
             for (fast, layer) in fast_layers.iter_mut().zip(&e.hidden) {
-                *fast = layer.all_rows_fast();
+                *fast = layer.all_rows_fast(input_bits);
+                input_bits = layer.output_bits();
             }
         }
         Ok(Self {

@@ -360,7 +360,9 @@ pub(crate) fn dot4_rows(
 /// candidates, accumulating into r4, r5, r8, r9), `BEX_FIRST` (the same starting the sums with
 /// `SMUAD`) and `BEX_REQUANT off` (row r's four outputs from the sums, stored at `off`,
 /// `off + 4`, `off + 8`, `off + 12` bytes past the quad's output base at [sp, #28]; it steps the
-/// frame's pre, multiplier and shift pointers). Register roles as in [`dot4_rows_requant`].
+/// frame's pre, multiplier and shift pointers; its nudge is `(1 - 2^bits) << r >> 1` from the
+/// frame's `1 - 2^bits` at [sp, #36], its clamp `SSAT #bits`). Register roles as in
+/// [`dot4_rows_requant`].
 macro_rules! fused_macros {
     () => {
         concat!(
@@ -405,7 +407,7 @@ macro_rules! fused_macros {
             "ldrsb r2, [{t}], #1\n",
             "str {t}, [sp, #24]\n",
             "rsbs r2, r2, #0\n",
-            "mvn r3, #254\n",
+            "ldr r3, [sp, #36]\n",
             "lsls r3, r3, r2\n",
             "asrs r3, r3, #1\n",
             "lsls r0, r0, #1\n",
@@ -413,22 +415,22 @@ macro_rules! fused_macros {
             "add.w {w}, r0, r4, lsl #1\n",
             "smmlar {w}, {w}, r1, r3\n",
             "asr {w}, {w}, r2\n",
-            "ssat {w}, #8, {w}\n",
+            "ssat {w}, #{bits}, {w}\n",
             "strh {w}, [{ep}, #(\\off)]\n",
             "add.w {w}, r0, r5, lsl #1\n",
             "smmlar {w}, {w}, r1, r3\n",
             "asr {w}, {w}, r2\n",
-            "ssat {w}, #8, {w}\n",
+            "ssat {w}, #{bits}, {w}\n",
             "strh {w}, [{ep}, #(\\off + 4)]\n",
             "add.w {w}, r0, r8, lsl #1\n",
             "smmlar {w}, {w}, r1, r3\n",
             "asr {w}, {w}, r2\n",
-            "ssat {w}, #8, {w}\n",
+            "ssat {w}, #{bits}, {w}\n",
             "strh {w}, [{ep}, #(\\off + 8)]\n",
             "add.w {w}, r0, r9, lsl #1\n",
             "smmlar {w}, {w}, r1, r3\n",
             "asr {w}, {w}, r2\n",
-            "ssat {w}, #8, {w}\n",
+            "ssat {w}, #{bits}, {w}\n",
             "strh {w}, [{ep}, #(\\off + 12)]\n",
             ".endm\n",
         )
@@ -437,13 +439,15 @@ macro_rules! fused_macros {
 
 /// The quad loop of the fused row loops around a `BEX_ROW off` macro the caller defines: four
 /// rows with their outputs at halfwords `[0, 8, 1, 9][j] + 2 c` of the quad (bytes 0, 16, 2,
-/// 18), then the quad base steps 32 bytes, until it reaches the end at [sp, #32].
+/// 18), then the quad base steps 32 bytes, until it reaches the end at [sp, #32]. At entry `{w}`
+/// holds `1 - 2^bits`, stored at [sp, #36].
 macro_rules! fused_quads {
     () => {
         concat!(
             "sub sp, sp, #40\n",
             "stm sp, {{r0, r1, r2, r3, r4, r5, r8, r9}}\n",
             "str {t}, [sp, #32]\n",
+            "str {w}, [sp, #36]\n",
             "5:\n",
             "BEX_ROW 0\n",
             "BEX_ROW 16\n",
@@ -465,9 +469,13 @@ macro_rules! fused_quads {
 }
 
 /// [`dot4_rows`] fused with [`crate::quant::FastRow`]'s requantisation, for layers whose every
-/// row is in its domain ([`crate::weights::QLayer`]'s `all_rows_fast`): row `r`'s four sums
-/// `a_c` become `ssat8(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored straight into
-/// `out` in the [`crate::quant::lane`] layout, so accumulators never go through memory.
+/// row is in its domain ([`crate::weights::QLayer`]'s `all_rows_fast`) and whose outputs are
+/// `BITS` wide: row `r`'s four sums `a_c` become
+/// `ssat_BITS(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored straight into `out` in
+/// the [`crate::quant::lane`] layout, so accumulators never go through memory. The saturation
+/// width is an immediate, so each `BITS` is its own copy of the code (2.3 KiB): the controller
+/// instantiates only [`crate::weights::WIDE_ACTIVATION_BITS`], the exporter's width for the
+/// ensemble's hidden layers.
 ///
 /// `pre` holds each row's `bias (+ state part)` as 4 little-endian bytes, `multipliers` the Q31
 /// multipliers likewise, `shifts` the shift bytes (-20..=-1); `out` gets 16 halfwords per four
@@ -479,10 +487,11 @@ macro_rules! fused_quads {
 /// widths that are multiples of 32, run eight words per loop trip).
 ///
 /// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, bytes from one row's window end to the next row's start, the pre,
-/// multiplier and shift pointers, the current quad's output base and the output end.
+/// multiplier and shift pointers, the current quad's output base, the output end and
+/// `1 - 2^BITS` (the nudge's base).
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
-pub(crate) fn dot4_rows_requant(
+pub(crate) fn dot4_rows_requant<const BITS: u32>(
     block: &[u8],
     stride: usize,
     start: usize,
@@ -498,6 +507,7 @@ pub(crate) fn dot4_rows_requant(
     // Two words (the first layer's action window) or whole trips of eight.
     let shape = groups == 2 || (groups > 0 && groups % 8 == 0);
     let fits = shape
+        && (8..=16).contains(&BITS)
         && rows > 0
         && rows % 4 == 0
         && width % 4 == 0
@@ -517,6 +527,7 @@ pub(crate) fn dot4_rows_requant(
     let end = base.wrapping_add(16 * groups);
     let skip = stride - 4 * groups;
     let out_end = out.as_mut_ptr().wrapping_add(4 * rows);
+    let nudge_base = 1 - (1i32 << BITS.clamp(8, 16));
     // SAFETY: row r reads bytes `start + r stride .. + 4 groups` of `block` (inside it, checked
     // above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of `lanes` (LDM,
     // word-aligned: checked above), `pre[4r..4r + 4]`, `multipliers[4r..4r + 4]` (LDR) and
@@ -541,8 +552,9 @@ pub(crate) fn dot4_rows_requant(
                 fused_quads!(),
                 wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
                 ep = out(reg) _,
-                w = out(reg) _,
+                w = inout(reg) nudge_base => _,
                 t = inout(reg) out_end => _,
+                bits = const BITS,
                 inout("r0") base => _,
                 inout("r1") 0usize => _,
                 inout("r2") end => _,
@@ -575,8 +587,9 @@ pub(crate) fn dot4_rows_requant(
                 fused_quads!(),
                 wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
                 ep = out(reg) _,
-                w = out(reg) _,
+                w = inout(reg) nudge_base => _,
                 t = inout(reg) out_end => _,
+                bits = const BITS,
                 inout("r0") base => _,
                 inout("r1") 0usize => _,
                 inout("r2") end => _,
@@ -595,7 +608,7 @@ pub(crate) fn dot4_rows_requant(
 /// first layer) instead of the file's bias bytes.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-pub(crate) fn dot4_rows_requant_folded(
+pub(crate) fn dot4_rows_requant_folded<const BITS: u32>(
     block: &[u8],
     stride: usize,
     start: usize,
@@ -609,7 +622,7 @@ pub(crate) fn dot4_rows_requant_folded(
     // SAFETY: the bytes of `pre`'s `4 pre.len()` initialised bytes, borrowed for the same
     // lifetime; `u8` has no alignment or validity requirement.
     let bytes = unsafe { core::slice::from_raw_parts(pre.as_ptr().cast::<u8>(), 4 * pre.len()) };
-    dot4_rows_requant(
+    dot4_rows_requant::<BITS>(
         block,
         stride,
         start,

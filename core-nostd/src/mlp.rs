@@ -11,7 +11,9 @@
 //! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
 //! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
-use crate::quant::{FAST_ROW_LIMIT, FastRow, RowRequant, dot, dot2, dot4_rows, lane};
+use crate::quant::{
+    FAST_ROW_LIMIT, FastRow, RowRequant, dot, dot2, dot4_rows, fast_shift_range, lane,
+};
 use crate::weights::{InputQuant, QHead, QLayer};
 use core::ops::Range;
 
@@ -187,29 +189,9 @@ impl QLayer<'_> {
         (usize::from(self.in_dim), usize::from(self.out_dim))
     }
 
-    /// `out = clamp(zp + MBQM(bias + acc), zp, 127)` per row: requantisation with the ReLU folded
-    /// into the lower clamp.
+    /// `out = clamp(MBQM(bias + acc) - 128, -128, 127)` per row: requantisation with the ReLU
+    /// folded into the lower clamp (the actor's layers, 8-bit: the reader checks it).
     fn requantise(&self, member: usize, acc: &[i32], out: &mut [i8]) {
-        let zp = i32::from(self.output_zero_point);
-        // As in `forward_pair_cols`: one SSAT for the exporter's zero point.
-        if zp == -128 {
-            let activation = |y: i32| y.saturating_add(-128).clamp(-128, 127) as i8;
-            self.requantise_with(member, acc, out, activation);
-        } else {
-            let activation = |y: i32| y.saturating_add(zp).clamp(zp, 127) as i8;
-            self.requantise_with(member, acc, out, activation);
-        }
-    }
-
-    /// [`Self::requantise`]'s row loop, `activation` adding the zero point and clamping.
-    #[inline(always)]
-    fn requantise_with(
-        &self,
-        member: usize,
-        acc: &[i32],
-        out: &mut [i8],
-        activation: impl Fn(i32) -> i8,
-    ) {
         let o = usize::from(self.out_dim);
         let biases = member_rows(self.bias.0, member, o);
         let multipliers = member_rows(self.multiplier.0, member, o);
@@ -221,8 +203,14 @@ impl QLayer<'_> {
             .zip(multipliers)
             .zip(shifts)
         {
-            *q = activation(RowRequant::new(le_i32(m), s as i8).apply(le_i32(b).saturating_add(a)));
+            let y = RowRequant::new(le_i32(m), s as i8).apply(le_i32(b).saturating_add(a));
+            *q = y.saturating_add(-128).clamp(-128, 127) as i8;
         }
+    }
+
+    /// The zero point of this layer's `B`-bit outputs, `-2^(B-1)` (real 0 and the ReLU floor).
+    fn zero_point(&self) -> i32 {
+        -(1i32 << (u32::from(self.output_bits).clamp(8, 16) - 1))
     }
 
     /// `out = relu(W_m x + b_m)` in int8, for member `member`; `acc` is scratch of `out_dim` values.
@@ -260,7 +248,7 @@ impl QLayer<'_> {
             .zip(shifts);
         for ((((q, &a), b), m), &s) in rows {
             let right = (-i32::from(s as i8)) as u32 & 31;
-            *q = FastRow::from_parts(le_i32(b), le_i32(m), right).apply(a) as i8;
+            *q = FastRow::from_parts(le_i32(b), le_i32(m), right, 8).apply(a) as i8;
         }
     }
 
@@ -289,14 +277,26 @@ impl QLayer<'_> {
     }
 
     /// Whether every row of this layer (all members) lies in [`FastRow`]'s domain for any input
-    /// the controller gives it: zero point -128, right shifts of 1 to 20, and
-    /// `|bias| + in_dim 2^14 < FAST_ROW_LIMIT`, so both a row's state-part sum `pre` and its dot
-    /// product stay under the limit. Checked once per controller, not per row per tick.
+    /// the controller gives it, the inputs being `input_bits` wide: right shifts in
+    /// [`fast_shift_range`] of its output width, non-negative multipliers, and both a row's
+    /// `pre` (bias, plus the state part for the ensemble's first layer) and its dot product under
+    /// `FAST_ROW_LIMIT`. On 8-bit inputs `|bias| + in_dim 2^14 < FAST_ROW_LIMIT` bounds both (the
+    /// state and action parts included); on wide inputs the reader has already bounded every
+    /// row's dot product under the limit (`weights::MAX_WIDE_DOT`) and `pre` is the bias alone.
+    /// Checked once per controller, not per row per tick.
     #[inline(never)]
-    pub(crate) fn all_rows_fast(&self) -> bool {
-        let reach = i64::from(self.in_dim) << 14;
-        self.output_zero_point == -128
-            && self.shift.iter().all(|&s| (-20..=-1).contains(&(s as i8)))
+    pub(crate) fn all_rows_fast(&self, input_bits: u8) -> bool {
+        let reach = if input_bits > 8 {
+            0
+        } else {
+            i64::from(self.in_dim) << 14
+        };
+        let shifts = fast_shift_range(self.output_bits);
+        (8..=16).contains(&self.output_bits)
+            && self.shift.iter().all(|&s| {
+                let right = -i32::from(s as i8);
+                right >= 1 && shifts.contains(&(right as u32))
+            })
             && self.multiplier.iter().all(|m| m >= 0)
             && self
                 .bias
@@ -331,7 +331,10 @@ impl QLayer<'_> {
         let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
         let acc = acc.get_mut(..o).unwrap_or(&mut []);
         #[cfg(all(feature = "dsp", target_arch = "arm"))]
-        if all_fast && self.forward4_dsp(member, &window, pre, lanes_in, lanes_out) {
+        if all_fast
+            && self.output_bits == crate::weights::WIDE_ACTIVATION_BITS
+            && self.forward4_dsp(member, &window, pre, lanes_in, lanes_out)
+        {
             return;
         }
         dot4_rows(block, i, window, lanes_in, acc);
@@ -363,18 +366,22 @@ impl QLayer<'_> {
         let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
         let (first, width) = (window.start, window.len());
         match pre {
-            None => crate::dsp::dot4_rows_requant(
-                block,
-                i,
-                first,
-                width,
-                lanes_in,
-                biases,
-                multipliers,
-                shifts,
-                lanes_out,
-            ),
-            Some(folded) => crate::dsp::dot4_rows_requant_folded(
+            None => {
+                crate::dsp::dot4_rows_requant::<{ crate::weights::WIDE_ACTIVATION_BITS as u32 }>(
+                    block,
+                    i,
+                    first,
+                    width,
+                    lanes_in,
+                    biases,
+                    multipliers,
+                    shifts,
+                    lanes_out,
+                )
+            }
+            Some(folded) => crate::dsp::dot4_rows_requant_folded::<
+                { crate::weights::WIDE_ACTIVATION_BITS as u32 },
+            >(
                 block,
                 i,
                 first,
@@ -399,9 +406,10 @@ impl QLayer<'_> {
         out: &mut [i16],
     ) {
         let o = usize::from(self.out_dim);
-        let zp = self.output_zero_point;
-        let activation = |y: i32| y.saturating_add(i32::from(zp)).clamp(i32::from(zp), 127);
-        // |W x| <= columns * 2^14 < FAST_ROW_LIMIT: the fast path's bound on the dot product.
+        let (bits, zp) = (self.output_bits, self.zero_point());
+        let activation = |y: i32| y.saturating_add(zp).clamp(zp, -zp - 1);
+        // |W x| <= columns * 2^14 < FAST_ROW_LIMIT on 8-bit inputs, and the reader bounds it on
+        // wide ones: the fast path's bound on the dot product.
         let fast_columns = usize::from(self.in_dim) < 1 << 15;
         let biases = member_rows(self.bias.0, member, o).skip(first);
         let multipliers = member_rows(self.multiplier.0, member, o).skip(first);
@@ -414,7 +422,7 @@ impl QLayer<'_> {
             let offset = pre.and_then(|p| p.get(r)).copied().unwrap_or(0);
             let (bias, multiplier, shift) = (le_i32(b), le_i32(m), s as i8);
             let pre_sum = i64::from(bias) + i64::from(offset);
-            let y = match FastRow::new(pre_sum, multiplier, shift, zp) {
+            let y = match FastRow::new(pre_sum, multiplier, shift, bits) {
                 Some(fast) if fast_columns => acc.map(|a| fast.apply(a)),
                 _ => {
                     let requant = RowRequant::new(multiplier, shift);
@@ -465,15 +473,16 @@ impl QLayer<'_> {
                 [0, 1, 2, 3].map(|j| le_i32(&b[j]))
             };
             let m = m.as_chunks::<4>().0;
+            let bits = self.output_bits;
             // Row 4q + j's candidate c goes to halfword lane(4q + j, c, o) - 16 q, which is
             // [0, 8, 1, 9][j] + 2 c: written out so every offset is a constant.
-            let y = fast_rows4(&acc[0], biases[0], &m[0], s[0]);
+            let y = fast_rows4(&acc[0], biases[0], &m[0], s[0], bits);
             (group[0], group[2], group[4], group[6]) = (y[0], y[1], y[2], y[3]);
-            let y = fast_rows4(&acc[1], biases[1], &m[1], s[1]);
+            let y = fast_rows4(&acc[1], biases[1], &m[1], s[1], bits);
             (group[8], group[10], group[12], group[14]) = (y[0], y[1], y[2], y[3]);
-            let y = fast_rows4(&acc[2], biases[2], &m[2], s[2]);
+            let y = fast_rows4(&acc[2], biases[2], &m[2], s[2], bits);
             (group[1], group[3], group[5], group[7]) = (y[0], y[1], y[2], y[3]);
-            let y = fast_rows4(&acc[3], biases[3], &m[3], s[3]);
+            let y = fast_rows4(&acc[3], biases[3], &m[3], s[3], bits);
             (group[9], group[11], group[13], group[15]) = (y[0], y[1], y[2], y[3]);
             done += 4;
         }
@@ -487,11 +496,12 @@ impl QLayer<'_> {
 }
 
 /// One row of a layer whose [`QLayer::all_rows_fast`] holds, for four candidates' dot products:
-/// `pre` is the row's bias (plus its state part), `shift` its (negative) shift byte.
+/// `pre` is the row's bias (plus its state part), `shift` its (negative) shift byte, `bits` the
+/// layer's output width.
 #[inline(always)]
-fn fast_rows4(acc: &[i32; 4], pre: i32, multiplier: &[u8; 4], shift: u8) -> [i16; 4] {
+fn fast_rows4(acc: &[i32; 4], pre: i32, multiplier: &[u8; 4], shift: u8, bits: u8) -> [i16; 4] {
     let right = (-i32::from(shift as i8)) as u32 & 31;
-    let fast = FastRow::from_parts(pre, le_i32(multiplier), right);
+    let fast = FastRow::from_parts(pre, le_i32(multiplier), right, bits);
     acc.map(|a| fast.apply(a) as i16)
 }
 
@@ -537,6 +547,44 @@ impl QHead<'_> {
     }
 }
 
+/// The defining arithmetic of the layers, one input at a time and of any width, row by row
+/// through the general requantisation: what every fast path and kernel must equal bit for bit
+/// (tests), and what the exporter measures its error with.
+#[cfg(feature = "std")]
+impl QLayer<'_> {
+    /// `clamp(MBQM(bias + W_m x) + zp, zp, 2^(B-1) - 1)` for `member`'s rows, `x` holding the
+    /// input's `in_dim` integer values (8-bit or wide).
+    pub(crate) fn reference(&self, member: usize, x: &[i32]) -> std::vec::Vec<i32> {
+        let (i, o) = self.dims();
+        let zp = self.zero_point();
+        (member * o..(member + 1) * o)
+            .map(|row| {
+                let w = self.weights.get(row * i..(row + 1) * i).unwrap_or(&[]);
+                let acc: i32 = w.iter().zip(x).map(|(&w, &x)| i32::from(w as i8) * x).sum();
+                let shift = self.shift.get(row).map_or(0, |&s| s as i8);
+                let requant = RowRequant::new(i32_at(self.multiplier.0, row), shift);
+                let y = requant.apply(i32_at(self.bias.0, row).saturating_add(acc));
+                y.saturating_add(zp).clamp(zp, -zp - 1)
+            })
+            .collect()
+    }
+}
+
+#[cfg(feature = "std")]
+impl QHead<'_> {
+    /// `scale * (bias + W_m x)` for `member`'s rows, `x` as for [`QLayer::reference`].
+    pub(crate) fn reference(&self, member: usize, x: &[i32]) -> std::vec::Vec<f32> {
+        let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
+        (member * o..(member + 1) * o)
+            .map(|row| {
+                let w = self.weights.get(row * i..(row + 1) * i).unwrap_or(&[]);
+                let acc: i32 = w.iter().zip(x).map(|(&w, &x)| i32::from(w as i8) * x).sum();
+                i32_at(self.bias.0, row).saturating_add(acc) as f32 * f32_at(self.scale.0, row)
+            })
+            .collect()
+    }
+}
+
 #[cfg(all(test, feature = "std"))]
 mod tests {
     use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build};
@@ -544,95 +592,115 @@ mod tests {
     use crate::{Model, Rng, SelectionParams};
     use std::vec;
 
+    /// Four candidates through the ensemble's passes, fast and general, on the DSP's fused
+    /// kernel where it applies, equal [`QLayer::reference`] (the general requantisation, one
+    /// candidate at a time) bit for bit, on the exporter's wide (12-bit) hidden layers and on the
+    /// same networks exported with 8-bit ones.
     #[test]
-    fn four_candidate_passes_equal_the_single_candidate_layers() {
-        let (d, a, h) = (7, 3, 16);
+    fn four_candidate_passes_equal_the_reference_layers_at_every_width() {
+        let (d, a, h) = (7, 3, 32);
         let mut rng = Rng::new(41);
         let actor = FloatActor::random(d, &[h], a, &mut rng);
         let ensemble = FloatEnsemble::random(3, d, &[h, h], a, &mut rng);
         let calibration: vec::Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
         let selection = SelectionParams::default();
         let spec = ModelSpec::unit("t", &actor, Some(&ensemble), selection, &calibration);
-        let bytes = build(&spec).unwrap().bytes;
-        let model = Model::from_bytes(&bytes).unwrap();
-        let e = model.p.ensemble.as_ref().unwrap();
-        let (first, second) = (&e.hidden[0], &e.hidden[1]);
-        for trial in 0..20 {
-            // Four candidates sharing one state.
-            let state: vec::Vec<f32> = (0..d).map(|_| rng.normal()).collect();
-            let x: vec::Vec<vec::Vec<i8>> = (0..4)
-                .map(|_| {
-                    let mut raw = state.clone();
-                    raw.extend((0..a).map(|_| rng.normal()));
-                    let mut q = vec![0i8; d + a];
-                    super::quantise_input(&e.input, 0, &raw, &mut q);
-                    q
-                })
+        let wide = build(&spec).unwrap().bytes;
+        let narrow = crate::export::build_with_ensemble_bits(&spec, 8)
+            .unwrap()
+            .bytes;
+        for (name, bytes) in [("wide", &wide), ("narrow", &narrow)] {
+            let model = Model::from_bytes(bytes).unwrap();
+            let e = model.p.ensemble.as_ref().unwrap();
+            let (first, second) = (&e.hidden[0], &e.hidden[1]);
+            let bits = if name == "wide" { 12 } else { 8 };
+            assert_eq!((first.output_bits, second.output_bits), (bits, bits));
+            for trial in 0..20 {
+                check_four_candidates(e, first, second, (d, a, h), &mut rng, trial);
+            }
+        }
+    }
+
+    fn check_four_candidates(
+        e: &crate::weights::QEnsemble<'_>,
+        first: &crate::weights::QLayer<'_>,
+        second: &crate::weights::QLayer<'_>,
+        (d, a, h): (usize, usize, usize),
+        rng: &mut Rng,
+        trial: usize,
+    ) {
+        // Four candidates sharing one state.
+        let state: vec::Vec<f32> = (0..d).map(|_| rng.normal()).collect();
+        let x: vec::Vec<vec::Vec<i8>> = (0..4)
+            .map(|_| {
+                let mut raw = state.clone();
+                raw.extend((0..a).map(|_| rng.normal()));
+                let mut q = vec![0i8; d + a];
+                super::quantise_input(&e.input, 0, &raw, &mut q);
+                q
+            })
+            .collect();
+        let wide = |x: &[i8]| x.iter().map(|&v| i32::from(v)).collect::<vec::Vec<i32>>();
+        for member in 0..3 {
+            let want: vec::Vec<vec::Vec<i32>> = x
+                .iter()
+                .map(|x| first.reference(member, &wide(x)))
                 .collect();
-            for member in 0..3 {
-                let mut acc = [0i32; 16];
-                let mut want = [[0i8; 16]; 4];
-                let mut want2 = [[0i8; 16]; 4];
-                let mut want_head = [[0f32; 7]; 4];
-                let mut ext = [0i16; 16];
-                for c in 0..4 {
-                    first.forward(member, &x[c], &mut acc, &mut ext, false, &mut want[c]);
-                    second.forward(member, &want[c], &mut acc, &mut ext, false, &mut want2[c]);
-                    e.output.forward(member, &want2[c], &mut want_head[c]);
+            let want2: vec::Vec<vec::Vec<i32>> =
+                want.iter().map(|y| second.reference(member, y)).collect();
+            let want_head: vec::Vec<vec::Vec<f32>> = want2
+                .iter()
+                .map(|y| e.output.reference(member, y))
+                .collect();
+            let mut state_acc = [0i32; 32];
+            let mut ext = [0i16; 32];
+            let mut acc4 = [[0i32; 4]; 32];
+            first.accumulate_head_columns(member, &x[0][..d], &mut state_acc, &mut ext);
+            let lanes_of = |lanes: &[i16], c: usize| -> vec::Vec<i32> {
+                (0..h).map(|r| i32::from(lanes[lane(r, c, h)])).collect()
+            };
+            // The action columns exactly (plain tail), and two words ending at the row's end
+            // whose state columns are zero (the DSP's straight-line first-layer shape).
+            for window in [d..d + a, d + a - 8..d + a] {
+                let width = window.len();
+                let mut lanes_in = [0i16; 32];
+                for (c, x) in x.iter().enumerate() {
+                    for (k, col) in window.clone().enumerate() {
+                        if col >= d {
+                            lanes_in[lane(k, c, width)] = i16::from(x[col]);
+                        }
+                    }
                 }
-                let mut state_acc = [0i32; 16];
-                let mut acc4 = [[0i32; 4]; 16];
-                first.accumulate_head_columns(member, &x[0][..d], &mut state_acc, &mut ext);
-                // The action columns exactly (plain tail), and a word ending at the row's end
-                // whose one state column is zero.
-                for window in [d..d + a, d + a - 4..d + a] {
-                    let width = window.len();
-                    let mut lanes_in = [0i16; 16];
-                    for (c, x) in x.iter().enumerate() {
-                        for (k, col) in window.clone().enumerate() {
-                            if col >= d {
-                                lanes_in[lane(k, c, width)] = i16::from(x[col]);
-                            }
-                        }
+                let mut lanes = [0i16; 4 * 32];
+                let fast = first.all_rows_fast(8);
+                assert!(fast, "the exporter's rows are in the fast domain");
+                let mut folded = state_acc;
+                first.fold_biases(member, &mut folded);
+                for (all_fast, pre) in [(false, &state_acc), (fast, &folded)] {
+                    lanes.fill(0);
+                    let io = (&lanes_in[..4 * width], &mut lanes[..]);
+                    let state = Some(&pre[..]);
+                    first.forward4(member, window.clone(), state, io, &mut acc4, all_fast);
+                    for (c, want) in want.iter().enumerate() {
+                        assert_eq!(&lanes_of(&lanes, c), want, "trial {trial}, {window:?}");
                     }
-                    let mut lanes = [0i16; 4 * 16];
-                    let fast = first.all_rows_fast();
-                    assert!(fast, "the exporter's rows are in the fast domain");
-                    let mut folded = state_acc;
-                    first.fold_biases(member, &mut folded);
-                    for (all_fast, pre) in [(false, &state_acc), (fast, &folded)] {
-                        let lanes_in = &lanes_in[..4 * width];
-                        let io = (lanes_in, &mut lanes[..]);
-                        let state = Some(&pre[..]);
-                        first.forward4(member, window.clone(), state, io, &mut acc4, all_fast);
-                        for c in 0..4 {
-                            let got: vec::Vec<i8> =
-                                (0..h).map(|r| lanes[lane(r, c, h)] as i8).collect();
-                            assert_eq!(got, want[c], "trial {trial}, member {member}");
-                        }
-                    }
-                    for c in 0..4 {
-                        let got: vec::Vec<i8> =
-                            (0..h).map(|r| lanes[lane(r, c, h)] as i8).collect();
-                        assert_eq!(got, want[c], "trial {trial}, member {member}, {window:?}");
-                    }
-                    let mut lanes2 = [0i16; 4 * 16];
-                    let io = (&lanes[..], &mut lanes2[..]);
-                    second.forward4(member, 0..h, None, io, &mut acc4, false);
-                    let mut fast2 = [0i16; 4 * 16];
-                    let io = (&lanes[..], &mut fast2[..]);
-                    second.forward4(member, 0..h, None, io, &mut acc4, true);
-                    assert_eq!(fast2, lanes2, "trial {trial}, member {member}");
-                    let mut head = [[0f32; 7]; 4];
-                    let [h0, h1, h2, h3] = &mut head;
-                    e.output
-                        .forward4(member, &lanes2, &mut acc4, [h0, h1, h2, h3]);
-                    for c in 0..4 {
-                        let got: vec::Vec<i8> =
-                            (0..h).map(|r| lanes2[lane(r, c, h)] as i8).collect();
-                        assert_eq!(got, want2[c], "trial {trial}, member {member}");
-                        assert_eq!(head[c], want_head[c], "trial {trial}, member {member}");
-                    }
+                }
+                let fast2 = second.all_rows_fast(first.output_bits);
+                assert!(fast2, "the exporter's rows are in the fast domain");
+                let mut general = [0i16; 4 * 32];
+                let io = (&lanes[..], &mut general[..]);
+                second.forward4(member, 0..h, None, io, &mut acc4, false);
+                let mut quick = [0i16; 4 * 32];
+                let io = (&lanes[..], &mut quick[..]);
+                second.forward4(member, 0..h, None, io, &mut acc4, true);
+                assert_eq!(quick, general, "trial {trial}, member {member}");
+                let mut head = [[0f32; 7]; 4];
+                let [h0, h1, h2, h3] = &mut head;
+                e.output
+                    .forward4(member, &general, &mut acc4, [h0, h1, h2, h3]);
+                for (c, (want2, want_head)) in want2.iter().zip(&want_head).enumerate() {
+                    assert_eq!(&lanes_of(&general, c), want2, "trial {trial}");
+                    assert_eq!(head[c][..], want_head[..], "trial {trial}");
                 }
             }
         }

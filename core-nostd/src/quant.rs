@@ -261,63 +261,90 @@ pub fn rounding_high_mul_add(a: i32, b: i32, acc: i32) -> i32 {
     }
 }
 
-/// One output row's requantisation and ReLU for the rows the exporter writes (zero point -128,
-/// a right shift of 1 to 20, moderate biases), in four instructions per output on the DSP, with
-/// exactly the bits of `clamp(RowRequant(multiplier, shift).apply(pre + a) - 128, -128, 127)`.
+/// One output row's requantisation and ReLU for the rows the exporter writes (`B`-bit
+/// activations with zero point `-2^(B-1)`, a right shift of 1 to `28 - B`, moderate biases), in
+/// four instructions per output on the DSP, with exactly the bits of
+/// `clamp(RowRequant(multiplier, shift).apply(pre + a) - 2^(B-1), -2^(B-1), 2^(B-1) - 1)`.
 ///
 /// Why it is exact: inside its domain (`|pre| < 2^29`, `|a| < 2^29`) no saturation of the
 /// general path can act, `x = pre + a` fits in 30 bits, so `d = 2 x` does not overflow and
 /// `SMMLAR(d, M)` is TFLite's doubling high product `h = floor((x M + 2^30) / 2^31)` (the
-/// multiplier is non-negative, so `h` has the sign of `x` or is 0). TFLite's rounding right shift
-/// by `r >= 1` is `floor((h + 2^(r-1) - [h < 0]) / 2^r)`, and subtracting the zero point's 128 is
-/// adding `-128 * 2^r` before the floor. The `[h < 0]` term can be dropped: for `h <= 0` both
-/// forms give at most `-128`, which the ReLU's clamp turns into exactly `-128`. So
-/// `out = ssat8(SMMLAR(d, M, nudge) >> r)` with `nudge = 2^(r-1) - 2^(r+7)`.
+/// multiplier is non-negative, so `h` has the sign of `x` or is 0, and `|h| <= |x|`). TFLite's
+/// rounding right shift by `r >= 1` is `floor((h + 2^(r-1) - [h < 0]) / 2^r)`, and subtracting
+/// the zero point's `2^(B-1)` is adding `-2^(B-1) 2^r` before the floor. The `[h < 0]` term can
+/// be dropped: for `h <= 0` both forms give at most `-2^(B-1)`, which the ReLU's clamp turns into
+/// exactly `-2^(B-1)`. So `out = ssat_B(SMMLAR(d, M, nudge) >> r)` with
+/// `nudge = 2^(r-1) - 2^(r+B-1)`; `B + r <= 28` keeps `|nudge| < 2^27` and `h + nudge` inside
+/// an `i32`. `B = 8` is the int8 scheme (`r` up to 20).
 #[derive(Clone, Copy, Debug)]
 pub struct FastRow {
     pre2: i32,
     multiplier: i32,
     nudge: i32,
     right: u32,
+    /// `2^(B-1) - 1`, the top of the output range (its bottom is `-2^(B-1)`).
+    max: i32,
 }
 
 /// Bound on `|a|` and `|pre|` (both exclusive) inside which [`FastRow`] is exact.
 pub const FAST_ROW_LIMIT: i64 = 1 << 29;
 
+/// Largest `B + r` (activation bits plus right shift) of a [`FastRow`].
+pub const FAST_ROW_BITS_PLUS_SHIFT: u32 = 28;
+
+/// The right shifts [`FastRow`] takes for `bits`-bit outputs: `1..=28 - bits`.
+#[inline(always)]
+pub fn fast_shift_range(bits: u8) -> core::ops::RangeInclusive<u32> {
+    1..=FAST_ROW_BITS_PLUS_SHIFT.saturating_sub(u32::from(bits))
+}
+
 impl FastRow {
-    /// The fast form of a row with `pre = bias + offset` (summed without saturation), or `None`
-    /// when the row is outside the fast path's domain (the caller then uses [`RowRequant`]).
+    /// The fast form of a row with `pre = bias + offset` (summed without saturation) and
+    /// `bits`-bit outputs, or `None` when the row is outside the fast path's domain (the caller
+    /// then uses [`RowRequant`]).
     #[inline(always)]
-    pub fn new(pre: i64, multiplier: i32, shift: i8, zero_point: i8) -> Option<Self> {
+    pub fn new(pre: i64, multiplier: i32, shift: i8, bits: u8) -> Option<Self> {
         let right = -i32::from(shift);
-        if zero_point != -128 || !(1..=20).contains(&right) || multiplier < 0 {
+        if !(8..=16).contains(&bits) || multiplier < 0 || right < 1 {
+            return None;
+        }
+        if !fast_shift_range(bits).contains(&(right as u32)) {
             return None;
         }
         if pre.unsigned_abs() >= FAST_ROW_LIMIT as u64 {
             return None;
         }
-        Some(Self::from_parts(pre as i32, multiplier, right as u32))
+        Some(Self::from_parts(pre as i32, multiplier, right as u32, bits))
     }
 
-    /// A row already known to lie in the domain (`|pre| < FAST_ROW_LIMIT`, `right` in 1..=20,
-    /// the exporter's zero point -128 and a non-negative multiplier), so nothing is checked.
+    /// A row already known to lie in the domain (`|pre| < FAST_ROW_LIMIT`, `bits` in 8..=16,
+    /// `right` in [`fast_shift_range`], a non-negative multiplier), so nothing is checked.
     #[inline(always)]
-    pub fn from_parts(pre: i32, multiplier: i32, right: u32) -> Self {
+    pub fn from_parts(pre: i32, multiplier: i32, right: u32, bits: u8) -> Self {
+        let bits = u32::from(bits) & 31;
         Self {
             pre2: pre.wrapping_mul(2),
             multiplier,
-            // 2^(r-1) - 128 * 2^r = (-255 * 2^r) / 2, exact for r <= 20.
-            nudge: (-255i32).wrapping_shl(right) >> 1,
+            // 2^(r-1) - 2^(B-1) 2^r = ((1 - 2^B) 2^r) / 2, exact for B + r <= 28.
+            nudge: (1 - (1i32 << bits)).wrapping_shl(right) >> 1,
             right,
+            max: (1i32 << (bits - 1)) - 1,
         }
     }
 
-    /// The row's int8 output for the dot product `a`, `|a| < FAST_ROW_LIMIT`.
+    /// The row's output for the dot product `a` before the clamp to the `B`-bit range
+    /// (`|a| < FAST_ROW_LIMIT`).
     #[inline(always)]
-    pub fn apply(&self, a: i32) -> i32 {
+    pub fn unclamped(&self, a: i32) -> i32 {
         let d = self.pre2.wrapping_add(a.wrapping_mul(2));
         let t = rounding_high_mul_add(d, self.multiplier, self.nudge);
-        t.wrapping_shr(self.right).clamp(-128, 127)
+        t.wrapping_shr(self.right)
+    }
+
+    /// The row's `B`-bit output for the dot product `a`, `|a| < FAST_ROW_LIMIT`.
+    #[inline(always)]
+    pub fn apply(&self, a: i32) -> i32 {
+        self.unclamped(a).clamp(-self.max - 1, self.max)
     }
 }
 
@@ -503,12 +530,13 @@ mod tests {
     }
 
     /// The general path as the layers apply it: requantise `pre + a`, add the zero point, clamp.
-    fn general_output(pre: i64, a: i32, m: i32, s: i8) -> i32 {
+    fn general_output(pre: i64, a: i32, m: i32, s: i8, bits: u8) -> i32 {
         let y = (pre as i32).saturating_add(a);
+        let zp = -(1i32 << (bits - 1));
         RowRequant::new(m, s)
             .apply(y)
-            .saturating_add(-128)
-            .clamp(-128, 127)
+            .saturating_add(zp)
+            .clamp(zp, -zp - 1)
     }
 
     #[test]
@@ -516,8 +544,14 @@ mod tests {
         let mut rng = crate::Rng::new(79);
         let limit = FAST_ROW_LIMIT as i32 - 1;
         for trial in 0..2_000_000 {
+            // Every width the format allows; 8 (int8) and 12 (the exporter's wide layers) most.
+            let bits = match trial % 4 {
+                0 => 8,
+                1 => 12,
+                _ => 8 + rng.below(9) as u8,
+            };
             let m = (rng.next_u32() >> 1) as i32 | (1 << 30);
-            let s = -(1 + rng.below(20) as i8);
+            let s = -(1 + rng.below(28 - u32::from(bits)) as i8);
             let mut pre = i64::from((rng.next_u32() as i32) >> (3 + rng.below(29)));
             let mut a = (rng.next_u32() as i32) >> (3 + rng.below(29));
             if trial % 7 == 0 {
@@ -529,11 +563,11 @@ mod tests {
                 };
                 a = if trial % 3 == 0 { limit } else { -limit };
             }
-            let row = FastRow::new(pre, m, s, -128).expect("in the domain");
+            let row = FastRow::new(pre, m, s, bits).expect("in the domain");
             assert_eq!(
                 row.apply(a),
-                general_output(pre, a, m, s),
-                "pre {pre}, a {a}, m {m}, s {s}"
+                general_output(pre, a, m, s, bits),
+                "pre {pre}, a {a}, m {m}, s {s}, bits {bits}"
             );
         }
     }
@@ -541,13 +575,18 @@ mod tests {
     #[test]
     fn fast_row_declines_rows_outside_its_domain() {
         let m = 1 << 30;
-        assert!(FastRow::new(0, m, 0, -128).is_none());
-        assert!(FastRow::new(0, m, 3, -128).is_none());
-        assert!(FastRow::new(0, m, -21, -128).is_none());
-        assert!(FastRow::new(0, m, -5, 0).is_none());
-        assert!(FastRow::new(FAST_ROW_LIMIT, m, -5, -128).is_none());
-        assert!(FastRow::new(-FAST_ROW_LIMIT, m, -5, -128).is_none());
-        assert!(FastRow::new(FAST_ROW_LIMIT - 1, m, -5, -128).is_some());
+        assert!(FastRow::new(0, m, 0, 8).is_none());
+        assert!(FastRow::new(0, m, 3, 8).is_none());
+        assert!(FastRow::new(0, m, -21, 8).is_none());
+        assert!(FastRow::new(0, m, -20, 8).is_some());
+        assert!(FastRow::new(0, m, -17, 12).is_none());
+        assert!(FastRow::new(0, m, -16, 12).is_some());
+        assert!(FastRow::new(0, m, -5, 7).is_none());
+        assert!(FastRow::new(0, m, -5, 17).is_none());
+        assert!(FastRow::new(0, -1, -5, 8).is_none());
+        assert!(FastRow::new(FAST_ROW_LIMIT, m, -5, 8).is_none());
+        assert!(FastRow::new(-FAST_ROW_LIMIT, m, -5, 12).is_none());
+        assert!(FastRow::new(FAST_ROW_LIMIT - 1, m, -5, 12).is_some());
     }
 
     #[test]

@@ -32,8 +32,21 @@ use serde::{Deserialize, Serialize};
 
 /// The file magic, "BEX Quantized".
 pub const MAGIC: [u8; 4] = *b"BEXQ";
-/// The format version this reader understands (and the writer writes).
-pub const FORMAT_VERSION: u16 = 1;
+/// The format version this reader understands (and the writer writes). Version 2 gave every
+/// hidden layer its activation width ([`QLayer`]'s `output_bits`); version 1 files are rejected
+/// with [`FormatError::UnsupportedVersion`] and must be exported again.
+pub const FORMAT_VERSION: u16 = 2;
+/// Narrowest activation width of a hidden layer (int8, the TFLite scheme).
+pub const MIN_ACTIVATION_BITS: u8 = 8;
+/// Widest activation width of a hidden layer: the four-candidate lanes hold 16-bit halfwords.
+pub const MAX_ACTIVATION_BITS: u8 = 16;
+/// The width the exporter gives the ensemble's hidden layers, and the one the DSP's fused
+/// four-candidate kernel is built for (other widths take the portable fast path, same bits).
+pub const WIDE_ACTIVATION_BITS: u8 = 12;
+/// Bound (exclusive) on a row's worst-case dot product `sum_k |w_k| max|x_k|` over wide
+/// (more than 8-bit) inputs: the reader rejects a row that could reach it, so no accumulator can
+/// overflow and every such row is inside [`crate::quant::FastRow`]'s exact domain.
+pub const MAX_WIDE_DOT: i64 = crate::quant::FAST_ROW_LIMIT;
 /// Bytes before the payload.
 pub const HEADER_LEN: usize = 16;
 /// Most hidden layers in the actor's trunk or in an ensemble member (a format limit; the
@@ -73,6 +86,16 @@ pub enum FormatError {
         /// Which field.
         what: &'static str,
     },
+    /// A row of a layer or head taking wide activations could overflow its accumulator: its
+    /// worst-case dot product `sum_k |w_k| 2^(bits - 1)` reaches [`MAX_WIDE_DOT`].
+    RowOverflow {
+        /// Which network part (`"actor"`, `"ensemble"`, `"ensemble output"`, ...).
+        what: &'static str,
+        /// Its layer index (hidden layers from 0; a head is the index after the last).
+        layer: usize,
+        /// The row, members' rows counted in order.
+        row: usize,
+    },
     /// The selection parameters are unusable.
     Selection(SelectError),
 }
@@ -88,7 +111,8 @@ impl fmt::Display for FormatError {
             Self::UnsupportedVersion { found } => {
                 write!(
                     f,
-                    "weights file format version {found}; this build reads version {FORMAT_VERSION}"
+                    "weights file format version {found}; this build reads version \
+                     {FORMAT_VERSION}: export the model again with this build's `bex export`"
                 )
             }
             Self::CrcMismatch { stored, computed } => {
@@ -99,6 +123,11 @@ impl fmt::Display for FormatError {
             }
             Self::Malformed => f.write_str("weights file payload does not decode"),
             Self::Inconsistent { what } => write!(f, "weights file inconsistent: {what}"),
+            Self::RowOverflow { what, layer, row } => write!(
+                f,
+                "weights file unsafe: {what} layer {layer}, row {row} could overflow its \
+                 accumulator on its wide inputs (worst case >= 2^29)"
+            ),
             Self::Selection(e) => write!(f, "weights file selection parameters: {e}"),
         }
     }
@@ -169,8 +198,10 @@ pub struct InputQuant<'a> {
     pub(crate) gain: F32s<'a>,
 }
 
-/// An int8 hidden layer (ReLU folded into the output clamp), possibly holding several members'
-/// weights stacked: `rows = members * out_dim`.
+/// A hidden layer with int8 weights (ReLU folded into the output clamp), possibly holding several
+/// members' weights stacked: `rows = members * out_dim`. Its activations are `output_bits` wide
+/// (`B`, 8 to 16) with zero point `-2^(B-1)`: real 0 at the bottom of the signed `B`-bit range, so
+/// the ReLU's output `[0, max]` spans all `2^B` levels. `B = 8` is TFLite's int8 scheme.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize)]
 pub struct QLayer<'a> {
     pub(crate) in_dim: u16,
@@ -187,8 +218,9 @@ pub struct QLayer<'a> {
     /// int8 `[rows]`, in `[MIN_SHIFT, MAX_SHIFT]`.
     #[serde(borrow)]
     pub(crate) shift: &'a [u8],
-    /// The output's zero point (real 0, so also the ReLU floor).
-    pub(crate) output_zero_point: i8,
+    /// The activation width `B` in bits, [`MIN_ACTIVATION_BITS`] to [`MAX_ACTIVATION_BITS`]; the
+    /// zero point is `-2^(B-1)`.
+    pub(crate) output_bits: u8,
 }
 
 /// An int8 output layer dequantised straight from its int32 accumulators: `y = scale * acc`.
@@ -274,7 +306,35 @@ fn product(a: usize, b: usize, what: &'static str) -> Result<usize, FormatError>
     a.checked_mul(b).ok_or(inconsistent(what))
 }
 
+/// Rejects a row of `weights` (`in_dim` columns) whose worst-case dot product over inputs of
+/// `input_bits` bits could reach [`MAX_WIDE_DOT`]. 8-bit inputs need no check: `65 535 * 2^14`
+/// cannot overflow an `i32`, and rows past the fast domain take the saturating general path.
+fn check_rows(
+    weights: &[u8],
+    in_dim: usize,
+    input_bits: u8,
+    what: &'static str,
+    layer: usize,
+) -> Result<(), FormatError> {
+    if input_bits <= MIN_ACTIVATION_BITS {
+        return Ok(());
+    }
+    let max_x = 1i64 << (input_bits - 1);
+    for (row, w) in weights.chunks_exact(in_dim.max(1)).enumerate() {
+        let sum: i64 = w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum();
+        if sum * max_x >= MAX_WIDE_DOT {
+            return Err(FormatError::RowOverflow { what, layer, row });
+        }
+    }
+    Ok(())
+}
+
 impl QLayer<'_> {
+    /// Activation width of this layer's output, in bits.
+    pub fn output_bits(&self) -> u8 {
+        self.output_bits
+    }
+
     fn check(&self, members: usize, in_dim: usize) -> Result<usize, FormatError> {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
         if i != in_dim || o == 0 {
@@ -299,6 +359,9 @@ impl QLayer<'_> {
         }
         if self.multiplier.iter().any(|m| m < 0) {
             return Err(inconsistent("negative layer multiplier"));
+        }
+        if !(MIN_ACTIVATION_BITS..=MAX_ACTIVATION_BITS).contains(&self.output_bits) {
+            return Err(inconsistent("layer activation width out of range"));
         }
         Ok(o)
     }
@@ -398,6 +461,11 @@ impl<'a> Model<'a> {
         let mut width = d;
         for layer in &actor.trunk {
             width = layer.check(1, width)?;
+            // The actor's activations are int8 (its buffers and kernels); wide layers are the
+            // ensemble's.
+            if layer.output_bits != MIN_ACTIVATION_BITS {
+                return Err(inconsistent("actor layer wider than 8 bits"));
+            }
         }
         actor.mean.check(1, width, a)?;
         actor.log_std.check(1, width, a)?;
@@ -412,11 +480,21 @@ impl<'a> Model<'a> {
             if e.hidden.is_empty() {
                 return Err(inconsistent("ensemble without hidden layers"));
             }
-            let mut width = d + a;
-            for layer in &e.hidden {
+            let (mut width, mut bits) = (d + a, MIN_ACTIVATION_BITS);
+            for (l, layer) in e.hidden.iter().enumerate() {
+                let in_dim = width;
                 width = layer.check(m, width)?;
+                check_rows(layer.weights, in_dim, bits, "ensemble", l)?;
+                bits = layer.output_bits;
             }
             e.output.check(m, width, d)?;
+            check_rows(
+                e.output.weights,
+                width,
+                bits,
+                "ensemble output",
+                e.hidden.len(),
+            )?;
         }
         Ok(())
     }

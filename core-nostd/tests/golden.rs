@@ -4,7 +4,9 @@
 //!
 //! `tests/fixtures/golden.bexq` is the `Fixture` below built by `export::build`;
 //! `tests/fixtures/golden-actions.txt` holds one line per tick, `mode` and the actions' f32 bits
-//! in hex. An intended change re-blesses both: `BEX_BLESS=1 cargo test -p bex-core --features
+//! in hex. `tests/fixtures/golden-actions-int8.txt` holds the actions of format version 1 (all
+//! activations int8), which the same fixture exported with 8-bit ensemble layers must still give:
+//! the wide layers changed nothing for the int8 ones. An intended change re-blesses both: `BEX_BLESS=1 cargo test -p bex-core --features
 //! std --test golden`, then review and commit the diff with the change that caused it.
 #![cfg(feature = "std")]
 
@@ -86,4 +88,20 @@ fn golden_file_and_its_actions_are_unchanged() {
         assert_eq!(got, want, "tick {i}: the committed file's actions changed");
     }
     assert_eq!(from_file.lines().count(), expected.lines().count());
+}
+
+/// Format version 2 with every ensemble layer 8 bits wide computes exactly what version 1 did:
+/// its actions are version 1's committed ones (not re-blessed; they pin the int8 path).
+#[test]
+fn int8_ensemble_layers_give_format_version_1s_actions() {
+    let spec_owner = fixture();
+    let built = bex_core::export::build_with_ensemble_bits(&spec_owner.spec(), 8)
+        .expect("the fixture builds with 8-bit ensemble layers")
+        .bytes;
+    let expected = std::fs::read_to_string(path("golden-actions-int8.txt")).expect("int8 actions");
+    let got = actions(&built);
+    for (i, (got, want)) in got.lines().zip(expected.lines()).enumerate() {
+        assert_eq!(got, want, "tick {i}: the int8 path's actions changed");
+    }
+    assert_eq!(got.lines().count(), expected.lines().count());
 }

@@ -26,8 +26,8 @@ use crate::mlp::quantise_input;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
-    F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_HIDDEN_LAYERS, Model, Payload, QActor,
-    QEnsemble, QHead, QLayer,
+    F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_HIDDEN_LAYERS, MAX_WIDE_DOT, Model, Payload,
+    QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -45,8 +45,25 @@ const MIN_HALF_RANGE: f32 = 1e-3;
 pub const MAX_CALIBRATION: usize = 2048;
 /// Policy actions sampled per calibration state (besides `tanh(mu)`) for the ensemble's inputs.
 const CALIBRATION_ACTIONS: usize = 3;
-/// Zero point of every post-ReLU activation: real 0 at the bottom of the int8 range.
-const RELU_ZERO_POINT: i8 = -128;
+/// Width of the actor's activations (its buffers and kernels are int8).
+const ACTOR_BITS: u8 = 8;
+
+/// Zero point of a post-ReLU activation of `bits` bits: real 0 at the bottom of its range.
+fn relu_zero_point(bits: u8) -> i32 {
+    -(1i32 << (bits - 1))
+}
+
+/// The width of an ensemble hidden layer whose outputs feed a layer (or head) of `next_in`
+/// columns: [`WIDE_ACTIVATION_BITS`] when the next layer's worst-case dot product over such
+/// inputs (`next_in * 127 * 2^(B-1)`) stays under the reader's bound, else 8.
+fn ensemble_bits(next_in: usize) -> u8 {
+    let wide = next_in as i64 * 127 * (1i64 << (WIDE_ACTIVATION_BITS - 1));
+    if wide < MAX_WIDE_DOT {
+        WIDE_ACTIVATION_BITS
+    } else {
+        8
+    }
+}
 
 /// Error of one quantised layer against the f32 reference, over the calibration set (errors
 /// propagate: layer `l` sees the quantised output of layer `l - 1`, as on the robot).
@@ -181,7 +198,7 @@ fn quantise_bias(
     wq: &[u8],
     in_dim: usize,
     row_scales: &[f64],
-    zp_in: i8,
+    zp_in: i32,
     what: &'static str,
 ) -> Result<Vec<i32>, BuildError> {
     bias.iter()
@@ -204,6 +221,8 @@ fn quantise_bias(
 struct LayerBytes {
     in_dim: u16,
     out_dim: u16,
+    /// Hidden layers: the activation width.
+    output_bits: u8,
     weights: Vec<u8>,
     bias: Vec<u8>,
     multiplier: Vec<u8>,
@@ -213,10 +232,11 @@ struct LayerBytes {
 }
 
 impl LayerBytes {
-    fn new(in_dim: usize, out_dim: usize) -> Self {
+    fn new(in_dim: usize, out_dim: usize, output_bits: u8) -> Self {
         Self {
             in_dim: in_dim as u16,
             out_dim: out_dim as u16,
+            output_bits,
             ..Self::default()
         }
     }
@@ -227,7 +247,7 @@ impl LayerBytes {
         &mut self,
         w: &[f64],
         b: &[f64],
-        zp_in: i8,
+        zp_in: i32,
         s_out: &[f64],
         what: &'static str,
     ) -> Result<(), BuildError> {
@@ -250,7 +270,7 @@ impl LayerBytes {
         &mut self,
         w: &[f64],
         b: &[f64],
-        zp_in: i8,
+        zp_in: i32,
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
@@ -271,7 +291,7 @@ impl LayerBytes {
             bias: I32s(&self.bias),
             multiplier: I32s(&self.multiplier),
             shift: &self.shift,
-            output_zero_point: RELU_ZERO_POINT,
+            output_bits: self.output_bits,
         }
     }
 
@@ -297,20 +317,20 @@ fn folded(layer: &FloatLayer, input_scales: &[f64]) -> (Vec<f64>, Vec<f64>) {
     (weights, layer.bias.iter().map(|&b| f64::from(b)).collect())
 }
 
-/// Per-channel scales of post-ReLU activations whose calibrated maxima are `max`.
-fn relu_scales(max: &[f32]) -> Vec<f64> {
-    max.iter().map(|&m| relu_scale(m)).collect()
+/// Per-channel scales of `bits`-bit post-ReLU activations whose calibrated maxima are `max`.
+fn relu_scales(max: &[f32], bits: u8) -> Vec<f64> {
+    max.iter().map(|&m| relu_scale(m, bits)).collect()
 }
 
 /// One scale for every channel: that of the layer's largest calibrated activation.
-fn layer_scales(max: &[f32]) -> Vec<f64> {
+fn layer_scales(max: &[f32], bits: u8) -> Vec<f64> {
     let layer = max.iter().copied().fold(0.0f32, f32::max);
-    vec![relu_scale(layer); max.len()]
+    vec![relu_scale(layer, bits); max.len()]
 }
 
-/// The real value of int8 activation `q` of a channel with scale `s` (zero point -128).
-fn dequantised(s: f64, q: i8) -> f32 {
-    (s * (f64::from(q) - f64::from(RELU_ZERO_POINT))) as f32
+/// The real value of `bits`-bit activation `q` of a channel with scale `s`.
+fn dequantised(s: f64, q: i32, bits: u8) -> f32 {
+    (s * f64::from(q - relu_zero_point(bits))) as f32
 }
 
 /// Elementwise maximum of `acc` and `x`.
@@ -318,12 +338,14 @@ fn track_max(acc: &mut [f32], x: &[f32]) {
     acc.iter_mut().zip(x).for_each(|(m, v)| *m = m.max(*v));
 }
 
-/// Scale of a post-ReLU activation channel whose calibrated maximum is `max`.
-fn relu_scale(max: f32) -> f64 {
+/// Scale of a `bits`-bit post-ReLU activation channel whose calibrated maximum is `max`:
+/// `[0, max]` onto the `2^bits` levels.
+fn relu_scale(max: f32, bits: u8) -> f64 {
+    let steps = f64::from((1u32 << bits) - 1);
     if max > 0.0 {
-        f64::from(max) / 255.0
+        f64::from(max) / steps
     } else {
-        1.0 / 255.0
+        1.0 / steps
     }
 }
 
@@ -435,7 +457,8 @@ fn calibration_rows(calibration: &[f32], d: usize) -> Vec<&[f32]> {
     rows.into_iter().step_by(step).collect()
 }
 
-pub(super) fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
+/// `ensemble_bits` forces every ensemble hidden layer's width (`None`: [`ensemble_bits`]).
+pub(super) fn build(spec: &ModelSpec<'_>, ensemble_bits: Option<u8>) -> Result<Built, BuildError> {
     let (d, a) = (spec.obs_dim, spec.action_dim);
     if d == 0 || a == 0 || d > usize::from(u16::MAX) || a > usize::from(u16::MAX) {
         return Err(BuildError::Shape {
@@ -470,7 +493,7 @@ pub(super) fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
     let actor = ActorBytes::quantise(spec.actor, &rows, d)?;
     let ensemble_inputs = spec.ensemble.map(|_| ensemble_calibration(spec, &rows));
     let ensemble = match (spec.ensemble, &ensemble_inputs) {
-        (Some(e), Some(inputs)) => Some(EnsembleBytes::quantise(e, spec, inputs)?),
+        (Some(e), Some(inputs)) => Some(EnsembleBytes::quantise(e, spec, inputs, ensemble_bits)?),
         _ => None,
     };
 
@@ -568,10 +591,13 @@ impl ActorBytes {
         }
         // One scale per layer for the actor: per-channel scales measured no better on trained
         // actors' deterministic action and clip more often on states past the calibration set.
-        let trunk_scales: Vec<Vec<f64>> = max_act.iter().map(|m| layer_scales(m)).collect();
+        let trunk_scales: Vec<Vec<f64>> = max_act
+            .iter()
+            .map(|m| layer_scales(m, ACTOR_BITS))
+            .collect();
 
         let mut trunk = Vec::new();
-        let (mut s_in, mut zp_in) = (&input_scales, 0i8);
+        let (mut s_in, mut zp_in) = (&input_scales, 0);
         for (i, (layer, s_out)) in actor.trunk.layers.iter().zip(&trunk_scales).enumerate() {
             let (w, mut b) = folded(layer, s_in);
             if i == 0 {
@@ -584,14 +610,14 @@ impl ActorBytes {
                         .sum::<f64>();
                 }
             }
-            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim);
+            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, ACTOR_BITS);
             bytes.push_hidden(&w, &b, zp_in, s_out, "actor trunk")?;
             trunk.push(bytes);
-            (s_in, zp_in) = (s_out, RELU_ZERO_POINT);
+            (s_in, zp_in) = (s_out, relu_zero_point(ACTOR_BITS));
         }
         let head = |layer: &FloatLayer, what| {
             let (w, b) = folded(layer, s_in);
-            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim);
+            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, 0);
             bytes.push_head(&w, &b, zp_in, what).map(|()| bytes)
         };
         let mean = head(&actor.mean, "actor mean head")?;
@@ -657,7 +683,7 @@ impl ActorBytes {
                 let mut yq = vec![0i8; layer.out_dim];
                 qlayer.forward(0, &xq, &mut vec![0; layer.out_dim], &mut [], false, &mut yq);
                 for ((f, &qv), &s) in x.iter().zip(&yq).zip(s_out) {
-                    err.add(dequantised(s, qv), *f);
+                    err.add(dequantised(s, i32::from(qv), ACTOR_BITS), *f);
                 }
                 xq = yq;
             }
@@ -733,6 +759,7 @@ impl EnsembleBytes {
         ensemble: &FloatEnsemble,
         spec: &ModelSpec<'_>,
         inputs: &[Vec<f32>],
+        forced_bits: Option<u8>,
     ) -> Result<Self, BuildError> {
         let (d, a) = (spec.obs_dim, spec.action_dim);
         let depth = ensemble.members[0].layers.len() - 1;
@@ -764,23 +791,30 @@ impl EnsembleBytes {
                 }
             }
         }
+        let first = &ensemble.members[0].layers;
+        // Each hidden layer as wide as the layer it feeds allows (its in_dim is this out_dim).
+        let bits: Vec<u8> = first[..depth]
+            .iter()
+            .map(|l| forced_bits.unwrap_or_else(|| ensemble_bits(l.out_dim)))
+            .collect();
         let hidden_scales: Vec<Vec<Vec<f64>>> = max_act
             .iter()
-            .map(|per| per.iter().map(|m| relu_scales(m)).collect())
+            .zip(&bits)
+            .map(|(per, &bits)| per.iter().map(|m| relu_scales(m, bits)).collect())
             .collect();
-        let first = &ensemble.members[0].layers;
         let mut hidden: Vec<LayerBytes> = first[..depth]
             .iter()
-            .map(|l| LayerBytes::new(l.in_dim, l.out_dim))
+            .zip(&bits)
+            .map(|(l, &bits)| LayerBytes::new(l.in_dim, l.out_dim, bits))
             .collect();
-        let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim);
+        let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim, 0);
         for (m, member) in ensemble.members.iter().enumerate() {
-            let (mut s_in, mut zp_in) = (&input_scales, 0i8);
+            let (mut s_in, mut zp_in) = (&input_scales, 0);
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
                 let s_out = &hidden_scales[l][m];
                 hidden[l].push_hidden(&w, &b, zp_in, s_out, "ensemble hidden layer")?;
-                (s_in, zp_in) = (s_out, RELU_ZERO_POINT);
+                (s_in, zp_in) = (s_out, relu_zero_point(bits[l]));
             }
             let (w, b) = folded(&member.layers[depth], s_in);
             output.push_head(&w, &b, zp_in, "ensemble output layer")?;
@@ -847,20 +881,19 @@ impl EnsembleBytes {
             let x = normalised(spec, raw);
             let mut xq0 = vec![0i8; raw.len()];
             quantise_input(&q.input, 0, raw, &mut xq0);
+            let xq0: Vec<i32> = xq0.into_iter().map(i32::from).collect();
             for (m, member) in ensemble.iter().enumerate() {
                 let trace = member.forward_trace(&x);
                 let mut xq = xq0.clone();
                 for (l, (qlayer, err)) in q.hidden.iter().zip(&mut hidden_err).enumerate() {
-                    let mut yq = vec![0i8; usize::from(qlayer.out_dim)];
-                    qlayer.forward(m, &xq, &mut vec![0; yq.len()], &mut [], false, &mut yq);
-                    let s_out = &self.hidden_scales[l][m];
+                    let yq = qlayer.reference(m, &xq);
+                    let (s_out, bits) = (&self.hidden_scales[l][m], qlayer.output_bits());
                     for ((f, &qv), &s) in trace[l].iter().zip(&yq).zip(s_out) {
-                        err.add(dequantised(s, qv), *f);
+                        err.add(dequantised(s, qv, bits), *f);
                     }
                     xq = yq;
                 }
-                let mut y = vec![0.0; spec.obs_dim];
-                q.output.forward(m, &xq, &mut y);
+                let y = q.output.reference(m, &xq);
                 if let Some(reference) = trace.last() {
                     for (qv, f) in y.iter().zip(reference) {
                         output_err.add(*qv, *f);

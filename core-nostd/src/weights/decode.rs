@@ -163,7 +163,7 @@ impl<'a> Reader<'a> {
                 bias: self.i32s()?,
                 multiplier: self.i32s()?,
                 shift: self.bytes()?,
-                output_zero_point: self.byte()? as i8,
+                output_bits: self.byte()?,
             };
             layers.push(layer).ok()?;
         }
