@@ -6,7 +6,7 @@
 //! [`Controller::new`], so `act` never runs out of space. It never allocates, blocks or panics.
 
 use crate::math;
-use crate::mlp::quantise_input;
+use crate::mlp::{quantise_actions, quantise_input};
 use crate::quant::lane;
 use crate::rng::Rng;
 use crate::select::{self, SelectError, SelectionRule};
@@ -171,8 +171,9 @@ pub struct Controller<
     rng: Rng,
     /// Quantised network input (observation, or the ensemble's normalised state).
     input: [i8; OBS],
-    /// Quantised candidate actions (the ensemble's action inputs), four candidates at a time.
-    action_input: [[i8; ACTIONS]; 4],
+    /// Quantised candidate actions (the ensemble's action inputs, up to 16 bits), four
+    /// candidates at a time.
+    action_input: [[i16; ACTIONS]; 4],
     /// The actor's activations of the layer being read and written.
     ping: [i8; HIDDEN],
     pong: [i8; HIDDEN],
@@ -230,15 +231,23 @@ impl<const H: usize> Lanes<H> {
 /// columns: action `k` of candidate `c` at column `first + k`, every other column zero. Out of
 /// line so the loops are not unrolled over the action dims at every use.
 #[inline(never)]
-fn action_lanes(inputs: [&[i8]; 4], first: usize, width: usize, lanes: &mut [i16]) {
+fn action_lanes(inputs: [&[i16]; 4], first: usize, width: usize, lanes: &mut [i16]) {
     lanes.fill(0);
     for (c, input) in inputs.iter().enumerate() {
         for (k, &q) in input.iter().enumerate() {
             if let Some(slot) = lanes.get_mut(lane(first + k, c, width)) {
-                *slot = i16::from(q);
+                *slot = q;
             }
         }
     }
+}
+
+/// `member`'s rows of the first layer's action shifts (`width` rows per member).
+#[inline(always)]
+fn action_shifts(shifts: &[u8], member: usize, width: usize) -> &[u8] {
+    shifts
+        .get(member * width..(member + 1) * width)
+        .unwrap_or(&[])
 }
 
 /// A tick budget for [`Controller::act_within`]: a monotone clock in any unit (cycles,
@@ -359,15 +368,16 @@ impl<
         }
         let mut actor_fast = [false; MAX_HIDDEN_LAYERS];
         for (fast, layer) in actor_fast.iter_mut().zip(&model.p.actor.trunk) {
-            *fast = layer.all_rows_fast(8);
+            *fast = layer.all_rows_fast(false);
         }
         let mut fast_layers = [false; MAX_HIDDEN_LAYERS];
         if let Some(e) = model.p.ensemble.as_ref() {
-            // Each layer's inputs are as wide as the previous layer's outputs (int8 for the first).
-            let mut input_bits = 8;
+            // The reader bounds the rows of the first layer when its actions are wide (or
+            // shifted), and of every layer whose inputs (the previous layer's outputs) are.
+            let mut bounded = e.wide_actions();
             for (fast, layer) in fast_layers.iter_mut().zip(&e.hidden) {
-                *fast = layer.all_rows_fast(input_bits);
-                input_bits = layer.output_bits();
+                *fast = layer.all_rows_fast(bounded);
+                bounded = layer.output_bits() > 8;
             }
         }
         Ok(Self {
@@ -615,7 +625,8 @@ impl<
             let ext = self.lanes[0].all_mut();
             first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width], ext);
             if self.fast_layers[0] {
-                first.fold_biases(member, &mut acc[..first_width]);
+                let shifts = action_shifts(ensemble.action_shift, member, first_width);
+                first.fold_biases(member, &mut acc[..first_width], shifts);
             }
         }
         // The first layer's columns per candidate: the action part, widened to whole words
@@ -644,7 +655,8 @@ impl<
             let group = [0, 1, 2, 3].map(|c| (g0 + c).min(n - 1));
             for (&c, input) in group.iter().zip(&mut self.action_input) {
                 let candidate = candidates.get(c * a..(c + 1) * a).unwrap_or(&[]);
-                quantise_input(&ensemble.input, d, candidate, &mut input[..a]);
+                let bits = ensemble.action_bits;
+                quantise_actions(&ensemble.input, d, bits, candidate, &mut input[..a]);
             }
             for member in 0..m {
                 let [x, y] = &mut self.lanes;
@@ -653,14 +665,15 @@ impl<
                 let inputs = self.action_input.each_ref().map(|input| &input[..a]);
                 action_lanes(inputs, d - window.start, width, actions);
                 let state = self.state_acc.get(member).map(|s| &s[..first_width]);
+                let shifts = action_shifts(ensemble.action_shift, member, first_width);
                 let io = (&*actions, x.all_mut());
-                let acc = &mut self.acc4;
-                first.forward4(member, window.clone(), state, io, acc, self.fast_layers[0]);
+                let (acc, fast) = (&mut self.acc4, self.fast_layers[0]);
+                first.forward4(member, window.clone(), state, shifts, io, acc, fast);
                 let (mut x, mut y) = (x, y);
                 let mut width = first_width;
                 for (layer, &fast) in ensemble.hidden.iter().zip(&self.fast_layers).skip(1) {
                     let io = (x.all(), y.all_mut());
-                    layer.forward4(member, 0..width, None, io, &mut self.acc4, fast);
+                    layer.forward4(member, 0..width, None, &[], io, &mut self.acc4, fast);
                     core::mem::swap(&mut x, &mut y);
                     width = usize::from(layer.out_dim);
                 }

@@ -35,6 +35,31 @@ pub(crate) fn quantise_input(input: &InputQuant<'_>, first: usize, x: &[f32], ou
     }
 }
 
+/// [`quantise_input`] for the ensemble's `bits`-wide action inputs, dimensions `first..`:
+/// `clamp(round((x - offset) * gain), -(2^(bits-1) - 1), 2^(bits-1) - 1)`.
+#[inline(never)]
+pub(crate) fn quantise_actions(
+    input: &InputQuant<'_>,
+    first: usize,
+    bits: u8,
+    x: &[f32],
+    out: &mut [i16],
+) {
+    let offsets = input
+        .offset
+        .0
+        .get(4 * first..)
+        .unwrap_or(&[])
+        .chunks_exact(4);
+    let gains = input.gain.0.get(4 * first..).unwrap_or(&[]).chunks_exact(4);
+    let bound = ((1i32 << (u32::from(bits).clamp(8, 16) - 1)) - 1) as f32;
+    for (((q, &x), offset), gain) in out.iter_mut().zip(x).zip(offsets).zip(gains) {
+        let v = (x - f32_le(offset)) * f32_le(gain);
+        // Clamped before the cast, so the saturating `as` never has to act.
+        *q = libm::roundf(v.clamp(-bound, bound)) as i16;
+    }
+}
+
 #[inline(always)]
 fn f32_le(b: &[u8]) -> f32 {
     f32::from_le_bytes([b[0], b[1], b[2], b[3]])
@@ -252,13 +277,20 @@ impl QLayer<'_> {
         }
     }
 
-    /// Adds `member`'s biases to its state-part accumulators `acc` (once per tick, for a first
-    /// layer whose [`Self::all_rows_fast`] holds: its fast path then reads them as they are).
+    /// Adds `member`'s biases to its state-part accumulators `acc` and shifts each row left by
+    /// its action shift (`shifts`, `member`'s rows; empty: none), `acc = (acc + bias) 2^s`, once
+    /// per tick, for a first layer whose [`Self::all_rows_fast`] holds: its fast path then reads
+    /// them as they are.
     #[inline(never)]
-    pub(crate) fn fold_biases(&self, member: usize, acc: &mut [i32]) {
+    pub(crate) fn fold_biases(&self, member: usize, acc: &mut [i32], shifts: &[u8]) {
         let o = usize::from(self.out_dim);
-        for (a, b) in acc.iter_mut().zip(member_rows(self.bias.0, member, o)) {
-            *a = a.wrapping_add(le_i32(b));
+        for (r, (a, b)) in acc
+            .iter_mut()
+            .zip(member_rows(self.bias.0, member, o))
+            .enumerate()
+        {
+            let shift = shifts.get(r).map_or(0, |&s| u32::from(s) & 15);
+            *a = a.wrapping_add(le_i32(b)).wrapping_shl(shift);
         }
     }
 
@@ -277,16 +309,16 @@ impl QLayer<'_> {
     }
 
     /// Whether every row of this layer (all members) lies in [`FastRow`]'s domain for any input
-    /// the controller gives it, the inputs being `input_bits` wide: right shifts in
-    /// [`fast_shift_range`] of its output width, non-negative multipliers, and both a row's
-    /// `pre` (bias, plus the state part for the ensemble's first layer) and its dot product under
-    /// `FAST_ROW_LIMIT`. On 8-bit inputs `|bias| + in_dim 2^14 < FAST_ROW_LIMIT` bounds both (the
-    /// state and action parts included); on wide inputs the reader has already bounded every
-    /// row's dot product under the limit (`weights::MAX_WIDE_DOT`) and `pre` is the bias alone.
-    /// Checked once per controller, not per row per tick.
+    /// the controller gives it: right shifts in [`fast_shift_range`] of its output width,
+    /// non-negative multipliers, and both a row's `pre` (bias, plus the state part for the
+    /// ensemble's first layer) and its dot product under `FAST_ROW_LIMIT`. On int8 inputs
+    /// `|bias| + in_dim 2^14 < FAST_ROW_LIMIT` bounds both (the state and action parts
+    /// included); where the reader has bounded them itself (`reader_bounded`: wide inputs, or the
+    /// first layer's wide actions and action shifts; see `weights::MAX_WIDE_DOT`) only `|bias|`
+    /// is left to check. Checked once per controller, not per row per tick.
     #[inline(never)]
-    pub(crate) fn all_rows_fast(&self, input_bits: u8) -> bool {
-        let reach = if input_bits > 8 {
+    pub(crate) fn all_rows_fast(&self, reader_bounded: bool) -> bool {
+        let reach = if reader_bounded {
             0
         } else {
             i64::from(self.in_dim) << 14
@@ -316,11 +348,13 @@ impl QLayer<'_> {
     /// and `pre` must then already hold the biases too ([`Self::fold_biases`]), as the fast path
     /// adds nothing else.
     #[inline(never)]
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward4(
         &self,
         member: usize,
         window: Range<usize>,
         pre: Option<&[i32]>,
+        action_shift: &[u8],
         lanes: (&[i16], &mut [i16]),
         acc: &mut [[i32; 4]],
         all_fast: bool,
@@ -341,7 +375,9 @@ impl QLayer<'_> {
         match (pre, all_fast) {
             (Some(p), true) => self.requantise4_fast::<true>(member, p, acc, lanes_out),
             (None, true) => self.requantise4_fast::<false>(member, &[], acc, lanes_out),
-            (_, false) => self.requantise4_rows(member, 0, pre, acc, lanes_out),
+            (_, false) => {
+                self.requantise4_rows(member, 0, pre, action_shift, false, acc, lanes_out)
+            }
         }
     }
 
@@ -396,12 +432,17 @@ impl QLayer<'_> {
     }
 
     /// [`Self::forward4`]'s general requantisation of rows `first..` (`acc[0]` is row `first`):
-    /// per row the domain check, then [`FastRow`] or [`RowRequant`].
+    /// per row the domain check, then [`FastRow`] or [`RowRequant`] of
+    /// `(bias + pre) 2^s + acc` (`s` from `action_shift`, `member`'s rows, empty: 0); `folded`
+    /// says `pre` already holds the biases and shifts ([`Self::fold_biases`]).
+    #[allow(clippy::too_many_arguments)]
     fn requantise4_rows(
         &self,
         member: usize,
         first: usize,
         pre: Option<&[i32]>,
+        action_shift: &[u8],
+        folded: bool,
         acc: &[[i32; 4]],
         out: &mut [i16],
     ) {
@@ -420,15 +461,18 @@ impl QLayer<'_> {
         let rows = acc.iter().zip(biases).zip(multipliers).zip(shifts);
         for (r, (((acc, b), m), &s)) in (first..).zip(rows) {
             let offset = pre.and_then(|p| p.get(r)).copied().unwrap_or(0);
-            let (bias, multiplier, shift) = (le_i32(b), le_i32(m), s as i8);
-            let pre_sum = i64::from(bias) + i64::from(offset);
+            let (multiplier, shift) = (le_i32(m), s as i8);
+            let bias = if folded { 0 } else { le_i32(b) };
+            let action_shift = action_shift.get(r).map_or(0, |&s| u32::from(s) & 15);
+            let pre_sum = (i64::from(bias) + i64::from(offset)) << action_shift;
+            let pre = bias
+                .saturating_add(offset)
+                .saturating_mul(1 << action_shift);
             let y = match FastRow::new(pre_sum, multiplier, shift, bits) {
                 Some(fast) if fast_columns => acc.map(|a| fast.apply(a)),
                 _ => {
                     let requant = RowRequant::new(multiplier, shift);
-                    acc.map(|a| {
-                        activation(requant.apply(bias.saturating_add(offset.saturating_add(a))))
-                    })
+                    acc.map(|a| activation(requant.apply(pre.saturating_add(a))))
                 }
             };
             for (c, y) in y.into_iter().enumerate() {
@@ -489,8 +533,9 @@ impl QLayer<'_> {
         // The last `o % 4` rows (none for the usual widths) through the general path.
         if done < o {
             let rest = acc.get(done..).unwrap_or(&[]);
+            // With `HAS_PRE`, `pre` already holds the biases and action shifts.
             let pre = if HAS_PRE { Some(pre) } else { None };
-            self.requantise4_rows(member, done, pre, rest, out);
+            self.requantise4_rows(member, done, pre, &[], HAS_PRE, rest, out);
         }
     }
 }
@@ -555,15 +600,36 @@ impl QLayer<'_> {
     /// `clamp(MBQM(bias + W_m x) + zp, zp, 2^(B-1) - 1)` for `member`'s rows, `x` holding the
     /// input's `in_dim` integer values (8-bit or wide).
     pub(crate) fn reference(&self, member: usize, x: &[i32]) -> std::vec::Vec<i32> {
+        self.reference_split(member, x, 0, &[])
+    }
+
+    /// [`Self::reference`] of the ensemble's first layer, whose columns `..d` are the state
+    /// part and whose rows carry action shifts (`member`'s rows): each row is
+    /// `MBQM((bias + W[:, ..d] x) 2^s + W[:, d..] x)`, then the zero point and clamp.
+    pub(crate) fn reference_split(
+        &self,
+        member: usize,
+        x: &[i32],
+        d: usize,
+        action_shift: &[u8],
+    ) -> std::vec::Vec<i32> {
         let (i, o) = self.dims();
         let zp = self.zero_point();
+        let dot = |w: &[u8], x: &[i32]| -> i32 {
+            w.iter().zip(x).map(|(&w, &x)| i32::from(w as i8) * x).sum()
+        };
         (member * o..(member + 1) * o)
             .map(|row| {
                 let w = self.weights.get(row * i..(row + 1) * i).unwrap_or(&[]);
-                let acc: i32 = w.iter().zip(x).map(|(&w, &x)| i32::from(w as i8) * x).sum();
+                let (ws, wa) = w.split_at(d.min(w.len()));
+                let (state, action) = (dot(ws, x), dot(wa, x.get(d..).unwrap_or(&[])));
+                let s = action_shift
+                    .get(row - member * o)
+                    .map_or(0, |&s| u32::from(s));
                 let shift = self.shift.get(row).map_or(0, |&s| s as i8);
                 let requant = RowRequant::new(i32_at(self.multiplier.0, row), shift);
-                let y = requant.apply(i32_at(self.bias.0, row).saturating_add(acc));
+                let pre = i32_at(self.bias.0, row).saturating_add(state);
+                let y = requant.apply(pre.saturating_mul(1 << s).saturating_add(action));
                 y.saturating_add(zp).clamp(zp, -zp - 1)
             })
             .collect()
@@ -587,76 +653,91 @@ impl QHead<'_> {
 
 #[cfg(all(test, feature = "std"))]
 mod tests {
-    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build};
+    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build, build_with_ensemble_bits};
     use crate::quant::lane;
+    use crate::weights::{QEnsemble, QLayer};
     use crate::{Model, Rng, SelectionParams};
     use std::vec;
+    use std::vec::Vec;
 
-    /// Four candidates through the ensemble's passes, fast and general, on the DSP's fused
-    /// kernel where it applies, equal [`QLayer::reference`] (the general requantisation, one
-    /// candidate at a time) bit for bit, on the exporter's wide (12-bit) hidden layers and on the
-    /// same networks exported with 8-bit ones.
+    /// Four candidates through the ensemble's passes, fast and general (and the DSP's fused
+    /// kernel where it applies), equal the reference layers (the general requantisation, one
+    /// candidate at a time) bit for bit: on the exporter's wide layers (12-bit activations and
+    /// action inputs, action shifts), on the same networks exported with 8-bit ones (format
+    /// version 1's arithmetic) and with 16-bit ones, at a width of whole words (32) and one
+    /// with a partial last group of rows (30).
     #[test]
     fn four_candidate_passes_equal_the_reference_layers_at_every_width() {
-        let (d, a, h) = (7, 3, 32);
+        let (d, a) = (7, 3);
         let mut rng = Rng::new(41);
-        let actor = FloatActor::random(d, &[h], a, &mut rng);
-        let ensemble = FloatEnsemble::random(3, d, &[h, h], a, &mut rng);
-        let calibration: vec::Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
-        let selection = SelectionParams::default();
-        let spec = ModelSpec::unit("t", &actor, Some(&ensemble), selection, &calibration);
-        let wide = build(&spec).unwrap().bytes;
-        let narrow = crate::export::build_with_ensemble_bits(&spec, 8)
-            .unwrap()
-            .bytes;
-        for (name, bytes) in [("wide", &wide), ("narrow", &narrow)] {
-            let model = Model::from_bytes(bytes).unwrap();
-            let e = model.p.ensemble.as_ref().unwrap();
-            let (first, second) = (&e.hidden[0], &e.hidden[1]);
-            let bits = if name == "wide" { 12 } else { 8 };
-            assert_eq!((first.output_bits, second.output_bits), (bits, bits));
-            for trial in 0..20 {
-                check_four_candidates(e, first, second, (d, a, h), &mut rng, trial);
+        for h in [32, 30] {
+            let actor = FloatActor::random(d, &[h], a, &mut rng);
+            let ensemble = FloatEnsemble::random(3, d, &[h, h], a, &mut rng);
+            let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+            let selection = SelectionParams::default();
+            let spec = ModelSpec::unit("t", &actor, Some(&ensemble), selection, &calibration);
+            for bits in [12, 8, 16] {
+                let bytes = if bits == 12 {
+                    build(&spec).unwrap().bytes
+                } else {
+                    build_with_ensemble_bits(&spec, bits).unwrap().bytes
+                };
+                let model = Model::from_bytes(&bytes).unwrap();
+                let e = model.p.ensemble.as_ref().unwrap();
+                let (first, second) = (&e.hidden[0], &e.hidden[1]);
+                assert_eq!((first.output_bits, second.output_bits), (bits, bits));
+                assert_eq!(e.action_bits, bits);
+                // 8-bit: format version 1's layer (no shifts); 12-bit: shifted rows. (At 16 bits
+                // the first layer's multipliers exceed 1, outside the fast path, so none shift.)
+                let shifted = e.action_shift.iter().any(|&s| s > 0);
+                assert!(
+                    shifted == (bits == 12) || bits == 16,
+                    "{bits}-bit, hidden {h}"
+                );
+                for trial in 0..10 {
+                    check_four_candidates(e, [first, second], (d, a, h), &mut rng, trial);
+                }
             }
         }
     }
 
     fn check_four_candidates(
-        e: &crate::weights::QEnsemble<'_>,
-        first: &crate::weights::QLayer<'_>,
-        second: &crate::weights::QLayer<'_>,
+        e: &QEnsemble<'_>,
+        [first, second]: [&QLayer<'_>; 2],
         (d, a, h): (usize, usize, usize),
         rng: &mut Rng,
         trial: usize,
     ) {
         // Four candidates sharing one state.
-        let state: vec::Vec<f32> = (0..d).map(|_| rng.normal()).collect();
-        let x: vec::Vec<vec::Vec<i8>> = (0..4)
+        let state: Vec<f32> = (0..d).map(|_| rng.normal()).collect();
+        let mut state_q = vec![0i8; d];
+        super::quantise_input(&e.input, 0, &state, &mut state_q);
+        let x: Vec<Vec<i32>> = (0..4)
             .map(|_| {
-                let mut raw = state.clone();
-                raw.extend((0..a).map(|_| rng.normal()));
-                let mut q = vec![0i8; d + a];
-                super::quantise_input(&e.input, 0, &raw, &mut q);
-                q
+                let action: Vec<f32> = (0..a).map(|_| rng.normal().tanh()).collect();
+                let mut q = vec![0i16; a];
+                super::quantise_actions(&e.input, d, e.action_bits, &action, &mut q);
+                let state = state_q.iter().map(|&v| i32::from(v));
+                state.chain(q.iter().map(|&v| i32::from(v))).collect()
             })
             .collect();
-        let wide = |x: &[i8]| x.iter().map(|&v| i32::from(v)).collect::<vec::Vec<i32>>();
+        let o = h;
         for member in 0..3 {
-            let want: vec::Vec<vec::Vec<i32>> = x
+            let shifts = &e.action_shift[member * o..(member + 1) * o];
+            let want: Vec<Vec<i32>> = x
                 .iter()
-                .map(|x| first.reference(member, &wide(x)))
+                .map(|x| first.reference_split(member, x, d, shifts))
                 .collect();
-            let want2: vec::Vec<vec::Vec<i32>> =
-                want.iter().map(|y| second.reference(member, y)).collect();
-            let want_head: vec::Vec<vec::Vec<f32>> = want2
+            let want2: Vec<Vec<i32>> = want.iter().map(|y| second.reference(member, y)).collect();
+            let want_head: Vec<Vec<f32>> = want2
                 .iter()
                 .map(|y| e.output.reference(member, y))
                 .collect();
             let mut state_acc = [0i32; 32];
             let mut ext = [0i16; 32];
             let mut acc4 = [[0i32; 4]; 32];
-            first.accumulate_head_columns(member, &x[0][..d], &mut state_acc, &mut ext);
-            let lanes_of = |lanes: &[i16], c: usize| -> vec::Vec<i32> {
+            first.accumulate_head_columns(member, &state_q, &mut state_acc[..o], &mut ext);
+            let lanes_of = |lanes: &[i16], c: usize| -> Vec<i32> {
                 (0..h).map(|r| i32::from(lanes[lane(r, c, h)])).collect()
             };
             // The action columns exactly (plain tail), and two words ending at the row's end
@@ -667,32 +748,36 @@ mod tests {
                 for (c, x) in x.iter().enumerate() {
                     for (k, col) in window.clone().enumerate() {
                         if col >= d {
-                            lanes_in[lane(k, c, width)] = i16::from(x[col]);
+                            lanes_in[lane(k, c, width)] = x[col] as i16;
                         }
                     }
                 }
                 let mut lanes = [0i16; 4 * 32];
-                let fast = first.all_rows_fast(8);
-                assert!(fast, "the exporter's rows are in the fast domain");
+                let fast = first.all_rows_fast(e.wide_actions());
+                assert!(fast || e.action_bits == 16, "the exporter's rows are fast");
                 let mut folded = state_acc;
-                first.fold_biases(member, &mut folded);
-                for (all_fast, pre) in [(false, &state_acc), (fast, &folded)] {
+                first.fold_biases(member, &mut folded[..o], shifts);
+                // The general path takes the raw state part; the fast one (as the controller
+                // runs it, only where the layer is fast) the folded one.
+                let passes = [(false, &state_acc), (true, &folded)];
+                for &(all_fast, pre) in passes.iter().take(1 + usize::from(fast)) {
                     lanes.fill(0);
                     let io = (&lanes_in[..4 * width], &mut lanes[..]);
-                    let state = Some(&pre[..]);
-                    first.forward4(member, window.clone(), state, io, &mut acc4, all_fast);
+                    let state = Some(&pre[..o]);
+                    let w = window.clone();
+                    first.forward4(member, w, state, shifts, io, &mut acc4, all_fast);
                     for (c, want) in want.iter().enumerate() {
                         assert_eq!(&lanes_of(&lanes, c), want, "trial {trial}, {window:?}");
                     }
                 }
-                let fast2 = second.all_rows_fast(first.output_bits);
-                assert!(fast2, "the exporter's rows are in the fast domain");
+                let fast2 = second.all_rows_fast(first.output_bits > 8);
+                assert!(fast2 || e.action_bits == 16, "the exporter's rows are fast");
                 let mut general = [0i16; 4 * 32];
                 let io = (&lanes[..], &mut general[..]);
-                second.forward4(member, 0..h, None, io, &mut acc4, false);
+                second.forward4(member, 0..h, None, &[], io, &mut acc4, false);
                 let mut quick = [0i16; 4 * 32];
                 let io = (&lanes[..], &mut quick[..]);
-                second.forward4(member, 0..h, None, io, &mut acc4, true);
+                second.forward4(member, 0..h, None, &[], io, &mut acc4, true);
                 assert_eq!(quick, general, "trial {trial}, member {member}");
                 let mut head = [[0f32; 7]; 4];
                 let [h0, h1, h2, h3] = &mut head;

@@ -40,6 +40,8 @@ pub const FORMAT_VERSION: u16 = 2;
 pub const MIN_ACTIVATION_BITS: u8 = 8;
 /// Widest activation width of a hidden layer: the four-candidate lanes hold 16-bit halfwords.
 pub const MAX_ACTIVATION_BITS: u8 = 16;
+/// Largest per-row action shift of the ensemble's first layer ([`QEnsemble`]'s `action_shift`).
+pub const MAX_ACTION_SHIFT: u8 = 15;
 /// The width the exporter gives the ensemble's hidden layers, and the one the DSP's fused
 /// four-candidate kernel is built for (other widths take the portable fast path, same bits).
 pub const WIDE_ACTIVATION_BITS: u8 = 12;
@@ -257,9 +259,19 @@ pub struct QActor<'a> {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct QEnsemble<'a> {
     pub(crate) members: u8,
-    /// `(s, a)` to int8: state dims z-scored by the model's normaliser, action dims as they are.
+    /// `(s, a)` to integers: state dims z-scored by the model's normaliser and int8 (`[-127,
+    /// 127]`), action dims as they are and `action_bits` wide (`[-(2^(B-1) - 1), 2^(B-1) - 1]`).
     #[serde(borrow)]
     pub(crate) input: InputQuant<'a>,
+    /// Width of the action inputs, [`MIN_ACTIVATION_BITS`] to [`MAX_ACTIVATION_BITS`].
+    pub(crate) action_bits: u8,
+    /// Per first-layer row (members' rows in order), `0..=`[`MAX_ACTION_SHIFT`]: the row's
+    /// action weights are in units `2^-s` of its state weights, so its accumulator is
+    /// `(bias + W_state q_state) 2^s + W_action q_action` (and its multiplier carries the
+    /// `2^-s`). Fine action steps need it: at the state columns' unit, the int8 weights of
+    /// 12-bit action columns would keep only a few levels.
+    #[serde(borrow)]
+    pub(crate) action_shift: &'a [u8],
     #[serde(borrow)]
     pub(crate) hidden: heapless::Vec<QLayer<'a>, MAX_HIDDEN_LAYERS>,
     #[serde(borrow)]
@@ -324,6 +336,41 @@ fn check_rows(
         let sum: i64 = w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum();
         if sum * max_x >= MAX_WIDE_DOT {
             return Err(FormatError::RowOverflow { what, layer, row });
+        }
+    }
+    Ok(())
+}
+
+impl QEnsemble<'_> {
+    /// Whether the first layer's rows have wide action inputs or action shifts, so the reader
+    /// bounds their accumulators ([`check_first_rows`]) rather than the 8-bit argument.
+    pub(crate) fn wide_actions(&self) -> bool {
+        self.action_bits > MIN_ACTIVATION_BITS || self.action_shift.iter().any(|&s| s > 0)
+    }
+}
+
+/// The ensemble's first layer with wide action inputs or action shifts: rejects a row whose
+/// worst case `(|bias| + sum_state |w| 128) 2^s + sum_action |w| 2^(B_a - 1)` reaches
+/// [`MAX_WIDE_DOT`], so both `pre = (bias + state part) 2^s` and the action part stay inside
+/// [`crate::quant::FastRow`]'s domain and nothing overflows.
+fn check_first_rows(e: &QEnsemble<'_>, first: &QLayer<'_>, d: usize) -> Result<(), FormatError> {
+    if !e.wide_actions() {
+        return Ok(());
+    }
+    let i = usize::from(first.in_dim).max(1);
+    let max_action = 1i64 << (e.action_bits - 1);
+    let rows = first.weights.chunks_exact(i).zip(first.bias.iter());
+    for (row, ((w, bias), &shift)) in rows.zip(e.action_shift).enumerate() {
+        let abs =
+            |w: &[u8]| -> i64 { w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum() };
+        let (state, action) = w.split_at(d.min(w.len()));
+        let pre = (i64::from(bias).abs() + abs(state) * 128) << shift;
+        if pre + abs(action) * max_action >= MAX_WIDE_DOT {
+            return Err(FormatError::RowOverflow {
+                what: "ensemble",
+                layer: 0,
+                row,
+            });
         }
     }
     Ok(())
@@ -480,11 +527,25 @@ impl<'a> Model<'a> {
             if e.hidden.is_empty() {
                 return Err(inconsistent("ensemble without hidden layers"));
             }
+            if !(MIN_ACTIVATION_BITS..=MAX_ACTIVATION_BITS).contains(&e.action_bits) {
+                return Err(inconsistent("ensemble action width out of range"));
+            }
+            let first_rows = product(m, usize::from(e.hidden[0].out_dim), "layer rows")?;
+            if e.action_shift.len() != first_rows {
+                return Err(inconsistent("ensemble action shift count"));
+            }
+            if e.action_shift.iter().any(|&s| s > MAX_ACTION_SHIFT) {
+                return Err(inconsistent("ensemble action shift out of range"));
+            }
             let (mut width, mut bits) = (d + a, MIN_ACTIVATION_BITS);
             for (l, layer) in e.hidden.iter().enumerate() {
                 let in_dim = width;
                 width = layer.check(m, width)?;
-                check_rows(layer.weights, in_dim, bits, "ensemble", l)?;
+                if l == 0 {
+                    check_first_rows(e, layer, d)?;
+                } else {
+                    check_rows(layer.weights, in_dim, bits, "ensemble", l)?;
+                }
                 bits = layer.output_bits;
             }
             e.output.check(m, width, d)?;

@@ -22,12 +22,12 @@
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::{BuildError, Built, ModelSpec};
-use crate::mlp::quantise_input;
+use crate::mlp::{quantise_actions, quantise_input};
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
-    F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_HIDDEN_LAYERS, MAX_WIDE_DOT, Model, Payload,
-    QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS,
+    F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_ACTION_SHIFT, MAX_HIDDEN_LAYERS,
+    MAX_WIDE_DOT, Model, Payload, QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -262,6 +262,80 @@ impl LayerBytes {
         self.weights.extend(wq);
         self.bias.extend(i32_bytes(bias));
         Ok(())
+    }
+
+    /// Appends one member's first ensemble layer (`w`, `b` as for [`Self::push_hidden`], state
+    /// columns `..d`, action columns `d..`), giving each row the largest action shift `s` (at
+    /// most [`MAX_ACTION_SHIFT`]) at which its action weights, in units `2^-s` of its state
+    /// weights, still fit int8 and its worst-case accumulator stays under the reader's bound
+    /// (`action_bits`-wide actions). Returns the rows' shifts.
+    #[allow(clippy::too_many_arguments)]
+    fn push_first(
+        &mut self,
+        w: &[f64],
+        b: &[f64],
+        d: usize,
+        action_bits: u8,
+        s_out: &[f64],
+        what: &'static str,
+    ) -> Result<Vec<u8>, BuildError> {
+        let in_dim = usize::from(self.in_dim);
+        let mut shifts = Vec::new();
+        for ((row, &bias), &s_out) in w.chunks_exact(in_dim).zip(b).zip(s_out) {
+            let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+            let s_w = if max > 0.0 { max / 127.0 } else { 1.0 };
+            let max_action = row[d..].iter().fold(0.0f64, |m, w| m.max(w.abs()));
+            let quantise = |shift: u8| -> (Vec<u8>, i64) {
+                let unit = |k: usize| {
+                    if k < d {
+                        s_w
+                    } else {
+                        s_w / f64::from(1u32 << shift)
+                    }
+                };
+                let q: Vec<u8> = row
+                    .iter()
+                    .enumerate()
+                    .map(|(k, w)| ((w / unit(k)).round().clamp(-127.0, 127.0) as i8) as u8)
+                    .collect();
+                let abs = |w: &[u8]| -> i64 {
+                    w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum()
+                };
+                let bias_q = (bias / s_w).round().abs() as i64;
+                let worst = ((bias_q + abs(&q[..d]) * 128) << shift)
+                    + abs(&q[d..]) * (1i64 << (action_bits - 1));
+                (q, worst)
+            };
+            let mut shift = 0u8;
+            if max_action > 0.0 {
+                // The row's right shift must stay in the fast requantisation's range too.
+                let fast = crate::quant::fast_shift_range(self.output_bits);
+                let in_fast_range = |shift: u8| {
+                    let real = s_w / f64::from(1u32 << shift) / s_out;
+                    quantize_multiplier(real, what)
+                        .is_ok_and(|(_, e)| e < 0 && fast.contains(&(-i32::from(e) as u32)))
+                };
+                while shift < MAX_ACTION_SHIFT
+                    && max_action * f64::from(1u32 << (shift + 1)) <= max
+                    && quantise(shift + 1).1 < MAX_WIDE_DOT
+                    && in_fast_range(shift + 1)
+                {
+                    shift += 1;
+                }
+            }
+            let (q, _) = quantise(shift);
+            let bias_q = (bias / s_w).round();
+            if bias_q.abs() >= f64::from(i32::MAX) {
+                return Err(BuildError::Overflow { what });
+            }
+            let (m, sh) = quantize_multiplier(s_w / f64::from(1u32 << shift) / s_out, what)?;
+            self.multiplier.extend(m.to_le_bytes());
+            self.shift.push(sh as u8);
+            self.weights.extend(q);
+            self.bias.extend((bias_q as i32).to_le_bytes());
+            shifts.push(shift);
+        }
+        Ok(shifts)
     }
 
     /// Appends one member's output layer (input scales folded into `w`), dequantised by `s_w`
@@ -748,6 +822,9 @@ struct EnsembleBytes {
     members: u8,
     offset: Vec<u8>,
     gain: Vec<u8>,
+    action_bits: u8,
+    /// Per first-layer row, members in order.
+    action_shift: Vec<u8>,
     hidden: Vec<LayerBytes>,
     /// `[layer][member]` per-channel output scales of every hidden layer.
     hidden_scales: Vec<Vec<Vec<f64>>>,
@@ -773,10 +850,14 @@ impl EnsembleBytes {
                 .zip(&z)
                 .for_each(|(m, v)| *m = m.max(v.abs()));
         }
+        // The actions' width: 8-bit as in format version 1 when every layer is forced to 8 bits,
+        // else as wide as the hidden layers (12-bit by default).
+        let action_bits = forced_bits.unwrap_or(WIDE_ACTIVATION_BITS);
+        let action_step = 1.0 / f64::from((1u32 << (action_bits - 1)) - 1);
         let input_scales: Vec<f64> = max_z
             .iter()
             .map(|&m| f64::from((m * INPUT_HEADROOM).max(1.0)) / 127.0)
-            .chain(core::iter::repeat_n(1.0 / 127.0, a))
+            .chain(core::iter::repeat_n(action_step, a))
             .collect();
         let members = ensemble.members.len();
         let mut max_act: Vec<Vec<Vec<f32>>> = ensemble.members[0].layers[..depth]
@@ -808,12 +889,28 @@ impl EnsembleBytes {
             .map(|(l, &bits)| LayerBytes::new(l.in_dim, l.out_dim, bits))
             .collect();
         let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim, 0);
+        let mut action_shift = Vec::new();
         for (m, member) in ensemble.members.iter().enumerate() {
             let (mut s_in, mut zp_in) = (&input_scales, 0);
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
                 let s_out = &hidden_scales[l][m];
-                hidden[l].push_hidden(&w, &b, zp_in, s_out, "ensemble hidden layer")?;
+                let what = "ensemble hidden layer";
+                if l == 0 && action_bits > 8 {
+                    action_shift.extend(hidden[l].push_first(
+                        &w,
+                        &b,
+                        d,
+                        action_bits,
+                        s_out,
+                        what,
+                    )?);
+                } else {
+                    hidden[l].push_hidden(&w, &b, zp_in, s_out, what)?;
+                    if l == 0 {
+                        action_shift.extend(core::iter::repeat_n(0, layer.out_dim));
+                    }
+                }
                 (s_in, zp_in) = (s_out, relu_zero_point(bits[l]));
             }
             let (w, b) = folded(&member.layers[depth], s_in);
@@ -839,6 +936,8 @@ impl EnsembleBytes {
             members: ensemble.members.len() as u8,
             offset,
             gain,
+            action_bits,
+            action_shift,
             hidden,
             hidden_scales,
             output,
@@ -857,6 +956,8 @@ impl EnsembleBytes {
                 offset: F32s(&self.offset),
                 gain: F32s(&self.gain),
             },
+            action_bits: self.action_bits,
+            action_shift: &self.action_shift,
             hidden,
             output: self.output.head(),
         })
@@ -879,14 +980,27 @@ impl EnsembleBytes {
         let mut output_err = ErrorAccumulator::default();
         for raw in inputs {
             let x = normalised(spec, raw);
-            let mut xq0 = vec![0i8; raw.len()];
-            quantise_input(&q.input, 0, raw, &mut xq0);
-            let xq0: Vec<i32> = xq0.into_iter().map(i32::from).collect();
+            let d = spec.obs_dim;
+            let mut state = vec![0i8; d];
+            quantise_input(&q.input, 0, &raw[..d], &mut state);
+            let mut actions = vec![0i16; raw.len() - d];
+            quantise_actions(&q.input, d, q.action_bits, &raw[d..], &mut actions);
+            let xq0: Vec<i32> = state
+                .into_iter()
+                .map(i32::from)
+                .chain(actions.into_iter().map(i32::from))
+                .collect();
             for (m, member) in ensemble.iter().enumerate() {
                 let trace = member.forward_trace(&x);
                 let mut xq = xq0.clone();
                 for (l, (qlayer, err)) in q.hidden.iter().zip(&mut hidden_err).enumerate() {
-                    let yq = qlayer.reference(m, &xq);
+                    let yq = if l == 0 {
+                        let o = usize::from(qlayer.out_dim);
+                        let shifts = &q.action_shift[m * o..(m + 1) * o];
+                        qlayer.reference_split(m, &xq, d, shifts)
+                    } else {
+                        qlayer.reference(m, &xq)
+                    };
                     let (s_out, bits) = (&self.hidden_scales[l][m], qlayer.output_bits());
                     for ((f, &qv), &s) in trace[l].iter().zip(&yq).zip(s_out) {
                         err.add(dequantised(s, qv, bits), *f);

@@ -38,6 +38,8 @@ pub(super) fn payload(bytes: &[u8]) -> Option<(Payload<'_>, &[u8])> {
             Some(QEnsemble {
                 members: r.byte()?,
                 input: r.input()?,
+                action_bits: r.byte()?,
+                action_shift: r.bytes()?,
                 hidden: r.layers()?,
                 output: r.head()?,
             })
