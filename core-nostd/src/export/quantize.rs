@@ -45,6 +45,10 @@ const MIN_HALF_RANGE: f32 = 1e-3;
 pub const MAX_CALIBRATION: usize = 2048;
 /// Policy actions sampled per calibration state (besides `tanh(mu)`) for the ensemble's inputs.
 const CALIBRATION_ACTIONS: usize = 3;
+/// Smallest ratio of a hidden channel's output step to its row's accumulator unit: above 2, so
+/// every requantisation multiplier is under 1/2 (a right shift of at least 1, the fast path's).
+const MIN_OUTPUT_STEPS_PER_UNIT: f64 = 2.0 * (1.0 + 1e-6);
+
 /// Width of the actor's activations (its buffers and kernels are int8).
 const ACTOR_BITS: u8 = 8;
 
@@ -878,7 +882,7 @@ impl EnsembleBytes {
             .iter()
             .map(|l| forced_bits.unwrap_or_else(|| ensemble_bits(l.out_dim)))
             .collect();
-        let hidden_scales: Vec<Vec<Vec<f64>>> = max_act
+        let mut hidden_scales: Vec<Vec<Vec<f64>>> = max_act
             .iter()
             .zip(&bits)
             .map(|(per, &bits)| per.iter().map(|m| relu_scales(m, bits)).collect())
@@ -894,6 +898,19 @@ impl EnsembleBytes {
             let (mut s_in, mut zp_in) = (&input_scales, 0);
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
+                // No output step finer than half the row's accumulator unit: a wide channel
+                // with a small range would otherwise need a multiplier of 1/2 or more, which
+                // the fast requantisation does not take (and a left shift only saturates).
+                // 8-bit layers keep format version 1's scales.
+                let rows = if bits[l] > 8 { layer.out_dim } else { 0 };
+                for (s_out, row) in hidden_scales[l][m]
+                    .iter_mut()
+                    .zip(w.chunks_exact(layer.in_dim))
+                {
+                    let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+                    let unit = if max > 0.0 { max / 127.0 } else { 1.0 };
+                    *s_out = s_out.max(unit * MIN_OUTPUT_STEPS_PER_UNIT);
+                }
                 let s_out = &hidden_scales[l][m];
                 let what = "ensemble hidden layer";
                 if l == 0 && action_bits > 8 {
