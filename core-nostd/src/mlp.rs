@@ -29,10 +29,17 @@ pub(crate) fn quantise_input(input: &InputQuant<'_>, first: usize, x: &[f32], ou
         .chunks_exact(4);
     let gains = input.gain.0.get(4 * first..).unwrap_or(&[]).chunks_exact(4);
     for (((q, &x), offset), gain) in out.iter_mut().zip(x).zip(offsets).zip(gains) {
-        let v = (x - f32_le(offset)) * f32_le(gain);
-        // Clamped before the cast, so the saturating `as` never has to act.
-        *q = libm::roundf(v.clamp(-127.0, 127.0)) as i8;
+        *q = quantise_value(x, f32_le(offset), f32_le(gain), 127) as i8;
     }
+}
+
+/// `clamp(round((x - offset) * gain), -bound, bound)`: rounded, then clamped as an integer (the
+/// same value as clamping first, the bound being an integer), huge values saturating in the
+/// float-to-int cast. Out of line: one copy of `roundf` for both input quantisers.
+#[inline(never)]
+fn quantise_value(x: f32, offset: f32, gain: f32, bound: i32) -> i32 {
+    let r = libm::roundf((x - offset) * gain) as i32;
+    r.max(-bound).min(bound)
 }
 
 /// [`quantise_input`] for the ensemble's `bits`-wide action inputs, dimensions `first..`:
@@ -52,11 +59,9 @@ pub(crate) fn quantise_actions(
         .unwrap_or(&[])
         .chunks_exact(4);
     let gains = input.gain.0.get(4 * first..).unwrap_or(&[]).chunks_exact(4);
-    let bound = ((1i32 << (u32::from(bits).clamp(8, 16) - 1)) - 1) as f32;
+    let bound = (1i32 << (u32::from(bits).clamp(8, 16) - 1)) - 1;
     for (((q, &x), offset), gain) in out.iter_mut().zip(x).zip(offsets).zip(gains) {
-        let v = (x - f32_le(offset)) * f32_le(gain);
-        // Clamped before the cast, so the saturating `as` never has to act.
-        *q = libm::roundf(v.clamp(-bound, bound)) as i16;
+        *q = quantise_value(x, f32_le(offset), f32_le(gain), bound) as i16;
     }
 }
 
@@ -372,6 +377,16 @@ impl QLayer<'_> {
             return;
         }
         dot4_rows(block, i, window, lanes_in, acc);
+        // On the DSP the fused kernel is the fast path; what it does not take (other widths,
+        // other shapes) runs the per-row path, with the same bits, rather than a second copy of
+        // the fast requantisation in flash.
+        #[cfg(all(feature = "dsp", target_arch = "arm"))]
+        {
+            let folded = all_fast && pre.is_some();
+            let shifts = if folded { &[][..] } else { action_shift };
+            self.requantise4_rows(member, 0, pre, shifts, folded, acc, lanes_out);
+        }
+        #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
         match (pre, all_fast) {
             (Some(p), true) => self.requantise4_fast::<true>(member, p, acc, lanes_out),
             (None, true) => self.requantise4_fast::<false>(member, &[], acc, lanes_out),
@@ -448,7 +463,7 @@ impl QLayer<'_> {
     ) {
         let o = usize::from(self.out_dim);
         let (bits, zp) = (self.output_bits, self.zero_point());
-        let activation = |y: i32| y.saturating_add(zp).clamp(zp, -zp - 1);
+        let activation = |y: i32| y.saturating_add(zp).max(zp).min(-zp - 1);
         // |W x| <= columns * 2^14 < FAST_ROW_LIMIT on 8-bit inputs, and the reader bounds it on
         // wide ones: the fast path's bound on the dot product.
         let fast_columns = usize::from(self.in_dim) < 1 << 15;
@@ -487,6 +502,7 @@ impl QLayer<'_> {
     /// same bits with no per-row checks. Rows go four at a time, as fixed-size arrays, so each
     /// output lands at a constant offset of its group of 16 halfwords and no index is checked
     /// inside a group; `pre` (the state part, with `HAS_PRE`) adds to the biases.
+    #[cfg_attr(all(feature = "dsp", target_arch = "arm"), allow(dead_code))]
     fn requantise4_fast<const HAS_PRE: bool>(
         &self,
         member: usize,
@@ -544,6 +560,7 @@ impl QLayer<'_> {
 /// `pre` is the row's bias (plus its state part), `shift` its (negative) shift byte, `bits` the
 /// layer's output width.
 #[inline(always)]
+#[cfg_attr(all(feature = "dsp", target_arch = "arm"), allow(dead_code))]
 fn fast_rows4(acc: &[i32; 4], pre: i32, multiplier: &[u8; 4], shift: u8, bits: u8) -> [i16; 4] {
     let right = (-i32::from(shift as i8)) as u32 & 31;
     let fast = FastRow::from_parts(pre, le_i32(multiplier), right, bits);

@@ -344,7 +344,8 @@ impl FastRow {
     /// The row's `B`-bit output for the dot product `a`, `|a| < FAST_ROW_LIMIT`.
     #[inline(always)]
     pub fn apply(&self, a: i32) -> i32 {
-        self.unclamped(a).clamp(-self.max - 1, self.max)
+        // `max` then `min`: `clamp` would carry a panic path for a reversed range.
+        self.unclamped(a).max(-self.max - 1).min(self.max)
     }
 }
 

@@ -530,7 +530,8 @@ impl<'a> Model<'a> {
             if !(MIN_ACTIVATION_BITS..=MAX_ACTIVATION_BITS).contains(&e.action_bits) {
                 return Err(inconsistent("ensemble action width out of range"));
             }
-            let first_rows = product(m, usize::from(e.hidden[0].out_dim), "layer rows")?;
+            let first_out = e.hidden.first().map_or(0, |l| usize::from(l.out_dim));
+            let first_rows = product(m, first_out, "layer rows")?;
             if e.action_shift.len() != first_rows {
                 return Err(inconsistent("ensemble action shift count"));
             }
@@ -654,5 +655,49 @@ impl<'a> Model<'a> {
         }
         per_candidate += usize::from(e.output.in_dim) * usize::from(e.output.out_dim);
         m * (once + candidates * per_candidate)
+    }
+}
+
+#[cfg(all(test, feature = "std"))]
+mod tests {
+    use super::*;
+    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build};
+    use crate::{Rng, SelectionParams};
+    use std::vec::Vec;
+
+    /// The first layer's bound: the exporter's shifts pass, the largest shift on every row
+    /// makes `(bias + state part) 2^15` overflow and is refused, naming the row.
+    #[test]
+    fn first_layer_rows_with_too_large_action_shifts_are_rejected() {
+        let mut rng = Rng::new(5);
+        let (d, a) = (6, 2);
+        let actor = FloatActor::random(d, &[16], a, &mut rng);
+        let ensemble = FloatEnsemble::random(2, d, &[16, 16], a, &mut rng);
+        let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+        let spec = ModelSpec::unit(
+            "t",
+            &actor,
+            Some(&ensemble),
+            SelectionParams::default(),
+            &calibration,
+        );
+        let bytes = build(&spec).unwrap().bytes;
+        let model = Model::from_bytes(&bytes).unwrap();
+        let e = model.p.ensemble.as_ref().unwrap();
+        assert!(e.action_bits == 12 && e.action_shift.iter().any(|&s| s > 0));
+        assert_eq!(check_first_rows(e, &e.hidden[0], d), Ok(()));
+        let shifts = std::vec![MAX_ACTION_SHIFT; e.action_shift.len()];
+        let shifted = QEnsemble {
+            action_shift: &shifts,
+            ..e.clone()
+        };
+        assert_eq!(
+            check_first_rows(&shifted, &shifted.hidden[0], d),
+            Err(FormatError::RowOverflow {
+                what: "ensemble",
+                layer: 0,
+                row: 0
+            })
+        );
     }
 }

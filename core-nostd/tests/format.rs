@@ -110,6 +110,57 @@ fn truncated_file_is_rejected() {
     }
 }
 
+/// A version 1 file (int8 activations everywhere) is refused with the version error, whose message
+/// says to export again.
+#[test]
+fn a_version_1_file_is_rejected_and_the_message_says_to_export_again() {
+    let mut bytes = hopper_like(5).bytes();
+    bytes[4..6].copy_from_slice(&1u16.to_le_bytes());
+    let error = Model::from_bytes(&bytes).unwrap_err();
+    assert_eq!(error, FormatError::UnsupportedVersion { found: 1 });
+    let message = error.to_string();
+    assert!(message.contains("export the model again"), "{message}");
+}
+
+/// A row whose worst-case dot product over wide inputs could reach 2^29 is refused: here the
+/// ensemble's output head of 600 columns over 16-bit activations (each row's sum of |w| times
+/// 2^15), written by the exporter when forced to 16 bits and caught by its own read-back.
+#[test]
+fn a_wide_row_that_could_overflow_its_accumulator_is_rejected() {
+    let mut rng = bex_core::Rng::new(3);
+    let (d, a) = (5, 2);
+    let actor = bex_core::export::FloatActor::random(d, &[16], a, &mut rng);
+    let ensemble = bex_core::export::FloatEnsemble::random(2, d, &[8, 600], a, &mut rng);
+    let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+    let (zeros, ones) = (vec![0.0; d], vec![1.0; d]);
+    let spec = bex_core::export::ModelSpec {
+        task: "t",
+        obs_dim: d,
+        action_dim: a,
+        actor: &actor,
+        ensemble: Some(&ensemble),
+        obs_mean: &zeros,
+        obs_std: &ones,
+        delta_mean: &zeros,
+        delta_std: &ones,
+        action_scale: &ones[..a],
+        action_bias: &zeros[..a],
+        selection: bex_core::SelectionParams::default(),
+        calibration: &calibration,
+    };
+    match bex_core::export::build_with_ensemble_bits(&spec, 16) {
+        Err(bex_core::export::BuildError::ReadBack(FormatError::RowOverflow {
+            what: "ensemble output",
+            layer: 2,
+            row: 0,
+        })) => {}
+        other => panic!("{:?}", other.map(|b| b.bytes.len())),
+    }
+    // The exporter's own choice (12 bits: 600 * 127 * 2^11 < 2^29) fits, and the file reads.
+    let built = bex_core::export::build(&spec).expect("the default widths fit");
+    Model::from_bytes(&built.bytes).expect("and read back");
+}
+
 #[test]
 fn wrong_version_is_rejected() {
     let mut bytes = hopper_like(5).bytes();

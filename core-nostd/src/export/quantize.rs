@@ -903,10 +903,8 @@ impl EnsembleBytes {
                 // the fast requantisation does not take (and a left shift only saturates).
                 // 8-bit layers keep format version 1's scales.
                 let rows = if bits[l] > 8 { layer.out_dim } else { 0 };
-                for (s_out, row) in hidden_scales[l][m]
-                    .iter_mut()
-                    .zip(w.chunks_exact(layer.in_dim))
-                {
+                let channels = hidden_scales[l][m].iter_mut().take(rows);
+                for (s_out, row) in channels.zip(w.chunks_exact(layer.in_dim)) {
                     let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
                     let unit = if max > 0.0 { max / 127.0 } else { 1.0 };
                     *s_out = s_out.max(unit * MIN_OUTPUT_STEPS_PER_UNIT);
