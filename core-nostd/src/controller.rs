@@ -174,9 +174,9 @@ pub struct Controller<
     /// Quantised candidate actions (the ensemble's action inputs, up to 16 bits), four
     /// candidates at a time.
     action_input: [[i16; ACTIONS]; 4],
-    /// The actor's activations of the layer being read and written.
-    ping: [i8; HIDDEN],
-    pong: [i8; HIDDEN],
+    /// The actor's activations of the layer being read and written (8 to 16 bits).
+    ping: [i16; HIDDEN],
+    pong: [i16; HIDDEN],
     /// The ensemble's activations of the layer being read and written, four candidates at a
     /// time in the [`lane`] layout.
     lanes: [Lanes<HIDDEN>; 2],
@@ -367,8 +367,11 @@ impl<
             )?;
         }
         let mut actor_fast = [false; MAX_HIDDEN_LAYERS];
+        // The reader bounds the rows of every layer whose inputs are wide.
+        let mut bounded = false;
         for (fast, layer) in actor_fast.iter_mut().zip(&model.p.actor.trunk) {
-            *fast = layer.all_rows_fast(false);
+            *fast = layer.all_rows_fast(bounded);
+            bounded = layer.output_bits() > 8;
         }
         let mut fast_layers = [false; MAX_HIDDEN_LAYERS];
         if let Some(e) = model.p.ensemble.as_ref() {
@@ -553,24 +556,31 @@ impl<
         let mut width = 0;
         for (i, (layer, &fast)) in actor.trunk.iter().zip(&self.actor_fast).enumerate() {
             let out = usize::from(layer.out_dim).min(HIDDEN);
-            let input: &[i8] = if i == 0 {
-                &self.input[..d]
-            } else {
-                &x[..width]
-            };
             let ext = self.lanes[0].all_mut();
-            layer.forward(0, input, &mut self.acc, ext, fast, &mut y[..out]);
+            let (acc, y_out) = (&mut self.acc, &mut y[..out]);
+            if i == 0 {
+                layer.forward(0, &self.input[..d], acc, ext, fast, y_out);
+            } else {
+                layer.forward(0, &x[..width], acc, ext, fast, y_out);
+            }
             core::mem::swap(&mut x, &mut y);
             width = out;
         }
         // The reader rejects an actor without hidden layers, so `width` is the last one's.
         let features = &x[..width];
-        actor.mean.forward(0, features, &mut self.mu[..a]);
+        let ext = self.lanes[0].all_mut();
+        actor
+            .mean
+            .forward(0, features, &mut self.acc, ext, &mut self.mu[..a]);
         for (m, mu) in self.mean_action.iter_mut().zip(&self.mu[..a]) {
             *m = math::tanh(*mu);
         }
         if with_sigma {
-            actor.log_std.forward(0, features, &mut self.sigma[..a]);
+            let ext = self.lanes[0].all_mut();
+            let sigma = &mut self.sigma[..a];
+            actor
+                .log_std
+                .forward(0, features, &mut self.acc, ext, sigma);
             for s in &mut self.sigma[..a] {
                 *s = math::exp(s.clamp(crate::LOG_STD_MIN, crate::LOG_STD_MAX));
             }

@@ -126,6 +126,22 @@ pub(crate) fn dot2(w0: &[u8], w1: &[u8], x: &[i8]) -> (i32, i32) {
     (a0 + scalar(t0, xt), a1 + scalar(t1, xt))
 }
 
+/// One row against a widened input ([`crate::quant::widen`]'s `ext`): `sum_k w[k] x[k]` over
+/// the whole words of `ext`, two `SMLAD`s per word of weights (the actor's rows past a multiple
+/// of four, its heads' included).
+#[inline(never)]
+pub(crate) fn dot_ext(w: &[u8], ext: &[i16]) -> i32 {
+    let mut acc = 0i32;
+    for (w4, e) in w.chunks_exact(4).zip(ext.chunks_exact(4)) {
+        let wv = word(w4);
+        let lo = u32::from(e[0] as u16) | (u32::from(e[1] as u16) << 16);
+        let hi = u32::from(e[2] as u16) | (u32::from(e[3] as u16) << 16);
+        acc = smlad(sxtb16(wv), lo, acc);
+        acc = smlad(sxtb16_ror8(wv), hi, acc);
+    }
+    acc
+}
+
 /// `acc + floor((a * b + 2^31) / 2^32)`: `SMMLAR`, the rounding most-significant-word multiply
 /// accumulate ([`crate::quant::FastRow`]'s multiply).
 #[inline(always)]

@@ -11,9 +11,7 @@
 //! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
 //! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
-use crate::quant::{
-    FAST_ROW_LIMIT, FastRow, RowRequant, dot, dot2, dot4_rows, fast_shift_range, lane,
-};
+use crate::quant::{FAST_ROW_LIMIT, FastRow, RowRequant, dot4_rows, fast_shift_range, lane};
 use crate::weights::{InputQuant, QHead, QLayer};
 use core::ops::Range;
 
@@ -83,49 +81,49 @@ fn f32_at(bytes: &[u8], i: usize) -> f32 {
     bytes.get(4 * i..4 * i + 4).map_or(0.0, f32_le)
 }
 
-/// Calls `emit(row, w_row[cols] . x)` for each of `member`'s `out_dim` rows of `in_dim` weights.
-#[inline(always)]
-fn rows_dot(
-    weights: &[u8],
-    in_dim: usize,
-    member: usize,
-    out_dim: usize,
-    cols: Range<usize>,
-    x: &[i8],
-    mut emit: impl FnMut(usize, i32),
-) {
-    let start = member * out_dim * in_dim;
-    let block = weights.get(start..start + out_dim * in_dim).unwrap_or(&[]);
-    let in_dim = in_dim.max(1);
-    let mut pairs = block.chunks_exact(2 * in_dim);
-    let mut row = 0;
-    for pair in &mut pairs {
-        let (r0, r1) = pair.split_at(in_dim);
-        let (a, b) = dot2(
-            r0.get(cols.clone()).unwrap_or(&[]),
-            r1.get(cols.clone()).unwrap_or(&[]),
-            x,
-        );
-        emit(row, a);
-        emit(row + 1, b);
-        row += 2;
-    }
-    if let Some(last) = pairs.remainder().get(..in_dim) {
-        emit(row, dot(last.get(cols).unwrap_or(&[]), x));
+/// A value the actor's passes take as input: an int8 quantised observation, or a layer's output
+/// (8 to 16 bits, held as `i16`).
+pub(crate) trait Activation: Copy {
+    /// The value as a halfword.
+    fn wide(self) -> i16;
+}
+
+impl Activation for i8 {
+    #[inline(always)]
+    fn wide(self) -> i16 {
+        i16::from(self)
     }
 }
 
-/// `acc[row] = w_row[cols] . x` for `member`'s rows, two rows per [`dot2`] call. Kept free of
-/// per-row bias and requantisation work so the loop stays in registers.
+impl Activation for i16 {
+    #[inline(always)]
+    fn wide(self) -> i16 {
+        self
+    }
+}
+
+/// `sum_k w[k] x[k]` over the common length, one column at a time (the portable path, and the
+/// DSP's tail columns).
+#[inline(always)]
+fn scalar_dot<T: Activation>(w: &[u8], x: &[T]) -> i32 {
+    w.iter()
+        .zip(x)
+        .map(|(&w, &x)| i32::from(w as i8) * i32::from(x.wide()))
+        .sum()
+}
+
+/// `acc[row] = w_row[cols] . x` for `member`'s rows. Kept free of per-row bias and
+/// requantisation work so the loop stays in registers. `ext` is the DSP kernel's scratch for the
+/// widened input (at least `cols.end` halfwords, word-aligned).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn matvec(
+fn matvec<T: Activation>(
     weights: &[u8],
     in_dim: usize,
     member: usize,
     out_dim: usize,
     cols: Range<usize>,
-    x: &[i8],
+    x: &[T],
     acc: &mut [i32],
     ext: &mut [i16],
 ) {
@@ -138,33 +136,22 @@ fn matvec(
         return;
     }
     let _ = ext;
-    let mut pairs = block.chunks_exact(2 * in_dim);
-    let mut acc_pairs = acc.chunks_exact_mut(2);
-    for (pair, a) in (&mut pairs).zip(&mut acc_pairs) {
-        let (r0, r1) = pair.split_at(in_dim);
-        let (s0, s1) = dot2(
-            r0.get(cols.clone()).unwrap_or(&[]),
-            r1.get(cols.clone()).unwrap_or(&[]),
-            x,
-        );
-        a[0] = s0;
-        a[1] = s1;
-    }
-    if let (Some(last), [a]) = (pairs.remainder().get(..in_dim), acc_pairs.into_remainder()) {
-        *a = dot(last.get(cols).unwrap_or(&[]), x);
+    for (row, a) in block.chunks_exact(in_dim).zip(acc) {
+        *a = scalar_dot(row.get(cols.clone()).unwrap_or(&[]), x);
     }
 }
 
-/// [`matvec`] on the DSP: four rows at a time through `dot_rows4` on `x` widened into `ext`
-/// (whole words), the tail columns and the last `out_dim % 4` rows through [`dot`]. False when
-/// `ext` is too short or not word-aligned (the caller then runs the portable loop).
+/// [`matvec`] on the DSP: `x` widened into `ext` (whole words, `SXTB16` order), four rows at a
+/// time through `dot_rows4`, the last `out_dim % 4` rows through `dot_ext`, the tail columns
+/// row by row. False when `ext` is too short or not word-aligned (the caller then runs the
+/// portable loop).
 #[cfg(all(feature = "dsp", target_arch = "arm"))]
 #[inline(always)]
-fn matvec_dsp(
+fn matvec_dsp<T: Activation>(
     block: &[u8],
     stride: usize,
     width: usize,
-    x: &[i8],
+    x: &[T],
     acc: &mut [i32],
     ext: &mut [i16],
 ) -> bool {
@@ -179,23 +166,18 @@ fn matvec_dsp(
     if done == 0 {
         head.fill(0);
     }
-    // The columns past the whole words (0 to 3 of them), row by row.
-    if done < width {
-        let x_tail = &x[done..width];
-        for (r, a) in head.iter_mut().enumerate() {
-            let w = block
-                .get(r * stride + done..r * stride + width)
-                .unwrap_or(&[]);
-            for (&w, &x) in w.iter().zip(x_tail) {
-                *a += i32::from(w as i8) * i32::from(x);
-            }
-        }
-    }
     for (r, a) in (quads..).zip(rest) {
-        *a = dot(
-            block.get(r * stride..r * stride + width).unwrap_or(&[]),
-            &x[..width],
-        );
+        let row = block.get(r * stride..r * stride + whole).unwrap_or(&[]);
+        *a = crate::dsp::dot_ext(row, &ext[..whole]);
+    }
+    // The columns past the whole words (0 to 3 of them, or all when the quads did not run),
+    // row by row.
+    for (r, a) in acc.iter_mut().enumerate() {
+        let first = if r < quads { done } else { whole };
+        let w = block
+            .get(r * stride + first..r * stride + width)
+            .unwrap_or(&[]);
+        *a += scalar_dot(w, x.get(first..width).unwrap_or(&[]));
     }
     true
 }
@@ -219,9 +201,10 @@ impl QLayer<'_> {
         (usize::from(self.in_dim), usize::from(self.out_dim))
     }
 
-    /// `out = clamp(MBQM(bias + acc) - 128, -128, 127)` per row: requantisation with the ReLU
-    /// folded into the lower clamp (the actor's layers, 8-bit: the reader checks it).
-    fn requantise(&self, member: usize, acc: &[i32], out: &mut [i8]) {
+    /// `out = clamp(MBQM(bias + acc) + zp, zp, 2^(B-1) - 1)` per row: requantisation with the
+    /// ReLU folded into the lower clamp (the actor's layers, `B`-bit outputs in halfwords).
+    fn requantise(&self, member: usize, acc: &[i32], out: &mut [i16]) {
+        let zp = self.zero_point();
         let o = usize::from(self.out_dim);
         let biases = member_rows(self.bias.0, member, o);
         let multipliers = member_rows(self.multiplier.0, member, o);
@@ -234,7 +217,7 @@ impl QLayer<'_> {
             .zip(shifts)
         {
             let y = RowRequant::new(le_i32(m), s as i8).apply(le_i32(b).saturating_add(a));
-            *q = y.saturating_add(-128).clamp(-128, 127) as i8;
+            *q = y.saturating_add(zp).max(zp).min(-zp - 1) as i16;
         }
     }
 
@@ -243,17 +226,18 @@ impl QLayer<'_> {
         -(1i32 << (u32::from(self.output_bits).clamp(8, 16) - 1))
     }
 
-    /// `out = relu(W_m x + b_m)` in int8, for member `member`; `acc` is scratch of `out_dim` values.
-    /// `ext` is scratch for the DSP kernel's widened input (`in_dim` halfwords, word-aligned);
-    /// with `all_fast` ([`Self::all_rows_fast`]) every row takes [`FastRow`]'s exact shortcut.
-    pub(crate) fn forward(
+    /// `out = relu(W_m x + b_m)`, `B` bits wide in halfwords, for member `member`, on int8 or
+    /// wide inputs `x`; `acc` is scratch of `out_dim` values, `ext` scratch for the DSP kernel's
+    /// widened input (`in_dim` halfwords, word-aligned); with `all_fast`
+    /// ([`Self::all_rows_fast`]) every row takes [`FastRow`]'s exact shortcut.
+    pub(crate) fn forward<T: Activation>(
         &self,
         member: usize,
-        x: &[i8],
+        x: &[T],
         acc: &mut [i32],
         ext: &mut [i16],
         all_fast: bool,
-        out: &mut [i8],
+        out: &mut [i16],
     ) {
         let (i, o) = self.dims();
         matvec(self.weights, i, member, o, 0..i, x, acc, ext);
@@ -265,8 +249,8 @@ impl QLayer<'_> {
     }
 
     /// [`Self::requantise`] for a layer whose [`Self::all_rows_fast`] holds: the same bits.
-    fn requantise_fast(&self, member: usize, acc: &[i32], out: &mut [i8]) {
-        let o = usize::from(self.out_dim);
+    fn requantise_fast(&self, member: usize, acc: &[i32], out: &mut [i16]) {
+        let (o, bits) = (usize::from(self.out_dim), self.output_bits);
         let biases = member_rows(self.bias.0, member, o);
         let multipliers = member_rows(self.multiplier.0, member, o);
         let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
@@ -278,7 +262,7 @@ impl QLayer<'_> {
             .zip(shifts);
         for ((((q, &a), b), m), &s) in rows {
             let right = (-i32::from(s as i8)) as u32 & 31;
-            *q = FastRow::from_parts(le_i32(b), le_i32(m), right, 8).apply(a) as i8;
+            *q = FastRow::from_parts(le_i32(b), le_i32(m), right, bits).apply(a) as i16;
         }
     }
 
@@ -568,17 +552,25 @@ fn fast_rows4(acc: &[i32; 4], pre: i32, multiplier: &[u8; 4], shift: u8, bits: u
 }
 
 impl QHead<'_> {
-    /// `out = scale * (W_m x + b_m)`, dequantised straight from the int32 accumulators.
-    pub(crate) fn forward(&self, member: usize, x: &[i8], out: &mut [f32]) {
+    /// `out = scale * (W_m x + b_m)`, dequantised straight from the int32 accumulators, on int8
+    /// or wide inputs `x`; `acc` and `ext` are scratch as for [`QLayer::forward`].
+    pub(crate) fn forward<T: Activation>(
+        &self,
+        member: usize,
+        x: &[T],
+        acc: &mut [i32],
+        ext: &mut [i16],
+        out: &mut [f32],
+    ) {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
-        let base = member * o;
-        rows_dot(self.weights, i, member, o, 0..i, x, |row, sum| {
-            let index = base + row;
-            if let Some(y) = out.get_mut(row) {
-                *y = i32_at(self.bias.0, index).saturating_add(sum) as f32
-                    * f32_at(self.scale.0, index);
-            }
-        });
+        matvec(self.weights, i, member, o, 0..i, x, acc, ext);
+        let rows = acc
+            .iter()
+            .zip(member_rows(self.bias.0, member, o))
+            .zip(member_rows(self.scale.0, member, o));
+        for (y, ((&a, b), scale)) in out.iter_mut().zip(rows) {
+            *y = le_i32(b).saturating_add(a) as f32 * f32::from_le_bytes(*scale);
+        }
     }
 
     /// [`Self::forward`] for four candidates at once, their inputs as `lanes` of width `in_dim`;
@@ -670,7 +662,7 @@ impl QHead<'_> {
 
 #[cfg(all(test, feature = "std"))]
 mod tests {
-    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build, build_with_ensemble_bits};
+    use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build, build_with_activation_bits};
     use crate::quant::lane;
     use crate::weights::{QEnsemble, QLayer};
     use crate::{Model, Rng, SelectionParams};
@@ -697,7 +689,7 @@ mod tests {
                 let bytes = if bits == 12 {
                     build(&spec).unwrap().bytes
                 } else {
-                    build_with_ensemble_bits(&spec, bits).unwrap().bytes
+                    build_with_activation_bits(&spec, bits).unwrap().bytes
                 };
                 let model = Model::from_bytes(&bytes).unwrap();
                 let e = model.p.ensemble.as_ref().unwrap();
@@ -803,6 +795,61 @@ mod tests {
                 for (c, (want2, want_head)) in want2.iter().zip(&want_head).enumerate() {
                     assert_eq!(&lanes_of(&general, c), want2, "trial {trial}");
                     assert_eq!(head[c][..], want_head[..], "trial {trial}");
+                }
+            }
+        }
+    }
+
+    /// The actor's passes on 12-bit (and 8-bit) activations, fast and general, equal the
+    /// reference layers and heads bit for bit, at whole-word widths and at widths with tail
+    /// columns and rows past a multiple of four.
+    #[test]
+    fn actor_passes_equal_the_reference_at_every_width() {
+        let (d, a) = (9, 3);
+        let mut rng = Rng::new(43);
+        for hidden in [[32, 32], [30, 21]] {
+            let actor = FloatActor::random(d, &hidden, a, &mut rng);
+            let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+            let selection = SelectionParams::default();
+            let spec = ModelSpec::unit("t", &actor, None, selection, &calibration);
+            for bits in [12, 8] {
+                let bytes = build_with_activation_bits(&spec, bits).unwrap().bytes;
+                let model = Model::from_bytes(&bytes).unwrap();
+                let q = &model.p.actor;
+                let mut bounded = false;
+                for _ in 0..10 {
+                    let obs: Vec<f32> = (0..d).map(|_| rng.normal()).collect();
+                    let mut x8 = vec![0i8; d];
+                    super::quantise_input(&q.input, 0, &obs, &mut x8);
+                    let mut want: Vec<i32> = x8.iter().map(|&v| i32::from(v)).collect();
+                    let mut got: Vec<i16> = Vec::new();
+                    let (mut acc, mut ext) = ([0i32; 32], [0i16; 4 * 32]);
+                    for (l, layer) in q.trunk.iter().enumerate() {
+                        assert_eq!(layer.output_bits, bits);
+                        let fast = layer.all_rows_fast(bounded);
+                        assert!(fast, "the exporter's actor rows are fast");
+                        let o = usize::from(layer.out_dim);
+                        let mut outs = [[0i16; 32]; 2];
+                        for (all_fast, out) in [false, true].into_iter().zip(&mut outs) {
+                            if l == 0 {
+                                layer.forward(0, &x8, &mut acc, &mut ext, all_fast, &mut out[..o]);
+                            } else {
+                                layer.forward(0, &got, &mut acc, &mut ext, all_fast, &mut out[..o]);
+                            }
+                        }
+                        want = layer.reference(0, &want);
+                        let wide: Vec<i32> = outs[1][..o].iter().map(|&v| i32::from(v)).collect();
+                        assert_eq!(outs[0][..o], outs[1][..o], "layer {l}: fast and general");
+                        assert_eq!(wide, want, "layer {l}: against the reference");
+                        got = outs[1][..o].to_vec();
+                        bounded = bits > 8;
+                    }
+                    for head in [&q.mean, &q.log_std] {
+                        let mut out = [0f32; 3];
+                        head.forward(0, &got, &mut acc, &mut ext, &mut out);
+                        assert_eq!(out[..], head.reference(0, &want)[..]);
+                    }
+                    bounded = false;
                 }
             }
         }

@@ -235,16 +235,18 @@ fn portable_dot4_from(w: &[u8], lanes: &[i16], first: usize, mut acc: [i32; 4]) 
     acc
 }
 
-/// One input's int8 activations widened for the DSP's four-row kernel: per four columns
-/// `k..k + 4`, the halfwords `x[k], x[k + 2], x[k + 1], x[k + 3]` (two `SXTB16`-ordered words), so
-/// the kernel extends only the weights. `ext` gets `x.len() & !3` halfwords.
+/// One input's activations (int8, or a layer's halfwords) widened for the DSP's four-row kernel:
+/// per four columns `k..k + 4`, the halfwords `x[k], x[k + 2], x[k + 1], x[k + 3]` (two
+/// `SXTB16`-ordered words), so the kernel extends only the weights. `ext` gets `x.len() & !3`
+/// halfwords.
 #[inline(always)]
-pub fn widen(x: &[i8], ext: &mut [i16]) {
+#[cfg_attr(not(all(feature = "dsp", target_arch = "arm")), allow(dead_code))]
+pub(crate) fn widen<T: crate::mlp::Activation>(x: &[T], ext: &mut [i16]) {
     for (e, x) in ext.chunks_exact_mut(4).zip(x.chunks_exact(4)) {
-        e[0] = i16::from(x[0]);
-        e[1] = i16::from(x[2]);
-        e[2] = i16::from(x[1]);
-        e[3] = i16::from(x[3]);
+        e[0] = x[0].wide();
+        e[1] = x[2].wide();
+        e[2] = x[1].wide();
+        e[3] = x[3].wide();
     }
 }
 

@@ -505,17 +505,18 @@ impl<'a> Model<'a> {
         if actor.trunk.is_empty() {
             return Err(inconsistent("actor without hidden layers"));
         }
-        let mut width = d;
-        for layer in &actor.trunk {
+        let (mut width, mut bits) = (d, MIN_ACTIVATION_BITS);
+        for (l, layer) in actor.trunk.iter().enumerate() {
+            let in_dim = width;
             width = layer.check(1, width)?;
-            // The actor's activations are int8 (its buffers and kernels); wide layers are the
-            // ensemble's.
-            if layer.output_bits != MIN_ACTIVATION_BITS {
-                return Err(inconsistent("actor layer wider than 8 bits"));
-            }
+            check_rows(layer.weights, in_dim, bits, "actor", l)?;
+            bits = layer.output_bits;
         }
         actor.mean.check(1, width, a)?;
         actor.log_std.check(1, width, a)?;
+        let heads = actor.trunk.len();
+        check_rows(actor.mean.weights, width, bits, "actor mean", heads)?;
+        check_rows(actor.log_std.weights, width, bits, "actor log_std", heads)?;
 
         if let Some(e) = &p.ensemble {
             let m = usize::from(e.members);

@@ -148,7 +148,7 @@ fn a_wide_row_that_could_overflow_its_accumulator_is_rejected() {
         selection: bex_core::SelectionParams::default(),
         calibration: &calibration,
     };
-    match bex_core::export::build_with_ensemble_bits(&spec, 16) {
+    match bex_core::export::build_with_activation_bits(&spec, 16) {
         Err(bex_core::export::BuildError::ReadBack(FormatError::RowOverflow {
             what: "ensemble output",
             layer: 2,

@@ -95,7 +95,7 @@ fn golden_file_and_its_actions_are_unchanged() {
 #[test]
 fn int8_ensemble_layers_give_format_version_1s_actions() {
     let spec_owner = fixture();
-    let built = bex_core::export::build_with_ensemble_bits(&spec_owner.spec(), 8)
+    let built = bex_core::export::build_with_activation_bits(&spec_owner.spec(), 8)
         .expect("the fixture builds with 8-bit ensemble layers")
         .bytes;
     let expected = std::fs::read_to_string(path("golden-actions-int8.txt")).expect("int8 actions");

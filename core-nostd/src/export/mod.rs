@@ -172,17 +172,19 @@ fn frame(magic: [u8; 4], version: u16, payload: &[u8]) -> Vec<u8> {
 }
 
 /// Quantises and writes the model described by `spec`, and reports its quantisation error.
-/// The ensemble's hidden activations are [`crate::weights::WIDE_ACTIVATION_BITS`] wide (8 where
-/// the next layer is too wide for that), the actor's 8.
+/// Hidden activations (actor and ensemble) and the ensemble's action inputs are
+/// [`crate::weights::WIDE_ACTIVATION_BITS`] wide (a hidden layer 8 where the layer it feeds is
+/// too wide for that).
 pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
     quantize::build(spec, None)
 }
 
-/// [`build`] with every ensemble hidden layer `bits` wide (8 to 16), for measuring what the
-/// width buys. Only [`crate::weights::WIDE_ACTIVATION_BITS`] runs on the DSP's fused kernel;
-/// other widths run the portable fast path, with the same bits. A width whose worst-case dot
-/// products the reader rejects fails as [`BuildError::ReadBack`].
-pub fn build_with_ensemble_bits(spec: &ModelSpec<'_>, bits: u8) -> Result<Built, BuildError> {
+/// [`build`] with every hidden layer (actor and ensemble) and the ensemble's action inputs
+/// `bits` wide (8 to 16), for measuring what the width buys; 8 computes exactly what format
+/// version 1 did. Only [`crate::weights::WIDE_ACTIVATION_BITS`] runs on the DSP's fused
+/// ensemble kernel; other widths run the per-row path there, with the same bits. A width whose
+/// worst-case dot products the reader rejects fails as [`BuildError::ReadBack`].
+pub fn build_with_activation_bits(spec: &ModelSpec<'_>, bits: u8) -> Result<Built, BuildError> {
     if !(8..=16).contains(&bits) {
         return Err(BuildError::TooLarge {
             what: "ensemble activation width (8 to 16 bits)",

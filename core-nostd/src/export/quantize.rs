@@ -49,18 +49,15 @@ const CALIBRATION_ACTIONS: usize = 3;
 /// every requantisation multiplier is under 1/2 (a right shift of at least 1, the fast path's).
 const MIN_OUTPUT_STEPS_PER_UNIT: f64 = 2.0 * (1.0 + 1e-6);
 
-/// Width of the actor's activations (its buffers and kernels are int8).
-const ACTOR_BITS: u8 = 8;
-
 /// Zero point of a post-ReLU activation of `bits` bits: real 0 at the bottom of its range.
 fn relu_zero_point(bits: u8) -> i32 {
     -(1i32 << (bits - 1))
 }
 
-/// The width of an ensemble hidden layer whose outputs feed a layer (or head) of `next_in`
-/// columns: [`WIDE_ACTIVATION_BITS`] when the next layer's worst-case dot product over such
-/// inputs (`next_in * 127 * 2^(B-1)`) stays under the reader's bound, else 8.
-fn ensemble_bits(next_in: usize) -> u8 {
+/// The width of a hidden layer (actor or ensemble) whose outputs feed a layer (or head) of
+/// `next_in` columns: [`WIDE_ACTIVATION_BITS`] when the next layer's worst-case dot product over
+/// such inputs (`next_in * 127 * 2^(B-1)`) stays under the reader's bound, else 8.
+fn wide_bits(next_in: usize) -> u8 {
     let wide = next_in as i64 * 127 * (1i64 << (WIDE_ACTIVATION_BITS - 1));
     if wide < MAX_WIDE_DOT {
         WIDE_ACTIVATION_BITS
@@ -411,6 +408,19 @@ fn dequantised(s: f64, q: i32, bits: u8) -> f32 {
     (s * f64::from(q - relu_zero_point(bits))) as f32
 }
 
+/// Raises each output step of a wide layer (`scales`, one per row of the folded `w` of `in_dim`
+/// columns) to at least [`MIN_OUTPUT_STEPS_PER_UNIT`] times its row's accumulator unit: a wide
+/// channel with a small range would otherwise need a multiplier of 1/2 or more, which the fast
+/// requantisation does not take (and a left shift only saturates). 8-bit layers keep format
+/// version 1's scales.
+fn clamp_steps(scales: &mut [f64], w: &[f64], in_dim: usize) {
+    for (s_out, row) in scales.iter_mut().zip(w.chunks_exact(in_dim.max(1))) {
+        let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+        let unit = if max > 0.0 { max / 127.0 } else { 1.0 };
+        *s_out = s_out.max(unit * MIN_OUTPUT_STEPS_PER_UNIT);
+    }
+}
+
 /// Elementwise maximum of `acc` and `x`.
 fn track_max(acc: &mut [f32], x: &[f32]) {
     acc.iter_mut().zip(x).for_each(|(m, v)| *m = m.max(*v));
@@ -535,8 +545,9 @@ fn calibration_rows(calibration: &[f32], d: usize) -> Vec<&[f32]> {
     rows.into_iter().step_by(step).collect()
 }
 
-/// `ensemble_bits` forces every ensemble hidden layer's width (`None`: [`ensemble_bits`]).
-pub(super) fn build(spec: &ModelSpec<'_>, ensemble_bits: Option<u8>) -> Result<Built, BuildError> {
+/// `forced_bits` forces every hidden layer's width, the ensemble's action inputs' too (`None`:
+/// [`wide_bits`], 12-bit actions).
+pub(super) fn build(spec: &ModelSpec<'_>, forced_bits: Option<u8>) -> Result<Built, BuildError> {
     let (d, a) = (spec.obs_dim, spec.action_dim);
     if d == 0 || a == 0 || d > usize::from(u16::MAX) || a > usize::from(u16::MAX) {
         return Err(BuildError::Shape {
@@ -568,10 +579,10 @@ pub(super) fn build(spec: &ModelSpec<'_>, ensemble_bits: Option<u8>) -> Result<B
     }
     let rows = calibration_rows(spec.calibration, d);
 
-    let actor = ActorBytes::quantise(spec.actor, &rows, d)?;
+    let actor = ActorBytes::quantise(spec.actor, &rows, d, forced_bits)?;
     let ensemble_inputs = spec.ensemble.map(|_| ensemble_calibration(spec, &rows));
     let ensemble = match (spec.ensemble, &ensemble_inputs) {
-        (Some(e), Some(inputs)) => Some(EnsembleBytes::quantise(e, spec, inputs, ensemble_bits)?),
+        (Some(e), Some(inputs)) => Some(EnsembleBytes::quantise(e, spec, inputs, forced_bits)?),
         _ => None,
     };
 
@@ -626,7 +637,12 @@ struct ActorBytes {
 }
 
 impl ActorBytes {
-    fn quantise(actor: &FloatActor, rows: &[&[f32]], d: usize) -> Result<Self, BuildError> {
+    fn quantise(
+        actor: &FloatActor,
+        rows: &[&[f32]],
+        d: usize,
+        forced_bits: Option<u8>,
+    ) -> Result<Self, BuildError> {
         // Per-dimension affine onto [-1, 1] over the widened calibration range.
         let mut lo = vec![f32::INFINITY; d];
         let mut hi = vec![f32::NEG_INFINITY; d];
@@ -667,17 +683,29 @@ impl ActorBytes {
                 track_max(m, &x);
             }
         }
+        // Each layer as wide as the layer it feeds allows (12 bits at the default sizes).
+        let bits: Vec<u8> = actor
+            .trunk
+            .layers
+            .iter()
+            .map(|l| forced_bits.unwrap_or_else(|| wide_bits(l.out_dim)))
+            .collect();
         // One scale per layer for the actor: per-channel scales measured no better on trained
         // actors' deterministic action and clip more often on states past the calibration set.
-        let trunk_scales: Vec<Vec<f64>> = max_act
+        let mut trunk_scales: Vec<Vec<f64>> = max_act
             .iter()
-            .map(|m| layer_scales(m, ACTOR_BITS))
+            .zip(&bits)
+            .map(|(m, &bits)| layer_scales(m, bits))
             .collect();
 
         let mut trunk = Vec::new();
         let (mut s_in, mut zp_in) = (&input_scales, 0);
-        for (i, (layer, s_out)) in actor.trunk.layers.iter().zip(&trunk_scales).enumerate() {
+        for (i, layer) in actor.trunk.layers.iter().enumerate() {
             let (w, mut b) = folded(layer, s_in);
+            if bits[i] > 8 {
+                clamp_steps(&mut trunk_scales[i], &w, layer.in_dim);
+            }
+            let s_out = &trunk_scales[i];
             if i == 0 {
                 // x = centre + half * q / 127, so W x + b = W' q + (b + W centre).
                 for (row, bias) in layer.weights.chunks_exact(d).zip(&mut b) {
@@ -688,10 +716,10 @@ impl ActorBytes {
                         .sum::<f64>();
                 }
             }
-            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, ACTOR_BITS);
+            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, bits[i]);
             bytes.push_hidden(&w, &b, zp_in, s_out, "actor trunk")?;
             trunk.push(bytes);
-            (s_in, zp_in) = (s_out, relu_zero_point(ACTOR_BITS));
+            (s_in, zp_in) = (s_out, relu_zero_point(bits[i]));
         }
         let head = |layer: &FloatLayer, what| {
             let (w, b) = folded(layer, s_in);
@@ -745,8 +773,9 @@ impl ActorBytes {
         let mut log_std_err = ErrorAccumulator::default();
         let mut action_err = ErrorAccumulator::default();
         for row in rows {
-            let mut xq = vec![0i8; d];
-            quantise_input(&q.input, 0, row, &mut xq);
+            let mut xq8 = vec![0i8; d];
+            quantise_input(&q.input, 0, row, &mut xq8);
+            let mut xq: Vec<i32> = xq8.into_iter().map(i32::from).collect();
             let mut x = row.to_vec();
             for ((layer, qlayer), (err, s_out)) in spec
                 .actor
@@ -758,17 +787,14 @@ impl ActorBytes {
             {
                 x = layer.forward(&x);
                 relu(&mut x);
-                let mut yq = vec![0i8; layer.out_dim];
-                qlayer.forward(0, &xq, &mut vec![0; layer.out_dim], &mut [], false, &mut yq);
+                let yq = qlayer.reference(0, &xq);
                 for ((f, &qv), &s) in x.iter().zip(&yq).zip(s_out) {
-                    err.add(dequantised(s, i32::from(qv), ACTOR_BITS), *f);
+                    err.add(dequantised(s, qv, qlayer.output_bits()), *f);
                 }
                 xq = yq;
             }
             let (mu_f, log_std_f) = (spec.actor.mean.forward(&x), spec.actor.log_std.forward(&x));
-            let (mut mu_q, mut log_std_q) = (vec![0.0; a], vec![0.0; a]);
-            q.mean.forward(0, &xq, &mut mu_q);
-            q.log_std.forward(0, &xq, &mut log_std_q);
+            let (mu_q, log_std_q) = (q.mean.reference(0, &xq), q.log_std.reference(0, &xq));
             for k in 0..a {
                 mean_err.add(mu_q[k], mu_f[k]);
                 log_std_err.add(
@@ -880,7 +906,7 @@ impl EnsembleBytes {
         // Each hidden layer as wide as the layer it feeds allows (its in_dim is this out_dim).
         let bits: Vec<u8> = first[..depth]
             .iter()
-            .map(|l| forced_bits.unwrap_or_else(|| ensemble_bits(l.out_dim)))
+            .map(|l| forced_bits.unwrap_or_else(|| wide_bits(l.out_dim)))
             .collect();
         let mut hidden_scales: Vec<Vec<Vec<f64>>> = max_act
             .iter()
@@ -898,16 +924,8 @@ impl EnsembleBytes {
             let (mut s_in, mut zp_in) = (&input_scales, 0);
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
-                // No output step finer than half the row's accumulator unit: a wide channel
-                // with a small range would otherwise need a multiplier of 1/2 or more, which
-                // the fast requantisation does not take (and a left shift only saturates).
-                // 8-bit layers keep format version 1's scales.
-                let rows = if bits[l] > 8 { layer.out_dim } else { 0 };
-                let channels = hidden_scales[l][m].iter_mut().take(rows);
-                for (s_out, row) in channels.zip(w.chunks_exact(layer.in_dim)) {
-                    let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
-                    let unit = if max > 0.0 { max / 127.0 } else { 1.0 };
-                    *s_out = s_out.max(unit * MIN_OUTPUT_STEPS_PER_UNIT);
+                if bits[l] > 8 {
+                    clamp_steps(&mut hidden_scales[l][m], &w, layer.in_dim);
                 }
                 let s_out = &hidden_scales[l][m];
                 let what = "ensemble hidden layer";
