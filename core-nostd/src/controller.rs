@@ -6,7 +6,7 @@
 //! [`Controller::new`], so `act` never runs out of space. It never allocates, blocks or panics.
 
 use crate::math;
-use crate::mlp::{quantise_actions, quantise_input};
+use crate::mlp::quantise_wide;
 use crate::quant::lane;
 use crate::rng::Rng;
 use crate::select::{self, SelectError, SelectionRule};
@@ -169,8 +169,9 @@ pub struct Controller<
 > {
     model: Model<'m>,
     rng: Rng,
-    /// Quantised network input (observation, or the ensemble's normalised state).
-    input: [i8; OBS],
+    /// Quantised network input (the actor's observation, then the ensemble's normalised state;
+    /// up to 16 bits).
+    input: [i16; OBS],
     /// Quantised candidate actions (the ensemble's action inputs, up to 16 bits), four
     /// candidates at a time.
     action_input: [[i16; ACTIONS]; 4],
@@ -368,7 +369,7 @@ impl<
         }
         let mut actor_fast = [false; MAX_HIDDEN_LAYERS];
         // The reader bounds the rows of every layer whose inputs are wide.
-        let mut bounded = false;
+        let mut bounded = model.p.actor.input_bits > 8;
         for (fast, layer) in actor_fast.iter_mut().zip(&model.p.actor.trunk) {
             *fast = layer.all_rows_fast(bounded);
             bounded = layer.output_bits() > 8;
@@ -551,7 +552,7 @@ impl<
     fn policy(&mut self, obs: &[f32], with_sigma: bool) {
         let actor = &self.model.p.actor;
         let (d, a) = self.dims();
-        quantise_input(&actor.input, 0, obs, &mut self.input[..d]);
+        quantise_wide(&actor.input, 0, actor.input_bits, obs, &mut self.input[..d]);
         let (mut x, mut y) = (&mut self.ping, &mut self.pong);
         let mut width = 0;
         for (i, (layer, &fast)) in actor.trunk.iter().zip(&self.actor_fast).enumerate() {
@@ -630,7 +631,13 @@ impl<
         let first = ensemble.hidden.first().ok_or(Error::NoEnsemble)?;
         let m = usize::from(ensemble.members);
         let first_width = usize::from(first.out_dim).min(HIDDEN);
-        quantise_input(&ensemble.input, 0, obs, &mut self.input[..d]);
+        quantise_wide(
+            &ensemble.input,
+            0,
+            ensemble.input_bits,
+            obs,
+            &mut self.input[..d],
+        );
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
             let ext = self.lanes[0].all_mut();
             first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width], ext);
@@ -665,8 +672,8 @@ impl<
             let group = [0, 1, 2, 3].map(|c| (g0 + c).min(n - 1));
             for (&c, input) in group.iter().zip(&mut self.action_input) {
                 let candidate = candidates.get(c * a..(c + 1) * a).unwrap_or(&[]);
-                let bits = ensemble.action_bits;
-                quantise_actions(&ensemble.input, d, bits, candidate, &mut input[..a]);
+                let bits = ensemble.input_bits;
+                quantise_wide(&ensemble.input, d, bits, candidate, &mut input[..a]);
             }
             for member in 0..m {
                 let [x, y] = &mut self.lanes;

@@ -15,35 +15,20 @@ use crate::quant::{FAST_ROW_LIMIT, FastRow, RowRequant, dot4_rows, fast_shift_ra
 use crate::weights::{InputQuant, QHead, QLayer};
 use core::ops::Range;
 
-/// Quantises `x` with the input's per-dimension affine, starting at dimension `first`:
-/// `clamp(round((x - offset) * gain), -127, 127)`.
-#[inline(never)]
-pub(crate) fn quantise_input(input: &InputQuant<'_>, first: usize, x: &[f32], out: &mut [i8]) {
-    let offsets = input
-        .offset
-        .0
-        .get(4 * first..)
-        .unwrap_or(&[])
-        .chunks_exact(4);
-    let gains = input.gain.0.get(4 * first..).unwrap_or(&[]).chunks_exact(4);
-    for (((q, &x), offset), gain) in out.iter_mut().zip(x).zip(offsets).zip(gains) {
-        *q = quantise_value(x, f32_le(offset), f32_le(gain), 127) as i8;
-    }
-}
-
 /// `clamp(round((x - offset) * gain), -bound, bound)`: rounded, then clamped as an integer (the
 /// same value as clamping first, the bound being an integer), huge values saturating in the
-/// float-to-int cast. Out of line: one copy of `roundf` for both input quantisers.
+/// float-to-int cast. Out of line: one copy of `roundf` for every input.
 #[inline(never)]
 fn quantise_value(x: f32, offset: f32, gain: f32, bound: i32) -> i32 {
     let r = libm::roundf((x - offset) * gain) as i32;
     r.max(-bound).min(bound)
 }
 
-/// [`quantise_input`] for the ensemble's `bits`-wide action inputs, dimensions `first..`:
+/// Quantises `x` with the input's per-dimension affine, starting at dimension `first`, to
+/// `bits`-wide integers (the actor's observation, the ensemble's state and actions):
 /// `clamp(round((x - offset) * gain), -(2^(bits-1) - 1), 2^(bits-1) - 1)`.
 #[inline(never)]
-pub(crate) fn quantise_actions(
+pub(crate) fn quantise_wide(
     input: &InputQuant<'_>,
     first: usize,
     bits: u8,
@@ -69,6 +54,7 @@ fn f32_le(b: &[u8]) -> f32 {
 }
 
 /// Little-endian i32 number `i` of `bytes` (0 past the end, which a valid model never reaches).
+#[cfg(feature = "std")]
 #[inline(always)]
 fn i32_at(bytes: &[u8], i: usize) -> i32 {
     bytes
@@ -76,6 +62,7 @@ fn i32_at(bytes: &[u8], i: usize) -> i32 {
         .map_or(0, |b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
 }
 
+#[cfg(feature = "std")]
 #[inline(always)]
 fn f32_at(bytes: &[u8], i: usize) -> f32 {
     bytes.get(4 * i..4 * i + 4).map_or(0.0, f32_le)
@@ -286,10 +273,10 @@ impl QLayer<'_> {
     /// The part of `member`'s dot products that depends on the first `x.len()` inputs only:
     /// `acc = W_m[:, ..k] x` (the state part of the ensemble's first layer, once per tick).
     /// `ext` is scratch as for [`Self::forward`].
-    pub(crate) fn accumulate_head_columns(
+    pub(crate) fn accumulate_head_columns<T: Activation>(
         &self,
         member: usize,
-        x: &[i8],
+        x: &[T],
         acc: &mut [i32],
         ext: &mut [i16],
     ) {
@@ -695,7 +682,7 @@ mod tests {
                 let e = model.p.ensemble.as_ref().unwrap();
                 let (first, second) = (&e.hidden[0], &e.hidden[1]);
                 assert_eq!((first.output_bits, second.output_bits), (bits, bits));
-                assert_eq!(e.action_bits, bits);
+                assert_eq!(e.input_bits, bits);
                 // 8-bit: format version 1's layer (no shifts); 12-bit: shifted rows. (At 16 bits
                 // the first layer's multipliers exceed 1, outside the fast path, so none shift.)
                 let shifted = e.action_shift.iter().any(|&s| s > 0);
@@ -719,13 +706,13 @@ mod tests {
     ) {
         // Four candidates sharing one state.
         let state: Vec<f32> = (0..d).map(|_| rng.normal()).collect();
-        let mut state_q = vec![0i8; d];
-        super::quantise_input(&e.input, 0, &state, &mut state_q);
+        let mut state_q = vec![0i16; d];
+        super::quantise_wide(&e.input, 0, e.input_bits, &state, &mut state_q);
         let x: Vec<Vec<i32>> = (0..4)
             .map(|_| {
                 let action: Vec<f32> = (0..a).map(|_| rng.normal().tanh()).collect();
                 let mut q = vec![0i16; a];
-                super::quantise_actions(&e.input, d, e.action_bits, &action, &mut q);
+                super::quantise_wide(&e.input, d, e.input_bits, &action, &mut q);
                 let state = state_q.iter().map(|&v| i32::from(v));
                 state.chain(q.iter().map(|&v| i32::from(v))).collect()
             })
@@ -763,7 +750,7 @@ mod tests {
                 }
                 let mut lanes = [0i16; 4 * 32];
                 let fast = first.all_rows_fast(e.wide_actions());
-                assert!(fast || e.action_bits == 16, "the exporter's rows are fast");
+                assert!(fast || e.input_bits == 16, "the exporter's rows are fast");
                 let mut folded = state_acc;
                 first.fold_biases(member, &mut folded[..o], shifts);
                 // The general path takes the raw state part; the fast one (as the controller
@@ -780,7 +767,7 @@ mod tests {
                     }
                 }
                 let fast2 = second.all_rows_fast(first.output_bits > 8);
-                assert!(fast2 || e.action_bits == 16, "the exporter's rows are fast");
+                assert!(fast2 || e.input_bits == 16, "the exporter's rows are fast");
                 let mut general = [0i16; 4 * 32];
                 let io = (&lanes[..], &mut general[..]);
                 second.forward4(member, 0..h, None, &[], io, &mut acc4, false);
@@ -816,12 +803,13 @@ mod tests {
                 let bytes = build_with_activation_bits(&spec, bits).unwrap().bytes;
                 let model = Model::from_bytes(&bytes).unwrap();
                 let q = &model.p.actor;
-                let mut bounded = false;
                 for _ in 0..10 {
+                    let mut bounded = bits > 8;
                     let obs: Vec<f32> = (0..d).map(|_| rng.normal()).collect();
-                    let mut x8 = vec![0i8; d];
-                    super::quantise_input(&q.input, 0, &obs, &mut x8);
-                    let mut want: Vec<i32> = x8.iter().map(|&v| i32::from(v)).collect();
+                    let mut x0 = vec![0i16; d];
+                    super::quantise_wide(&q.input, 0, q.input_bits, &obs, &mut x0);
+                    assert_eq!(q.input_bits, bits);
+                    let mut want: Vec<i32> = x0.iter().map(|&v| i32::from(v)).collect();
                     let mut got: Vec<i16> = Vec::new();
                     let (mut acc, mut ext) = ([0i32; 32], [0i16; 4 * 32]);
                     for (l, layer) in q.trunk.iter().enumerate() {
@@ -832,7 +820,7 @@ mod tests {
                         let mut outs = [[0i16; 32]; 2];
                         for (all_fast, out) in [false, true].into_iter().zip(&mut outs) {
                             if l == 0 {
-                                layer.forward(0, &x8, &mut acc, &mut ext, all_fast, &mut out[..o]);
+                                layer.forward(0, &x0, &mut acc, &mut ext, all_fast, &mut out[..o]);
                             } else {
                                 layer.forward(0, &got, &mut acc, &mut ext, all_fast, &mut out[..o]);
                             }
@@ -849,7 +837,6 @@ mod tests {
                         head.forward(0, &got, &mut acc, &mut ext, &mut out);
                         assert_eq!(out[..], head.reference(0, &want)[..]);
                     }
-                    bounded = false;
                 }
             }
         }

@@ -244,9 +244,12 @@ pub struct QHead<'a> {
 /// The quantised actor.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct QActor<'a> {
-    /// Raw observation to int8 (the per-dimension calibration affine, folded out of layer 0).
+    /// Raw observation to integers (the per-dimension calibration affine, folded out of layer
+    /// 0), `input_bits` wide: `[-(2^(B-1) - 1), 2^(B-1) - 1]`.
     #[serde(borrow)]
     pub(crate) input: InputQuant<'a>,
+    /// Width of the observation inputs, [`MIN_ACTIVATION_BITS`] to [`MAX_ACTIVATION_BITS`].
+    pub(crate) input_bits: u8,
     #[serde(borrow)]
     pub(crate) trunk: heapless::Vec<QLayer<'a>, MAX_HIDDEN_LAYERS>,
     #[serde(borrow)]
@@ -259,12 +262,13 @@ pub struct QActor<'a> {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct QEnsemble<'a> {
     pub(crate) members: u8,
-    /// `(s, a)` to integers: state dims z-scored by the model's normaliser and int8 (`[-127,
-    /// 127]`), action dims as they are and `action_bits` wide (`[-(2^(B-1) - 1), 2^(B-1) - 1]`).
+    /// `(s, a)` to integers, `input_bits` wide (`[-(2^(B-1) - 1), 2^(B-1) - 1]`): state dims
+    /// z-scored by the model's normaliser, action dims as they are.
     #[serde(borrow)]
     pub(crate) input: InputQuant<'a>,
-    /// Width of the action inputs, [`MIN_ACTIVATION_BITS`] to [`MAX_ACTIVATION_BITS`].
-    pub(crate) action_bits: u8,
+    /// Width of the inputs (state and action), [`MIN_ACTIVATION_BITS`] to
+    /// [`MAX_ACTIVATION_BITS`].
+    pub(crate) input_bits: u8,
     /// Per first-layer row (members' rows in order), `0..=`[`MAX_ACTION_SHIFT`]: the row's
     /// action weights are in units `2^-s` of its state weights, so its accumulator is
     /// `(bias + W_state q_state) 2^s + W_action q_action` (and its multiplier carries the
@@ -342,15 +346,15 @@ fn check_rows(
 }
 
 impl QEnsemble<'_> {
-    /// Whether the first layer's rows have wide action inputs or action shifts, so the reader
+    /// Whether the first layer's rows have wide inputs or action shifts, so the reader
     /// bounds their accumulators ([`check_first_rows`]) rather than the 8-bit argument.
     pub(crate) fn wide_actions(&self) -> bool {
-        self.action_bits > MIN_ACTIVATION_BITS || self.action_shift.iter().any(|&s| s > 0)
+        self.input_bits > MIN_ACTIVATION_BITS || self.action_shift.iter().any(|&s| s > 0)
     }
 }
 
-/// The ensemble's first layer with wide action inputs or action shifts: rejects a row whose
-/// worst case `(|bias| + sum_state |w| 128) 2^s + sum_action |w| 2^(B_a - 1)` reaches
+/// The ensemble's first layer with wide inputs or action shifts: rejects a row whose
+/// worst case `(|bias| + sum_state |w| 2^(B-1)) 2^s + sum_action |w| 2^(B-1)` reaches
 /// [`MAX_WIDE_DOT`], so both `pre = (bias + state part) 2^s` and the action part stay inside
 /// [`crate::quant::FastRow`]'s domain and nothing overflows.
 fn check_first_rows(e: &QEnsemble<'_>, first: &QLayer<'_>, d: usize) -> Result<(), FormatError> {
@@ -358,13 +362,14 @@ fn check_first_rows(e: &QEnsemble<'_>, first: &QLayer<'_>, d: usize) -> Result<(
         return Ok(());
     }
     let i = usize::from(first.in_dim).max(1);
-    let max_action = 1i64 << (e.action_bits - 1);
+    // The largest |input| of either part (2^(B-1) bounds the 8-bit state's 127 too).
+    let max_action = 1i64 << (e.input_bits - 1);
     let rows = first.weights.chunks_exact(i).zip(first.bias.iter());
     for (row, ((w, bias), &shift)) in rows.zip(e.action_shift).enumerate() {
         let abs =
             |w: &[u8]| -> i64 { w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum() };
         let (state, action) = w.split_at(d.min(w.len()));
-        let pre = (i64::from(bias).abs() + abs(state) * 128) << shift;
+        let pre = (i64::from(bias).abs() + abs(state) * max_action) << shift;
         if pre + abs(action) * max_action >= MAX_WIDE_DOT {
             return Err(FormatError::RowOverflow {
                 what: "ensemble",
@@ -505,7 +510,10 @@ impl<'a> Model<'a> {
         if actor.trunk.is_empty() {
             return Err(inconsistent("actor without hidden layers"));
         }
-        let (mut width, mut bits) = (d, MIN_ACTIVATION_BITS);
+        if !(MIN_ACTIVATION_BITS..=MAX_ACTIVATION_BITS).contains(&actor.input_bits) {
+            return Err(inconsistent("actor input width out of range"));
+        }
+        let (mut width, mut bits) = (d, actor.input_bits);
         for (l, layer) in actor.trunk.iter().enumerate() {
             let in_dim = width;
             width = layer.check(1, width)?;
@@ -528,8 +536,8 @@ impl<'a> Model<'a> {
             if e.hidden.is_empty() {
                 return Err(inconsistent("ensemble without hidden layers"));
             }
-            if !(MIN_ACTIVATION_BITS..=MAX_ACTIVATION_BITS).contains(&e.action_bits) {
-                return Err(inconsistent("ensemble action width out of range"));
+            if !(MIN_ACTIVATION_BITS..=MAX_ACTIVATION_BITS).contains(&e.input_bits) {
+                return Err(inconsistent("ensemble input width out of range"));
             }
             let first_out = e.hidden.first().map_or(0, |l| usize::from(l.out_dim));
             let first_rows = product(m, first_out, "layer rows")?;
@@ -685,7 +693,7 @@ mod tests {
         let bytes = build(&spec).unwrap().bytes;
         let model = Model::from_bytes(&bytes).unwrap();
         let e = model.p.ensemble.as_ref().unwrap();
-        assert!(e.action_bits == 12 && e.action_shift.iter().any(|&s| s > 0));
+        assert!(e.input_bits == 12 && e.action_shift.iter().any(|&s| s > 0));
         assert_eq!(check_first_rows(e, &e.hidden[0], d), Ok(()));
         let shifts = std::vec![MAX_ACTION_SHIFT; e.action_shift.len()];
         let shifted = QEnsemble {

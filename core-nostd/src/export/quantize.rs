@@ -22,7 +22,7 @@
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::{BuildError, Built, ModelSpec};
-use crate::mlp::{quantise_actions, quantise_input};
+use crate::mlp::quantise_wide;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
@@ -269,14 +269,14 @@ impl LayerBytes {
     /// columns `..d`, action columns `d..`), giving each row the largest action shift `s` (at
     /// most [`MAX_ACTION_SHIFT`]) at which its action weights, in units `2^-s` of its state
     /// weights, still fit int8 and its worst-case accumulator stays under the reader's bound
-    /// (`action_bits`-wide actions). Returns the rows' shifts.
+    /// (`input_bits`-wide actions). Returns the rows' shifts.
     #[allow(clippy::too_many_arguments)]
     fn push_first(
         &mut self,
         w: &[f64],
         b: &[f64],
         d: usize,
-        action_bits: u8,
+        input_bits: u8,
         s_out: &[f64],
         what: &'static str,
     ) -> Result<Vec<u8>, BuildError> {
@@ -303,8 +303,8 @@ impl LayerBytes {
                     w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum()
                 };
                 let bias_q = (bias / s_w).round().abs() as i64;
-                let worst = ((bias_q + abs(&q[..d]) * 128) << shift)
-                    + abs(&q[d..]) * (1i64 << (action_bits - 1));
+                let max_x = 1i64 << (input_bits - 1);
+                let worst = ((bias_q + abs(&q[..d]) * max_x) << shift) + abs(&q[d..]) * max_x;
                 (q, worst)
             };
             let mut shift = 0u8;
@@ -629,6 +629,7 @@ fn frame(payload: &Payload<'_>) -> Vec<u8> {
 struct ActorBytes {
     offset: Vec<u8>,
     gain: Vec<u8>,
+    input_bits: u8,
     trunk: Vec<LayerBytes>,
     /// Per-channel output scales of every trunk layer.
     trunk_scales: Vec<Vec<f64>>,
@@ -665,8 +666,11 @@ impl ActorBytes {
                     .max(f64::from(MIN_HALF_RANGE))
             })
             .collect();
-        // One int8 step of input k is half_k / 127.
-        let input_scales: Vec<f64> = half.iter().map(|h| h / 127.0).collect();
+        // The observation as wide as the hidden layers (its columns share one row scale, so a
+        // finer input step costs the weights nothing).
+        let input_bits = forced_bits.unwrap_or(WIDE_ACTIVATION_BITS);
+        let steps = f64::from((1u32 << (input_bits - 1)) - 1);
+        let input_scales: Vec<f64> = half.iter().map(|h| h / steps).collect();
 
         // Calibrated maximum of every trunk activation channel.
         let mut max_act: Vec<Vec<f32>> = actor
@@ -731,6 +735,7 @@ impl ActorBytes {
         Ok(Self {
             offset: f32_bytes(centre.iter().map(|&c| c as f32)),
             gain: f32_bytes(input_scales.iter().map(|&s| (1.0 / s) as f32)),
+            input_bits,
             trunk,
             trunk_scales,
             mean,
@@ -749,6 +754,7 @@ impl ActorBytes {
                 offset: F32s(&self.offset),
                 gain: F32s(&self.gain),
             },
+            input_bits: self.input_bits,
             trunk,
             mean: self.mean.head(),
             log_std: self.log_std.head(),
@@ -773,9 +779,9 @@ impl ActorBytes {
         let mut log_std_err = ErrorAccumulator::default();
         let mut action_err = ErrorAccumulator::default();
         for row in rows {
-            let mut xq8 = vec![0i8; d];
-            quantise_input(&q.input, 0, row, &mut xq8);
-            let mut xq: Vec<i32> = xq8.into_iter().map(i32::from).collect();
+            let mut xq16 = vec![0i16; d];
+            quantise_wide(&q.input, 0, q.input_bits, row, &mut xq16);
+            let mut xq: Vec<i32> = xq16.into_iter().map(i32::from).collect();
             let mut x = row.to_vec();
             for ((layer, qlayer), (err, s_out)) in spec
                 .actor
@@ -852,7 +858,7 @@ struct EnsembleBytes {
     members: u8,
     offset: Vec<u8>,
     gain: Vec<u8>,
-    action_bits: u8,
+    input_bits: u8,
     /// Per first-layer row, members in order.
     action_shift: Vec<u8>,
     hidden: Vec<LayerBytes>,
@@ -880,14 +886,14 @@ impl EnsembleBytes {
                 .zip(&z)
                 .for_each(|(m, v)| *m = m.max(v.abs()));
         }
-        // The actions' width: 8-bit as in format version 1 when every layer is forced to 8 bits,
+        // The inputs' width: 8-bit as in format version 1 when every layer is forced to 8 bits,
         // else as wide as the hidden layers (12-bit by default).
-        let action_bits = forced_bits.unwrap_or(WIDE_ACTIVATION_BITS);
-        let action_step = 1.0 / f64::from((1u32 << (action_bits - 1)) - 1);
+        let input_bits = forced_bits.unwrap_or(WIDE_ACTIVATION_BITS);
+        let step = 1.0 / f64::from((1u32 << (input_bits - 1)) - 1);
         let input_scales: Vec<f64> = max_z
             .iter()
-            .map(|&m| f64::from((m * INPUT_HEADROOM).max(1.0)) / 127.0)
-            .chain(core::iter::repeat_n(action_step, a))
+            .map(|&m| f64::from((m * INPUT_HEADROOM).max(1.0)) * step)
+            .chain(core::iter::repeat_n(step, a))
             .collect();
         let members = ensemble.members.len();
         let mut max_act: Vec<Vec<Vec<f32>>> = ensemble.members[0].layers[..depth]
@@ -929,15 +935,8 @@ impl EnsembleBytes {
                 }
                 let s_out = &hidden_scales[l][m];
                 let what = "ensemble hidden layer";
-                if l == 0 && action_bits > 8 {
-                    action_shift.extend(hidden[l].push_first(
-                        &w,
-                        &b,
-                        d,
-                        action_bits,
-                        s_out,
-                        what,
-                    )?);
+                if l == 0 && input_bits > 8 {
+                    action_shift.extend(hidden[l].push_first(&w, &b, d, input_bits, s_out, what)?);
                 } else {
                     hidden[l].push_hidden(&w, &b, zp_in, s_out, what)?;
                     if l == 0 {
@@ -969,7 +968,7 @@ impl EnsembleBytes {
             members: ensemble.members.len() as u8,
             offset,
             gain,
-            action_bits,
+            input_bits,
             action_shift,
             hidden,
             hidden_scales,
@@ -989,7 +988,7 @@ impl EnsembleBytes {
                 offset: F32s(&self.offset),
                 gain: F32s(&self.gain),
             },
-            action_bits: self.action_bits,
+            input_bits: self.input_bits,
             action_shift: &self.action_shift,
             hidden,
             output: self.output.head(),
@@ -1014,15 +1013,9 @@ impl EnsembleBytes {
         for raw in inputs {
             let x = normalised(spec, raw);
             let d = spec.obs_dim;
-            let mut state = vec![0i8; d];
-            quantise_input(&q.input, 0, &raw[..d], &mut state);
-            let mut actions = vec![0i16; raw.len() - d];
-            quantise_actions(&q.input, d, q.action_bits, &raw[d..], &mut actions);
-            let xq0: Vec<i32> = state
-                .into_iter()
-                .map(i32::from)
-                .chain(actions.into_iter().map(i32::from))
-                .collect();
+            let mut inputs = vec![0i16; raw.len()];
+            quantise_wide(&q.input, 0, q.input_bits, raw, &mut inputs);
+            let xq0: Vec<i32> = inputs.into_iter().map(i32::from).collect();
             for (m, member) in ensemble.iter().enumerate() {
                 let trace = member.forward_trace(&x);
                 let mut xq = xq0.clone();

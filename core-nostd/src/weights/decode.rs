@@ -30,6 +30,7 @@ pub(super) fn payload(bytes: &[u8]) -> Option<(Payload<'_>, &[u8])> {
         action_bias: r.f32s()?,
         actor: QActor {
             input: r.input()?,
+            input_bits: r.byte()?,
             trunk: r.layers()?,
             mean: r.head()?,
             log_std: r.head()?,
@@ -38,7 +39,7 @@ pub(super) fn payload(bytes: &[u8]) -> Option<(Payload<'_>, &[u8])> {
             Some(QEnsemble {
                 members: r.byte()?,
                 input: r.input()?,
-                action_bits: r.byte()?,
+                input_bits: r.byte()?,
                 action_shift: r.bytes()?,
                 hidden: r.layers()?,
                 output: r.head()?,
