@@ -153,18 +153,23 @@ fn matvec_dsp<T: Activation>(
     if done == 0 {
         head.fill(0);
     }
-    for (r, a) in (quads..).zip(rest) {
+    for (r, a) in (quads..).zip(rest.iter_mut()) {
         let row = block.get(r * stride..r * stride + whole).unwrap_or(&[]);
         *a = crate::dsp::dot_ext(row, &ext[..whole]);
     }
     // The columns past the whole words (0 to 3 of them, or all when the quads did not run),
-    // row by row.
-    for (r, a) in acc.iter_mut().enumerate() {
-        let first = if r < quads { done } else { whole };
-        let w = block
-            .get(r * stride + first..r * stride + width)
-            .unwrap_or(&[]);
-        *a += scalar_dot(w, x.get(first..width).unwrap_or(&[]));
+    // row by row; none at the usual widths (`done == width` implies `whole == width`).
+    if done < width {
+        let x_tail = x.get(done..width).unwrap_or(&[]);
+        for (r, a) in head.iter_mut().enumerate() {
+            let w = block.get(r * stride + done..).unwrap_or(&[]);
+            *a += scalar_dot(w, x_tail);
+        }
+        let x_tail = x.get(whole..width).unwrap_or(&[]);
+        for (r, a) in (quads..).zip(rest) {
+            let w = block.get(r * stride + whole..).unwrap_or(&[]);
+            *a += scalar_dot(w, x_tail);
+        }
     }
     true
 }
@@ -235,9 +240,21 @@ impl QLayer<'_> {
         }
     }
 
-    /// [`Self::requantise`] for a layer whose [`Self::all_rows_fast`] holds: the same bits.
+    /// [`Self::requantise`] for a layer whose [`Self::all_rows_fast`] holds: the same bits. The
+    /// exporter's widths (8 and 12) get their own copies, whose clamp is one `SSAT`.
     fn requantise_fast(&self, member: usize, acc: &[i32], out: &mut [i16]) {
-        let (o, bits) = (usize::from(self.out_dim), self.output_bits);
+        match self.output_bits {
+            12 => self.requantise_fast_bits::<12>(member, acc, out),
+            8 => self.requantise_fast_bits::<8>(member, acc, out),
+            _ => self.requantise_fast_bits::<0>(member, acc, out),
+        }
+    }
+
+    /// [`Self::requantise_fast`] for `BITS`-bit outputs (0: the layer's own width, at run time).
+    #[inline(always)]
+    fn requantise_fast_bits<const BITS: u8>(&self, member: usize, acc: &[i32], out: &mut [i16]) {
+        let o = usize::from(self.out_dim);
+        let bits = if BITS == 0 { self.output_bits } else { BITS };
         let biases = member_rows(self.bias.0, member, o);
         let multipliers = member_rows(self.multiplier.0, member, o);
         let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
