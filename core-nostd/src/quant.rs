@@ -1,7 +1,8 @@
 //! Integer arithmetic of the int8 layers: TFLite's fixed-point requantisation and the dot product.
 //!
 //! Owns the bit-level definition of "int8 inference" in bex: weights int8 symmetric per output
-//! row, activations int8 with a per-layer scale and zero point, int32 accumulators, and
+//! row, activations 8 to 16 bits wide (`B`, zero point `-2^(B-1)`) with static scales, int32
+//! accumulators, and
 //! requantisation by a Q31 multiplier and a power-of-two shift, rounding exactly as TFLite's
 //! `MultiplyByQuantizedMultiplier` (so a core without an FPU computes the same hidden layers).
 //! Everything is pure integer arithmetic with no overflow-dependent behaviour, so the host and
@@ -109,7 +110,8 @@ pub const MAX_SHIFT: i32 = 30;
 ///
 /// With feature `dsp` on an Arm target this is the `SXTB16`/`SMLAD` kernel of `dsp.rs`; otherwise
 /// a portable loop. Both give the same integer: with at most 65 535 inputs of magnitude
-/// 128 x 128 the sum cannot overflow an i32 (65 535 * 2^14 < 2^31).
+/// 128 x 128 the sum cannot overflow an i32 (65 535 * 2^14 < 2^31); for wide inputs the reader
+/// bounds every row (`weights::MAX_WIDE_DOT`).
 #[inline(always)]
 pub fn dot(w: &[u8], x: &[i8]) -> i32 {
     #[cfg(all(feature = "dsp", target_arch = "arm"))]

@@ -16,6 +16,15 @@
 //! and needs no alignment. Per array: int8 weights as bytes, row-major `[rows][in]`; int32 biases
 //! and Q31 multipliers as 4-byte LE; shifts as int8; floats as 4-byte LE IEEE-754.
 //!
+//! Version 2 (this one) made the activations wide: each hidden layer has its width `output_bits`
+//! (`B`, 8 to 16; zero point `-2^(B-1)`, values held as halfwords), the actor's observation and
+//! the ensemble's `(s, a)` input have theirs (`input_bits`), and the ensemble's first layer has a
+//! per-row action shift (its action weights' unit is `2^-s` of its state weights'). Version 1
+//! (int8 everywhere) is refused with [`FormatError::UnsupportedVersion`]. Wide inputs are
+//! bounded: a row whose worst-case dot product could reach [`MAX_WIDE_DOT`] is refused with
+//! [`FormatError::RowOverflow`], so no accumulator overflows and every such row is inside the
+//! fast requantisation's exact domain.
+//!
 //! The reader is total: every byte string yields a [`Model`] or a [`FormatError`], never a panic,
 //! and a `Model` that exists has every array of the length its dims imply, every float finite and
 //! every shift in range, so the forward passes can index it without checks failing. This module
@@ -189,7 +198,8 @@ impl<'a> I32s<'a> {
     }
 }
 
-/// Input quantisation: `q_k = clamp(round((x_k - offset_k) * gain_k), -127, 127)`, zero point 0.
+/// Input quantisation: `q_k = clamp(round((x_k - offset_k) * gain_k), -(2^(B-1) - 1), 2^(B-1) - 1)`
+/// for the network's `input_bits` `B`, zero point 0.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize)]
 pub struct InputQuant<'a> {
     /// Per-dimension offset (calibration centre, or the normaliser's mean).

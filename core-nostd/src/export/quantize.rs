@@ -1,24 +1,29 @@
 //! Post-training quantisation of the float networks into the weights format, and its report.
 //!
-//! Scheme (TFLite int8, with per-channel activation scales): weights symmetric per output row
-//! (`s_w = max|row| / 127`); every post-ReLU activation int8 with zero point -128 and a scale of
-//! its own *per channel*, calibrated on the calibration set (`[0, max_j]` onto `[-128, 127]`);
-//! biases int32 in units of `s_w` with the input zero point folded in; requantisation multiplier
-//! `s_w / s_out[row]` as Q31 plus shift. A channel's scale is folded into the next layer's weight
-//! column (`W'[i][j] = W[i][j] s_j`), so every layer's int8 input has unit scale and the format
-//! needs nothing new: per-row multipliers are what carry the per-channel output scales.
+//! Scheme (TFLite's int8 weights, wider activations): weights symmetric per output row
+//! (`s_w = max|row| / 127`); every post-ReLU activation `B` bits wide (12 where the layer it feeds
+//! allows, see [`wide_bits`]; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
+//! channel* for the ensemble, per layer for the actor, calibrated on the calibration set
+//! (`[0, max_j]` onto the `2^B` levels, a wide channel's step at least twice its row's
+//! accumulator unit); biases int32 in units of `s_w` with the input zero point folded in;
+//! requantisation multiplier `s_w / s_out[row]` as Q31 plus shift. A channel's scale is folded
+//! into the next layer's weight column (`W'[i][j] = W[i][j] s_j`), so every layer's input has
+//! unit scale and per-row multipliers carry the per-channel output scales.
 //!
-//! Why per channel: with one scale per layer, the largest activation of any unit over the
-//! calibration set sets the step for all of them (a trained 256-256 actor's second layer peaks
-//! near 10 while most units stay under 2), and the rounding of 256 coarse activations adds up in
-//! the head: the deterministic action of trained policies was off by 7-10 % of the action range.
+//! Why wide: with 8 bits, the rounding of the actor's observation and of the ensemble's inputs
+//! and hidden layers was most of the int8 error on trained runs (core README, "Faithfulness on
+//! trained runs": the action error fell 2-8x, the default rule's rank correlation 0.22 to 0.65);
+//! past 12 bits nothing improves, the 8-bit weights being what is left.
 //!
-//! Inputs are signed with zero point 0, per dimension: the actor's raw observation through an
-//! affine onto `[-1, 1]` over the calibration range widened by [`INPUT_HEADROOM`]; the ensemble's
-//! z-scored state dimensions over `[-h_k, h_k]` (`h_k` the largest calibration |z| widened the
-//! same way, at least 1) and its actions over their exact range `[-1, 1]`. Each dimension's
-//! affine is folded into the first layer's weights (and, for the actor's offset, its bias), so
-//! the float networks are unchanged. Output layers are dequantised straight from int32.
+//! Inputs are signed with zero point 0, per dimension, 12-bit: the actor's raw observation
+//! through an affine onto the input range over the calibration range widened by
+//! [`INPUT_HEADROOM`]; the ensemble's z-scored state dimensions over `[-h_k, h_k]` (`h_k` the
+//! largest calibration |z| widened the same way, at least 1) and its actions over their exact
+//! range `[-1, 1]`. Each dimension's affine is folded into the first layer's weights (and, for
+//! the actor's offset, its bias), so the float networks are unchanged. The ensemble's first
+//! layer gives each row an action shift: its action weights in units `2^-s` of its state
+//! weights, `s` the largest that keeps them int8, the row's worst case under the reader's bound
+//! and its multiplier on the fast path. Output layers are dequantised straight from int32.
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::{BuildError, Built, ModelSpec};
