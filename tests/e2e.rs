@@ -189,10 +189,10 @@ fn bit_flipped_file_is_rejected_as_corrupt() {
 #[test]
 fn wrong_version_file_is_rejected_with_its_version() {
     let error = run_damaged("version.bexq", |b| {
-        b[4..6].copy_from_slice(&2u16.to_le_bytes())
+        b[4..6].copy_from_slice(&99u16.to_le_bytes())
     });
     assert_eq!(error.exit_code(), ExitCode::InvalidModel);
-    assert!(error.to_string().contains("format version 2"), "{error}");
+    assert!(error.to_string().contains("format version 99"), "{error}");
 }
 
 #[test]
