@@ -156,9 +156,9 @@ pub fn squashed_log_density(sigma: &[f32], eps: &[f32], action: &[f32]) -> f32 {
 ///
 /// Capacities: `OBS` >= observation dim `D`; `HIDDEN` >= every hidden width; `MEMBERS` >= `M`;
 /// `CANDIDATES` >= `N`; `ACTIONS` >= action dim `A`. Memory is about
-/// `4 (N A + 3 N + M HIDDEN + 4 M D + 5 HIDDEN + 5 A) + 2 HIDDEN + D` bytes (with the
-/// capacities in place of the dims) plus the [`Model`] view; e.g. 5.2 KiB for D = 17, A = 6,
-/// hidden 64, M = 5, N = 32.
+/// `4 (N A + 3 N + M HIDDEN + 4 M D + 6 HIDDEN + 6 A) + 2 D` bytes (with the capacities in
+/// place of the dims) plus the [`Model`] view; e.g. 5.4 KiB for D = 17, A = 6, hidden 64,
+/// M = 5, N = 32.
 pub struct Controller<
     'm,
     const OBS: usize,
