@@ -4,7 +4,7 @@
 //!
 //! Owns the one writer of the format [`crate::weights`] reads: [`build`] calibrates activation
 //! scales on observations from the replay buffer, quantises the actor and the ensemble (int8
-//! weights per row, TFLite multipliers, folded zero points and input affine), serialises the
+//! weights per row, rounded by GPTQ, TFLite multipliers, folded zero points and input affine), serialises the
 //! payload with postcard, frames it with magic, version and CRC, reads it back with
 //! [`crate::Model::from_bytes`] and measures the quantisation error against the f32 reference passes
 //! ([`QuantReport`]). It must never write a file the reader rejects: `build` checks its own output.
@@ -15,6 +15,7 @@ mod bounded;
 mod compare;
 mod fidelity;
 mod float;
+mod gptq;
 mod policy;
 mod quantize;
 mod random;
@@ -172,7 +173,7 @@ fn frame(magic: [u8; 4], version: u16, payload: &[u8]) -> Vec<u8> {
 }
 
 /// Quantises and writes the model described by `spec`, and reports its quantisation error.
-/// Hidden activations (actor and ensemble) and the ensemble's action inputs are
+/// Every layer's int8 weights are rounded by GPTQ against its calibration inputs. Hidden activations (actor and ensemble) and the ensemble's action inputs are
 /// [`crate::weights::WIDE_ACTIVATION_BITS`] wide (a hidden layer 8 where the layer it feeds is
 /// too wide for that).
 pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
@@ -180,8 +181,8 @@ pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
 }
 
 /// [`build`] with every hidden layer (actor and ensemble) and the ensemble's action inputs
-/// `bits` wide (8 to 16), for measuring what the width buys; 8 computes exactly what format
-/// version 1 did. Only [`crate::weights::WIDE_ACTIVATION_BITS`] runs on the DSP's fused
+/// `bits` wide (8 to 16) and weights rounded to nearest, for measuring what the width buys; 8
+/// computes exactly what format version 1 did. Only [`crate::weights::WIDE_ACTIVATION_BITS`] runs on the DSP's fused
 /// ensemble kernel; other widths run the per-row path there, with the same bits. A width whose
 /// worst-case dot products the reader rejects fails as [`BuildError::ReadBack`].
 pub fn build_with_activation_bits(spec: &ModelSpec<'_>, bits: u8) -> Result<Built, BuildError> {

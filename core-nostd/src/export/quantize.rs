@@ -1,7 +1,9 @@
 //! Post-training quantisation of the float networks into the weights format, and its report.
 //!
 //! Scheme (TFLite's int8 weights, wider activations): weights symmetric per output row
-//! (`s_w = max|row| / 127`); every post-ReLU activation `B` bits wide (12 where the layer it feeds
+//! (`s_w = max|row| / 127`), rounded onto that grid by GPTQ against the layer's calibration
+//! inputs as the quantised network computes them ([`super::gptq`]; to nearest under
+//! [`super::build_with_activation_bits`], format version 1's quantiser); every post-ReLU activation `B` bits wide (12 where the layer it feeds
 //! allows, see [`wide_bits`]; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
 //! channel* for the ensemble, per layer for the actor, calibrated on the calibration set
 //! (`[0, max_j]` onto the `2^B` levels, a wide channel's step at least twice its row's
@@ -13,7 +15,8 @@
 //! Why wide: with 8 bits, the rounding of the actor's observation and of the ensemble's inputs
 //! and hidden layers was most of the int8 error on trained runs (core README, "Faithfulness on
 //! trained runs": the action error fell 2-8x, the default rule's rank correlation 0.22 to 0.65);
-//! past 12 bits nothing improves, the 8-bit weights being what is left.
+//! past 12 bits nothing improves: the weights' rounding is what is left (measured there), hence
+//! GPTQ.
 //!
 //! Inputs are signed with zero point 0, per dimension, 12-bit: the actor's raw observation
 //! through an affine onto the input range over the calibration range widened by
@@ -26,6 +29,7 @@
 //! and its multiplier on the fast path. Output layers are dequantised straight from int32.
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
+use super::gptq::Rounding;
 use super::{BuildError, Built, ModelSpec};
 use crate::mlp::quantise_wide;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
@@ -182,18 +186,15 @@ fn quantize_multiplier(real: f64, what: &'static str) -> Result<(i32, i8), Build
     Ok((q as i32, shift as i8))
 }
 
-/// Per-row symmetric int8 weights and their scales.
-fn quantise_rows(weights: &[f64], in_dim: usize) -> (Vec<u8>, Vec<f64>) {
+/// Per-row symmetric int8 weights (rounded by `rounding`) and their scales.
+fn quantise_rows(weights: &[f64], in_dim: usize, rounding: &Rounding) -> (Vec<u8>, Vec<f64>) {
     let mut q = Vec::with_capacity(weights.len());
     let mut scales = Vec::new();
     for row in weights.chunks_exact(in_dim) {
         let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
         let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
         scales.push(scale);
-        q.extend(
-            row.iter()
-                .map(|w| ((w / scale).round().clamp(-127.0, 127.0) as i8) as u8),
-        );
+        q.extend(rounding.round(row, &vec![scale; in_dim]));
     }
     (q, scales)
 }
@@ -255,10 +256,11 @@ impl LayerBytes {
         b: &[f64],
         zp_in: i32,
         s_out: &[f64],
+        rounding: &Rounding,
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = quantise_rows(w, in_dim);
+        let (wq, scales) = quantise_rows(w, in_dim, rounding);
         let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         for (s_w, s_out) in scales.iter().zip(s_out) {
             let (m, shift) = quantize_multiplier(s_w / s_out, what)?;
@@ -283,6 +285,7 @@ impl LayerBytes {
         d: usize,
         input_bits: u8,
         s_out: &[f64],
+        rounding: &Rounding,
         what: &'static str,
     ) -> Result<Vec<u8>, BuildError> {
         let in_dim = usize::from(self.in_dim);
@@ -292,18 +295,16 @@ impl LayerBytes {
             let s_w = if max > 0.0 { max / 127.0 } else { 1.0 };
             let max_action = row[d..].iter().fold(0.0f64, |m, w| m.max(w.abs()));
             let quantise = |shift: u8| -> (Vec<u8>, i64) {
-                let unit = |k: usize| {
-                    if k < d {
-                        s_w
-                    } else {
-                        s_w / f64::from(1u32 << shift)
-                    }
-                };
-                let q: Vec<u8> = row
-                    .iter()
-                    .enumerate()
-                    .map(|(k, w)| ((w / unit(k)).round().clamp(-127.0, 127.0) as i8) as u8)
+                let units: Vec<f64> = (0..row.len())
+                    .map(|k| {
+                        if k < d {
+                            s_w
+                        } else {
+                            s_w / f64::from(1u32 << shift)
+                        }
+                    })
                     .collect();
+                let q = rounding.round(row, &units);
                 let abs = |w: &[u8]| -> i64 {
                     w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum()
                 };
@@ -351,10 +352,11 @@ impl LayerBytes {
         w: &[f64],
         b: &[f64],
         zp_in: i32,
+        rounding: &Rounding,
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = quantise_rows(w, in_dim);
+        let (wq, scales) = quantise_rows(w, in_dim, rounding);
         let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         self.scale
             .extend(f32_bytes(scales.iter().map(|&s_w| s_w as f32)));
@@ -424,6 +426,20 @@ fn clamp_steps(scales: &mut [f64], w: &[f64], in_dim: usize) {
         let unit = if max > 0.0 { max / 127.0 } else { 1.0 };
         *s_out = s_out.max(unit * MIN_OUTPUT_STEPS_PER_UNIT);
     }
+}
+
+/// How a layer whose calibration inputs are `xs` (integers of zero point `zp`, `n` each) rounds
+/// its weights: GPTQ against those inputs when `gptq` (the exporter's default), else to
+/// nearest (format version 1's quantiser, which [`super::build_with_activation_bits`] keeps).
+fn rounding(gptq: bool, n: usize, xs: &[Vec<i32>], zp: i32) -> Rounding {
+    if !gptq {
+        return Rounding::nearest(n);
+    }
+    let levels: Vec<Vec<f64>> = xs
+        .iter()
+        .map(|x| x.iter().map(|&v| f64::from(v - zp)).collect())
+        .collect();
+    Rounding::gptq(n, levels.iter().map(Vec::as_slice))
 }
 
 /// Elementwise maximum of `acc` and `x`.
@@ -707,6 +723,23 @@ impl ActorBytes {
             .map(|(m, &bits)| layer_scales(m, bits))
             .collect();
 
+        // Every layer's calibration inputs as the quantised actor computes them, for GPTQ.
+        let gptq = forced_bits.is_none();
+        let bound = f64::from((1u32 << (input_bits - 1)) - 1);
+        let mut xs: Vec<Vec<i32>> = if gptq {
+            rows.iter()
+                .map(|row| {
+                    row.iter()
+                        .zip(centre.iter().zip(&input_scales))
+                        .map(|(&x, (c, s))| {
+                            ((f64::from(x) - c) / s).round().clamp(-bound, bound) as i32
+                        })
+                        .collect()
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         let mut trunk = Vec::new();
         let (mut s_in, mut zp_in) = (&input_scales, 0);
         for (i, layer) in actor.trunk.layers.iter().enumerate() {
@@ -726,14 +759,22 @@ impl ActorBytes {
                 }
             }
             let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, bits[i]);
-            bytes.push_hidden(&w, &b, zp_in, s_out, "actor trunk")?;
+            let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
+            bytes.push_hidden(&w, &b, zp_in, s_out, &rounding, "actor trunk")?;
+            if gptq {
+                let q = bytes.hidden();
+                xs = xs.iter().map(|x| q.reference(0, x)).collect();
+            }
             trunk.push(bytes);
             (s_in, zp_in) = (s_out, relu_zero_point(bits[i]));
         }
+        let head_rounding = rounding(gptq, actor.mean.in_dim, &xs, zp_in);
         let head = |layer: &FloatLayer, what| {
             let (w, b) = folded(layer, s_in);
             let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, 0);
-            bytes.push_head(&w, &b, zp_in, what).map(|()| bytes)
+            bytes
+                .push_head(&w, &b, zp_in, &head_rounding, what)
+                .map(|()| bytes)
         };
         let mean = head(&actor.mean, "actor mean head")?;
         let log_std = head(&actor.log_std, "actor log_std head")?;
@@ -931,8 +972,26 @@ impl EnsembleBytes {
             .collect();
         let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim, 0);
         let mut action_shift = Vec::new();
+        // The calibration inputs as the quantised ensemble sees them, for GPTQ.
+        let gptq = forced_bits.is_none();
+        let bound = f64::from((1u32 << (input_bits - 1)) - 1);
+        let xq0: Vec<Vec<i32>> = if gptq {
+            inputs
+                .iter()
+                .map(|raw| {
+                    normalised(spec, raw)
+                        .iter()
+                        .zip(&input_scales)
+                        .map(|(&x, s)| (f64::from(x) / s).round().clamp(-bound, bound) as i32)
+                        .collect()
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         for (m, member) in ensemble.members.iter().enumerate() {
             let (mut s_in, mut zp_in) = (&input_scales, 0);
+            let mut xs = xq0.clone();
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
                 if bits[l] > 8 {
@@ -940,18 +999,32 @@ impl EnsembleBytes {
                 }
                 let s_out = &hidden_scales[l][m];
                 let what = "ensemble hidden layer";
-                if l == 0 && input_bits > 8 {
-                    action_shift.extend(hidden[l].push_first(&w, &b, d, input_bits, s_out, what)?);
+                let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
+                let shifts = if l == 0 && input_bits > 8 {
+                    let r = &rounding;
+                    hidden[l].push_first(&w, &b, d, input_bits, s_out, r, what)?
                 } else {
-                    hidden[l].push_hidden(&w, &b, zp_in, s_out, what)?;
-                    if l == 0 {
-                        action_shift.extend(core::iter::repeat_n(0, layer.out_dim));
-                    }
+                    hidden[l].push_hidden(&w, &b, zp_in, s_out, &rounding, what)?;
+                    vec![0; layer.out_dim]
+                };
+                if gptq {
+                    let q = hidden[l].hidden();
+                    xs = if l == 0 {
+                        xs.iter()
+                            .map(|x| q.reference_split(m, x, d, &shifts))
+                            .collect()
+                    } else {
+                        xs.iter().map(|x| q.reference(m, x)).collect()
+                    };
+                }
+                if l == 0 {
+                    action_shift.extend(shifts);
                 }
                 (s_in, zp_in) = (s_out, relu_zero_point(bits[l]));
             }
             let (w, b) = folded(&member.layers[depth], s_in);
-            output.push_head(&w, &b, zp_in, "ensemble output layer")?;
+            let rounding = rounding(gptq, member.layers[depth].in_dim, &xs, zp_in);
+            output.push_head(&w, &b, zp_in, &rounding, "ensemble output layer")?;
         }
         let offset = f32_bytes(
             spec.obs_mean
