@@ -15,6 +15,13 @@
 //! Two more separate the causes: the same rate with the float rule run on the int8 tick's own
 //! candidates (the ensemble alone), and the Spearman correlation of the float pipeline's `u`
 //! (on its own candidates) against the int8 `u`.
+//!
+//! And one is better posed than both where the candidates' `u` are nearly tied (a balanced
+//! InvertedPendulum, whose ranks are noise at any precision the robot has): the **overlap**
+//! `sum_i min(P_int8(i), P_f32(i))` of the exact distributions of the executed candidate under
+//! the rule, int8 `u` against f32 `u` on the int8 tick's candidates, mean over states. It is `1 -`
+//! their total variation distance: the largest same-candidate rate any sharing of the draws
+//! could reach, with every disagreement weighted by the probability the rule gives it.
 
 use super::float::{FloatActor, FloatEnsemble};
 use crate::controller::{Error, HostController, Mode, squashed_log_density, squashed_sample};
@@ -50,6 +57,9 @@ pub struct SelectionFidelity {
     pub same_candidate_ensemble: f32,
     /// Median Spearman correlation of the float pipeline's `u` (its own candidates) against int8.
     pub spearman_pipeline_median: f32,
+    /// Mean over states of the overlap of the executed candidate's exact distributions under
+    /// the rule, int8 `u` against f32 `u` on the int8 candidates ([`executed_distribution`]).
+    pub overlap: f32,
 }
 
 impl SelectionFidelity {
@@ -78,7 +88,7 @@ pub fn compare_selection(
     );
     let mut controller = Box::new(HostController::new(model.clone(), SEED)?);
     let (mut spearman, mut spearman_pipeline) = (Vec::new(), Vec::new());
-    let (mut same, mut same_ensemble) = (0usize, 0usize);
+    let (mut same, mut same_ensemble, mut overlap) = (0usize, 0usize, 0.0f64);
     let (mut eps, mut candidates, mut log_pi) = (vec![0.0; a], vec![0.0; n * a], vec![0.0; n]);
     let (mut u_float, mut u_same) = (vec![0.0; n], vec![0.0; n]);
     let mut predictions = vec![0.0; m * d];
@@ -127,6 +137,14 @@ pub fn compare_selection(
         let alone = select_float(&params, own, a, tick.mean, u_own, tick.log_pi, &mut rng)?;
         same_ensemble += usize::from(tick.chosen == Some(alone));
         spearman.push(spearman_rho(tick.uncertainty, u_own));
+        let quantised =
+            executed_distribution(&params, own, a, tick.mean, tick.uncertainty, tick.log_pi)?;
+        let float = executed_distribution(&params, own, a, tick.mean, u_own, tick.log_pi)?;
+        overlap += quantised
+            .iter()
+            .zip(&float)
+            .map(|(p, q)| f64::from(p.min(*q)))
+            .sum::<f64>();
     }
     let states = spearman.len();
     spearman.sort_by(f32::total_cmp);
@@ -140,7 +158,67 @@ pub fn compare_selection(
         same_candidate: rate(same),
         same_candidate_ensemble: rate(same_ensemble),
         spearman_pipeline_median: quantile(&spearman_pipeline, 0.5),
+        overlap: (overlap / states.max(1) as f64) as f32,
     })
+}
+
+/// The exact probability with which the model's rule executes each of the `N` candidates
+/// (`N x A`, with their `u` and `log_pi`), over the selection draws. The paper's rule: `S` draws
+/// from the Gibbs probabilities `p`, the one closest to `mean` executed (ties to the lower
+/// index), so with `F` the mass of the candidates before `i` in that order, `i` is executed
+/// with probability `(1 - F)^S - (1 - F - p_i)^S`. The authors' rule: its one mixed distribution.
+pub fn executed_distribution(
+    params: &crate::SelectionParams,
+    candidates: &[f32],
+    a: usize,
+    mean: &[f32],
+    u: &[f32],
+    log_pi: &[f32],
+) -> Result<Vec<f32>, Error> {
+    let n = u.len();
+    let mut p = vec![0.0f32; n];
+    match params.rule {
+        SelectionRule::Paper => {
+            select::gibbs(u, params.temperature, params.normalisation, &mut p)?;
+            let distance: Vec<f32> = candidates
+                .chunks_exact(a.max(1))
+                .map(|c| select::closest_to_mean_distance(c, mean))
+                .chain(core::iter::repeat(f32::INFINITY))
+                .take(n)
+                .collect();
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|&i, &j| distance[i].total_cmp(&distance[j]).then(i.cmp(&j)));
+            let draws = i32::from(params.draws);
+            let mut out = vec![0.0f32; n];
+            let mut before = 0.0f64;
+            for &i in &order {
+                let pi = f64::from(p[i]);
+                let reach = |mass: f64| (1.0 - mass).max(0.0).powi(draws);
+                out[i] = (reach(before) - reach(before + pi)) as f32;
+                before += pi;
+            }
+            Ok(out)
+        }
+        SelectionRule::Authors => {
+            // As `select::authors`, in the same order of operations.
+            p.copy_from_slice(log_pi.get(..n).unwrap_or(&[]));
+            softmax(&mut p);
+            let u_max = u.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let u_sum: f32 = u.iter().map(|x| libm::expf(x - u_max)).sum();
+            for (p, x) in p.iter_mut().zip(u) {
+                *p = (1.0 - params.mix) * *p + params.mix * libm::expf(x - u_max) / u_sum;
+            }
+            softmax(&mut p);
+            Ok(p)
+        }
+    }
+}
+
+fn softmax(x: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    x.iter_mut().for_each(|v| *v = libm::expf(*v - max));
+    let sum: f32 = x.iter().sum();
+    x.iter_mut().for_each(|v| *v /= sum);
 }
 
 /// Steps 3-5 of the model's rule in float, from the candidates' `u` (and `log_pi`).
@@ -228,6 +306,38 @@ mod tests {
         assert_eq!(spearman_rho(&[1.0, 1.0], &[1.0, 2.0]), 0.0);
     }
 
+    /// The exact distribution is what the rule's draws give: frequencies over many draws agree
+    /// with it, for the paper's rule (S = 3) and the authors'.
+    #[test]
+    fn executed_distribution_matches_the_rules_draws() {
+        let mut rng = Rng::new(3);
+        let (n, a) = (6, 2);
+        let candidates: Vec<f32> = (0..n * a).map(|_| rng.uniform() * 2.0 - 1.0).collect();
+        let u: Vec<f32> = (0..n).map(|_| rng.uniform()).collect();
+        let log_pi: Vec<f32> = (0..n).map(|_| rng.normal()).collect();
+        let mean = [0.1, -0.2];
+        for rule in [SelectionRule::Paper, SelectionRule::Authors] {
+            let params = SelectionParams {
+                candidates: n as u16,
+                draws: 3,
+                rule,
+                ..SelectionParams::default()
+            };
+            let p = executed_distribution(&params, &candidates, a, &mean, &u, &log_pi).unwrap();
+            assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-5, "{p:?}");
+            let trials = 40_000;
+            let mut counts = vec![0usize; n];
+            for _ in 0..trials {
+                let i = select_float(&params, &candidates, a, &mean, &u, &log_pi, &mut rng);
+                counts[i.unwrap()] += 1;
+            }
+            for (c, p) in counts.iter().zip(&p) {
+                let f = *c as f32 / trials as f32;
+                assert!((f - p).abs() < 0.01, "{rule:?}: {counts:?} vs {p:?}");
+            }
+        }
+    }
+
     fn model_of(actor: &FloatActor, ensemble: &FloatEnsemble, calibration: &[f32]) -> Vec<u8> {
         // Min-max pinned: its nearly uniform Gibbs weights hide small u errors. Under z-score
         // with T = 1 the same int8 copy (Spearman 0.99) picks float's candidate only ~70 % of
@@ -252,11 +362,13 @@ mod tests {
         let own = compare_selection(&model, &actor, &ensemble, &states).unwrap();
         assert_eq!((own.states, own.candidates), (64, 16));
         assert!(own.meets_targets(), "{own:?}");
+        assert!(own.overlap > 0.95, "{own:?}");
 
         // An unrelated float ensemble ranks the candidates differently: the measurement sees it.
         let other = FloatEnsemble::random(4, 5, &[32, 32], 2, &mut rng);
         let wrong = compare_selection(&model, &actor, &other, &states).unwrap();
         assert!(wrong.spearman_median < 0.5, "{wrong:?}");
+        assert!(wrong.overlap < own.overlap, "{wrong:?}");
         assert!(!wrong.meets_targets(), "{wrong:?}");
     }
 }
