@@ -365,14 +365,19 @@ impl QLayer<'_> {
             return;
         }
         dot4_rows(block, i, window, lanes_in, acc);
-        // On the DSP the fused kernel is the fast path; what it does not take (other widths,
-        // other shapes) runs the per-row path, with the same bits, rather than a second copy of
-        // the fast requantisation in flash.
+        // On the DSP the fused kernel is the fast path. What it does not take runs the per-row
+        // path, with the same bits, rather than more copies of the fast requantisation in
+        // flash; the one exception is the ensemble's first layer of a task with D + A < 8
+        // (InvertedPendulum), whose action window is too narrow for the kernel and which runs
+        // once per candidate and member.
         #[cfg(all(feature = "dsp", target_arch = "arm"))]
-        {
-            let folded = all_fast && pre.is_some();
-            let shifts = if folded { &[][..] } else { action_shift };
-            self.requantise4_rows(member, 0, pre, shifts, folded, acc, lanes_out);
+        match (pre, all_fast) {
+            (Some(p), true) => self.requantise4_fast::<true>(member, p, acc, lanes_out),
+            _ => {
+                let folded = all_fast && pre.is_some();
+                let shifts = if folded { &[][..] } else { action_shift };
+                self.requantise4_rows(member, 0, pre, shifts, folded, acc, lanes_out);
+            }
         }
         #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
         match (pre, all_fast) {
