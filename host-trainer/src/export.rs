@@ -541,7 +541,8 @@ impl fmt::Display for Exported {
                 "\nbounded selection, int8 vs float on the same draws, {} held-out states x {} candidates:\
                  \n  ensemble u on the same candidates: Spearman median {:.3} (10th percentile {:.3}); \
                  same candidate with the float ensemble {:.1} %\
-                 \n  whole tick (float actor, ensemble and rule): same candidate {:.1} %, Spearman median {:.3}",
+                 \n  whole tick (float actor, ensemble and rule): same candidate {:.1} %, Spearman median {:.3}\
+                 \n  overlap of the executed candidate's distributions under the rule (int8 u vs float u): {:.1} %",
                 s.states,
                 s.candidates,
                 s.spearman_median,
@@ -549,6 +550,7 @@ impl fmt::Display for Exported {
                 100.0 * s.same_candidate_ensemble,
                 100.0 * s.same_candidate,
                 s.spearman_pipeline_median,
+                100.0 * s.overlap,
             )?;
         }
         Ok(())
@@ -625,6 +627,13 @@ mod tests {
         assert_eq!(exported.warnings(), Vec::<String>::new());
         let shown = exported.to_string();
         assert!(shown.contains("same candidate"), "{shown}");
+        assert!(
+            shown.contains(&format!(
+                "(int8 u vs float u): {:.1} %",
+                100.0 * fidelity.overlap
+            )),
+            "{shown}"
+        );
     }
 
     #[test]
