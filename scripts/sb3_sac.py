@@ -16,6 +16,7 @@ Run through scripts/bench-vs-sb3.sh or scripts/sb3-anchor.sh, which make the pin
 
 import argparse
 import csv
+import io
 import os
 import sys
 import time
@@ -52,6 +53,16 @@ def evaluate(model, env, episodes, seed):
     return np.asarray(returns)
 
 
+def write_atomically(path, text):
+    """Replaces `path` with `text` so a reader never sees it half-written."""
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 class Evaluations(BaseCallback):
     """Every `every` steps: deterministic episodes, one metrics.csv row, the file replaced atomically."""
 
@@ -72,28 +83,15 @@ class Evaluations(BaseCallback):
         seed = 1_000_000 * (self.args.seed + 1) + 1_000 * len(self.rows)
         returns = evaluate(self.model, self.env, self.args.eval_episodes, seed)
         self.rows.append((step, returns.mean(), returns.std(), steps_per_s))
-        path = os.path.join(self.args.out, "metrics.csv")
-        tmp = path + ".tmp"
-        with open(tmp, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["step", "eval_return_mean", "eval_return_std", "steps_per_s"])
-            for row in self.rows:
-                w.writerow([row[0], f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.3f}"])
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        text = io.StringIO(newline="")
+        w = csv.writer(text)
+        w.writerow(["step", "eval_return_mean", "eval_return_std", "steps_per_s"])
+        for row in self.rows:
+            w.writerow([row[0], f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.3f}"])
+        write_atomically(os.path.join(self.args.out, "metrics.csv"), text.getvalue())
         print(f"step {step} eval {returns.mean():.1f} ± {returns.std():.1f}", file=sys.stderr)
         self.window = (time.perf_counter(), step)
         return True
-
-
-def write_atomically(path, text):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def anchor(args):
