@@ -3,7 +3,9 @@
 # metrics.csv are committed under results/, in a fixed order, two single-thread runs at a time.
 #
 #   scripts/evidence.sh list [STUDY]     the runs, one line each: study name flags...
-#   scripts/evidence.sh run  [STUDY]     train them (finished runs are skipped, killed ones resume)
+#   scripts/evidence.sh run  [STUDY]     train them (finished runs are skipped, killed ones resume;
+#                                        a run committed under results/ counts as finished unless
+#                                        BEX_FRESH=1 or BEX_SCALE is not 1)
 #   scripts/evidence.sh collect          copy each finished run's config.toml and metrics.csv to results/
 #   scripts/evidence.sh report           every table and figure of docs/results.md from results/:
 #                                        the tables to stdout, the figures to docs/*.png
@@ -17,12 +19,16 @@
 # one starts again from scratch.
 # Knobs: BEX_SCALE multiplies every step budget (e.g. 20 for the paper's 2e6 on a cluster);
 # BEX_JOBS (default 2) runs in parallel; BEX_RUNS (default runs/evidence) holds the run folders;
-# BEX_BIN is the bex binary (default: a release build of this checkout).
+# BEX_BIN is the bex binary (default: a release build of this checkout); BEX_FRESH=1 trains the
+# committed runs again too (to check that they reproduce, or on a new machine kind), and their
+# results/ files are then overwritten by the new ones.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scale=${BEX_SCALE:-1}
 jobs=${BEX_JOBS:-2}
 runs=${BEX_RUNS:-runs/evidence}
+fresh=${BEX_FRESH:-0}
+[[ $scale == 1 ]] || fresh=1
 eval_flags="--eval-episodes 10 --checkpoint-every 10000 --threads 1 --quiet"
 
 steps() { echo $(( $1 * scale )); }
@@ -104,6 +110,7 @@ one() { # study name flags...
   local dir="$runs/$study"
   mkdir -p "$dir"
   if [[ -f $dir/$name/DONE ]]; then return 0; fi
+  if [[ $fresh == 0 && -f results/$study/$name/metrics.csv ]]; then return 0; fi
   echo "start $study/$name" >&2
   local train
   if [[ $study == anchor ]]; then
@@ -131,7 +138,7 @@ case ${1:-} in
   run)
     # Stopping this script stops its runs (they resume from their last checkpoint next time).
     trap 'trap - INT TERM; kill 0' INT TERM
-    BIN=$(bin); export BIN runs eval_flags
+    BIN=$(bin); export BIN runs eval_flags fresh
     export -f one collect_one
     list "${2:-all}" | xargs -P "$jobs" -L 1 bash -c 'one "$@"' _
     ;;
