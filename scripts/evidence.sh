@@ -6,7 +6,8 @@
 #   scripts/evidence.sh run  [STUDY]     train them (finished runs are skipped, killed ones resume;
 #                                        a run committed under results/ counts as finished unless
 #                                        BEX_FRESH=1 or BEX_SCALE is not 1)
-#   scripts/evidence.sh collect          copy each finished run's config.toml and metrics.csv to results/
+#   scripts/evidence.sh collect          copy each finished run's config.toml, metrics.csv and
+#                                        machine.toml to results/
 #   scripts/evidence.sh report           every table and figure of docs/results.md from results/:
 #                                        the tables to stdout, the figures to docs/*.png
 #
@@ -131,6 +132,8 @@ collect_one() {
   [[ -f $src/DONE ]] || return 0
   mkdir -p "$dst"
   cp "$src/config.toml" "$src/metrics.csv" "$dst/"
+  # Where it was trained (bex::machine; runs of binaries before it have none).
+  if [[ -f $src/machine.toml ]]; then cp "$src/machine.toml" "$dst/"; fi
 }
 
 case ${1:-} in

@@ -37,7 +37,7 @@
 //! | memory | [`replay`] | the replay buffer |
 //! | loop | [`train`] | `Trainer::step` (the algorithm) and `train` (evaluations, checkpoints) |
 //! | evaluation | [`eval`] | deterministic episodes through the action map |
-//! | on disk | [`run`], [`metrics`], [`stop`] | run directories, checkpoints, `metrics.csv`; stop requests (signals) |
+//! | on disk | [`run`], [`metrics`], [`machine`], [`stop`] | run directories, checkpoints, `metrics.csv`; the machine a run was trained on; stop requests (signals) |
 //! | many runs | [`sweep`] | study files, a local pool, Slurm job arrays, status from the markers |
 //! | reporting | [`plot`], [`table`], [`compare`] | learning curves, the paper's Table 1, method vs baseline with intervals |
 //! | deployment | [`export`] | a run -> `.bexq` (int8) and `.bexf` (float) via `bex_core::export` |
@@ -51,6 +51,7 @@ pub mod config;
 pub mod eval;
 pub mod exploration;
 pub mod export;
+pub mod machine;
 pub mod metrics;
 pub mod multi;
 pub mod mve;

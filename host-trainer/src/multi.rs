@@ -479,6 +479,7 @@ impl Multi {
         let kept = m.restore_all(device)?;
         for (seat, (keep, saved)) in m.seats.iter_mut().zip(kept) {
             seat.metrics = Some(train::open_metrics(&seat.run, keep, saved, m.progress)?);
+            train::record_machine(&seat.run, seat.step, options)?;
         }
         Ok(m)
     }

@@ -1,7 +1,8 @@
-//! A run on disk: `runs/<name>/{config.toml, metrics.csv, checkpoints/, DONE, LOCK}`.
+//! A run on disk: `runs/<name>/{config.toml, metrics.csv, machine.toml, checkpoints/, DONE, LOCK}`.
 //!
 //! A run is a pure function of its config (task, algo, seed and every hyper-parameter) into its
-//! own directory, so sweeps (Slurm arrays, process pools) need nothing but the directory: `DONE`
+//! own directory, on one numerics class of machine (`machine.toml` says which, see
+//! [`crate::machine`]), so sweeps (Slurm arrays, process pools) need nothing but the directory: `DONE`
 //! appears only when training finished, and starting a run again with `--resume` continues from its
 //! last checkpoint. `LOCK` is held with `flock` while a process trains, so the OS releases it when
 //! the process dies, and two processes can never write one run.
@@ -42,6 +43,10 @@ pub enum RunError {
     CorruptCheckpoint { path: PathBuf, reason: String },
     #[error("run {0} has no checkpoint yet")]
     NoCheckpoint(PathBuf),
+    #[error(
+        "{path} is not a valid machine record ({reason}); it is provenance only: move it aside to train on"
+    )]
+    CorruptMachine { path: PathBuf, reason: String },
 }
 
 fn io_at(path: &Path) -> impl FnOnce(io::Error) -> RunError + '_ {
@@ -156,6 +161,11 @@ impl RunDir {
 
     pub fn config_path(&self) -> PathBuf {
         self.path.join("config.toml")
+    }
+
+    /// `machine.toml`: where the run was trained ([`crate::machine`]).
+    pub fn machine_path(&self) -> PathBuf {
+        self.path.join("machine.toml")
     }
 
     pub fn metrics_path(&self) -> PathBuf {

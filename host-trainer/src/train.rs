@@ -590,6 +590,7 @@ impl<'a> Session<'a> {
             saved_metrics = saved_metrics_rows(&file, state.metrics_bytes)?;
         }
         let metrics = open_metrics(run, metrics_bytes, saved_metrics, options.progress)?;
+        record_machine(run, trainer.step, options)?;
         let eval_task = tasks::make(&config.task)?;
         let bar = progress_bar(options.progress, &config, trainer.step);
         let window_start = (Instant::now(), trainer.step);
@@ -724,6 +725,18 @@ pub(crate) fn open_metrics(
         None => MetricsWriter::open(&path, keep_bytes).map_err(|e| metrics_error(run, e))?,
     };
     Ok(writer)
+}
+
+/// Records in `machine.toml` that `run` trains from `step` on this machine, printing the warning
+/// when its earlier steps ran on a machine that rounds differently ([`crate::machine`]).
+pub(crate) fn record_machine(run: &RunDir, step: u64, options: &Options) -> Result<(), TrainError> {
+    let here = crate::machine::Machine::here(options.device);
+    if let Some(warning) = crate::machine::record(run, step, &here)?
+        && options.progress != Progress::Silent
+    {
+        eprintln!("{}: {warning}", run.path().display());
+    }
+    Ok(())
 }
 
 fn metrics_error(run: &RunDir, source: std::io::Error) -> TrainError {
