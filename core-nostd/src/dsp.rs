@@ -248,6 +248,91 @@ pub(crate) fn dot4_words(w: &[u8], lanes: &[i16]) -> ([i32; 4], usize) {
     ([a0, a1, a2, a3], 4 * groups)
 }
 
+/// One group of four columns of int8 weights for four candidates: `LDR` the weight word,
+/// `SXTB16` its bytes 0 and 2, `LDM` the four candidates' `[x[k], x[k+2]]` words into r0-r3,
+/// four `SMLAD`s into r4, r5, r8, r9, then `SXTB16 ROR 8` for bytes 1 and 3, `LDM` the
+/// `[x[k+1], x[k+3]]` words, four `SMLAD`s (13 instructions per 16 MACs).
+macro_rules! group8 {
+    () => {
+        concat!(
+            "ldr {w}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {t}, {w}\n",
+            "smlad r4, {t}, r0, r4\n",
+            "smlad r5, {t}, r1, r5\n",
+            "smlad r8, {t}, r2, r8\n",
+            "smlad r9, {t}, r3, r9\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad r4, {w}, r0, r4\n",
+            "smlad r5, {w}, r1, r5\n",
+            "smlad r8, {w}, r2, r8\n",
+            "smlad r9, {w}, r3, r9\n",
+        )
+    };
+}
+
+/// The row loop of [`dot4_rows`] and [`dot4_rows16`] around one group of four columns (`$group`:
+/// [`group8`] or [`group16`]): per row the single groups first (until the lanes pointer reaches
+/// [sp, #4]), then `$rept` groups per trip (until [sp, #8]), the row's four sums stored to its
+/// `acc` entry, the weight pointer stepped by [sp, #12] to the next row, until the `acc`
+/// pointer reaches [sp, #20]. `$inputs`: the lanes base, the single groups' end, the lanes end,
+/// the bytes from one row's groups to the next row's, `acc` and its end.
+macro_rules! dot4_rows_asm {
+    ($group:expr, $rept:literal, $wp:expr, $inputs:expr) => {
+        asm!(
+            "push {{r0, r1, r2, r3, r4, r5}}",
+            "5:",
+            "movs r4, #0",
+            "movs r5, #0",
+            "mov.w r8, #0",
+            "mov.w r9, #0",
+            "ldr {ep}, [sp]",
+            "ldr {t}, [sp, #4]",
+            "cmp {ep}, {t}",
+            "beq 2f",
+            "1:",
+            $group,
+            "ldr {t}, [sp, #4]",
+            "cmp {ep}, {t}",
+            "bne 1b",
+            "2:",
+            "ldr {t}, [sp, #8]",
+            "cmp {ep}, {t}",
+            "beq 4f",
+            "3:",
+            $rept,
+            $group,
+            ".endr",
+            "ldr {t}, [sp, #8]",
+            "cmp {ep}, {t}",
+            "bne 3b",
+            "4:",
+            "ldr {t}, [sp, #16]",
+            "stm {t}!, {{r4, r5, r8, r9}}",
+            "str {t}, [sp, #16]",
+            "ldr {w}, [sp, #12]",
+            "add {wp}, {wp}, {w}",
+            "ldr {w}, [sp, #20]",
+            "cmp {t}, {w}",
+            "bne 5b",
+            "add sp, sp, #24",
+            wp = inout(reg) $wp => _,
+            ep = out(reg) _,
+            w = out(reg) _,
+            t = out(reg) _,
+            inout("r0") $inputs.0 => _,
+            inout("r1") $inputs.1 => _,
+            inout("r2") $inputs.2 => _,
+            inout("r3") $inputs.3 => _,
+            inout("r4") $inputs.4 => _,
+            inout("r5") $inputs.5 => _,
+            out("r8") _,
+            out("r9") _,
+        )
+    };
+}
+
 /// [`crate::quant::dot4_rows`] on the DSP: `acc[r] = dot4(row r's window, lanes)` over the
 /// window's whole words, for `acc.len()` rows of `stride` bytes starting at `block[start..]`, in
 /// one block so no per-row work returns to the compiler. Returns the columns done (0, doing
@@ -294,108 +379,24 @@ pub(crate) fn dot4_rows(
     // clobbered (r0-r5 carry the inputs pushed at entry), the four allocated ones consumed; flags
     // are not declared preserved.
     unsafe {
-        asm!(
-            "push {{r0, r1, r2, r3, r4, r5}}",
-            "5:",
-            "movs r4, #0",
-            "movs r5, #0",
-            "mov.w r8, #0",
-            "mov.w r9, #0",
-            "ldr {ep}, [sp]",
-            "ldr {t}, [sp, #4]",
-            "cmp {ep}, {t}",
-            "beq 2f",
-            "1:",
-            "ldr {w}, [{wp}], #4",
-            "ldm {ep}!, {{r0, r1, r2, r3}}",
-            "sxtb16 {t}, {w}",
-            "smlad r4, {t}, r0, r4",
-            "smlad r5, {t}, r1, r5",
-            "smlad r8, {t}, r2, r8",
-            "smlad r9, {t}, r3, r9",
-            "ldm {ep}!, {{r0, r1, r2, r3}}",
-            "sxtb16 {w}, {w}, ror #8",
-            "smlad r4, {w}, r0, r4",
-            "smlad r5, {w}, r1, r5",
-            "smlad r8, {w}, r2, r8",
-            "smlad r9, {w}, r3, r9",
-            "ldr {t}, [sp, #4]",
-            "cmp {ep}, {t}",
-            "bne 1b",
-            "2:",
-            "ldr {t}, [sp, #8]",
-            "cmp {ep}, {t}",
-            "beq 4f",
-            "3:",
+        dot4_rows_asm!(
+            group8!(),
             ".rept 8",
-            "ldr {w}, [{wp}], #4",
-            "ldm {ep}!, {{r0, r1, r2, r3}}",
-            "sxtb16 {t}, {w}",
-            "smlad r4, {t}, r0, r4",
-            "smlad r5, {t}, r1, r5",
-            "smlad r8, {t}, r2, r8",
-            "smlad r9, {t}, r3, r9",
-            "ldm {ep}!, {{r0, r1, r2, r3}}",
-            "sxtb16 {w}, {w}, ror #8",
-            "smlad r4, {w}, r0, r4",
-            "smlad r5, {w}, r1, r5",
-            "smlad r8, {w}, r2, r8",
-            "smlad r9, {w}, r3, r9",
-            ".endr",
-            "ldr {t}, [sp, #8]",
-            "cmp {ep}, {t}",
-            "bne 3b",
-            "4:",
-            "ldr {t}, [sp, #16]",
-            "stm {t}!, {{r4, r5, r8, r9}}",
-            "str {t}, [sp, #16]",
-            "ldr {w}, [sp, #12]",
-            "add {wp}, {wp}, {w}",
-            "ldr {w}, [sp, #20]",
-            "cmp {t}, {w}",
-            "bne 5b",
-            "add sp, sp, #24",
-            wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
-            ep = out(reg) _,
-            w = out(reg) _,
-            t = out(reg) _,
-            inout("r0") base => _,
-            inout("r1") mid => _,
-            inout("r2") end => _,
-            inout("r3") skip => _,
-            inout("r4") acc.as_mut_ptr() => _,
-            inout("r5") acc_end => _,
-            out("r8") _,
-            out("r9") _,
+            block.as_ptr().wrapping_add(start),
+            (base, mid, end, skip, acc.as_mut_ptr(), acc_end)
         )
     };
     4 * groups
 }
 
-/// The assembly shared by the fused row loops: `BEX_GROUP` (one group of four columns for four
-/// candidates, accumulating into r4, r5, r8, r9), `BEX_FIRST` (the same starting the sums with
-/// `SMUAD`) and `BEX_REQUANT off` (row r's four outputs from the sums, stored at `off`,
-/// `off + 4`, `off + 8`, `off + 12` bytes past the quad's output base at [sp, #28]; it steps the
-/// frame's pre, multiplier and shift pointers; its nudge is `(1 - 2^bits) << r >> 1` from the
-/// frame's `1 - 2^bits` at [sp, #36], its clamp `SSAT #bits`). Register roles as in
-/// [`dot4_rows_requant`].
+/// The assembler macros of the int8 fused row loop [`dot4_rows_requant`]: `BEX_GROUP` (one group
+/// of four columns for four candidates, [`group8`]), `BEX_FIRST` (the same starting the sums
+/// with `SMUAD`) and `BEX_REQUANT off` ([`requant_macro`]).
 macro_rules! fused_macros {
     () => {
         concat!(
             ".macro BEX_GROUP\n",
-            "ldr {w}, [{wp}], #4\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "sxtb16 {t}, {w}\n",
-            "smlad r4, {t}, r0, r4\n",
-            "smlad r5, {t}, r1, r5\n",
-            "smlad r8, {t}, r2, r8\n",
-            "smlad r9, {t}, r3, r9\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "sxtb16 {w}, {w}, ror #8\n",
-            "smlad r4, {w}, r0, r4\n",
-            "smlad r5, {w}, r1, r5\n",
-            "smlad r8, {w}, r2, r8\n",
-            "smlad r9, {w}, r3, r9\n",
+            group8!(),
             ".endm\n",
             ".macro BEX_FIRST\n",
             "ldr {w}, [{wp}], #4\n",
@@ -412,6 +413,19 @@ macro_rules! fused_macros {
             "smlad r8, {w}, r2, r8\n",
             "smlad r9, {w}, r3, r9\n",
             ".endm\n",
+            requant_macro!(),
+        )
+    };
+}
+
+/// `BEX_REQUANT off` of the fused row loops ([`dot4_rows_requant`], [`dot4_rows_requant16`]): row r's four outputs from
+/// the sums in r4, r5, r8, r9, stored at `off`, `off + 4`, `off + 8`, `off + 12` bytes past the
+/// quad's output base at [sp, #28]; it steps the frame's pre, multiplier and shift pointers; its
+/// nudge is `(1 - 2^bits) << r >> 1` from the frame's `1 - 2^bits` at [sp, #36], its clamp
+/// `SSAT #bits`. It purges the block's macros at the end, so every copy defines its own.
+macro_rules! requant_macro {
+    () => {
+        concat!(
             ".macro BEX_REQUANT off\n",
             "ldr {t}, [sp, #16]\n",
             "ldr r0, [{t}], #4\n",
@@ -453,6 +467,44 @@ macro_rules! fused_macros {
     };
 }
 
+/// One group of four columns of halfword weights for four candidates: the weight words
+/// `[w[k], w[k+2]]` and `[w[k+1], w[k+3]]` as stored ([`crate::quant::wide_slot`]), each
+/// against the `LDM` of the four candidates' matching lane words, into r4, r5, r8, r9: two
+/// `LDR`s, two `LDM`s and eight `SMLAD`s, 12 instructions per 16 MACs (no extension).
+macro_rules! group16 {
+    () => {
+        concat!(
+            "ldr {t}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "smlad r4, {t}, r0, r4\n",
+            "smlad r5, {t}, r1, r5\n",
+            "smlad r8, {t}, r2, r8\n",
+            "smlad r9, {t}, r3, r9\n",
+            "ldr {w}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "smlad r4, {w}, r0, r4\n",
+            "smlad r5, {w}, r1, r5\n",
+            "smlad r8, {w}, r2, r8\n",
+            "smlad r9, {w}, r3, r9\n",
+        )
+    };
+}
+
+/// [`fused_macros`] for halfword weights ([`dot4_rows_requant16`]): `BEX_GROUP` is [`group16`],
+/// `BEX_FIRST` is empty (the wide layers are never the first layer's two-word window).
+macro_rules! fused_macros16 {
+    () => {
+        concat!(
+            ".macro BEX_GROUP\n",
+            group16!(),
+            ".endm\n",
+            ".macro BEX_FIRST\n",
+            ".endm\n",
+            requant_macro!(),
+        )
+    };
+}
+
 /// The quad loop of the fused row loops around a `BEX_ROW off` macro the caller defines: four
 /// rows with their outputs at halfwords `[0, 8, 1, 9][j] + 2 c` of the quad (bytes 0, 16, 2,
 /// 18), then the quad base steps 32 bytes, until it reaches the end at [sp, #32]. At entry `{w}`
@@ -484,27 +536,27 @@ macro_rules! fused_quads {
     };
 }
 
-/// [`dot4_rows`] fused with [`crate::quant::FastRow`]'s requantisation, for layers whose every
-/// row is in its domain ([`crate::weights::QLayer`]'s `all_rows_fast`) and whose outputs are
-/// `BITS` wide: row `r`'s four sums `a_c` become
+/// [`dot4_rows`] fused with [`crate::quant::FastRow`]'s requantisation, for the ensemble's first
+/// layer (int8 weights) when every row is in its domain ([`crate::weights::QLayer`]'s
+/// `all_rows_fast`) and its outputs are `BITS` wide: row `r`'s four sums `a_c` become
 /// `ssat_BITS(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored straight into `out` in
 /// the [`crate::quant::lane`] layout, so accumulators never go through memory. The saturation
-/// width is an immediate, so each `BITS` is its own copy of the code (2.3 KiB): the controller
-/// instantiates only [`crate::weights::WIDE_ACTIVATION_BITS`], the exporter's width for the
-/// ensemble's hidden layers.
+/// width is an immediate, so each `BITS` is its own copy of the code: the controller
+/// instantiates only [`crate::weights::WIDE_ACTIVATION_BITS`]. The layers past the first have
+/// halfword weights ([`dot4_rows_requant16`]); int8 ones (a format version 2 file) take the
+/// per-row path, same bits.
 ///
-/// `pre` holds each row's `bias (+ state part)` as 4 little-endian bytes, `multipliers` the Q31
+/// `pre` holds each row's `bias + state part` as 4 little-endian bytes, `multipliers` the Q31
 /// multipliers likewise, `shifts` the shift bytes (-20..=-1); `out` gets 16 halfwords per four
 /// rows. Rows go four at a time (`rows % 4 == 0`), each with its outputs at constant offsets.
 /// Returns false, doing nothing, when a precondition fails (the caller then takes the portable
 /// path): rows a positive multiple of 4, every slice long enough, `lanes` word-aligned and
-/// covering the window's whole words, the window either two words (the first layer's action
-/// columns, run straight-line without loop bookkeeping) or a multiple of eight words (hidden
-/// widths that are multiples of 32, run eight words per loop trip).
+/// covering the window's whole words, the window two words (the first layer's action columns,
+/// run straight-line without loop bookkeeping).
 ///
-/// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, bytes from one row's window end to the next row's start, the pre,
-/// multiplier and shift pointers, the current quad's output base, the output end and
-/// `1 - 2^BITS` (the nudge's base).
+/// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, bytes from one
+/// row's window end to the next row's start, the pre, multiplier and shift pointers, the current
+/// quad's output base, the output end and `1 - 2^BITS` (the nudge's base).
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
 pub(crate) fn dot4_rows_requant<const BITS: u32>(
@@ -520,9 +572,7 @@ pub(crate) fn dot4_rows_requant<const BITS: u32>(
 ) -> bool {
     let rows = shifts.len();
     let groups = width / 4;
-    // Two words (the first layer's action window) or whole trips of eight.
-    let shape = groups == 2 || (groups > 0 && groups % 8 == 0);
-    let fits = shape
+    let fits = groups == 2
         && (8..=16).contains(&BITS)
         && rows > 0
         && rows % 4 == 0
@@ -554,68 +604,31 @@ pub(crate) fn dot4_rows_requant<const BITS: u32>(
     // at entry), the four allocated ones consumed; flags are not declared preserved. The
     // assembler macros are purged at the end, so every copy of the block defines its own.
     unsafe {
-        if groups == 2 {
-            asm!(
-                fused_macros!(),
-                ".macro BEX_ROW off",
-                "ldr {ep}, [sp]",
-                "BEX_FIRST",
-                "BEX_GROUP",
-                "ldr {t}, [sp, #12]",
-                "add {wp}, {wp}, {t}",
-                "BEX_REQUANT \\off",
-                ".endm",
-                fused_quads!(),
-                wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
-                ep = out(reg) _,
-                w = inout(reg) nudge_base => _,
-                t = inout(reg) out_end => _,
-                bits = const BITS,
-                inout("r0") base => _,
-                inout("r1") 0usize => _,
-                inout("r2") end => _,
-                inout("r3") skip => _,
-                inout("r4") pre.as_ptr() => _,
-                inout("r5") multipliers.as_ptr() => _,
-                inout("r8") shifts.as_ptr() => _,
-                inout("r9") out.as_mut_ptr() => _,
-            )
-        } else {
-            asm!(
-                fused_macros!(),
-                ".macro BEX_ROW off",
-                "movs r4, #0",
-                "movs r5, #0",
-                "mov.w r8, #0",
-                "mov.w r9, #0",
-                "ldr {ep}, [sp]",
-                "3:",
-                ".rept 8",
-                "BEX_GROUP",
-                ".endr",
-                "ldr {t}, [sp, #8]",
-                "cmp {ep}, {t}",
-                "bne 3b",
-                "ldr {t}, [sp, #12]",
-                "add {wp}, {wp}, {t}",
-                "BEX_REQUANT \\off",
-                ".endm",
-                fused_quads!(),
-                wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
-                ep = out(reg) _,
-                w = inout(reg) nudge_base => _,
-                t = inout(reg) out_end => _,
-                bits = const BITS,
-                inout("r0") base => _,
-                inout("r1") 0usize => _,
-                inout("r2") end => _,
-                inout("r3") skip => _,
-                inout("r4") pre.as_ptr() => _,
-                inout("r5") multipliers.as_ptr() => _,
-                inout("r8") shifts.as_ptr() => _,
-                inout("r9") out.as_mut_ptr() => _,
-            )
-        }
+        asm!(
+            fused_macros!(),
+            ".macro BEX_ROW off",
+            "ldr {ep}, [sp]",
+            "BEX_FIRST",
+            "BEX_GROUP",
+            "ldr {t}, [sp, #12]",
+            "add {wp}, {wp}, {t}",
+            "BEX_REQUANT \\off",
+            ".endm",
+            fused_quads!(),
+            wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
+            ep = out(reg) _,
+            w = inout(reg) nudge_base => _,
+            t = inout(reg) out_end => _,
+            bits = const BITS,
+            inout("r0") base => _,
+            inout("r1") 0usize => _,
+            inout("r2") end => _,
+            inout("r3") skip => _,
+            inout("r4") pre.as_ptr() => _,
+            inout("r5") multipliers.as_ptr() => _,
+            inout("r8") shifts.as_ptr() => _,
+            inout("r9") out.as_mut_ptr() => _,
+        )
     };
     true
 }
@@ -661,7 +674,7 @@ pub(crate) fn dot4_rows_requant_folded<const BITS: u32>(
 /// `SXTB16 ROR 8`, `SMLAD` (21 instructions per 16 MACs); rows 1 and 3 are addressed from rows
 /// 0 and 2 by the stride register. The group loop's bound and the block bookkeeping wait on the
 /// stack (five words), as in [`dot4_rows`].
-#[inline(never)]
+#[inline(always)]
 pub(crate) fn dot_rows4(
     block: &[u8],
     stride: usize,
@@ -669,32 +682,118 @@ pub(crate) fn dot_rows4(
     ext: &[i16],
     acc: &mut [i32],
 ) -> usize {
-    let rows = acc.len();
-    let groups = (width / 4).min(ext.len() / 4);
-    let fits = groups > 0
-        && ext.as_ptr() as usize % 4 == 0
-        && rows > 0
-        && rows % 4 == 0
-        && 4 * groups <= stride
-        && (rows - 1)
-            .checked_mul(stride)
-            .and_then(|x| x.checked_add(4 * groups))
-            .is_some_and(|end| end <= block.len());
-    if !fits {
-        return 0;
-    }
-    let ext_end = ext.as_ptr().wrapping_add(4 * groups);
-    // From one block's row 0 (or 2) after its groups to the next block's.
-    let skip = 4 * stride - 4 * groups;
-    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
-    // SAFETY: block b reads bytes `4b stride + j stride .. + 4 groups` (j < 4) of `block`, inside
-    // it (checked above; LDR, any alignment), and the first `8 groups` bytes of `ext` (LDRD,
-    // word-aligned: checked above); it writes `acc[4b..4b + 4]` (STM, `i32`s are word-aligned) for
-    // each of the `rows / 4 >= 1` blocks, and 20 bytes below the stack pointer, released before
-    // it ends. Registers: r0-r5, r8, r9 are declared clobbered (r0-r4 carry inputs stored to the
-    // frame at entry), the allocated ones consumed or (the stride) only read; flags are not
-    // declared preserved.
-    unsafe {
+    rows4(block, stride, width, ext, acc, (false, false))
+}
+
+/// [`dot_rows4`] for halfword weights ([`crate::quant::wide_slot`]'s order, `ext`'s): rows of
+/// `stride` columns of 2 bytes. Per group and row two `LDR`s of the weight words and two
+/// `SMLAD`s, no extension (17 instructions per 16 MACs).
+#[inline(always)]
+pub(crate) fn dot_rows4_16(
+    block: &[u8],
+    stride: usize,
+    width: usize,
+    ext: &[i16],
+    acc: &mut [i32],
+) -> usize {
+    rows4(block, stride, width, ext, acc, (true, false))
+}
+
+/// One row of halfword weights (`block`'s first `stride` columns) against one input, through
+/// [`dot_rows4_16`]'s loop with a row step of 0: all four of `acc` get the row's sum (the rows of
+/// the actor's wide layers past a multiple of four). Returns the columns done, as it does.
+#[inline(always)]
+pub(crate) fn dot_row16(
+    block: &[u8],
+    stride: usize,
+    width: usize,
+    ext: &[i16],
+    acc: &mut [i32; 4],
+) -> usize {
+    rows4(block, stride, width, ext, acc, (true, true))
+}
+
+/// One group of four columns of rows `{r}` (accumulator `$lo`) and `{r} + stride` (`$hi`) in
+/// [`rows4`]'s loop: int8 weights extended by `SXTB16`, or halfword weights as they are.
+macro_rules! rows4_group {
+    (int8, $r:literal, $lo:literal, $hi:literal) => {
+        concat!(
+            "ldr r2, [{",
+            $r,
+            "}, {s}]\n",
+            "sxtb16 r3, r2\n",
+            "smlad ",
+            $hi,
+            ", r3, r0, ",
+            $hi,
+            "\n",
+            "sxtb16 r2, r2, ror #8\n",
+            "smlad ",
+            $hi,
+            ", r2, r1, ",
+            $hi,
+            "\n",
+            "ldr r2, [{",
+            $r,
+            "}], #4\n",
+            "sxtb16 r3, r2\n",
+            "smlad ",
+            $lo,
+            ", r3, r0, ",
+            $lo,
+            "\n",
+            "sxtb16 r2, r2, ror #8\n",
+            "smlad ",
+            $lo,
+            ", r2, r1, ",
+            $lo,
+            "\n",
+        )
+    };
+    (wide, $r:literal, $lo:literal, $hi:literal) => {
+        concat!(
+            "ldr r2, [{",
+            $r,
+            "}, {s}]\n",
+            "ldr r3, [{",
+            $r,
+            "}], #4\n",
+            "smlad ",
+            $hi,
+            ", r2, r0, ",
+            $hi,
+            "\n",
+            "smlad ",
+            $lo,
+            ", r3, r0, ",
+            $lo,
+            "\n",
+            "ldr r2, [{",
+            $r,
+            "}, {s}]\n",
+            "ldr r3, [{",
+            $r,
+            "}], #4\n",
+            "smlad ",
+            $hi,
+            ", r2, r1, ",
+            $hi,
+            "\n",
+            "smlad ",
+            $lo,
+            ", r3, r1, ",
+            $lo,
+            "\n",
+        )
+    };
+}
+
+/// The block loop of [`rows4`] around its group (`int8` or `wide`): per block of four rows the
+/// sums zeroed, the groups until the input pointer reaches [sp, #4], the four sums stored to
+/// `acc` (pointer at [sp, #8]), the row pointer stepped by [sp, #12], until `acc` reaches
+/// [sp, #16].
+macro_rules! rows4_asm {
+    ($kind:ident, $p:expr, $s:expr, $inputs:expr) => {
         asm!(
             "sub sp, sp, #20",
             "stm sp, {{r0, r1, r2, r3, r4}}",
@@ -707,26 +806,8 @@ pub(crate) fn dot_rows4(
             "add {q}, {p}, {s}, lsl #1",
             "1:",
             "ldrd r0, r1, [{xp}], #8",
-            "ldr r2, [{p}, {s}]",
-            "sxtb16 r3, r2",
-            "smlad r5, r3, r0, r5",
-            "sxtb16 r2, r2, ror #8",
-            "smlad r5, r2, r1, r5",
-            "ldr r2, [{p}], #4",
-            "sxtb16 r3, r2",
-            "smlad r4, r3, r0, r4",
-            "sxtb16 r2, r2, ror #8",
-            "smlad r4, r2, r1, r4",
-            "ldr r2, [{q}, {s}]",
-            "sxtb16 r3, r2",
-            "smlad r9, r3, r0, r9",
-            "sxtb16 r2, r2, ror #8",
-            "smlad r9, r2, r1, r9",
-            "ldr r2, [{q}], #4",
-            "sxtb16 r3, r2",
-            "smlad r8, r3, r0, r8",
-            "sxtb16 r2, r2, ror #8",
-            "smlad r8, r2, r1, r8",
+            rows4_group!($kind, "p", "r4", "r5"),
+            rows4_group!($kind, "q", "r8", "r9"),
             "ldr r2, [sp, #4]",
             "cmp {xp}, r2",
             "bne 1b",
@@ -739,18 +820,215 @@ pub(crate) fn dot_rows4(
             "cmp r2, r3",
             "bne 5b",
             "add sp, sp, #20",
-            p = inout(reg) block.as_ptr() => _,
+            p = inout(reg) $p => _,
             q = out(reg) _,
-            s = in(reg) stride,
+            s = in(reg) $s,
             xp = out(reg) _,
-            inout("r0") ext.as_ptr() => _,
-            inout("r1") ext_end => _,
-            inout("r2") acc.as_mut_ptr() => _,
-            inout("r3") skip => _,
-            inout("r4") acc_end => _,
+            inout("r0") $inputs.0 => _,
+            inout("r1") $inputs.1 => _,
+            inout("r2") $inputs.2 => _,
+            inout("r3") $inputs.3 => _,
+            inout("r4") $inputs.4 => _,
             out("r5") _,
             out("r8") _,
             out("r9") _,
+        )
+    };
+}
+
+/// [`dot_rows4`] (`wide` false: int8 rows of `stride` bytes), [`dot_rows4_16`] (`wide`:
+/// halfword rows of `2 stride` bytes) and [`dot_row16`] (`repeat`: every row is the first):
+/// one copy of the checks and both loops.
+#[inline(never)]
+fn rows4(
+    block: &[u8],
+    stride: usize,
+    width: usize,
+    ext: &[i16],
+    acc: &mut [i32],
+    (wide, repeat): (bool, bool),
+) -> usize {
+    let rows = acc.len();
+    let size = if wide { 2 } else { 1 };
+    let groups = (width / 4).min(ext.len() / 4);
+    let bytes = if repeat { 0 } else { size * stride };
+    let fits = groups > 0
+        && ext.as_ptr() as usize % 4 == 0
+        && rows > 0
+        && rows % 4 == 0
+        && 4 * groups <= stride
+        && (rows - 1)
+            .checked_mul(bytes)
+            .and_then(|x| x.checked_add(4 * size * groups))
+            .is_some_and(|end| end <= block.len());
+    if !fits {
+        return 0;
+    }
+    let ext_end = ext.as_ptr().wrapping_add(4 * groups);
+    // From one block's row 0 (or 2) after its groups to the next block's (wrapping: a repeated
+    // row has one block, after which the step is not used).
+    let skip = (4 * bytes).wrapping_sub(4 * size * groups);
+    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
+    let inputs = (ext.as_ptr(), ext_end, acc.as_mut_ptr(), skip, acc_end);
+    // SAFETY: block b reads bytes `4b bytes + j bytes .. + 4 size groups` (j < 4; `bytes` is the
+    // row step, 0 for a repeated row) of `block`,
+    // inside it (checked above; LDR, any alignment), and the first `8 groups` bytes of `ext`
+    // (LDRD, word-aligned: checked above); it writes `acc[4b..4b + 4]` (STM, `i32`s are
+    // word-aligned) for each of the `rows / 4 >= 1` blocks, and 20 bytes below the stack
+    // pointer, released before it ends. Registers: r0-r5, r8, r9 are declared clobbered (r0-r4
+    // carry inputs stored to the frame at entry), the allocated ones consumed or (the stride)
+    // only read; flags are not declared preserved.
+    unsafe {
+        if wide {
+            rows4_asm!(wide, block.as_ptr(), bytes, inputs)
+        } else {
+            rows4_asm!(int8, block.as_ptr(), bytes, inputs)
+        }
+    };
+    4 * groups
+}
+
+/// [`crate::quant::dot4_rows16`] fused with [`crate::quant::FastRow`]'s requantisation, for the
+/// ensemble's hidden layers past the first (halfword weights, stored as
+/// [`crate::quant::wide_slot`] orders them) whose every row is in its domain
+/// ([`crate::weights::QLayer`]'s `all_rows_fast`) and whose outputs are `BITS` wide: row `r`'s
+/// four sums `a_c` become `ssat_BITS(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored
+/// straight into `out` in the [`crate::quant::lane`] layout, so accumulators never go through
+/// memory. The saturation width is an immediate, so each `BITS` is its own copy of the code: the
+/// controller instantiates only [`crate::weights::WIDE_ACTIVATION_BITS`], the exporter's width.
+///
+/// The rows of `block` are `stride` columns of 2 bytes each, taken whole; `pre` holds the rows'
+/// biases as 4 little-endian bytes, `multipliers` the Q31 multipliers likewise, `shifts` the
+/// shift bytes (-20..=-1); `out` gets 16 halfwords per four rows, each row's outputs at constant
+/// offsets. Per group of four columns [`group16`] (12 instructions per 16 MACs), four groups per
+/// loop trip (eight cost 0.7 KiB of a 32 KiB firmware for 3 instructions per 128 MACs). Returns
+/// false, doing nothing, when a precondition fails (the caller then takes the portable path):
+/// rows a positive multiple of 4, `stride` a positive multiple of 16, every slice long enough,
+/// `lanes` word-aligned.
+///
+/// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, (unused), the
+/// pre, multiplier and shift pointers, the current quad's output base, the output end and
+/// `1 - 2^BITS` (the nudge's base).
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+pub(crate) fn dot4_rows_requant16<const BITS: u32>(
+    block: &[u8],
+    stride: usize,
+    lanes: &[i16],
+    pre: &[u8],
+    multipliers: &[u8],
+    shifts: &[u8],
+    out: &mut [i16],
+) -> bool {
+    let rows = shifts.len();
+    let groups = stride / 4;
+    let fits = (8..=16).contains(&BITS)
+        && rows > 0
+        && rows % 4 == 0
+        && stride > 0
+        && stride % 16 == 0
+        && 16 * groups <= lanes.len()
+        && pre.len() >= 4 * rows
+        && multipliers.len() >= 4 * rows
+        && out.len() >= 4 * rows
+        && rows
+            .checked_mul(2 * stride)
+            .is_some_and(|end| end <= block.len());
+    if !fits || lanes.as_ptr() as usize % 4 != 0 {
+        return false;
+    }
+    let base = lanes.as_ptr();
+    let end = base.wrapping_add(16 * groups);
+    let out_end = out.as_mut_ptr().wrapping_add(4 * rows);
+    let nudge_base = 1 - (1i32 << BITS.clamp(8, 16));
+    // SAFETY: row r reads bytes `2 r stride .. 2 (r + 1) stride` of `block` (inside it, checked
+    // above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of `lanes` (LDM,
+    // word-aligned: checked above), `pre[4r..4r + 4]`, `multipliers[4r..4r + 4]` (LDR) and
+    // `shifts[r]`, all in bounds (checked above), and writes the 4 halfwords of row r inside
+    // `out[..4 rows]` (STRH at 0-30 bytes from its quad's base, which steps 32 bytes per four
+    // rows). The frame is 40 bytes below the stack pointer, released before the block ends.
+    // Registers: r0-r5, r8, r9 are declared clobbered (they carry the inputs stored to the frame
+    // at entry), the four allocated ones consumed; flags are not declared preserved. The
+    // assembler macros are purged at the end, so every copy of the block defines its own.
+    unsafe {
+        asm!(
+            fused_macros16!(),
+            ".macro BEX_ROW off",
+            "movs r4, #0",
+            "movs r5, #0",
+            "mov.w r8, #0",
+            "mov.w r9, #0",
+            "ldr {ep}, [sp]",
+            "3:",
+            ".rept 4",
+            "BEX_GROUP",
+            ".endr",
+            "ldr {t}, [sp, #8]",
+            "cmp {ep}, {t}",
+            "bne 3b",
+            "BEX_REQUANT \\off",
+            ".endm",
+            fused_quads!(),
+            wp = inout(reg) block.as_ptr() => _,
+            ep = out(reg) _,
+            w = inout(reg) nudge_base => _,
+            t = inout(reg) out_end => _,
+            bits = const BITS,
+            inout("r0") base => _,
+            inout("r1") 0usize => _,
+            inout("r2") end => _,
+            inout("r3") 0usize => _,
+            inout("r4") pre.as_ptr() => _,
+            inout("r5") multipliers.as_ptr() => _,
+            inout("r8") shifts.as_ptr() => _,
+            inout("r9") out.as_mut_ptr() => _,
+        )
+    };
+    true
+}
+
+/// [`crate::quant::dot4_rows16`] on the DSP: `acc[r] = row r . x_c` for the four candidates of
+/// `lanes`, over the first `4 (width / 4)` columns of `acc.len()` rows of `stride` halfword
+/// columns, in one block as [`dot4_rows`] (single groups first, then four per trip; per group
+/// [`group16`]). Returns the columns done (0, doing nothing, when `lanes` is not word-aligned,
+/// the rows do not fit in `block`, there are none or `width > stride`).
+#[inline(always)]
+pub(crate) fn dot4_rows16(
+    block: &[u8],
+    stride: usize,
+    width: usize,
+    lanes: &[i16],
+    acc: &mut [[i32; 4]],
+) -> usize {
+    let rows = acc.len();
+    let groups = (width / 4).min(lanes.len() / 16);
+    let fits = rows > 0
+        && groups > 0
+        && width <= stride
+        && rows
+            .checked_mul(2 * stride)
+            .is_some_and(|end| end <= block.len());
+    if !fits || lanes.as_ptr() as usize % 4 != 0 {
+        return 0;
+    }
+    let base = lanes.as_ptr();
+    let mid = base.wrapping_add(16 * (groups % 4));
+    let end = base.wrapping_add(16 * groups);
+    let skip = 2 * stride - 8 * groups;
+    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
+    // SAFETY: row r reads bytes `2 r stride .. 2 r stride + 8 groups` of `block` (inside it,
+    // checked above; LDR, any alignment) and the first `32 groups <= 2 lanes.len()` bytes of
+    // `lanes` (LDM, word-aligned: checked above); it writes `acc[r]` (16 bytes, STM, `[i32; 4]`
+    // is word-aligned) for each of the `rows >= 1` rows and 24 bytes below the stack pointer,
+    // popped before it ends. Registers: r0-r5, r8, r9 are declared clobbered (r0-r5 carry the
+    // inputs pushed at entry), the four allocated ones consumed; flags are not declared
+    // preserved.
+    unsafe {
+        dot4_rows_asm!(
+            group16!(),
+            ".rept 4",
+            block.as_ptr(),
+            (base, mid, end, skip, acc.as_mut_ptr(), acc_end)
         )
     };
     4 * groups

@@ -11,8 +11,10 @@
 //! added with saturation: the reader cannot know which i32 values a writer meant, only keep a
 //! corrupt-but-CRC-valid file from overflowing (the writer's biases are far from the limits).
 
-use crate::quant::{FAST_ROW_LIMIT, FastRow, RowRequant, dot4_rows, fast_shift_range, lane};
-use crate::weights::{InputQuant, QHead, QLayer};
+use crate::quant::{
+    FAST_ROW_LIMIT, FastRow, RowRequant, dot4_rows, dot4_rows16, fast_shift_range, lane,
+};
+use crate::weights::{InputQuant, QHead, QLayer, weight_bytes};
 use core::ops::Range;
 
 /// `clamp(round((x - offset) * gain), -bound, bound)`: rounded, then clamped as an integer (the
@@ -99,13 +101,13 @@ fn scalar_dot<T: Activation>(w: &[u8], x: &[T]) -> i32 {
         .sum()
 }
 
-/// `acc[row] = w_row[cols] . x` for `member`'s rows. Kept free of per-row bias and
-/// requantisation work so the loop stays in registers. `ext` is the DSP kernel's scratch for the
-/// widened input (at least `cols.end` halfwords, word-aligned).
+/// `acc[row] = w_row[cols] . x` for `member`'s rows of `weight_bits`-wide weights. Kept free of
+/// per-row bias and requantisation work so the loop stays in registers. `ext` is the DSP
+/// kernel's scratch for the widened input (at least `cols.end` halfwords, word-aligned).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn matvec<T: Activation>(
-    weights: &[u8],
+    (weights, weight_bits): (&[u8], u8),
     in_dim: usize,
     member: usize,
     out_dim: usize,
@@ -114,10 +116,18 @@ fn matvec<T: Activation>(
     acc: &mut [i32],
     ext: &mut [i16],
 ) {
-    let start = member * out_dim * in_dim;
-    let block = weights.get(start..start + out_dim * in_dim).unwrap_or(&[]);
-    let in_dim = in_dim.max(1);
+    let size = weight_bytes(weight_bits);
+    let start = member * out_dim * in_dim * size;
+    let block = weights
+        .get(start..start + out_dim * in_dim * size)
+        .unwrap_or(&[]);
     let acc = acc.get_mut(..out_dim).unwrap_or(&mut []);
+    if size == 2 {
+        // Halfword weights: only whole rows (the actor's heads).
+        matvec16(block, in_dim, x, acc, ext);
+        return;
+    }
+    let in_dim = in_dim.max(1);
     #[cfg(all(feature = "dsp", target_arch = "arm"))]
     if cols.start == 0 && matvec_dsp(block, in_dim, cols.end, x, acc, ext) {
         return;
@@ -128,12 +138,66 @@ fn matvec<T: Activation>(
     }
 }
 
+/// [`matvec`] for halfword weights ([`crate::quant::wide_slot`]'s column order), whole rows of
+/// `in_dim` columns. On the DSP `x` is widened into `ext`, whose order is the weights', so each
+/// pair of weights meets its pair of inputs in one `SMLAD`, four rows at a time
+/// ([`crate::dsp::dot_rows4_16`]), the last `out_dim % 4` rows one by one through the same
+/// loop ([`crate::dsp::dot_row16`]); the tail columns (stored plainly), and every column
+/// elsewhere, one at a time.
+#[inline(never)]
+fn matvec16<T: Activation>(block: &[u8], in_dim: usize, x: &[T], acc: &mut [i32], ext: &mut [i16]) {
+    let stride = 2 * in_dim.max(1);
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    let done = {
+        let whole = in_dim & !3;
+        if whole > 0 && ext.len() >= whole && ext.as_ptr() as usize % 4 == 0 && x.len() >= whole {
+            crate::quant::widen(&x[..whole], &mut ext[..whole]);
+            let ext = &ext[..whole];
+            let quads = acc.len() & !3;
+            let (head, rest) = acc.split_at_mut(quads);
+            let mut all =
+                quads == 0 || crate::dsp::dot_rows4_16(block, in_dim, whole, ext, head) == whole;
+            for (r, a) in (quads..).zip(rest) {
+                let row = block.get(r * stride..(r + 1) * stride).unwrap_or(&[]);
+                let mut four = [0; 4];
+                all &= crate::dsp::dot_row16(row, in_dim, whole, ext, &mut four) == whole;
+                *a = four[0];
+            }
+            if all {
+                whole
+            } else {
+                acc.fill(0);
+                0
+            }
+        } else {
+            acc.fill(0);
+            0
+        }
+    };
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    let done = {
+        let _ = ext;
+        acc.fill(0);
+        0
+    };
+    // The columns the kernels did not take: the tail columns on the DSP, every column elsewhere.
+    for (row, a) in block.chunks_exact(stride).zip(acc) {
+        for (k, x) in (done..in_dim).zip(x.get(done..).unwrap_or(&[])) {
+            let slot = crate::quant::wide_slot(k, in_dim);
+            let w = row
+                .get(2 * slot..2 * slot + 2)
+                .map_or(0, |h| i32::from(i16::from_le_bytes([h[0], h[1]])));
+            *a += w * i32::from(x.wide());
+        }
+    }
+}
+
 /// [`matvec`] on the DSP: `x` widened into `ext` (whole words, `SXTB16` order), four rows at a
 /// time through `dot_rows4`, the last `out_dim % 4` rows through `dot_ext`, the tail columns
 /// row by row. False when `ext` is too short or not word-aligned (the caller then runs the
 /// portable loop).
 #[cfg(all(feature = "dsp", target_arch = "arm"))]
-#[inline(always)]
+#[inline(never)]
 fn matvec_dsp<T: Activation>(
     block: &[u8],
     stride: usize,
@@ -221,7 +285,9 @@ impl QLayer<'_> {
     /// `out = relu(W_m x + b_m)`, `B` bits wide in halfwords, for member `member`, on int8 or
     /// wide inputs `x`; `acc` is scratch of `out_dim` values, `ext` scratch for the DSP kernel's
     /// widened input (`in_dim` halfwords, word-aligned); with `all_fast`
-    /// ([`Self::all_rows_fast`]) every row takes [`FastRow`]'s exact shortcut.
+    /// ([`Self::all_rows_fast`]) every row takes [`FastRow`]'s exact shortcut. Out of line: one
+    /// copy for the actor's layers.
+    #[inline(never)]
     pub(crate) fn forward<T: Activation>(
         &self,
         member: usize,
@@ -232,7 +298,8 @@ impl QLayer<'_> {
         out: &mut [i16],
     ) {
         let (i, o) = self.dims();
-        matvec(self.weights, i, member, o, 0..i, x, acc, ext);
+        let weights = (self.weights, self.weight_bits);
+        matvec(weights, i, member, o, 0..i, x, acc, ext);
         if all_fast {
             self.requantise_fast(member, acc, out);
         } else {
@@ -298,7 +365,8 @@ impl QLayer<'_> {
         ext: &mut [i16],
     ) {
         let (i, o) = self.dims();
-        matvec(self.weights, i, member, o, 0..x.len(), x, acc, ext);
+        let weights = (self.weights, self.weight_bits);
+        matvec(weights, i, member, o, 0..x.len(), x, acc, ext);
     }
 
     /// Whether every row of this layer (all members) lies in [`FastRow`]'s domain for any input
@@ -308,10 +376,11 @@ impl QLayer<'_> {
     /// `|bias| + in_dim 2^14 < FAST_ROW_LIMIT` bounds both (the state and action parts
     /// included); where the reader has bounded them itself (`reader_bounded`: wide inputs, or the
     /// first layer's wide actions and action shifts; see `weights::MAX_WIDE_DOT`) only `|bias|`
-    /// is left to check. Checked once per controller, not per row per tick.
+    /// is left to check; a layer with wide weights the reader bounds always. Checked once per
+    /// controller, not per row per tick.
     #[inline(never)]
     pub(crate) fn all_rows_fast(&self, reader_bounded: bool) -> bool {
-        let reach = if reader_bounded {
+        let reach = if reader_bounded || self.wide_weights() {
             0
         } else {
             i64::from(self.in_dim) << 14
@@ -339,7 +408,8 @@ impl QLayer<'_> {
     /// `out_dim` rows. The adds saturate in this order, as [`Self::forward`]'s do; when
     /// `all_fast` ([`Self::all_rows_fast`]) holds every row takes [`FastRow`]'s exact shortcut,
     /// and `pre` must then already hold the biases too ([`Self::fold_biases`]), as the fast path
-    /// adds nothing else.
+    /// adds nothing else. A layer with wide weights (which the reader allows only past the
+    /// first) takes its rows' whole width, `window` being `0..in_dim`.
     #[inline(never)]
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward4(
@@ -354,8 +424,9 @@ impl QLayer<'_> {
     ) {
         let (i, o) = self.dims();
         let (lanes_in, lanes_out) = lanes;
-        let start = member * o * i;
-        let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
+        let size = weight_bytes(self.weight_bits);
+        let start = member * o * i * size;
+        let block = self.weights.get(start..start + o * i * size).unwrap_or(&[]);
         let acc = acc.get_mut(..o).unwrap_or(&mut []);
         #[cfg(all(feature = "dsp", target_arch = "arm"))]
         if all_fast
@@ -364,10 +435,14 @@ impl QLayer<'_> {
         {
             return;
         }
-        dot4_rows(block, i, window, lanes_in, acc);
-        // On the DSP the fused kernel is the fast path. What it does not take runs the per-row
-        // path, with the same bits, rather than more copies of the fast requantisation in
-        // flash; the one exception is the ensemble's first layer of a task with D + A < 8
+        if self.wide_weights() {
+            dot4_rows16(block, i, i, lanes_in, acc);
+        } else {
+            dot4_rows(block, i, window, lanes_in, acc);
+        }
+        // On the DSP the fused kernels are the fast path. What they do not take runs the
+        // per-row path, with the same bits, rather than more copies of the fast requantisation
+        // in flash; the one exception is the ensemble's first layer of a task with D + A < 8
         // (InvertedPendulum), whose action window is too narrow for the kernel and which runs
         // once per candidate and member.
         #[cfg(all(feature = "dsp", target_arch = "arm"))]
@@ -390,8 +465,10 @@ impl QLayer<'_> {
     }
 
     /// [`Self::forward4`] of a fast layer on the DSP: the kernel and the requantisation in one
-    /// assembly loop (`pre`, when given, with the biases folded in). False when the shapes do not
-    /// suit it (the caller then runs the portable passes).
+    /// assembly loop, for the ensemble's layers past the first (halfword weights, `pre` none)
+    /// and its first layer (int8, `pre` its rows' folded biases and state parts, the window
+    /// two words). False when the layer or its shapes do not suit it (the caller then runs the
+    /// portable passes).
     #[cfg(all(feature = "dsp", target_arch = "arm"))]
     fn forward4_dsp(
         &self,
@@ -401,21 +478,20 @@ impl QLayer<'_> {
         lanes_in: &[i16],
         lanes_out: &mut [i16],
     ) -> bool {
+        const BITS: u32 = crate::weights::WIDE_ACTIVATION_BITS as u32;
         let (i, o) = self.dims();
-        let start = member * o * i;
-        let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
+        let size = weight_bytes(self.weight_bits);
+        let start = member * o * i * size;
+        let block = self.weights.get(start..start + o * i * size).unwrap_or(&[]);
         let span = 4 * member * o..4 * (member + 1) * o;
-        let biases = self.bias.0.get(span.clone()).unwrap_or(&[]);
-        let multipliers = self.multiplier.0.get(span).unwrap_or(&[]);
+        let multipliers = self.multiplier.0.get(span.clone()).unwrap_or(&[]);
         let shifts = self.shift.get(member * o..(member + 1) * o).unwrap_or(&[]);
-        let (first, width) = (window.start, window.len());
-        match pre {
-            None => {
-                crate::dsp::dot4_rows_requant::<{ crate::weights::WIDE_ACTIVATION_BITS as u32 }>(
+        match (pre, self.wide_weights()) {
+            (None, true) => {
+                let biases = self.bias.0.get(span).unwrap_or(&[]);
+                crate::dsp::dot4_rows_requant16::<BITS>(
                     block,
                     i,
-                    first,
-                    width,
                     lanes_in,
                     biases,
                     multipliers,
@@ -423,19 +499,18 @@ impl QLayer<'_> {
                     lanes_out,
                 )
             }
-            Some(folded) => crate::dsp::dot4_rows_requant_folded::<
-                { crate::weights::WIDE_ACTIVATION_BITS as u32 },
-            >(
+            (Some(folded), false) => crate::dsp::dot4_rows_requant_folded::<BITS>(
                 block,
                 i,
-                first,
-                width,
+                window.start,
+                window.len(),
                 lanes_in,
                 folded,
                 multipliers,
                 shifts,
                 lanes_out,
             ),
+            _ => false,
         }
     }
 
@@ -562,7 +637,8 @@ fn fast_rows4(acc: &[i32; 4], pre: i32, multiplier: &[u8; 4], shift: u8, bits: u
 
 impl QHead<'_> {
     /// `out = scale * (W_m x + b_m)`, dequantised straight from the int32 accumulators, on int8
-    /// or wide inputs `x`; `acc` and `ext` are scratch as for [`QLayer::forward`].
+    /// or wide inputs `x`; `acc` and `ext` are scratch as for [`QLayer::forward`] (the actor's
+    /// heads).
     pub(crate) fn forward<T: Activation>(
         &self,
         member: usize,
@@ -572,7 +648,8 @@ impl QHead<'_> {
         out: &mut [f32],
     ) {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
-        matvec(self.weights, i, member, o, 0..i, x, acc, ext);
+        let weights = (self.weights, self.weight_bits);
+        matvec(weights, i, member, o, 0..i, x, acc, ext);
         let rows = acc
             .iter()
             .zip(member_rows(self.bias.0, member, o))
@@ -592,10 +669,15 @@ impl QHead<'_> {
         out: [&mut [f32]; 4],
     ) {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
-        let start = member * o * i;
-        let block = self.weights.get(start..start + o * i).unwrap_or(&[]);
+        let size = weight_bytes(self.weight_bits);
+        let start = member * o * i * size;
+        let block = self.weights.get(start..start + o * i * size).unwrap_or(&[]);
         let acc = acc.get_mut(..o).unwrap_or(&mut []);
-        dot4_rows(block, i, 0..i, lanes, acc);
+        if self.wide_weights() {
+            dot4_rows16(block, i, i, lanes, acc);
+        } else {
+            dot4_rows(block, i, 0..i, lanes, acc);
+        }
         let rows = acc
             .iter()
             .zip(member_rows(self.bias.0, member, o))
@@ -633,12 +715,10 @@ impl QLayer<'_> {
     ) -> std::vec::Vec<i32> {
         let (i, o) = self.dims();
         let zp = self.zero_point();
-        let dot = |w: &[u8], x: &[i32]| -> i32 {
-            w.iter().zip(x).map(|(&w, &x)| i32::from(w as i8) * x).sum()
-        };
+        let dot = |w: &[i32], x: &[i32]| -> i32 { w.iter().zip(x).map(|(&w, &x)| w * x).sum() };
         (member * o..(member + 1) * o)
             .map(|row| {
-                let w = self.weights.get(row * i..(row + 1) * i).unwrap_or(&[]);
+                let w = row_weights(self.weights, self.weight_bits, row, i);
                 let (ws, wa) = w.split_at(d.min(w.len()));
                 let (state, action) = (dot(ws, x), dot(wa, x.get(d..).unwrap_or(&[])));
                 let s = action_shift
@@ -654,6 +734,33 @@ impl QLayer<'_> {
     }
 }
 
+/// Row `row`'s `in_dim` weights of a `weight_bits`-wide layer, in column order (halfword weights
+/// read through [`crate::quant::wide_slot`]); missing values read 0.
+#[cfg(feature = "std")]
+pub(crate) fn row_weights(
+    weights: &[u8],
+    weight_bits: u8,
+    row: usize,
+    in_dim: usize,
+) -> std::vec::Vec<i32> {
+    let size = weight_bytes(weight_bits);
+    let stored = weights
+        .get(row * in_dim * size..(row + 1) * in_dim * size)
+        .unwrap_or(&[]);
+    (0..in_dim)
+        .map(|k| {
+            if size == 1 {
+                stored.get(k).map_or(0, |&w| i32::from(w as i8))
+            } else {
+                let slot = crate::quant::wide_slot(k, in_dim);
+                stored
+                    .get(2 * slot..2 * slot + 2)
+                    .map_or(0, |h| i32::from(i16::from_le_bytes([h[0], h[1]])))
+            }
+        })
+        .collect()
+}
+
 #[cfg(feature = "std")]
 impl QHead<'_> {
     /// `scale * (bias + W_m x)` for `member`'s rows, `x` as for [`QLayer::reference`].
@@ -661,8 +768,8 @@ impl QHead<'_> {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
         (member * o..(member + 1) * o)
             .map(|row| {
-                let w = self.weights.get(row * i..(row + 1) * i).unwrap_or(&[]);
-                let acc: i32 = w.iter().zip(x).map(|(&w, &x)| i32::from(w as i8) * x).sum();
+                let w = row_weights(self.weights, self.weight_bits, row, i);
+                let acc: i32 = w.iter().zip(x).map(|(&w, &x)| w * x).sum();
                 i32_at(self.bias.0, row).saturating_add(acc) as f32 * f32_at(self.scale.0, row)
             })
             .collect()

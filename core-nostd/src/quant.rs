@@ -208,6 +208,71 @@ pub fn dot4_rows(
     }
 }
 
+/// Halfword index, inside its stored row of `width` columns, of column `k`'s weight in a layer
+/// with halfword (wider than 8-bit) weights: whole groups of four columns in the order
+/// 0, 2, 1, 3, the [`lane`] layout's, so one weight word pairs with one lane word in `SMLAD`
+/// and the DSP loads weights without extending or reordering them; the last `width % 4`
+/// columns plainly. The map is its own inverse.
+#[inline(always)]
+pub const fn wide_slot(k: usize, width: usize) -> usize {
+    if k < width & !3 {
+        (k & !3) + 2 * (k & 1) + ((k >> 1) & 1)
+    } else {
+        k
+    }
+}
+
+/// [`dot4_rows`] for halfword weights (stored as [`wide_slot`] orders them; `block` rows of
+/// `2 stride` bytes, every row's columns `0..width`): `acc[r] = sum_k w_r[k] x_c[k]` for the
+/// four candidates of `lanes`. On the DSP the whole words go through one assembly loop (12
+/// instructions per 16 MACs); elsewhere, and for the tail columns, a portable loop. Rows past the
+/// end of `block` come out zero (a valid model never has them).
+#[cfg_attr(all(feature = "dsp", target_arch = "arm"), inline(never))]
+#[cfg_attr(not(all(feature = "dsp", target_arch = "arm")), inline(always))]
+pub fn dot4_rows16(block: &[u8], stride: usize, width: usize, lanes: &[i16], acc: &mut [[i32; 4]]) {
+    #[cfg(all(feature = "dsp", target_arch = "arm"))]
+    let done = crate::dsp::dot4_rows16(block, stride, width, lanes, acc);
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    let done = 0;
+    if done == width && done > 0 {
+        return;
+    }
+    for (r, a) in acc.iter_mut().enumerate() {
+        let first = 2 * r * stride;
+        match block.get(first..first + 2 * width) {
+            Some(w) => {
+                *a = portable_dot4_from16(w, lanes, done, if done > 0 { *a } else { [0; 4] })
+            }
+            None => *a = [0; 4],
+        }
+    }
+}
+
+/// [`dot4_rows16`]'s columns `first..` of one row (`w`: its halfword weights, [`wide_slot`]'s
+/// order) added to `acc`, one column at a time through [`wide_slot`] and [`lane`] (one small
+/// loop: on the DSP it runs only for the tail columns). Columns whose lanes are missing add
+/// nothing (a valid model never has them).
+#[inline(always)]
+fn portable_dot4_from16(w: &[u8], lanes: &[i16], first: usize, mut acc: [i32; 4]) -> [i32; 4] {
+    let width = w.len() / 2;
+    for k in first..width {
+        let slot = wide_slot(k, width);
+        let wk = w
+            .get(2 * slot..2 * slot + 2)
+            .map_or(0, |h| i32::from(i16::from_le_bytes([h[0], h[1]])));
+        // Candidate c's value of column k is at `lane(k, 0) + c step`: halfword pairs in whole
+        // groups, plain in the tail.
+        let step = if k < width & !3 { 2 } else { 1 };
+        let at = lane(k, 0, width);
+        if let Some(x) = lanes.get(at..at + 3 * step + 1) {
+            for (c, a) in acc.iter_mut().enumerate() {
+                *a += wk * i32::from(x.get(c * step).copied().unwrap_or(0));
+            }
+        }
+    }
+    acc
+}
+
 /// [`dot4`]'s columns `first..` added to `acc`, reading `lanes` halfword by halfword.
 #[inline(always)]
 fn portable_dot4_from(w: &[u8], lanes: &[i16], first: usize, mut acc: [i32; 4]) -> [i32; 4] {
@@ -530,6 +595,72 @@ mod tests {
                     assert!(i < 4 * width && !seen[i], "width {width}, k {k}, c {c}");
                     seen[i] = true;
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn wide_slots_of_a_width_are_a_permutation_and_their_own_inverse() {
+        for width in 0..=13 {
+            let mut seen = [false; 13];
+            for k in 0..width {
+                let slot = wide_slot(k, width);
+                assert!(slot < width && !seen[slot], "width {width}, k {k}");
+                seen[slot] = true;
+                assert_eq!(wide_slot(slot, width), k, "width {width}, k {k}");
+            }
+        }
+        // A group's stored order is the lanes' pairing: columns 0, 2, 1, 3.
+        assert_eq!([0, 1, 2, 3].map(|k| wide_slot(k, 4)), [0, 2, 1, 3]);
+    }
+
+    /// Halfword weights stored as the exporter writes them, against four candidates' lanes, at
+    /// every width up to 13 (whole groups, tails, both) and with extreme values: the sums are
+    /// the naive ones.
+    #[test]
+    fn dot4_rows16_matches_the_naive_sums() {
+        let mut rng = crate::Rng::new(17);
+        for width in 0..=13 {
+            let rows = 3;
+            let w: std::vec::Vec<i32> = (0..rows * width)
+                .map(|i| match i % 5 {
+                    0 => 32_767,
+                    1 => -32_767,
+                    _ => rng.below(4095) as i32 - 2047,
+                })
+                .collect();
+            let x: std::vec::Vec<[i32; 4]> = (0..width)
+                .map(|k| {
+                    [0, 1, 2, 3].map(|c| {
+                        if (k + c) % 3 == 0 {
+                            -2048
+                        } else {
+                            rng.below(4095) as i32 - 2047
+                        }
+                    })
+                })
+                .collect();
+            let mut block = std::vec::Vec::new();
+            for row in w.chunks_exact(width.max(1)).take(rows) {
+                for slot in 0..width {
+                    block.extend((row[wide_slot(slot, width)] as i16).to_le_bytes());
+                }
+            }
+            let mut lanes = std::vec![0i16; 4 * width];
+            for (k, xk) in x.iter().enumerate() {
+                for (c, &v) in xk.iter().enumerate() {
+                    lanes[lane(k, c, width)] = v as i16;
+                }
+            }
+            let mut acc = [[7; 4]; 3];
+            dot4_rows16(&block, width, width, &lanes, &mut acc);
+            for (r, got) in acc.iter().enumerate() {
+                let want = [0, 1, 2, 3].map(|c| {
+                    (0..width)
+                        .map(|k| w.get(r * width + k).copied().unwrap_or(0) * x[k][c])
+                        .sum::<i32>()
+                });
+                assert_eq!(*got, want, "width {width}, row {r}");
             }
         }
     }

@@ -13,17 +13,26 @@
 //!
 //! The payload's numeric arrays are postcard byte strings *borrowed* from the input, read with
 //! little-endian accessors: nothing is copied, so a model in flash (`include_bytes!`) stays there
-//! and needs no alignment. Per array: int8 weights as bytes, row-major `[rows][in]`; int32 biases
+//! and needs no alignment. Per array: weights row-major `[rows][in]` (int8 as bytes, wider ones
+//! as halfwords, below); int32 biases
 //! and Q31 multipliers as 4-byte LE; shifts as int8; floats as 4-byte LE IEEE-754.
 //!
-//! Version 2 (this one) made the activations wide: each hidden layer has its width `output_bits`
+//! Version 2 made the activations wide: each hidden layer has its width `output_bits`
 //! (`B`, 8 to 16; zero point `-2^(B-1)`, values held as halfwords), the actor's observation and
 //! the ensemble's `(s, a)` input have theirs (`input_bits`), and the ensemble's first layer has a
-//! per-row action shift (its action weights' unit is `2^-s` of its state weights'). Version 1
-//! (int8 everywhere) is refused with [`FormatError::UnsupportedVersion`]. Wide inputs are
-//! bounded: a row whose worst-case dot product could reach [`MAX_WIDE_DOT`] is refused with
-//! [`FormatError::RowOverflow`], so no accumulator overflows and every such row is inside the
-//! fast requantisation's exact domain.
+//! per-row action shift (its action weights' unit is `2^-s` of its state weights'). Version 3
+//! (this one) gave every layer and head its weight width `weight_bits` (`W`, 8 to 16): int8
+//! weights as bytes, wider ones as little-endian `i16` in `[-(2^(W-1) - 1), 2^(W-1) - 1]`, each
+//! row's whole groups of four columns in the order 0, 2, 1, 3 (the lanes' order,
+//! [`crate::quant::wide_slot`]) and its last `in % 4` columns plainly. Every layer and head may
+//! be wide but the ensemble's first layer (its per-candidate action window and action shifts
+//! are int8 only), where a width other than 8 is refused; the exporter chooses which
+//! ([`crate::export::build`]). Version 2 files
+//! (every weight int8) still read, as version 3 files with `W = 8` everywhere; version 1 (int8
+//! everywhere) is refused with [`FormatError::UnsupportedVersion`]. Wide inputs and wide
+//! weights are bounded: a row whose worst-case dot product could reach [`MAX_WIDE_DOT`] is
+//! refused with [`FormatError::RowOverflow`], so no accumulator overflows and every such row is
+//! inside the fast requantisation's exact domain.
 //!
 //! The reader is total: every byte string yields a [`Model`] or a [`FormatError`], never a panic,
 //! and a `Model` that exists has every array of the length its dims imply, every float finite and
@@ -41,10 +50,18 @@ use serde::{Deserialize, Serialize};
 
 /// The file magic, "BEX Quantized".
 pub const MAGIC: [u8; 4] = *b"BEXQ";
-/// The format version this reader understands (and the writer writes). Version 2 gave every
-/// hidden layer its activation width ([`QLayer`]'s `output_bits`); version 1 files are rejected
-/// with [`FormatError::UnsupportedVersion`] and must be exported again.
-pub const FORMAT_VERSION: u16 = 2;
+/// The format version the writer writes. Version 3 gave every layer and head its weight width
+/// ([`QLayer`]'s and [`QHead`]'s `weight_bits`); version 2 gave every hidden layer its
+/// activation width ([`QLayer`]'s `output_bits`).
+pub const FORMAT_VERSION: u16 = 3;
+/// The oldest version this reader still reads: a version 2 file is a version 3 file whose
+/// weights are all int8. Version 1 files are rejected with [`FormatError::UnsupportedVersion`]
+/// and must be exported again.
+pub const OLDEST_READABLE_VERSION: u16 = 2;
+/// Narrowest weight width (int8).
+pub const MIN_WEIGHT_BITS: u8 = 8;
+/// Widest weight width (halfwords).
+pub const MAX_WEIGHT_BITS: u8 = 16;
 /// Narrowest activation width of a hidden layer (int8, the TFLite scheme).
 pub const MIN_ACTIVATION_BITS: u8 = 8;
 /// Widest activation width of a hidden layer: the four-candidate lanes hold 16-bit halfwords.
@@ -97,8 +114,9 @@ pub enum FormatError {
         /// Which field.
         what: &'static str,
     },
-    /// A row of a layer or head taking wide activations could overflow its accumulator: its
-    /// worst-case dot product `sum_k |w_k| 2^(bits - 1)` reaches [`MAX_WIDE_DOT`].
+    /// A row of a layer or head with wide inputs or wide weights could overflow its
+    /// accumulator: its worst-case dot product `sum_k |w_k| 2^(bits - 1)` reaches
+    /// [`MAX_WIDE_DOT`].
     RowOverflow {
         /// Which network part (`"actor"`, `"ensemble"`, `"ensemble output"`, ...).
         what: &'static str,
@@ -122,8 +140,9 @@ impl fmt::Display for FormatError {
             Self::UnsupportedVersion { found } => {
                 write!(
                     f,
-                    "weights file format version {found}; this build reads version \
-                     {FORMAT_VERSION}: export the model again with this build's `bex export`"
+                    "weights file format version {found}; this build reads versions \
+                     {OLDEST_READABLE_VERSION} to {FORMAT_VERSION}: export the model again with \
+                     this build's `bex export`"
                 )
             }
             Self::CrcMismatch { stored, computed } => {
@@ -137,7 +156,7 @@ impl fmt::Display for FormatError {
             Self::RowOverflow { what, layer, row } => write!(
                 f,
                 "weights file unsafe: {what} layer {layer}, row {row} could overflow its \
-                 accumulator on its wide inputs (worst case >= 2^29)"
+                 accumulator (worst case >= 2^29)"
             ),
             Self::Selection(e) => write!(f, "weights file selection parameters: {e}"),
         }
@@ -163,8 +182,10 @@ impl<'a> F32s<'a> {
     /// The values in order.
     pub fn iter(&self) -> impl Iterator<Item = f32> + 'a {
         self.0
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .as_chunks::<4>()
+            .0
+            .iter()
+            .map(|c| f32::from_le_bytes(*c))
     }
     /// Value `i`, or `None` past the end.
     pub fn get(&self, i: usize) -> Option<f32> {
@@ -192,9 +213,13 @@ pub struct I32s<'a>(#[serde(borrow)] pub(crate) &'a [u8]);
 impl<'a> I32s<'a> {
     /// The values in order.
     pub fn iter(&self) -> impl Iterator<Item = i32> + 'a {
+        // `as_chunks`' arrays carry their length, so no index is checked (an outlined
+        // `chunks_exact` loop kept bounds checks, and with them the panic machinery).
         self.0
-            .chunks_exact(4)
-            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .as_chunks::<4>()
+            .0
+            .iter()
+            .map(|c| i32::from_le_bytes(*c))
     }
 }
 
@@ -210,7 +235,7 @@ pub struct InputQuant<'a> {
     pub(crate) gain: F32s<'a>,
 }
 
-/// A hidden layer with int8 weights (ReLU folded into the output clamp), possibly holding several
+/// A hidden layer with integer weights (ReLU folded into the output clamp), possibly holding several
 /// members' weights stacked: `rows = members * out_dim`. Its activations are `output_bits` wide
 /// (`B`, 8 to 16) with zero point `-2^(B-1)`: real 0 at the bottom of the signed `B`-bit range, so
 /// the ReLU's output `[0, max]` spans all `2^B` levels. `B = 8` is TFLite's int8 scheme.
@@ -218,7 +243,8 @@ pub struct InputQuant<'a> {
 pub struct QLayer<'a> {
     pub(crate) in_dim: u16,
     pub(crate) out_dim: u16,
-    /// int8 `[rows][in_dim]`.
+    /// `[rows][in_dim]`, `weight_bits` wide: int8 bytes, or `i16` LE in the lanes' column order
+    /// ([`crate::quant::wide_slot`]).
     #[serde(borrow)]
     pub(crate) weights: &'a [u8],
     /// int32 `[rows]`, in units of `input scale * row scale`, with the input zero point folded in.
@@ -233,14 +259,16 @@ pub struct QLayer<'a> {
     /// The activation width `B` in bits, [`MIN_ACTIVATION_BITS`] to [`MAX_ACTIVATION_BITS`]; the
     /// zero point is `-2^(B-1)`.
     pub(crate) output_bits: u8,
+    /// The weight width `W` in bits, [`MIN_WEIGHT_BITS`] to [`MAX_WEIGHT_BITS`] (8: bytes).
+    pub(crate) weight_bits: u8,
 }
 
-/// An int8 output layer dequantised straight from its int32 accumulators: `y = scale * acc`.
+/// An integer output layer dequantised straight from its int32 accumulators: `y = scale * acc`.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize)]
 pub struct QHead<'a> {
     pub(crate) in_dim: u16,
     pub(crate) out_dim: u16,
-    /// int8 `[rows][in_dim]`.
+    /// `[rows][in_dim]`, `weight_bits` wide, as [`QLayer`]'s.
     #[serde(borrow)]
     pub(crate) weights: &'a [u8],
     /// int32 `[rows]` (zero point folded in).
@@ -249,6 +277,8 @@ pub struct QHead<'a> {
     /// f32 `[rows]`: `input scale * row scale`.
     #[serde(borrow)]
     pub(crate) scale: F32s<'a>,
+    /// The weight width, as [`QLayer`]'s.
+    pub(crate) weight_bits: u8,
 }
 
 /// The quantised actor.
@@ -332,23 +362,70 @@ fn product(a: usize, b: usize, what: &'static str) -> Result<usize, FormatError>
     a.checked_mul(b).ok_or(inconsistent(what))
 }
 
-/// Rejects a row of `weights` (`in_dim` columns) whose worst-case dot product over inputs of
-/// `input_bits` bits could reach [`MAX_WIDE_DOT`]. 8-bit inputs need no check: `65 535 * 2^14`
-/// cannot overflow an `i32`, and rows past the fast domain take the saturating general path.
+/// `sum_k |w_k|` of one stored row (`weight_bits` wide), in any column order.
+fn row_abs_sum(row: &[u8], weight_bits: u8) -> i64 {
+    if weight_bits > MIN_WEIGHT_BITS {
+        row.as_chunks::<2>()
+            .0
+            .iter()
+            .map(|h| i64::from(i16::from_le_bytes(*h).unsigned_abs()))
+            .sum()
+    } else {
+        row.iter()
+            .map(|&w| i64::from((w as i8).unsigned_abs()))
+            .sum()
+    }
+}
+
+/// Bytes per stored weight of a `weight_bits`-wide layer.
+pub(crate) fn weight_bytes(weight_bits: u8) -> usize {
+    if weight_bits > MIN_WEIGHT_BITS { 2 } else { 1 }
+}
+
+/// Checks a layer's or head's weight width `bits` (8 only where `wide_allowed` is false) and,
+/// for halfword weights, that every value lies in `[-(2^(W-1) - 1), 2^(W-1) - 1]`.
+#[inline(never)]
+fn check_weight_bits(weights: &[u8], bits: u8, wide_allowed: bool) -> Result<(), FormatError> {
+    if !(MIN_WEIGHT_BITS..=MAX_WEIGHT_BITS).contains(&bits) {
+        return Err(inconsistent("weight width out of range"));
+    }
+    if bits > MIN_WEIGHT_BITS && !wide_allowed {
+        return Err(inconsistent(
+            "wide weights in the ensemble's first layer, which takes int8 only",
+        ));
+    }
+    if bits > MIN_WEIGHT_BITS {
+        let max = (1i32 << (bits - 1)) - 1;
+        let inside = weights
+            .as_chunks::<2>()
+            .0
+            .iter()
+            .all(|h| i32::from(i16::from_le_bytes(*h)).abs() <= max);
+        if !inside {
+            return Err(inconsistent("weight outside its width"));
+        }
+    }
+    Ok(())
+}
+
+/// Rejects a row of `weights` (`in_dim` columns, `weight_bits` wide) whose worst-case dot
+/// product over inputs of `input_bits` bits could reach [`MAX_WIDE_DOT`]. int8 weights on 8-bit
+/// inputs need no check: `65 535 * 2^14` cannot overflow an `i32`, and rows past the fast
+/// domain take the saturating general path.
 fn check_rows(
     weights: &[u8],
-    in_dim: usize,
+    (in_dim, weight_bits): (usize, u8),
     input_bits: u8,
     what: &'static str,
     layer: usize,
 ) -> Result<(), FormatError> {
-    if input_bits <= MIN_ACTIVATION_BITS {
+    if input_bits <= MIN_ACTIVATION_BITS && weight_bits <= MIN_WEIGHT_BITS {
         return Ok(());
     }
     let max_x = 1i64 << (input_bits - 1);
-    for (row, w) in weights.chunks_exact(in_dim.max(1)).enumerate() {
-        let sum: i64 = w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum();
-        if sum * max_x >= MAX_WIDE_DOT {
+    let stride = (in_dim * weight_bytes(weight_bits)).max(1);
+    for (row, w) in weights.chunks_exact(stride).enumerate() {
+        if row_abs_sum(w, weight_bits) * max_x >= MAX_WIDE_DOT {
             return Err(FormatError::RowOverflow { what, layer, row });
         }
     }
@@ -397,13 +474,20 @@ impl QLayer<'_> {
         self.output_bits
     }
 
-    fn check(&self, members: usize, in_dim: usize) -> Result<usize, FormatError> {
+    /// Whether the weights are halfwords (wider than 8 bits).
+    pub(crate) fn wide_weights(&self) -> bool {
+        self.weight_bits > MIN_WEIGHT_BITS
+    }
+
+    fn check(&self, members: usize, in_dim: usize, wide: bool) -> Result<usize, FormatError> {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
         if i != in_dim || o == 0 {
             return Err(inconsistent("layer widths do not chain"));
         }
+        check_weight_bits(self.weights, self.weight_bits, wide)?;
         let rows = product(members, o, "layer rows")?;
-        if self.weights.len() != product(rows, i, "layer weights")? {
+        let values = product(rows, i, "layer weights")?;
+        if self.weights.len() != product(values, weight_bytes(self.weight_bits), "layer weights")? {
             return Err(inconsistent("layer weight count"));
         }
         if self.bias.0.len() != 4 * rows
@@ -430,14 +514,21 @@ impl QLayer<'_> {
 }
 
 impl QHead<'_> {
+    /// Whether the weights are halfwords (wider than 8 bits).
+    pub(crate) fn wide_weights(&self) -> bool {
+        self.weight_bits > MIN_WEIGHT_BITS
+    }
+
     fn check(&self, members: usize, in_dim: usize, out_dim: usize) -> Result<(), FormatError> {
         let (i, o) = (usize::from(self.in_dim), usize::from(self.out_dim));
         if i != in_dim || o != out_dim {
             return Err(inconsistent("head widths"));
         }
+        check_weight_bits(self.weights, self.weight_bits, true)?;
         let rows = product(members, o, "head rows")?;
-        if self.weights.len() != product(rows, i, "head weights")? || self.bias.0.len() != 4 * rows
-        {
+        let values = product(rows, i, "head weights")?;
+        let bytes = product(values, weight_bytes(self.weight_bits), "head weights")?;
+        if self.weights.len() != bytes || self.bias.0.len() != 4 * rows {
             return Err(inconsistent("head weight count"));
         }
         self.scale.check("head scales", rows)
@@ -447,7 +538,11 @@ impl QHead<'_> {
 /// The payload of a framed file (the header above, with `magic` and `version`): checks the magic,
 /// version, reserved bytes, length and CRC. The float policy file ([`crate::export::FloatPolicy`])
 /// shares the frame.
-pub(crate) fn unframe(bytes: &[u8], magic: [u8; 4], version: u16) -> Result<&[u8], FormatError> {
+pub(crate) fn unframe(
+    bytes: &[u8],
+    magic: [u8; 4],
+    versions: core::ops::RangeInclusive<u16>,
+) -> Result<(&[u8], u16), FormatError> {
     let found = bytes.get(..4).ok_or(FormatError::Truncated {
         needed: HEADER_LEN,
         got: bytes.len(),
@@ -462,9 +557,9 @@ pub(crate) fn unframe(bytes: &[u8], magic: [u8; 4], version: u16) -> Result<&[u8
     let word = |at: usize| {
         u32::from_le_bytes([header[at], header[at + 1], header[at + 2], header[at + 3]])
     };
-    let found = u16::from_le_bytes([header[4], header[5]]);
-    if found != version {
-        return Err(FormatError::UnsupportedVersion { found });
+    let version = u16::from_le_bytes([header[4], header[5]]);
+    if !versions.contains(&version) {
+        return Err(FormatError::UnsupportedVersion { found: version });
     }
     if header[6] != 0 || header[7] != 0 {
         return Err(inconsistent("reserved header bytes"));
@@ -484,14 +579,14 @@ pub(crate) fn unframe(bytes: &[u8], magic: [u8; 4], version: u16) -> Result<&[u8
     if stored != computed {
         return Err(FormatError::CrcMismatch { stored, computed });
     }
-    Ok(payload)
+    Ok((payload, version))
 }
 
 impl<'a> Model<'a> {
     /// Reads and validates a weights file without copying it.
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Self, FormatError> {
-        let payload = unframe(bytes, MAGIC, FORMAT_VERSION)?;
-        let (p, rest) = decode::payload(payload).ok_or(FormatError::Malformed)?;
+        let (payload, version) = unframe(bytes, MAGIC, OLDEST_READABLE_VERSION..=FORMAT_VERSION)?;
+        let (p, rest) = decode::payload(payload, version).ok_or(FormatError::Malformed)?;
         if !rest.is_empty() {
             return Err(inconsistent("bytes after the postcard payload"));
         }
@@ -526,15 +621,18 @@ impl<'a> Model<'a> {
         let (mut width, mut bits) = (d, actor.input_bits);
         for (l, layer) in actor.trunk.iter().enumerate() {
             let in_dim = width;
-            width = layer.check(1, width)?;
-            check_rows(layer.weights, in_dim, bits, "actor", l)?;
+            width = layer.check(1, width, true)?;
+            check_rows(layer.weights, (in_dim, layer.weight_bits), bits, "actor", l)?;
             bits = layer.output_bits;
         }
-        actor.mean.check(1, width, a)?;
-        actor.log_std.check(1, width, a)?;
         let heads = actor.trunk.len();
-        check_rows(actor.mean.weights, width, bits, "actor mean", heads)?;
-        check_rows(actor.log_std.weights, width, bits, "actor log_std", heads)?;
+        for (head, what) in [
+            (&actor.mean, "actor mean"),
+            (&actor.log_std, "actor log_std"),
+        ] {
+            head.check(1, width, a)?;
+            check_rows(head.weights, (width, head.weight_bits), bits, what, heads)?;
+        }
 
         if let Some(e) = &p.ensemble {
             let m = usize::from(e.members);
@@ -560,18 +658,19 @@ impl<'a> Model<'a> {
             let (mut width, mut bits) = (d + a, MIN_ACTIVATION_BITS);
             for (l, layer) in e.hidden.iter().enumerate() {
                 let in_dim = width;
-                width = layer.check(m, width)?;
+                width = layer.check(m, width, l > 0)?;
                 if l == 0 {
                     check_first_rows(e, layer, d)?;
                 } else {
-                    check_rows(layer.weights, in_dim, bits, "ensemble", l)?;
+                    let shape = (in_dim, layer.weight_bits);
+                    check_rows(layer.weights, shape, bits, "ensemble", l)?;
                 }
                 bits = layer.output_bits;
             }
             e.output.check(m, width, d)?;
             check_rows(
                 e.output.weights,
-                width,
+                (width, e.output.weight_bits),
                 bits,
                 "ensemble output",
                 e.hidden.len(),
@@ -684,14 +783,12 @@ mod tests {
     use crate::{Rng, SelectionParams};
     use std::vec::Vec;
 
-    /// The first layer's bound: the exporter's shifts pass, the largest shift on every row
-    /// makes `(bias + state part) 2^15` overflow and is refused, naming the row.
-    #[test]
-    fn first_layer_rows_with_too_large_action_shifts_are_rejected() {
-        let mut rng = Rng::new(5);
+    /// A file of random networks (D = 6, A = 2, actor 16, two members of `ensemble_hidden`).
+    fn small_file(seed: u64, ensemble_hidden: &[usize]) -> Vec<u8> {
+        let mut rng = Rng::new(seed);
         let (d, a) = (6, 2);
         let actor = FloatActor::random(d, &[16], a, &mut rng);
-        let ensemble = FloatEnsemble::random(2, d, &[16, 16], a, &mut rng);
+        let ensemble = FloatEnsemble::random(2, d, ensemble_hidden, a, &mut rng);
         let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
         let spec = ModelSpec::unit(
             "t",
@@ -700,7 +797,15 @@ mod tests {
             SelectionParams::default(),
             &calibration,
         );
-        let bytes = build(&spec).unwrap().bytes;
+        build(&spec).unwrap().bytes
+    }
+
+    /// The first layer's bound: the exporter's shifts pass, the largest shift on every row
+    /// makes `(bias + state part) 2^15` overflow and is refused, naming the row.
+    #[test]
+    fn first_layer_rows_with_too_large_action_shifts_are_rejected() {
+        let d = 6;
+        let bytes = small_file(5, &[16, 16]);
         let model = Model::from_bytes(&bytes).unwrap();
         let e = model.p.ensemble.as_ref().unwrap();
         assert!(e.input_bits == 12 && e.action_shift.iter().any(|&s| s > 0));
@@ -718,5 +823,90 @@ mod tests {
                 row: 0
             })
         );
+    }
+
+    /// The exporter's halfword layers read back with their widths; a halfword weight past its
+    /// width, a width outside 8..=16, or wide weights in the ensemble's first layer are refused,
+    /// each with its reason.
+    #[test]
+    fn weight_widths_are_checked() {
+        let bytes = small_file(6, &[16, 32]);
+        let model = Model::from_bytes(&bytes).unwrap();
+        let e = model.p.ensemble.as_ref().unwrap();
+        // 16 columns of 12-bit inputs: 15 bits (16 (2^14 - 1) 2^11 < 2^29); 32 columns: 14.
+        let widths = [
+            e.hidden[0].weight_bits,
+            e.hidden[1].weight_bits,
+            e.output.weight_bits,
+        ];
+        assert_eq!(widths, [8, 15, 14]);
+        // The actor's first layer and mean head are wide, as wide as their rows and biases
+        // allow (at most 16 bits for 6 columns, 15 for 16), its log_std head int8.
+        let actor = &model.p.actor;
+        assert!((9..=16).contains(&actor.trunk[0].weight_bits));
+        assert!((9..=15).contains(&actor.mean.weight_bits));
+        assert_eq!(actor.log_std.weight_bits, 8);
+        let layer = &e.hidden[1];
+        assert_eq!(layer.check(2, 16, true), Ok(32));
+        let inconsistent = |what| Err(FormatError::Inconsistent { what });
+        assert_eq!(
+            layer.check(2, 16, false),
+            inconsistent("wide weights in the ensemble's first layer, which takes int8 only")
+        );
+        for bits in [7, 17] {
+            let odd = QLayer {
+                weight_bits: bits,
+                ..*layer
+            };
+            assert_eq!(
+                odd.check(2, 16, true),
+                inconsistent("weight width out of range")
+            );
+        }
+        // The largest 15-bit level passes, one past it does not.
+        let mut weights = layer.weights.to_vec();
+        weights[2..4].copy_from_slice(&16_383i16.to_le_bytes());
+        let edge = QLayer {
+            weights: &weights,
+            ..*layer
+        };
+        assert_eq!(edge.check(2, 16, true), Ok(32));
+        weights[2..4].copy_from_slice(&(-16_384i16).to_le_bytes());
+        let past = QLayer {
+            weights: &weights,
+            ..*layer
+        };
+        assert_eq!(
+            past.check(2, 16, true),
+            inconsistent("weight outside its width")
+        );
+        // A halfword layer's byte count is twice its weight count.
+        let short = QLayer {
+            weights: &layer.weights[2..],
+            ..*layer
+        };
+        assert_eq!(short.check(2, 16, true), inconsistent("layer weight count"));
+    }
+
+    /// Halfword weights are bounded even on 8-bit inputs, where int8 rows need no check: 200
+    /// columns of the largest 16-bit level reach `200 (2^15 - 1) 2^7 > 2^29`.
+    #[test]
+    fn wide_weight_rows_are_bounded_on_any_input() {
+        let (in_dim, rows) = (200, 2);
+        let mut weights = std::vec![0u8; 2 * in_dim * rows];
+        assert_eq!(check_rows(&weights, (in_dim, 16), 8, "ensemble", 1), Ok(()));
+        for h in weights[2 * in_dim..].as_chunks_mut::<2>().0 {
+            *h = (-32_767i16).to_le_bytes();
+        }
+        assert_eq!(
+            check_rows(&weights, (in_dim, 16), 8, "ensemble", 1),
+            Err(FormatError::RowOverflow {
+                what: "ensemble",
+                layer: 1,
+                row: 1
+            })
+        );
+        let int8 = std::vec![0x81u8; in_dim * rows];
+        assert_eq!(check_rows(&int8, (in_dim, 8), 8, "ensemble", 1), Ok(()));
     }
 }

@@ -295,8 +295,8 @@ fn bounded_mode_without_ensemble_is_an_error() {
     );
 }
 
-/// 100 000 inputs: random byte strings, and mutations of a valid file (bit flips, byte
-/// overwrites, truncations, insertions), half of them with the CRC recomputed so the postcard
+/// 100 000 inputs: random byte strings, and mutations of a valid file of this version or of
+/// version 2 (bit flips, byte overwrites, truncations, insertions), half of them with the CRC recomputed so the postcard
 /// decoder and the validator see them. Every one must be a model or an error; every model must
 /// survive a tick.
 #[test]
@@ -317,6 +317,12 @@ fn random_and_mutated_inputs_never_panic() {
     })
     .unwrap()
     .bytes;
+    // Every fourth mutation starts from the committed format version 2 file, which reads
+    // through the version 2 layout (no weight widths).
+    let v2 = std::fs::read(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden-v2.bexq"),
+    )
+    .expect("tests/fixtures/golden-v2.bexq");
     let mut rng = Rng::new(12);
     let mut accepted = 0;
     let mut input = Vec::with_capacity(fixture.len() + 64);
@@ -329,7 +335,7 @@ fn random_and_mutated_inputs_never_panic() {
                 input[..4].copy_from_slice(b"BEXQ");
             }
         } else {
-            input.extend_from_slice(&fixture);
+            input.extend_from_slice(if i % 4 == 3 { &v2 } else { &fixture });
             for _ in 0..=rng.below(4) {
                 match rng.below(4) {
                     0 => {

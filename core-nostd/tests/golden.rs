@@ -6,8 +6,12 @@
 //! `tests/fixtures/golden-actions.txt` holds one line per tick, `mode` and the actions' f32 bits
 //! in hex. `tests/fixtures/golden-actions-int8.txt` holds the actions of format version 1 (all
 //! activations int8), which the same fixture exported with 8-bit ensemble layers must still give:
-//! the wide layers changed nothing for the int8 ones. An intended change re-blesses both: `BEX_BLESS=1 cargo test -p bex-core --features
-//! std --test golden`, then review and commit the diff with the change that caused it.
+//! the wide layers changed nothing for the int8 ones. `tests/fixtures/golden-v2.bexq` and
+//! `golden-actions-v2.txt` are the last format version 2 file and its actions (committed with
+//! version 2, never re-blessed): this reader must still read it and give them. An intended
+//! change re-blesses `golden.bexq` and `golden-actions.txt`: `BEX_BLESS=1 cargo test -p bex-core
+//! --features std --test golden`, then review and commit the diff with the change that caused
+//! it.
 #![cfg(feature = "std")]
 
 mod common;
@@ -38,8 +42,10 @@ fn path(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// Twelve ticks of each mode from one controller (seed 7) on observations from seed 11.
-fn actions(bytes: &[u8]) -> String {
+/// Twelve ticks of each mode from one controller (seed 7) on observations from seed 11; with
+/// `uncertainty`, each bounded tick's line also holds its candidates' `u` bits after a `u`, so
+/// the ensemble's arithmetic is pinned even where it does not change the chosen candidate.
+fn ticks(bytes: &[u8], uncertainty: bool) -> String {
     let fixture = fixture();
     let model = Model::from_bytes(bytes).expect("the golden file reads");
     let mut controller = Box::new(HostController::new(model, 7).unwrap());
@@ -58,16 +64,27 @@ fn actions(bytes: &[u8]) -> String {
             for a in action {
                 write!(out, " {:08x}", a.to_bits()).unwrap();
             }
+            if uncertainty && mode == Mode::Bounded {
+                out.push_str(" u");
+                for u in controller.last_selection().uncertainty {
+                    write!(out, " {:08x}", u.to_bits()).unwrap();
+                }
+            }
             out.push('\n');
         }
     }
     out
 }
 
+/// The ticks' actions (the format of the version 1 and 2 action files).
+fn actions(bytes: &[u8]) -> String {
+    ticks(bytes, false)
+}
+
 #[test]
 fn golden_file_and_its_actions_are_unchanged() {
     let built = fixture().bytes();
-    let computed = actions(&built);
+    let computed = ticks(&built, true);
     if std::env::var("BEX_BLESS").is_ok_and(|v| v == "1") {
         std::fs::write(path("golden.bexq"), &built).unwrap();
         std::fs::write(path("golden-actions.txt"), &computed).unwrap();
@@ -83,7 +100,7 @@ fn golden_file_and_its_actions_are_unchanged() {
         built.len(),
         committed.len()
     );
-    let from_file = actions(&committed);
+    let from_file = ticks(&committed, true);
     for (i, (got, want)) in from_file.lines().zip(expected.lines()).enumerate() {
         assert_eq!(got, want, "tick {i}: the committed file's actions changed");
     }
@@ -102,6 +119,20 @@ fn int8_ensemble_layers_give_format_version_1s_actions() {
     let got = actions(&built);
     for (i, (got, want)) in got.lines().zip(expected.lines()).enumerate() {
         assert_eq!(got, want, "tick {i}: the int8 path's actions changed");
+    }
+    assert_eq!(got.lines().count(), expected.lines().count());
+}
+
+/// A format version 2 file (int8 weights everywhere, no weight widths in its payload) still
+/// reads and gives the actions it gave when version 2 was current.
+#[test]
+fn a_format_version_2_file_reads_and_gives_its_actions() {
+    let v2 = std::fs::read(path("golden-v2.bexq")).expect("tests/fixtures/golden-v2.bexq");
+    assert_eq!(u16::from_le_bytes([v2[4], v2[5]]), 2, "a version 2 file");
+    let expected = std::fs::read_to_string(path("golden-actions-v2.txt")).expect("v2 actions");
+    let got = actions(&v2);
+    for (i, (got, want)) in got.lines().zip(expected.lines()).enumerate() {
+        assert_eq!(got, want, "tick {i}: the version 2 file's actions changed");
     }
     assert_eq!(got.lines().count(), expected.lines().count());
 }

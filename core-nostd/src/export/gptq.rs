@@ -1,4 +1,4 @@
-//! Error-compensating rounding of a layer's int8 weights (GPTQ: Frantar et al., "GPTQ: Accurate
+//! Error-compensating rounding of a layer's integer weights (GPTQ: Frantar et al., "GPTQ: Accurate
 //! Post-Training Quantization for Generative Pre-trained Transformers", ICLR 2023).
 //!
 //! Rounding each weight to its nearest level minimises each weight's own error; what the robot
@@ -55,14 +55,16 @@ impl Rounding {
         Self { n, factor }
     }
 
-    /// `row` (`n` folded weights) as int8 levels of `units[k]` per column, each in `[-127, 127]`.
-    pub(super) fn round(&self, row: &[f64], units: &[f64]) -> Vec<u8> {
-        let level = |w: f64, unit: f64| (w / unit).round().clamp(-127.0, 127.0);
+    /// `row` (`n` folded weights) as integer levels of `units[k]` per column, each in
+    /// `[-max_level, max_level]` (127 for int8 weights, `2^(W-1) - 1` for `W`-bit ones).
+    pub(super) fn round(&self, row: &[f64], units: &[f64], max_level: i32) -> Vec<i32> {
+        let max = f64::from(max_level);
+        let level = |w: f64, unit: f64| (w / unit).round().clamp(-max, max);
         let Some(u) = &self.factor else {
             return row
                 .iter()
                 .zip(units)
-                .map(|(&w, &unit)| (level(w, unit) as i8) as u8)
+                .map(|(&w, &unit)| level(w, unit) as i32)
                 .collect();
         };
         let n = self.n;
@@ -70,7 +72,7 @@ impl Rounding {
         let mut q = Vec::with_capacity(n);
         for j in 0..n {
             let l = level(w[j], units[j]);
-            q.push((l as i8) as u8);
+            q.push(l as i32);
             let error = (w[j] - l * units[j]) / u[j * n + j];
             for (wk, &ujk) in w[j + 1..].iter_mut().zip(&u[j * n + j + 1..(j + 1) * n]) {
                 *wk -= error * ujk;
@@ -164,19 +166,22 @@ mod tests {
             let row: Vec<f64> = (0..n).map(|_| f64::from(rng.normal())).collect();
             let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
             let units = vec![max / 127.0; n];
-            let error = |q: &[u8]| -> f64 {
+            let error = |q: &[i32]| -> f64 {
                 inputs
                     .iter()
                     .map(|x| {
                         let e: f64 = (0..n)
-                            .map(|j| (row[j] - f64::from(q[j] as i8) * units[j]) * x[j])
+                            .map(|j| (row[j] - f64::from(q[j]) * units[j]) * x[j])
                             .sum();
                         e * e
                     })
                     .sum()
             };
-            let (g, r) = (gptq.round(&row, &units), nearest.round(&row, &units));
-            assert!(g.iter().all(|&q| q as i8 >= -127));
+            let (g, r) = (
+                gptq.round(&row, &units, 127),
+                nearest.round(&row, &units, 127),
+            );
+            assert!(g.iter().all(|&q| (-127..=127).contains(&q)));
             better += usize::from(error(&g) < 0.5 * error(&r));
         }
         assert!(better >= rows * 3 / 4, "{better} of {rows}");
@@ -186,11 +191,17 @@ mod tests {
     fn no_inputs_or_a_constant_zero_input_still_round() {
         let none = Rounding::gptq(3, core::iter::empty());
         assert_eq!(
-            none.round(&[1.0, -2.0, 0.26], &[1.0, 1.0, 0.5]),
-            [1, 254, 1]
+            none.round(&[1.0, -2.0, 0.26], &[1.0, 1.0, 0.5], 127),
+            [1, -2, 1]
         );
+        // The level bound is the grid's: 12-bit weights reach 2047, int8 ones stop at 127.
+        assert_eq!(
+            none.round(&[300.0, -3000.0], &[1.0, 1.0], 2047),
+            [300, -2047]
+        );
+        assert_eq!(none.round(&[300.0, -3000.0], &[1.0, 1.0], 127), [127, -127]);
         let zeros = [vec![0.0, 1.0], vec![0.0, 2.0]];
         let r = Rounding::gptq(2, zeros.iter().map(Vec::as_slice));
-        assert_eq!(r.round(&[3.0, 5.0], &[1.0, 1.0]), [3, 5]);
+        assert_eq!(r.round(&[3.0, 5.0], &[1.0, 1.0], 127), [3, 5]);
     }
 }

@@ -174,17 +174,21 @@ fn frame(magic: [u8; 4], version: u16, payload: &[u8]) -> Vec<u8> {
 }
 
 /// Quantises and writes the model described by `spec`, and reports its quantisation error.
-/// Every layer's int8 weights are rounded by GPTQ against its calibration inputs. Hidden activations (actor and ensemble) and the ensemble's action inputs are
-/// [`crate::weights::WIDE_ACTIVATION_BITS`] wide (a hidden layer 8 where the layer it feeds is
-/// too wide for that).
+/// Every layer's weights are rounded by GPTQ against its calibration inputs; they are int8 but
+/// for the ensemble's layers past the first, its output head, the actor's first layer and its
+/// mean head, which are as wide as the reader's overflow bound allows (format version 3; 12 bits
+/// at 128 columns of 12-bit inputs). Hidden activations (actor and ensemble) and the ensemble's
+/// action inputs are [`crate::weights::WIDE_ACTIVATION_BITS`] wide (a hidden layer 8 where the
+/// layer it feeds is too wide for that).
 pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
     quantize::build(spec, None)
 }
 
 /// [`build`] with every hidden layer (actor and ensemble) and the ensemble's action inputs
-/// `bits` wide (8 to 16) and weights rounded to nearest, for measuring what the width buys; 8
-/// computes exactly what format version 1 did. Only [`crate::weights::WIDE_ACTIVATION_BITS`] runs on the DSP's fused
-/// ensemble kernel; other widths run the per-row path there, with the same bits. A width whose
+/// `bits` wide (8 to 16) and every weight int8, rounded to nearest, for measuring what the width
+/// buys; 8 computes exactly what format version 1 did. Such a file runs the per-row path on the
+/// DSP (the fused ensemble kernel takes halfword weights at
+/// [`crate::weights::WIDE_ACTIVATION_BITS`] only), with the same bits. A width whose
 /// worst-case dot products the reader rejects fails as [`BuildError::ReadBack`].
 pub fn build_with_activation_bits(spec: &ModelSpec<'_>, bits: u8) -> Result<Built, BuildError> {
     if !(8..=16).contains(&bits) {

@@ -39,7 +39,11 @@ impl FloatPolicy {
 
     /// Reads a float policy file; every shape must agree and every value be finite.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, FormatError> {
-        let payload = unframe(bytes, FLOAT_MAGIC, FLOAT_FORMAT_VERSION)?;
+        let (payload, _) = unframe(
+            bytes,
+            FLOAT_MAGIC,
+            FLOAT_FORMAT_VERSION..=FLOAT_FORMAT_VERSION,
+        )?;
         let policy: Self = postcard::from_bytes(payload).map_err(|_| FormatError::Malformed)?;
         let inconsistent = |what| FormatError::Inconsistent { what };
         let actor = &policy.actor;

@@ -1,8 +1,9 @@
 //! Post-training quantisation of the float networks into the weights format, and its report.
 //!
-//! Scheme (TFLite's int8 weights, wider activations): weights symmetric per output row
-//! (`s_w = max|row| / 127`), rounded onto that grid by GPTQ against the layer's calibration
-//! inputs as the quantised network computes them ([`super::gptq`]; to nearest under
+//! Scheme (TFLite's int8 weights, wider where they pay, wider activations): weights symmetric per
+//! output row (`s_w = max|row| / (2^(W-1) - 1)`, `W = 8` as TFLite or wider, see below), rounded
+//! onto that grid by GPTQ against the layer's calibration inputs as the quantised network
+//! computes them ([`super::gptq`]; to nearest and int8 everywhere under
 //! [`super::build_with_activation_bits`], format version 1's quantiser); every post-ReLU activation `B` bits wide (12 where the layer it feeds
 //! allows, see [`wide_bits`]; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
 //! channel* for the ensemble, per layer for the actor, calibrated on the calibration set
@@ -27,6 +28,17 @@
 //! layer gives each row an action shift: its action weights in units `2^-s` of its state
 //! weights, `s` the largest that keeps them int8, the row's worst case under the reader's bound
 //! and its multiplier on the fast path. Output layers are dequantised straight from int32.
+//!
+//! Weight widths (format version 3): halfword weights `W` bits wide, `W` the widest at which a
+//! row of all-extreme levels stays under the reader's bound ([`wide_weight_bits`]: 12 bits for
+//! 128 columns of 12-bit inputs), in the ensemble's layers past the first and its output head
+//! (with 8-bit weights their rounding was the limiter of `u`), and in the actor's first layer
+//! and mean head (the largest parts of the action error; also bounded by their biases,
+//! [`bias_weight_bits`]). The ensemble's first layer stays int8: its action part is the
+//! per-candidate window with its action shifts, and its state part the actor's kind of
+//! matrix-vector product once per tick. The actor's hidden layers stay int8: they cost width
+//! squared and widening them bought nothing measurable (core README, "Faithfulness on trained
+//! runs").
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::gptq::Rounding;
@@ -36,7 +48,8 @@ use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
     F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_ACTION_SHIFT, MAX_HIDDEN_LAYERS,
-    MAX_WIDE_DOT, Model, Payload, QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS,
+    MAX_WEIGHT_BITS, MAX_WIDE_DOT, MIN_WEIGHT_BITS, Model, Payload, QActor, QEnsemble, QHead,
+    QLayer, WIDE_ACTIVATION_BITS,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -186,15 +199,78 @@ fn quantize_multiplier(real: f64, what: &'static str) -> Result<(i32, i8), Build
     Ok((q as i32, shift as i8))
 }
 
-/// Per-row symmetric int8 weights (rounded by `rounding`) and their scales.
-fn quantise_rows(weights: &[f64], in_dim: usize, rounding: &Rounding) -> (Vec<u8>, Vec<f64>) {
+/// The largest level of `weight_bits`-bit symmetric weights, `2^(W-1) - 1` (127 for int8).
+fn max_level(weight_bits: u8) -> i32 {
+    (1i32 << (weight_bits - 1)) - 1
+}
+
+/// The weight width of an ensemble layer (past the first) or head of `in_dim` columns whose
+/// inputs are `input_bits` wide: the widest `W <= 16` at which even a row of all-extreme
+/// levels, `in_dim (2^(W-1) - 1) 2^(B-1)`, stays under the reader's bound, so every row the
+/// exporter can write passes [`crate::FormatError::RowOverflow`]'s check and its accumulator
+/// stays in the fast requantisation's domain whatever the rounding does (12 bits for 128
+/// columns of 12-bit inputs, 11 for 256, 13 for 64).
+fn wide_weight_bits(in_dim: usize, input_bits: u8) -> u8 {
+    let fits =
+        |w: u8| in_dim as i64 * i64::from(max_level(w)) * (1i64 << (input_bits - 1)) < MAX_WIDE_DOT;
+    (MIN_WEIGHT_BITS..=MAX_WEIGHT_BITS)
+        .rev()
+        .find(|&w| fits(w))
+        .unwrap_or(MIN_WEIGHT_BITS)
+}
+
+/// At most `top`, the widest weight width at which every row's bias in units of its weight step,
+/// `|b| (2^(W-1) - 1) / max|w|`, stays under 2^28: a finer step makes the integer bias larger,
+/// and a hidden layer's fast requantisation takes `|bias| < 2^29` only (a head's int32 sum
+/// must not saturate). The actor's first layer, whose bias carries the observation's centre,
+/// is the one this bounds in practice. 8 when even int8 does not fit (then [`quantise_bias`]
+/// decides, as before).
+fn bias_weight_bits(w: &[f64], b: &[f64], in_dim: usize, top: u8) -> u8 {
+    let ratio = w
+        .chunks_exact(in_dim.max(1))
+        .zip(b)
+        .map(|(row, b)| {
+            let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+            if max > 0.0 { b.abs() / max } else { 0.0 }
+        })
+        .fold(0.0f64, f64::max);
+    (MIN_WEIGHT_BITS..=top)
+        .rev()
+        .find(|&bits| ratio * f64::from(max_level(bits)) < f64::from(1u32 << 28))
+        .unwrap_or(MIN_WEIGHT_BITS)
+}
+
+/// The stored bytes of `rows` of `in_dim` levels each, `weight_bits` wide: bytes for int8,
+/// little-endian `i16` in [`crate::quant::wide_slot`]'s column order for wider ones.
+fn weight_bytes_of(levels: &[i32], in_dim: usize, weight_bits: u8) -> Vec<u8> {
+    if weight_bits <= MIN_WEIGHT_BITS {
+        return levels.iter().map(|&q| (q as i8) as u8).collect();
+    }
+    let mut out = Vec::with_capacity(2 * levels.len());
+    for row in levels.chunks_exact(in_dim.max(1)) {
+        for slot in 0..row.len() {
+            let q = row[crate::quant::wide_slot(slot, in_dim)] as i16;
+            out.extend(q.to_le_bytes());
+        }
+    }
+    out
+}
+
+/// Per-row symmetric weights of `weight_bits` bits (rounded by `rounding`) and their scales.
+fn quantise_rows(
+    weights: &[f64],
+    in_dim: usize,
+    rounding: &Rounding,
+    weight_bits: u8,
+) -> (Vec<i32>, Vec<f64>) {
+    let top = max_level(weight_bits);
     let mut q = Vec::with_capacity(weights.len());
     let mut scales = Vec::new();
     for row in weights.chunks_exact(in_dim) {
         let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
-        let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
+        let scale = if max > 0.0 { max / f64::from(top) } else { 1.0 };
         scales.push(scale);
-        q.extend(rounding.round(row, &vec![scale; in_dim]));
+        q.extend(rounding.round(row, &vec![scale; in_dim], top));
     }
     (q, scales)
 }
@@ -202,7 +278,7 @@ fn quantise_rows(weights: &[f64], in_dim: usize, rounding: &Rounding) -> (Vec<u8
 /// `round(b / s_w) - zp_in * sum(w_q)` per row (unit input scale), checked to fit an i32.
 fn quantise_bias(
     bias: &[f64],
-    wq: &[u8],
+    wq: &[i32],
     in_dim: usize,
     row_scales: &[f64],
     zp_in: i32,
@@ -212,7 +288,7 @@ fn quantise_bias(
         .zip(wq.chunks_exact(in_dim))
         .zip(row_scales)
         .map(|((b, row), s_w)| {
-            let sum: i64 = row.iter().map(|&w| i64::from(w as i8)).sum();
+            let sum: i64 = row.iter().map(|&w| i64::from(w)).sum();
             let q = (b / s_w).round() - (i64::from(zp_in) * sum) as f64;
             if q.abs() < f64::from(i32::MAX) {
                 Ok(q as i32)
@@ -223,13 +299,15 @@ fn quantise_bias(
         .collect()
 }
 
-/// An int8 layer being written: all members' rows stacked.
+/// A layer being written: all members' rows stacked.
 #[derive(Default)]
 struct LayerBytes {
     in_dim: u16,
     out_dim: u16,
     /// Hidden layers: the activation width.
     output_bits: u8,
+    /// The weight width (8: int8).
+    weight_bits: u8,
     weights: Vec<u8>,
     bias: Vec<u8>,
     multiplier: Vec<u8>,
@@ -244,7 +322,16 @@ impl LayerBytes {
             in_dim: in_dim as u16,
             out_dim: out_dim as u16,
             output_bits,
+            weight_bits: MIN_WEIGHT_BITS,
             ..Self::default()
+        }
+    }
+
+    /// The same with `weight_bits`-wide weights.
+    fn with_weight_bits(self, weight_bits: u8) -> Self {
+        Self {
+            weight_bits,
+            ..self
         }
     }
 
@@ -260,14 +347,15 @@ impl LayerBytes {
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = quantise_rows(w, in_dim, rounding);
+        let (wq, scales) = quantise_rows(w, in_dim, rounding, self.weight_bits);
         let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         for (s_w, s_out) in scales.iter().zip(s_out) {
             let (m, shift) = quantize_multiplier(s_w / s_out, what)?;
             self.multiplier.extend(m.to_le_bytes());
             self.shift.push(shift as u8);
         }
-        self.weights.extend(wq);
+        self.weights
+            .extend(weight_bytes_of(&wq, in_dim, self.weight_bits));
         self.bias.extend(i32_bytes(bias));
         Ok(())
     }
@@ -294,7 +382,7 @@ impl LayerBytes {
             let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
             let s_w = if max > 0.0 { max / 127.0 } else { 1.0 };
             let max_action = row[d..].iter().fold(0.0f64, |m, w| m.max(w.abs()));
-            let quantise = |shift: u8| -> (Vec<u8>, i64) {
+            let quantise = |shift: u8| -> (Vec<i32>, i64) {
                 let units: Vec<f64> = (0..row.len())
                     .map(|k| {
                         if k < d {
@@ -304,10 +392,9 @@ impl LayerBytes {
                         }
                     })
                     .collect();
-                let q = rounding.round(row, &units);
-                let abs = |w: &[u8]| -> i64 {
-                    w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum()
-                };
+                let q = rounding.round(row, &units, 127);
+                let abs =
+                    |w: &[i32]| -> i64 { w.iter().map(|&w| i64::from(w.unsigned_abs())).sum() };
                 let bias_q = (bias / s_w).round().abs() as i64;
                 let max_x = 1i64 << (input_bits - 1);
                 let worst = ((bias_q + abs(&q[..d]) * max_x) << shift) + abs(&q[d..]) * max_x;
@@ -338,7 +425,8 @@ impl LayerBytes {
             let (m, sh) = quantize_multiplier(s_w / f64::from(1u32 << shift) / s_out, what)?;
             self.multiplier.extend(m.to_le_bytes());
             self.shift.push(sh as u8);
-            self.weights.extend(q);
+            self.weights
+                .extend(weight_bytes_of(&q, in_dim, MIN_WEIGHT_BITS));
             self.bias.extend((bias_q as i32).to_le_bytes());
             shifts.push(shift);
         }
@@ -356,11 +444,12 @@ impl LayerBytes {
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = quantise_rows(w, in_dim, rounding);
+        let (wq, scales) = quantise_rows(w, in_dim, rounding, self.weight_bits);
         let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         self.scale
             .extend(f32_bytes(scales.iter().map(|&s_w| s_w as f32)));
-        self.weights.extend(wq);
+        self.weights
+            .extend(weight_bytes_of(&wq, in_dim, self.weight_bits));
         self.bias.extend(i32_bytes(bias));
         Ok(())
     }
@@ -374,6 +463,7 @@ impl LayerBytes {
             multiplier: I32s(&self.multiplier),
             shift: &self.shift,
             output_bits: self.output_bits,
+            weight_bits: self.weight_bits,
         }
     }
 
@@ -384,6 +474,7 @@ impl LayerBytes {
             weights: &self.weights,
             bias: I32s(&self.bias),
             scale: F32s(&self.scale),
+            weight_bits: self.weight_bits,
         }
     }
 }
@@ -419,11 +510,15 @@ fn dequantised(s: f64, q: i32, bits: u8) -> f32 {
 /// columns) to at least [`MIN_OUTPUT_STEPS_PER_UNIT`] times its row's accumulator unit: a wide
 /// channel with a small range would otherwise need a multiplier of 1/2 or more, which the fast
 /// requantisation does not take (and a left shift only saturates). 8-bit layers keep format
-/// version 1's scales.
-fn clamp_steps(scales: &mut [f64], w: &[f64], in_dim: usize) {
+/// version 1's scales. The unit is that of the layer's `weight_bits`-wide weights.
+fn clamp_steps(scales: &mut [f64], w: &[f64], in_dim: usize, weight_bits: u8) {
     for (s_out, row) in scales.iter_mut().zip(w.chunks_exact(in_dim.max(1))) {
         let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
-        let unit = if max > 0.0 { max / 127.0 } else { 1.0 };
+        let unit = if max > 0.0 {
+            max / f64::from(max_level(weight_bits))
+        } else {
+            1.0
+        };
         *s_out = s_out.max(unit * MIN_OUTPUT_STEPS_PER_UNIT);
     }
 }
@@ -740,14 +835,25 @@ impl ActorBytes {
         } else {
             Vec::new()
         };
+        // Weight widths: the first layer and the mean head as wide as the reader's bound allows
+        // for every possible row (14 bits at 17 observation columns of 12-bit inputs, 11 at a
+        // head of 256 columns) and their biases allow ([`bias_weight_bits`]), the rest int8, and int8 everywhere under forced widths (format
+        // version 1's quantiser). On trained actors the first layer's int8 rounding is most of
+        // the action error (few columns: little for GPTQ to spread it over) and the mean head
+        // the next part; the hidden layers' cost more (width squared) and buy nothing
+        // measurable (core-nostd/README.md, "Faithfulness on trained runs").
+        let widths = |wide: bool, (w, b): (&[f64], &[f64]), in_dim: usize, in_bits: u8| {
+            if wide && forced_bits.is_none() {
+                bias_weight_bits(w, b, in_dim, wide_weight_bits(in_dim, in_bits))
+            } else {
+                MIN_WEIGHT_BITS
+            }
+        };
         let mut trunk = Vec::new();
         let (mut s_in, mut zp_in) = (&input_scales, 0);
+        let mut in_bits = input_bits;
         for (i, layer) in actor.trunk.layers.iter().enumerate() {
             let (w, mut b) = folded(layer, s_in);
-            if bits[i] > 8 {
-                clamp_steps(&mut trunk_scales[i], &w, layer.in_dim);
-            }
-            let s_out = &trunk_scales[i];
             if i == 0 {
                 // x = centre + half * q / 127, so W x + b = W' q + (b + W centre).
                 for (row, bias) in layer.weights.chunks_exact(d).zip(&mut b) {
@@ -758,7 +864,14 @@ impl ActorBytes {
                         .sum::<f64>();
                 }
             }
-            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, bits[i]);
+            let weight_bits = widths(i == 0, (&w, &b), layer.in_dim, in_bits);
+            in_bits = bits[i];
+            if bits[i] > 8 {
+                clamp_steps(&mut trunk_scales[i], &w, layer.in_dim, weight_bits);
+            }
+            let s_out = &trunk_scales[i];
+            let mut bytes =
+                LayerBytes::new(layer.in_dim, layer.out_dim, bits[i]).with_weight_bits(weight_bits);
             let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
             bytes.push_hidden(&w, &b, zp_in, s_out, &rounding, "actor trunk")?;
             if gptq {
@@ -769,15 +882,17 @@ impl ActorBytes {
             (s_in, zp_in) = (s_out, relu_zero_point(bits[i]));
         }
         let head_rounding = rounding(gptq, actor.mean.in_dim, &xs, zp_in);
-        let head = |layer: &FloatLayer, what| {
+        let head = |layer: &FloatLayer, what, wide: bool| {
             let (w, b) = folded(layer, s_in);
-            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, 0);
+            let weight_bits = widths(wide, (&w, &b), layer.in_dim, in_bits);
+            let mut bytes =
+                LayerBytes::new(layer.in_dim, layer.out_dim, 0).with_weight_bits(weight_bits);
             bytes
                 .push_head(&w, &b, zp_in, &head_rounding, what)
                 .map(|()| bytes)
         };
-        let mean = head(&actor.mean, "actor mean head")?;
-        let log_std = head(&actor.log_std, "actor log_std head")?;
+        let mean = head(&actor.mean, "actor mean head", true)?;
+        let log_std = head(&actor.log_std, "actor log_std head", false)?;
         Ok(Self {
             offset: f32_bytes(centre.iter().map(|&c| c as f32)),
             gain: f32_bytes(input_scales.iter().map(|&s| (1.0 / s) as f32)),
@@ -965,12 +1080,24 @@ impl EnsembleBytes {
             .zip(&bits)
             .map(|(per, &bits)| per.iter().map(|m| relu_scales(m, bits)).collect())
             .collect();
+        // Weight widths: int8 in the first layer (its action columns get their finer units from
+        // the action shifts) and under forced widths (format version 1's quantiser); past it,
+        // and in the output head, as wide as the reader's bound allows for every possible row
+        // (12 bits at 128 columns of 12-bit inputs).
+        let weight_bits: Vec<u8> = (0..=depth)
+            .map(|l| match forced_bits {
+                _ if l == 0 => MIN_WEIGHT_BITS,
+                Some(_) => MIN_WEIGHT_BITS,
+                None => wide_weight_bits(first[l].in_dim, bits[l - 1]),
+            })
+            .collect();
         let mut hidden: Vec<LayerBytes> = first[..depth]
             .iter()
-            .zip(&bits)
-            .map(|(l, &bits)| LayerBytes::new(l.in_dim, l.out_dim, bits))
+            .zip(bits.iter().zip(&weight_bits))
+            .map(|(l, (&bits, &w))| LayerBytes::new(l.in_dim, l.out_dim, bits).with_weight_bits(w))
             .collect();
-        let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim, 0);
+        let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim, 0)
+            .with_weight_bits(weight_bits[depth]);
         let mut action_shift = Vec::new();
         // The calibration inputs as the quantised ensemble sees them, for GPTQ.
         let gptq = forced_bits.is_none();
@@ -995,7 +1122,7 @@ impl EnsembleBytes {
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
                 if bits[l] > 8 {
-                    clamp_steps(&mut hidden_scales[l][m], &w, layer.in_dim);
+                    clamp_steps(&mut hidden_scales[l][m], &w, layer.in_dim, weight_bits[l]);
                 }
                 let s_out = &hidden_scales[l][m];
                 let what = "ensemble hidden layer";
