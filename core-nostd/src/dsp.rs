@@ -1,13 +1,17 @@
-//! The crate's only `unsafe`: an int8 dot product on the Armv7E-M DSP instructions (feature `dsp`).
+//! The crate's only `unsafe`: int8 and halfword dot products on the Armv7E-M DSP instructions
+//! (feature `dsp`).
 //!
 //! CMSIS-NN's inner loop, in Rust: four int8 weights and four int8 activations are loaded as one
 //! word each, sign-extended in pairs with `SXTB16` (bytes 0 and 2, then bytes 1 and 3 after a
 //! rotate), and multiplied-accumulated two at a time with `SMLAD`. Pairing the same bytes of
 //! weights and activations means no reordering of either is needed, so the weights file is
 //! identical with or without this feature. Rust exposes these instructions only as unstable
-//! intrinsics, hence inline assembly: every `asm!` block but one is a single register-only
-//! instruction (no memory, no stack, no control flow), which is what their `SAFETY` notes rely
-//! on; the exception, the four-candidate loop below, states its own contract.
+//! intrinsics, hence inline assembly: the small `asm!` blocks are single register-only
+//! instructions (no memory, no stack, no control flow), which is what their `SAFETY` notes rely
+//! on; the loops (four candidates through a row, four rows through one input, the fused
+//! row-and-requantisation loops) state their own contracts. Halfword weights (format version 3)
+//! are stored in the same pairing ([`crate::quant::wide_slot`]: columns 0, 2, 1, 3 per group),
+//! so their words go to `SMLAD` without the extension.
 //!
 //! The ensemble's kernel (`dot4_words`) runs four candidates through one row: the layers write
 //! their outputs already as `SXTB16`-ordered halfword pairs ([`crate::quant::lane`]), so the row

@@ -24,7 +24,7 @@ enum Command {
     Train(Box<bex::cli::train::Args>),
     /// Evaluate a trained run's deterministic policy.
     Eval(bex::cli::eval::Args),
-    /// Quantise a trained run into one int8 weights file for the robot, and report its error.
+    /// Quantise a trained run into one integer weights file for the robot, and report its error.
     Export(Box<bex::cli::export::Args>),
     /// Measure throughput and print it as a table.
     #[command(subcommand)]

@@ -37,8 +37,8 @@
 //! [`bias_weight_bits`]). The ensemble's first layer stays int8: its action part is the
 //! per-candidate window with its action shifts, and its state part the actor's kind of
 //! matrix-vector product once per tick. The actor's hidden layers stay int8: they cost width
-//! squared and widening them bought nothing measurable (core README, "Faithfulness on trained
-//! runs").
+//! squared and widening them bought a fraction of what the first layer did (core README,
+//! "Faithfulness on trained runs").
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::gptq::Rounding;
@@ -840,8 +840,8 @@ impl ActorBytes {
         // head of 256 columns) and their biases allow ([`bias_weight_bits`]), the rest int8, and int8 everywhere under forced widths (format
         // version 1's quantiser). On trained actors the first layer's int8 rounding is most of
         // the action error (few columns: little for GPTQ to spread it over) and the mean head
-        // the next part; the hidden layers' cost more (width squared) and buy nothing
-        // measurable (core-nostd/README.md, "Faithfulness on trained runs").
+        // the next part; the hidden layers' cost more (width squared) and buy a fraction of
+        // that (core-nostd/README.md, "Faithfulness on trained runs").
         let widths = |wide: bool, (w, b): (&[f64], &[f64]), in_dim: usize, in_bits: u8| {
             if wide && forced_bits.is_none() {
                 bias_weight_bits(w, b, in_dim, wide_weight_bits(in_dim, in_bits))

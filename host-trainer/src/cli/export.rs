@@ -1,4 +1,4 @@
-//! `bex export`: a trained run -> one int8 weights file for the robot, and its quantisation report.
+//! `bex export`: a trained run -> one integer (int8 and wider) weights file for the robot, and its quantisation report.
 use crate::config::SelectionArgs;
 use crate::export::{
     Capacities, ExportOptions, export, float_policy_path, read_calibration, write_atomic,
