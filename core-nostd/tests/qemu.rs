@@ -26,8 +26,26 @@ fn send(obs: &mut std::fs::File, request: &Request) {
 /// Set to 1 to skip the test where QEMU or the target cannot be installed (never in CI).
 const SKIP_SWITCH: &str = "BEX_SKIP_QEMU";
 
+/// The Hopper-sized fixture, then widths that miss the kernels' fast shapes: the ensemble's
+/// halfword layer of 20 columns (not a multiple of 16: no fused loop, the four-candidate loop's
+/// single groups), its head of 36 columns (nine groups), the actor's 11-column first layer (tail
+/// columns) and 3-row mean head (rows past a multiple of four); every fallback must give the
+/// host's bits too. One test, so the two firmware builds (one ELF path) do not race.
 #[test]
 fn qemu_and_host_actions_are_bit_identical() {
+    run(&common::hopper_like(31), "hopper");
+    let selection = bex_core::SelectionParams {
+        candidates: 8,
+        ..bex_core::SelectionParams::default()
+    };
+    run(
+        &common::Fixture::new(37, 11, 3, &[20, 36], 3, selection),
+        "uneven",
+    );
+}
+
+/// Serves `fixture`'s model under QEMU and checks 24 ticks and two errors against the host.
+fn run(fixture: &common::Fixture, name: &str) {
     if !common::firmware::tool_present("qemu-system-arm") || !common::firmware::target_installed() {
         let missing = "needs qemu-system-arm and `rustup target add thumbv7em-none-eabihf` (scripts/setup.sh installs both)";
         if std::env::var(SKIP_SWITCH).is_ok_and(|v| v == "1") {
@@ -40,9 +58,8 @@ fn qemu_and_host_actions_are_bit_identical() {
             "qemu_and_host_actions_are_bit_identical {missing}; set {SKIP_SWITCH}=1 to skip it on a machine without them"
         );
     }
-    let fixture = common::hopper_like(31);
     let bytes = fixture.bytes();
-    let work = std::env::temp_dir().join(format!("bex-qemu-{}", std::process::id()));
+    let work = std::env::temp_dir().join(format!("bex-qemu-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&work).unwrap();
     let model_path = work.join("model.bexq");
     std::fs::write(&model_path, &bytes).unwrap();
