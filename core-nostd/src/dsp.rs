@@ -540,6 +540,42 @@ macro_rules! fused_quads {
     };
 }
 
+/// The `asm!` block of the fused row loops: the assembler macros `$macros` ([`fused_macros`] or
+/// [`fused_macros16`]), `BEX_ROW off` as `$row` (one row's sums into r4, r5, r8, r9, leaving the
+/// weight pointer at the next row) then `BEX_REQUANT off`, and [`fused_quads`] around it; `$wp`
+/// the first row's weights, `$lanes` the input lanes (`$groups` groups), `$skip` the bytes from
+/// one row's window end to the next row's start, `$bits` the output width, then the rows' pre,
+/// multiplier, shift and output slices (their checks are the caller's).
+macro_rules! fused_asm {
+    ($macros:expr, $row:expr, $wp:expr, ($lanes:expr, $groups:expr, $skip:expr, $bits:ident), ($pre:expr, $multipliers:expr, $shifts:expr, $out:expr)) => {{
+        let base = $lanes.as_ptr();
+        let end = base.wrapping_add(16 * $groups);
+        let out_end = $out.as_mut_ptr().wrapping_add(4 * $shifts.len());
+        let nudge_base = 1 - (1i32 << $bits.clamp(8, 16));
+        asm!(
+            $macros,
+            ".macro BEX_ROW off",
+            $row,
+            "BEX_REQUANT \\off",
+            ".endm",
+            fused_quads!(),
+            wp = inout(reg) $wp => _,
+            ep = out(reg) _,
+            w = inout(reg) nudge_base => _,
+            t = inout(reg) out_end => _,
+            bits = const $bits,
+            inout("r0") base => _,
+            inout("r1") 0usize => _,
+            inout("r2") end => _,
+            inout("r3") $skip => _,
+            inout("r4") $pre.as_ptr() => _,
+            inout("r5") $multipliers.as_ptr() => _,
+            inout("r8") $shifts.as_ptr() => _,
+            inout("r9") $out.as_mut_ptr() => _,
+        )
+    }};
+}
+
 /// [`dot4_rows`] fused with [`crate::quant::FastRow`]'s requantisation, for the ensemble's first
 /// layer (int8 weights) when every row is in its domain ([`crate::weights::QLayer`]'s
 /// `all_rows_fast`) and its outputs are `BITS` wide: row `r`'s four sums `a_c` become
@@ -593,11 +629,7 @@ pub(crate) fn dot4_rows_requant<const BITS: u32>(
     if !fits || lanes.as_ptr() as usize % 4 != 0 {
         return false;
     }
-    let base = lanes.as_ptr();
-    let end = base.wrapping_add(16 * groups);
     let skip = stride - 4 * groups;
-    let out_end = out.as_mut_ptr().wrapping_add(4 * rows);
-    let nudge_base = 1 - (1i32 << BITS.clamp(8, 16));
     // SAFETY: row r reads bytes `start + r stride .. + 4 groups` of `block` (inside it, checked
     // above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of `lanes` (LDM,
     // word-aligned: checked above), `pre[4r..4r + 4]`, `multipliers[4r..4r + 4]` (LDR) and
@@ -608,30 +640,18 @@ pub(crate) fn dot4_rows_requant<const BITS: u32>(
     // at entry), the four allocated ones consumed; flags are not declared preserved. The
     // assembler macros are purged at the end, so every copy of the block defines its own.
     unsafe {
-        asm!(
+        fused_asm!(
             fused_macros!(),
-            ".macro BEX_ROW off",
-            "ldr {ep}, [sp]",
-            "BEX_FIRST",
-            "BEX_GROUP",
-            "ldr {t}, [sp, #12]",
-            "add {wp}, {wp}, {t}",
-            "BEX_REQUANT \\off",
-            ".endm",
-            fused_quads!(),
-            wp = inout(reg) block.as_ptr().wrapping_add(start) => _,
-            ep = out(reg) _,
-            w = inout(reg) nudge_base => _,
-            t = inout(reg) out_end => _,
-            bits = const BITS,
-            inout("r0") base => _,
-            inout("r1") 0usize => _,
-            inout("r2") end => _,
-            inout("r3") skip => _,
-            inout("r4") pre.as_ptr() => _,
-            inout("r5") multipliers.as_ptr() => _,
-            inout("r8") shifts.as_ptr() => _,
-            inout("r9") out.as_mut_ptr() => _,
+            concat!(
+                "ldr {ep}, [sp]\n",
+                "BEX_FIRST\n",
+                "BEX_GROUP\n",
+                "ldr {t}, [sp, #12]\n",
+                "add {wp}, {wp}, {t}\n",
+            ),
+            block.as_ptr().wrapping_add(start),
+            (lanes, groups, skip, BITS),
+            (pre, multipliers, shifts, out)
         )
     };
     true
@@ -941,10 +961,6 @@ pub(crate) fn dot4_rows_requant16<const BITS: u32>(
     if !fits || lanes.as_ptr() as usize % 4 != 0 {
         return false;
     }
-    let base = lanes.as_ptr();
-    let end = base.wrapping_add(16 * groups);
-    let out_end = out.as_mut_ptr().wrapping_add(4 * rows);
-    let nudge_base = 1 - (1i32 << BITS.clamp(8, 16));
     // SAFETY: row r reads bytes `2 r stride .. 2 (r + 1) stride` of `block` (inside it, checked
     // above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of `lanes` (LDM,
     // word-aligned: checked above), `pre[4r..4r + 4]`, `multipliers[4r..4r + 4]` (LDR) and
@@ -955,37 +971,25 @@ pub(crate) fn dot4_rows_requant16<const BITS: u32>(
     // at entry), the four allocated ones consumed; flags are not declared preserved. The
     // assembler macros are purged at the end, so every copy of the block defines its own.
     unsafe {
-        asm!(
+        fused_asm!(
             fused_macros16!(),
-            ".macro BEX_ROW off",
-            "movs r4, #0",
-            "movs r5, #0",
-            "mov.w r8, #0",
-            "mov.w r9, #0",
-            "ldr {ep}, [sp]",
-            "3:",
-            ".rept 4",
-            "BEX_GROUP",
-            ".endr",
-            "ldr {t}, [sp, #8]",
-            "cmp {ep}, {t}",
-            "bne 3b",
-            "BEX_REQUANT \\off",
-            ".endm",
-            fused_quads!(),
-            wp = inout(reg) block.as_ptr() => _,
-            ep = out(reg) _,
-            w = inout(reg) nudge_base => _,
-            t = inout(reg) out_end => _,
-            bits = const BITS,
-            inout("r0") base => _,
-            inout("r1") 0usize => _,
-            inout("r2") end => _,
-            inout("r3") 0usize => _,
-            inout("r4") pre.as_ptr() => _,
-            inout("r5") multipliers.as_ptr() => _,
-            inout("r8") shifts.as_ptr() => _,
-            inout("r9") out.as_mut_ptr() => _,
+            concat!(
+                "movs r4, #0\n",
+                "movs r5, #0\n",
+                "mov.w r8, #0\n",
+                "mov.w r9, #0\n",
+                "ldr {ep}, [sp]\n",
+                "3:\n",
+                ".rept 4\n",
+                "BEX_GROUP\n",
+                ".endr\n",
+                "ldr {t}, [sp, #8]\n",
+                "cmp {ep}, {t}\n",
+                "bne 3b\n",
+            ),
+            block.as_ptr(),
+            (lanes, groups, 0usize, BITS),
+            (pre, multipliers, shifts, out)
         )
     };
     true
