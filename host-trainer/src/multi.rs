@@ -18,9 +18,10 @@
 //! single-run [`Ensemble`] holds its normaliser and a copy of its members, refreshed from the stack
 //! after each environment step's model steps, and selects and writes `model-*.pt` with the single
 //! run's code). Whether
-//! the stacked matmuls round exactly as the single run's is up to the BLAS (the test `multi` checks
-//! seed k against a single run of seed k bit for bit on this build for `sac`, `sac-be` and
-//! `sac-qu`; see the README).
+//! the stacked matmuls round exactly as the single run's is up to the BLAS and the CPU (the test
+//! `multi` checks seed k against a single run of seed k bit for bit for `sac`, `sac-be` and
+//! `sac-qu` where they do, as with MKL on an Intel Xeon, and to rounding in the first training
+//! window where they do not, as with MKL on an AMD EPYC; see the README).
 //!
 //! Scope: the model-free critic targets (`sac`, `sac-be`, `sac-qu`; value expansion trains one
 //! seed per process). A multi-seed resume needs every seed's latest checkpoint at the same step
