@@ -125,7 +125,7 @@ pub struct Provenance {
 
 const HEADER: &str = "# The machines this run was trained on (bex writes this file; see `bex::machine`).\n\
 # Its float rounding follows the CPU's vendor and instruction set, the threads and the device:\n\
-# the run re-runs bit for bit on a machine of the same class as its one segment.\n";
+# a run with one segment re-runs bit for bit on a machine of that class.\n";
 
 impl Provenance {
     /// `path`'s provenance; none when the file is missing (a run from before this file existed).
