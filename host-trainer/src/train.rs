@@ -728,12 +728,12 @@ pub(crate) fn open_metrics(
 }
 
 /// Records in `machine.toml` that `run` trains from `step` on this machine, printing the warning
-/// when its earlier steps ran on a machine that rounds differently ([`crate::machine`]).
+/// when its earlier steps ran on a machine that rounds differently ([`crate::machine`]); the
+/// warning is printed in every progress mode (the multi-seed CLI's own display is `Silent` here),
+/// since it says that the run stops being reproducible.
 pub(crate) fn record_machine(run: &RunDir, step: u64, options: &Options) -> Result<(), TrainError> {
     let here = crate::machine::Machine::here(options.device);
-    if let Some(warning) = crate::machine::record(run, step, &here)?
-        && options.progress != Progress::Silent
-    {
+    if let Some(warning) = crate::machine::record(run, step, &here)? {
         eprintln!("{}: {warning}", run.path().display());
     }
     Ok(())
