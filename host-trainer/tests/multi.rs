@@ -207,7 +207,14 @@ fn batched_matmul_rounds_alike() -> bool {
         );
         std::iter::once(out.detach()).chain(grads).collect()
     };
-    let same = |a: Vec<Tensor>, b: Vec<Tensor>| a.iter().zip(&b).all(|(a, b)| a.equal(b));
+    // Element for element, whatever the shapes (a stacked bias gradient is `[1, out]`, a
+    // single one `[out]`).
+    let same = |a: Vec<Tensor>, b: Vec<Tensor>| {
+        a.len() == b.len()
+            && a.iter()
+                .zip(&b)
+                .all(|(a, b)| a.flatten(0, -1).equal(&b.flatten(0, -1)))
+    };
 
     // Actor layer: two seeds, [B, in] = [32, 8] -> 32, weights [out, in].
     let (x, w, b, g) = (
@@ -231,14 +238,7 @@ fn batched_matmul_rounds_alike() -> bool {
             &b.get(k).view([-1]),
             &g.get(k),
         );
-        let part: Vec<Tensor> = stacked.iter().map(|t| t.get(k)).collect();
-        let part = vec![
-            part[0].shallow_clone(),
-            part[1].shallow_clone(),
-            part[2].shallow_clone(),
-            part[3].view([-1]),
-        ];
-        same(part, single)
+        same(stacked.iter().map(|t| t.get(k)).collect(), single)
     });
 
     // Critic layer: [4, 32, 10] -> 32 against two stacks of two, weights [in, out].
