@@ -641,9 +641,15 @@ impl<
         for (member, acc) in self.state_acc.iter_mut().enumerate().take(m) {
             let ext = self.lanes[0].all_mut();
             first.accumulate_head_columns(member, &self.input[..d], &mut acc[..first_width], ext);
+            // Without this (only where the reader allows no residual) the rows add their
+            // biases and shifts per candidate.
             if self.fast_layers[0] {
                 let shifts = action_shifts(ensemble.action_shift, member, first_width);
-                first.fold_biases(member, &mut acc[..first_width], shifts);
+                let (k, rows) = (ensemble.state_residual_shift, first_width * d);
+                let span = member * rows..(member + 1) * rows;
+                let residual = ensemble.state_residual.get(span).unwrap_or(&[]);
+                let parts = (&self.input[..d], residual, k);
+                first.fold_state_part(member, &mut acc[..first_width], parts, shifts);
             }
         }
         // The first layer's columns per candidate: the action part, widened to whole words

@@ -14,7 +14,7 @@
 use crate::quant::{
     FAST_ROW_LIMIT, FastRow, RowRequant, dot4_rows, dot4_rows16, fast_shift_range, lane,
 };
-use crate::weights::{InputQuant, QHead, QLayer, weight_bytes};
+use crate::weights::{InputQuant, QHead, QLayer, to_action_unit, weight_bytes};
 use core::ops::Range;
 
 /// `clamp(round((x - offset) * gain), -bound, bound)`: rounded, then clamped as an integer (the
@@ -337,20 +337,35 @@ impl QLayer<'_> {
         }
     }
 
-    /// Adds `member`'s biases to its state-part accumulators `acc` and shifts each row left by
-    /// its action shift (`shifts`, `member`'s rows; empty: none), `acc = (acc + bias) 2^s`, once
-    /// per tick, for a first layer whose [`Self::all_rows_fast`] holds: its fast path then reads
-    /// them as they are.
+    /// Completes `member`'s state-part accumulators `acc` (`W_m[:, ..D] x`) once per tick, for
+    /// a first layer whose [`Self::all_rows_fast`] holds: adds the biases and the state
+    /// residual's dot products (`residual`: `member`'s rows of `D` int8 values in units `2^-k`
+    /// of the weights', on the state inputs `x`; empty: none) and brings each row to its action
+    /// columns' unit, `acc = ((acc + bias) 2^k + R_m x) 2^(s - k)` ([`to_action_unit`]; `s`
+    /// from `shifts`, `member`'s rows, empty: 0). Its fast path then reads them as they are.
+    /// The reader bounds every row's result under `2^29` (`weights::check_first_rows`). The
+    /// residual's `D` columns per row are a plain loop, `D x rows` MACs once per tick (87k
+    /// instructions at the default dims, 2.6 % of the bounded tick).
     #[inline(never)]
-    pub(crate) fn fold_biases(&self, member: usize, acc: &mut [i32], shifts: &[u8]) {
+    pub(crate) fn fold_state_part(
+        &self,
+        member: usize,
+        acc: &mut [i32],
+        (x, residual, k): (&[i16], &[u8], u8),
+        shifts: &[u8],
+    ) {
         let o = usize::from(self.out_dim);
+        let mut residual = residual.chunks_exact(x.len().max(1));
         for (r, (a, b)) in acc
             .iter_mut()
             .zip(member_rows(self.bias.0, member, o))
             .enumerate()
         {
-            let shift = shifts.get(r).map_or(0, |&s| u32::from(s) & 15);
-            *a = a.wrapping_add(le_i32(b)).wrapping_shl(shift);
+            let s = shifts.get(r).copied().unwrap_or(0);
+            let dot = residual.next().unwrap_or(&[]).iter().zip(x);
+            let dot: i64 = dot.map(|(&w, &x)| i64::from(w as i8) * i64::from(x)).sum();
+            let fine = ((i64::from(*a) + i64::from(le_i32(b))) << (k & 15)) + dot;
+            *a = to_action_unit(fine, s, k) as i32;
         }
     }
 
@@ -407,7 +422,7 @@ impl QLayer<'_> {
     /// ([`Self::accumulate_head_columns`]), `None` (zero) elsewhere; `acc` is scratch of
     /// `out_dim` rows. The adds saturate in this order, as [`Self::forward`]'s do; when
     /// `all_fast` ([`Self::all_rows_fast`]) holds every row takes [`FastRow`]'s exact shortcut,
-    /// and `pre` must then already hold the biases too ([`Self::fold_biases`]), as the fast path
+    /// and `pre` must then already hold the biases too ([`Self::fold_state_part`]), as the fast path
     /// adds nothing else. A layer with wide weights (which the reader allows only past the
     /// first) takes its rows' whole width, `window` being `0..in_dim`.
     #[inline(never)]
@@ -517,7 +532,7 @@ impl QLayer<'_> {
     /// [`Self::forward4`]'s general requantisation of rows `first..` (`acc[0]` is row `first`):
     /// per row the domain check, then [`FastRow`] or [`RowRequant`] of
     /// `(bias + pre) 2^s + acc` (`s` from `action_shift`, `member`'s rows, empty: 0); `folded`
-    /// says `pre` already holds the biases and shifts ([`Self::fold_biases`]).
+    /// says `pre` already holds the biases and shifts ([`Self::fold_state_part`]).
     #[allow(clippy::too_many_arguments)]
     fn requantise4_rows(
         &self,
@@ -700,34 +715,51 @@ impl QLayer<'_> {
     /// `clamp(MBQM(bias + W_m x) + zp, zp, 2^(B-1) - 1)` for `member`'s rows, `x` holding the
     /// input's `in_dim` integer values (8-bit or wide).
     pub(crate) fn reference(&self, member: usize, x: &[i32]) -> std::vec::Vec<i32> {
-        self.reference_split(member, x, 0, &[])
+        self.reference_split(member, x, 0, &[], (&[], 0))
     }
 
     /// [`Self::reference`] of the ensemble's first layer, whose columns `..d` are the state
-    /// part and whose rows carry action shifts (`member`'s rows): each row is
-    /// `MBQM((bias + W[:, ..d] x) 2^s + W[:, d..] x)`, then the zero point and clamp.
+    /// part and whose rows carry action shifts (`member`'s rows) and, with `k > 0`, a state
+    /// residual (`residual`: every member's rows, `d` int8 values each): each row is
+    /// `MBQM(((bias + W[:, ..d] x) 2^k + R x) 2^(s - k) + W[:, d..] x)` (saturating to `i32`),
+    /// then the zero point and clamp.
     pub(crate) fn reference_split(
         &self,
         member: usize,
         x: &[i32],
         d: usize,
         action_shift: &[u8],
+        (residual, k): (&[u8], u8),
     ) -> std::vec::Vec<i32> {
         let (i, o) = self.dims();
         let zp = self.zero_point();
-        let dot = |w: &[i32], x: &[i32]| -> i32 { w.iter().zip(x).map(|(&w, &x)| w * x).sum() };
+        let dot = |w: &[i32], x: &[i32]| -> i64 {
+            w.iter()
+                .zip(x)
+                .map(|(&w, &x)| i64::from(w) * i64::from(x))
+                .sum()
+        };
         (member * o..(member + 1) * o)
             .map(|row| {
                 let w = row_weights(self.weights, self.weight_bits, row, i);
                 let (ws, wa) = w.split_at(d.min(w.len()));
+                let r = row_weights(residual, 8, row, d);
                 let (state, action) = (dot(ws, x), dot(wa, x.get(d..).unwrap_or(&[])));
-                let s = action_shift
-                    .get(row - member * o)
-                    .map_or(0, |&s| u32::from(s));
+                let s = action_shift.get(row - member * o).map_or(0, |&s| s);
                 let shift = self.shift.get(row).map_or(0, |&s| s as i8);
                 let requant = RowRequant::new(i32_at(self.multiplier.0, row), shift);
-                let pre = i32_at(self.bias.0, row).saturating_add(state);
-                let y = requant.apply(pre.saturating_mul(1 << s).saturating_add(action));
+                let bias = i32_at(self.bias.0, row);
+                let pre = if k == 0 {
+                    // Without a residual, the kernels' saturating order (`requantise4_rows`).
+                    let pre = bias.saturating_add(state as i32);
+                    pre.saturating_mul(1 << (s & 15))
+                        .saturating_add(action as i32)
+                } else {
+                    let fine = ((i64::from(bias) + state) << k) + dot(&r, x);
+                    let pre = to_action_unit(fine, s, k) + action;
+                    pre.clamp(i32::MIN.into(), i32::MAX.into()) as i32
+                };
+                let y = requant.apply(pre);
                 y.saturating_add(zp).clamp(zp, -zp - 1)
             })
             .collect()
@@ -819,6 +851,11 @@ mod tests {
                     shifted == (bits == 12) || bits == 16,
                     "{bits}-bit, hidden {h}"
                 );
+                // A state residual on wide inputs where the rows are fast (always at 12 bits).
+                let fast = first.all_rows_fast(true);
+                let residual = e.state_residual_shift > 0;
+                assert_eq!(residual, bits > 8 && fast, "{bits}-bit, hidden {h}");
+                assert!(residual || bits != 12, "hidden {h}");
                 for trial in 0..10 {
                     check_four_candidates(e, [first, second], (d, a, h), &mut rng, trial);
                 }
@@ -847,11 +884,12 @@ mod tests {
             })
             .collect();
         let o = h;
+        let residual = (e.state_residual, e.state_residual_shift);
         for member in 0..3 {
             let shifts = &e.action_shift[member * o..(member + 1) * o];
             let want: Vec<Vec<i32>> = x
                 .iter()
-                .map(|x| first.reference_split(member, x, d, shifts))
+                .map(|x| first.reference_split(member, x, d, shifts, residual))
                 .collect();
             let want2: Vec<Vec<i32>> = want.iter().map(|y| second.reference(member, y)).collect();
             let want_head: Vec<Vec<f32>> = want2
@@ -881,11 +919,21 @@ mod tests {
                 let fast = first.all_rows_fast(e.wide_actions());
                 assert!(fast || e.input_bits == 16, "the exporter's rows are fast");
                 let mut folded = state_acc;
-                first.fold_biases(member, &mut folded[..o], shifts);
-                // The general path takes the raw state part; the fast one (as the controller
-                // runs it, only where the layer is fast) the folded one.
+                let k = e.state_residual_shift;
+                let span = if k > 0 {
+                    member * o * d..(member + 1) * o * d
+                } else {
+                    0..0
+                };
+                let residual = (&state_q[..], &e.state_residual[span], k);
+                first.fold_state_part(member, &mut folded[..o], residual, shifts);
+                // The general path takes the raw state part (a layer without a residual); the
+                // fast one (as the controller runs it, only where the layer is fast) the folded
+                // one.
                 let passes = [(false, &state_acc), (true, &folded)];
-                for &(all_fast, pre) in passes.iter().take(1 + usize::from(fast)) {
+                let general = usize::from(k == 0);
+                let fast_pass = usize::from(fast);
+                for &(all_fast, pre) in passes.iter().skip(1 - general).take(general + fast_pass) {
                     lanes.fill(0);
                     let io = (&lanes_in[..4 * width], &mut lanes[..]);
                     let state = Some(&pre[..o]);

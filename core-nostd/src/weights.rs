@@ -21,14 +21,18 @@
 //! (`B`, 8 to 16; zero point `-2^(B-1)`, values held as halfwords), the actor's observation and
 //! the ensemble's `(s, a)` input have theirs (`input_bits`), and the ensemble's first layer has a
 //! per-row action shift (its action weights' unit is `2^-s` of its state weights'). Version 3
-//! (this one) gave every layer and head its weight width `weight_bits` (`W`, 8 to 16): int8
+//! gave every layer and head its weight width `weight_bits` (`W`, 8 to 16): int8
 //! weights as bytes, wider ones as little-endian `i16` in `[-(2^(W-1) - 1), 2^(W-1) - 1]`, each
 //! row's whole groups of four columns in the order 0, 2, 1, 3 (the lanes' order,
 //! [`crate::quant::wide_slot`]) and its last `in % 4` columns plainly. Every layer and head may
 //! be wide but the ensemble's first layer (its per-candidate action window and action shifts
 //! are int8 only), where a width other than 8 is refused; the exporter chooses which
-//! ([`crate::export::build`]). Version 2 files
-//! (every weight int8) still read, as version 3 files with `W = 8` everywhere; version 1 (int8
+//! ([`crate::export::build`]). Version 4 (this one) gave the ensemble's first layer a *state
+//! residual*: a second int8 block over its state columns in units `2^-k` of the row's weights
+//! (`k` = [`QEnsemble`]'s `state_residual_shift`, 1 to [`MAX_RESIDUAL_SHIFT`]; 0 and no block
+//! for none), so its state part, accumulated once per tick, has `8 + k`-bit weights while the
+//! per-candidate action window stays int8. Version 2 and 3 files still read, as version 4 files
+//! without a residual (and, for version 2, with `W = 8` everywhere); version 1 (int8
 //! everywhere) is refused with [`FormatError::UnsupportedVersion`]. Wide inputs and wide
 //! weights are bounded: a row whose worst-case dot product could reach [`MAX_WIDE_DOT`] is
 //! refused with [`FormatError::RowOverflow`], so no accumulator overflows and every such row is
@@ -50,13 +54,14 @@ use serde::{Deserialize, Serialize};
 
 /// The file magic, "BEX Quantized".
 pub const MAGIC: [u8; 4] = *b"BEXQ";
-/// The format version the writer writes. Version 3 gave every layer and head its weight width
-/// ([`QLayer`]'s and [`QHead`]'s `weight_bits`); version 2 gave every hidden layer its
+/// The format version the writer writes. Version 4 gave the ensemble's first layer its state
+/// residual ([`QEnsemble`]'s `state_residual`); version 3 gave every layer and head its weight
+/// width ([`QLayer`]'s and [`QHead`]'s `weight_bits`); version 2 gave every hidden layer its
 /// activation width ([`QLayer`]'s `output_bits`).
-pub const FORMAT_VERSION: u16 = 3;
-/// The oldest version this reader still reads: a version 2 file is a version 3 file whose
-/// weights are all int8. Version 1 files are rejected with [`FormatError::UnsupportedVersion`]
-/// and must be exported again.
+pub const FORMAT_VERSION: u16 = 4;
+/// The oldest version this reader still reads: a version 3 file is a version 4 file without a
+/// state residual, a version 2 file one whose weights are all int8 too. Version 1 files are
+/// rejected with [`FormatError::UnsupportedVersion`] and must be exported again.
 pub const OLDEST_READABLE_VERSION: u16 = 2;
 /// Narrowest weight width (int8).
 pub const MIN_WEIGHT_BITS: u8 = 8;
@@ -68,6 +73,10 @@ pub const MIN_ACTIVATION_BITS: u8 = 8;
 pub const MAX_ACTIVATION_BITS: u8 = 16;
 /// Largest per-row action shift of the ensemble's first layer ([`QEnsemble`]'s `action_shift`).
 pub const MAX_ACTION_SHIFT: u8 = 15;
+/// Largest state residual shift `k` of the ensemble's first layer ([`QEnsemble`]'s
+/// `state_residual_shift`): the exporter's residual levels lie in `[-2^(k-1), 2^(k-1))`, which
+/// a byte holds up to `k = 8`.
+pub const MAX_RESIDUAL_SHIFT: u8 = 8;
 /// The width the exporter gives the ensemble's hidden layers, and the one the DSP's fused
 /// four-candidate kernel is built for (other widths take the portable fast path, same bits).
 pub const WIDE_ACTIVATION_BITS: u8 = 12;
@@ -316,6 +325,17 @@ pub struct QEnsemble<'a> {
     /// 12-bit action columns would keep only a few levels.
     #[serde(borrow)]
     pub(crate) action_shift: &'a [u8],
+    /// `k`, 0 (no residual) to [`MAX_RESIDUAL_SHIFT`]: the unit of [`Self::state_residual`] is
+    /// `2^-k` of the first layer's weights'.
+    pub(crate) state_residual_shift: u8,
+    /// With `k > 0`, per first-layer row (members' rows in order) `D` int8 values `r_j`, so
+    /// the row's state weights are `w_j + r_j 2^-k` and its state part, once per tick, is
+    /// `P = ((bias + W_state q_state) 2^k + R q_state) 2^(s - k)`, a right shift rounding half
+    /// up: the state part then has `8 + k`-bit weights, which the ensemble's fidelity needs
+    /// (core README, "Faithfulness on trained runs"), and the per-candidate action window is
+    /// unchanged. Empty with `k = 0`.
+    #[serde(borrow)]
+    pub(crate) state_residual: &'a [u8],
     #[serde(borrow)]
     pub(crate) hidden: heapless::Vec<QLayer<'a>, MAX_HIDDEN_LAYERS>,
     #[serde(borrow)]
@@ -436,13 +456,35 @@ impl QEnsemble<'_> {
     /// Whether the first layer's rows have wide inputs or action shifts, so the reader
     /// bounds their accumulators ([`check_first_rows`]) rather than the 8-bit argument.
     pub(crate) fn wide_actions(&self) -> bool {
-        self.input_bits > MIN_ACTIVATION_BITS || self.action_shift.iter().any(|&s| s > 0)
+        self.input_bits > MIN_ACTIVATION_BITS
+            || self.action_shift.iter().any(|&s| s > 0)
+            || self.state_residual_shift > 0
     }
 }
 
-/// The ensemble's first layer with wide inputs or action shifts: rejects a row whose
-/// worst case `(|bias| + sum_state |w| 2^(B-1)) 2^s + sum_action |w| 2^(B-1)` reaches
-/// [`MAX_WIDE_DOT`], so both `pre = (bias + state part) 2^s` and the action part stay inside
+/// `x 2^(s - k)`: the state part's fine sum in its row's action unit, a left shift or a right
+/// shift rounding half up (`s <=` [`MAX_ACTION_SHIFT`], `k <=` [`MAX_RESIDUAL_SHIFT`]).
+#[inline]
+pub(crate) fn to_action_unit(x: i64, s: u8, k: u8) -> i64 {
+    let (s, k) = (u32::from(s) & 15, u32::from(k) & 15);
+    if s >= k {
+        x << (s - k)
+    } else {
+        (x + (1i64 << (k - s - 1))) >> (k - s)
+    }
+}
+
+/// The largest `|pre|` a first-layer row can reach: `((|bias| + sum_state |w| X) 2^k + sum |r| X)
+/// 2^(s - k)`, plus one for the rounding of a right shift (`X` the inputs' largest magnitude).
+pub(crate) fn first_row_pre_bound(abs: (i64, i64, i64), max_x: i64, s: u8, k: u8) -> i64 {
+    let (bias, state, residual) = abs;
+    let fine = ((bias + state * max_x) << (k & 15)) + residual * max_x;
+    to_action_unit(fine, s, k) + i64::from(s < k)
+}
+
+/// The ensemble's first layer with wide inputs, action shifts or a state residual: rejects a
+/// row whose worst case `pre + sum_action |w| 2^(B-1)` ([`first_row_pre_bound`]) reaches
+/// [`MAX_WIDE_DOT`], so both `pre` and the action part stay inside
 /// [`crate::quant::FastRow`]'s domain and nothing overflows.
 fn check_first_rows(e: &QEnsemble<'_>, first: &QLayer<'_>, d: usize) -> Result<(), FormatError> {
     if !e.wide_actions() {
@@ -452,11 +494,15 @@ fn check_first_rows(e: &QEnsemble<'_>, first: &QLayer<'_>, d: usize) -> Result<(
     // The largest |input| of either part (2^(B-1) bounds the 8-bit state's 127 too).
     let max_action = 1i64 << (e.input_bits - 1);
     let rows = first.weights.chunks_exact(i).zip(first.bias.iter());
+    let k = e.state_residual_shift;
+    let mut residuals = e.state_residual.chunks_exact(d.max(1));
     for (row, ((w, bias), &shift)) in rows.zip(e.action_shift).enumerate() {
         let abs =
             |w: &[u8]| -> i64 { w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum() };
         let (state, action) = w.split_at(d.min(w.len()));
-        let pre = (i64::from(bias).abs() + abs(state) * max_action) << shift;
+        let residual = abs(residuals.next().unwrap_or(&[]));
+        let parts = (i64::from(bias).abs(), abs(state), residual);
+        let pre = first_row_pre_bound(parts, max_action, shift, k);
         if pre + abs(action) * max_action >= MAX_WIDE_DOT {
             return Err(FormatError::RowOverflow {
                 what: "ensemble",
@@ -655,6 +701,15 @@ impl<'a> Model<'a> {
             if e.action_shift.iter().any(|&s| s > MAX_ACTION_SHIFT) {
                 return Err(inconsistent("ensemble action shift out of range"));
             }
+            let k = e.state_residual_shift;
+            let residual_len = if k == 0 {
+                0
+            } else {
+                product(first_rows, d, "residual")?
+            };
+            if k > MAX_RESIDUAL_SHIFT || e.state_residual.len() != residual_len {
+                return Err(inconsistent("ensemble state residual"));
+            }
             let (mut width, mut bits) = (d + a, MIN_ACTIVATION_BITS);
             for (l, layer) in e.hidden.iter().enumerate() {
                 let in_dim = width;
@@ -666,6 +721,13 @@ impl<'a> Model<'a> {
                     check_rows(layer.weights, shape, bits, "ensemble", l)?;
                 }
                 bits = layer.output_bits;
+            }
+            // The controller folds a residual into the state part on the fast path only.
+            let fast = e.hidden.first().is_some_and(|l| l.all_rows_fast(true));
+            if k > 0 && !fast {
+                return Err(inconsistent(
+                    "ensemble state residual on rows outside the fast requantisation",
+                ));
             }
             e.output.check(m, width, d)?;
             check_rows(
@@ -765,7 +827,8 @@ impl<'a> Model<'a> {
         for (i, l) in e.hidden.iter().enumerate() {
             let (i_dim, o_dim) = (usize::from(l.in_dim), usize::from(l.out_dim));
             if i == 0 {
-                once += d * o_dim;
+                // The state part, and its residual's as many MACs.
+                once += d * o_dim * (1 + usize::from(e.state_residual_shift > 0));
                 per_candidate += (i_dim - d) * o_dim;
             } else {
                 per_candidate += i_dim * o_dim;
@@ -823,6 +886,76 @@ mod tests {
                 row: 0
             })
         );
+    }
+
+    /// The state residual: the exporter writes one (`k = 8`, `D` bytes per first-layer row);
+    /// a residual of the wrong length, a shift past [`MAX_RESIDUAL_SHIFT`] or a residual on
+    /// rows outside the fast requantisation are refused, each with its reason (the rows' bound
+    /// counts it through [`first_row_pre_bound`], tested below).
+    #[test]
+    fn state_residuals_are_checked() {
+        let d = 6;
+        let bytes = small_file(5, &[16, 16]);
+        let model = Model::from_bytes(&bytes).unwrap();
+        let e = model.p.ensemble.as_ref().unwrap();
+        assert_eq!(e.state_residual_shift, MAX_RESIDUAL_SHIFT);
+        assert_eq!(e.state_residual.len(), 2 * 16 * d);
+        // The exporter's levels lie in [-2^(k-1), 2^(k-1)): all of a byte at k = 8, not just 0.
+        assert!(e.state_residual.iter().any(|&r| r != 0));
+        let refused = |e: QEnsemble<'_>| {
+            let mut p = model.p.clone();
+            p.ensemble = Some(e);
+            Model { p }.validate()
+        };
+        let residual = FormatError::Inconsistent {
+            what: "ensemble state residual",
+        };
+        let short = &e.state_residual[1..];
+        let cases = [
+            (e.state_residual_shift, short),
+            (MAX_RESIDUAL_SHIFT + 1, e.state_residual),
+            (0, e.state_residual),
+        ];
+        for (k, bytes) in cases {
+            let bad = QEnsemble {
+                state_residual_shift: k,
+                state_residual: bytes,
+                ..e.clone()
+            };
+            assert_eq!(
+                refused(bad),
+                Err(residual),
+                "k = {k}, {} bytes",
+                bytes.len()
+            );
+        }
+        // Rows off the fast path (here: row 0 with no right shift) take no residual.
+        let mut row_shifts = e.hidden[0].shift.to_vec();
+        row_shifts[0] = 0;
+        let mut hidden = e.hidden.clone();
+        hidden[0].shift = &row_shifts;
+        let slow = QEnsemble {
+            hidden,
+            ..e.clone()
+        };
+        let Err(FormatError::Inconsistent { what }) = refused(slow) else {
+            panic!("a residual on a slow row reads");
+        };
+        assert!(what.contains("fast"), "{what}");
+    }
+
+    /// `x 2^(s - k)` shifts left exactly and right rounding half up; the bound adds the
+    /// rounding's one.
+    #[test]
+    fn the_state_part_comes_to_the_action_unit_rounded_half_up() {
+        assert_eq!(to_action_unit(3, 5, 0), 96);
+        assert_eq!(to_action_unit(3, 10, 8), 12);
+        assert_eq!(to_action_unit(384, 0, 8), 2);
+        assert_eq!(to_action_unit(383, 0, 8), 1);
+        assert_eq!(to_action_unit(-384, 0, 8), -1);
+        assert_eq!(to_action_unit(-385, 0, 8), -2);
+        assert_eq!(first_row_pre_bound((1, 2, 0), 10, 3, 0), 21 << 3);
+        assert_eq!(first_row_pre_bound((0, 0, 1), 2048, 0, 8), 8 + 1);
     }
 
     /// The exporter's halfword layers read back with their widths; a halfword weight past its

@@ -8,7 +8,8 @@
 //! activations int8), which the same fixture exported with 8-bit ensemble layers must still give:
 //! the wide layers changed nothing for the int8 ones. `tests/fixtures/golden-v2.bexq` and
 //! `golden-actions-v2.txt` are the last format version 2 file and its actions (committed with
-//! version 2, never re-blessed): this reader must still read it and give them. An intended
+//! version 2, never re-blessed), `golden-v3.bexq` and `golden-actions-v3.txt` the last of
+//! version 3: this reader must still read them and give those actions. An intended
 //! change re-blesses `golden.bexq` and `golden-actions.txt`: `BEX_BLESS=1 cargo test -p bex-core
 //! --features std --test golden`, then review and commit the diff with the change that caused
 //! it.
@@ -123,16 +124,38 @@ fn int8_ensemble_layers_give_format_version_1s_actions() {
     assert_eq!(got.lines().count(), expected.lines().count());
 }
 
+/// The committed file of an older format `version` reads and gives the actions it gave when
+/// that version was current.
+fn an_old_file_gives_its_actions(version: u16) {
+    let old = std::fs::read(path(&format!("golden-v{version}.bexq"))).expect("the old file");
+    assert_eq!(
+        u16::from_le_bytes([old[4], old[5]]),
+        version,
+        "a version {version} file"
+    );
+    let expected = std::fs::read_to_string(path(&format!("golden-actions-v{version}.txt")))
+        .expect("its actions");
+    // From version 3 on the file pins the bounded ticks' uncertainties too.
+    let got = ticks(&old, expected.contains(" u "));
+    for (i, (got, want)) in got.lines().zip(expected.lines()).enumerate() {
+        assert_eq!(
+            got, want,
+            "tick {i}: the version {version} file's actions changed"
+        );
+    }
+    assert_eq!(got.lines().count(), expected.lines().count());
+}
+
 /// A format version 2 file (int8 weights everywhere, no weight widths in its payload) still
 /// reads and gives the actions it gave when version 2 was current.
 #[test]
 fn a_format_version_2_file_reads_and_gives_its_actions() {
-    let v2 = std::fs::read(path("golden-v2.bexq")).expect("tests/fixtures/golden-v2.bexq");
-    assert_eq!(u16::from_le_bytes([v2[4], v2[5]]), 2, "a version 2 file");
-    let expected = std::fs::read_to_string(path("golden-actions-v2.txt")).expect("v2 actions");
-    let got = actions(&v2);
-    for (i, (got, want)) in got.lines().zip(expected.lines()).enumerate() {
-        assert_eq!(got, want, "tick {i}: the version 2 file's actions changed");
-    }
-    assert_eq!(got.lines().count(), expected.lines().count());
+    an_old_file_gives_its_actions(2);
+}
+
+/// A format version 3 file (no state residual in its payload) still reads and gives the actions
+/// it gave when version 3 was current.
+#[test]
+fn a_format_version_3_file_reads_and_gives_its_actions() {
+    an_old_file_gives_its_actions(3);
 }

@@ -58,20 +58,28 @@ impl Rounding {
     /// `row` (`n` folded weights) as integer levels of `units[k]` per column, each in
     /// `[-max_level, max_level]` (127 for int8 weights, `2^(W-1) - 1` for `W`-bit ones).
     pub(super) fn round(&self, row: &[f64], units: &[f64], max_level: i32) -> Vec<i32> {
-        let max = f64::from(max_level);
-        let level = |w: f64, unit: f64| (w / unit).round().clamp(-max, max);
+        self.round_within(row, units, &vec![max_level; row.len()])
+    }
+
+    /// [`Self::round`] with a bound per column, `[-max_levels[k], max_levels[k]]`.
+    pub(super) fn round_within(&self, row: &[f64], units: &[f64], max_levels: &[i32]) -> Vec<i32> {
+        let level = |w: f64, unit: f64, max: i32| {
+            let max = f64::from(max);
+            (w / unit).round().clamp(-max, max)
+        };
         let Some(u) = &self.factor else {
             return row
                 .iter()
                 .zip(units)
-                .map(|(&w, &unit)| level(w, unit) as i32)
+                .zip(max_levels)
+                .map(|((&w, &unit), &max)| level(w, unit, max) as i32)
                 .collect();
         };
         let n = self.n;
         let mut w = row.to_vec();
         let mut q = Vec::with_capacity(n);
         for j in 0..n {
-            let l = level(w[j], units[j]);
+            let l = level(w[j], units[j], max_levels[j]);
             q.push(l as i32);
             let error = (w[j] - l * units[j]) / u[j * n + j];
             for (wk, &ujk) in w[j + 1..].iter_mut().zip(&u[j * n + j + 1..(j + 1) * n]) {

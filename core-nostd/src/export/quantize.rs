@@ -27,16 +27,22 @@
 //! the actor's offset, its bias), so the float networks are unchanged. The ensemble's first
 //! layer gives each row an action shift: its action weights in units `2^-s` of its state
 //! weights, `s` the largest that keeps them int8, the row's worst case under the reader's bound
-//! and its multiplier on the fast path. Output layers are dequantised straight from int32.
+//! and its multiplier on the fast path. Its state columns are rounded onto a grid `2^-8` of the
+//! row's step (GPTQ over the whole row, each column within its own bound) and stored as the
+//! int8 weight plus an int8 *state residual* (format version 4): 16-bit state weights in the
+//! once-per-tick state part, the per-candidate action window unchanged. Output layers are
+//! dequantised straight from int32.
 //!
 //! Weight widths (format version 3): halfword weights `W` bits wide, `W` the widest at which a
 //! row of all-extreme levels stays under the reader's bound ([`wide_weight_bits`]: 12 bits for
 //! 128 columns of 12-bit inputs), in the ensemble's layers past the first and its output head
 //! (with 8-bit weights their rounding was the limiter of `u`), and in the actor's first layer
 //! and mean head (the largest parts of the action error; also bounded by their biases,
-//! [`bias_weight_bits`]). The ensemble's first layer stays int8: its action part is the
-//! per-candidate window with its action shifts, and its state part the actor's kind of
-//! matrix-vector product once per tick. The actor's hidden layers stay int8: they cost width
+//! [`bias_weight_bits`]). The ensemble's first layer keeps int8 weights: its action part is the
+//! per-candidate window with its action shifts, and its state part, the actor's kind of
+//! matrix-vector product once per tick, gets its finer levels from the state residual, which
+//! on trained runs was what the same-candidate rate lacked (core README, "Format 4"). The
+//! actor's hidden layers stay int8: they cost width
 //! squared and widening them bought a fraction of what the first layer did (core README,
 //! "Faithfulness on trained runs").
 
@@ -48,8 +54,8 @@ use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
     F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_ACTION_SHIFT, MAX_HIDDEN_LAYERS,
-    MAX_WEIGHT_BITS, MAX_WIDE_DOT, MIN_WEIGHT_BITS, Model, Payload, QActor, QEnsemble, QHead,
-    QLayer, WIDE_ACTIVATION_BITS,
+    MAX_RESIDUAL_SHIFT, MAX_WEIGHT_BITS, MAX_WIDE_DOT, MIN_WEIGHT_BITS, Model, Payload, QActor,
+    QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS, first_row_pre_bound,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -364,41 +370,65 @@ impl LayerBytes {
     /// columns `..d`, action columns `d..`), giving each row the largest action shift `s` (at
     /// most [`MAX_ACTION_SHIFT`]) at which its action weights, in units `2^-s` of its state
     /// weights, still fit int8 and its worst-case accumulator stays under the reader's bound
-    /// (`input_bits`-wide actions). Returns the rows' shifts.
+    /// (`input_bits`-wide actions). With `k > 0` the state columns are rounded onto the finer
+    /// grid `2^-k` of the row's unit (GPTQ over the whole row, each column within its own
+    /// bound) and stored as int8 weights plus the int8 state residual. Returns the rows' shifts
+    /// and their residual bytes (`d` per row; none with `k = 0`).
     #[allow(clippy::too_many_arguments)]
     fn push_first(
         &mut self,
         w: &[f64],
         b: &[f64],
-        d: usize,
+        (d, k): (usize, u8),
         input_bits: u8,
         s_out: &[f64],
         rounding: &Rounding,
         what: &'static str,
-    ) -> Result<Vec<u8>, BuildError> {
+    ) -> Result<(Vec<u8>, Vec<u8>), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let mut shifts = Vec::new();
+        let (mut shifts, mut residuals) = (Vec::new(), Vec::new());
         for ((row, &bias), &s_out) in w.chunks_exact(in_dim).zip(b).zip(s_out) {
             let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
             let s_w = if max > 0.0 { max / 127.0 } else { 1.0 };
             let max_action = row[d..].iter().fold(0.0f64, |m, w| m.max(w.abs()));
-            let quantise = |shift: u8| -> (Vec<i32>, i64) {
+            // Levels of the state columns on the fine grid, then split into the int8 weight
+            // `(L + 2^(k-1)) >> k` (within +-127) and the residual `L - (weight << k)`.
+            let quantise = |shift: u8| -> (Vec<i32>, Vec<i32>, i64) {
+                let fine = f64::from(1u32 << k);
                 let units: Vec<f64> = (0..row.len())
-                    .map(|k| {
-                        if k < d {
-                            s_w
+                    .map(|c| {
+                        if c < d {
+                            s_w / fine
                         } else {
                             s_w / f64::from(1u32 << shift)
                         }
                     })
                     .collect();
-                let q = rounding.round(row, &units, 127);
+                let bounds: Vec<i32> = (0..row.len())
+                    .map(|c| if c < d { 127 << k } else { 127 })
+                    .collect();
+                let mut q = rounding.round_within(row, &units, &bounds);
+                let half = (1i32 << k) >> 1;
+                let residual: Vec<i32> = if k == 0 {
+                    Vec::new()
+                } else {
+                    q[..d]
+                        .iter_mut()
+                        .map(|l| {
+                            let high = (*l + half) >> k;
+                            let low = *l - (high << k);
+                            *l = high;
+                            low
+                        })
+                        .collect()
+                };
                 let abs =
                     |w: &[i32]| -> i64 { w.iter().map(|&w| i64::from(w.unsigned_abs())).sum() };
                 let bias_q = (bias / s_w).round().abs() as i64;
                 let max_x = 1i64 << (input_bits - 1);
-                let worst = ((bias_q + abs(&q[..d]) * max_x) << shift) + abs(&q[d..]) * max_x;
-                (q, worst)
+                let parts = (bias_q, abs(&q[..d]), abs(&residual));
+                let worst = first_row_pre_bound(parts, max_x, shift, k) + abs(&q[d..]) * max_x;
+                (q, residual, worst)
             };
             let mut shift = 0u8;
             if max_action > 0.0 {
@@ -411,13 +441,13 @@ impl LayerBytes {
                 };
                 while shift < MAX_ACTION_SHIFT
                     && max_action * f64::from(1u32 << (shift + 1)) <= max
-                    && quantise(shift + 1).1 < MAX_WIDE_DOT
+                    && quantise(shift + 1).2 < MAX_WIDE_DOT
                     && in_fast_range(shift + 1)
                 {
                     shift += 1;
                 }
             }
-            let (q, _) = quantise(shift);
+            let (q, residual, _) = quantise(shift);
             let bias_q = (bias / s_w).round();
             if bias_q.abs() >= f64::from(i32::MAX) {
                 return Err(BuildError::Overflow { what });
@@ -429,8 +459,9 @@ impl LayerBytes {
                 .extend(weight_bytes_of(&q, in_dim, MIN_WEIGHT_BITS));
             self.bias.extend((bias_q as i32).to_le_bytes());
             shifts.push(shift);
+            residuals.extend(residual.iter().map(|&r| (r as i8) as u8));
         }
-        Ok(shifts)
+        Ok((shifts, residuals))
     }
 
     /// Appends one member's output layer (input scales folded into `w`), dequantised by `s_w`
@@ -1022,6 +1053,9 @@ struct EnsembleBytes {
     input_bits: u8,
     /// Per first-layer row, members in order.
     action_shift: Vec<u8>,
+    /// `k` of the first layer's state residual (0: none), and its bytes, `D` per row.
+    state_residual_shift: u8,
+    state_residual: Vec<u8>,
     hidden: Vec<LayerBytes>,
     /// `[layer][member]` per-channel output scales of every hidden layer.
     hidden_scales: Vec<Vec<Vec<f64>>>,
@@ -1029,11 +1063,32 @@ struct EnsembleBytes {
 }
 
 impl EnsembleBytes {
+    /// The quantised ensemble, with a state residual in its first layer where its inputs are
+    /// wide and its rows come out on the fast path (which the reader requires of a residual;
+    /// at 16-bit activations the multipliers exceed 1, so none).
     fn quantise(
         ensemble: &FloatEnsemble,
         spec: &ModelSpec<'_>,
         inputs: &[Vec<f32>],
         forced_bits: Option<u8>,
+    ) -> Result<Self, BuildError> {
+        let with = Self::quantise_with(ensemble, spec, inputs, forced_bits, MAX_RESIDUAL_SHIFT)?;
+        let fast = with
+            .hidden
+            .first()
+            .is_some_and(|l| l.hidden().all_rows_fast(true));
+        if with.state_residual_shift == 0 || fast {
+            return Ok(with);
+        }
+        Self::quantise_with(ensemble, spec, inputs, forced_bits, 0)
+    }
+
+    fn quantise_with(
+        ensemble: &FloatEnsemble,
+        spec: &ModelSpec<'_>,
+        inputs: &[Vec<f32>],
+        forced_bits: Option<u8>,
+        residual_shift: u8,
     ) -> Result<Self, BuildError> {
         let (d, a) = (spec.obs_dim, spec.action_dim);
         let depth = ensemble.members[0].layers.len() - 1;
@@ -1099,6 +1154,9 @@ impl EnsembleBytes {
         let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim, 0)
             .with_weight_bits(weight_bits[depth]);
         let mut action_shift = Vec::new();
+        let mut state_residual = Vec::new();
+        // The state residual on wide inputs: `8 + k`-bit state weights in the first layer.
+        let k = if input_bits > 8 { residual_shift } else { 0 };
         // The calibration inputs as the quantised ensemble sees them, for GPTQ.
         let gptq = forced_bits.is_none();
         let bound = f64::from((1u32 << (input_bits - 1)) - 1);
@@ -1127,25 +1185,29 @@ impl EnsembleBytes {
                 let s_out = &hidden_scales[l][m];
                 let what = "ensemble hidden layer";
                 let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
-                let shifts = if l == 0 && input_bits > 8 {
+                let (shifts, residual) = if l == 0 && input_bits > 8 {
                     let r = &rounding;
-                    hidden[l].push_first(&w, &b, d, input_bits, s_out, r, what)?
+                    hidden[l].push_first(&w, &b, (d, k), input_bits, s_out, r, what)?
                 } else {
                     hidden[l].push_hidden(&w, &b, zp_in, s_out, &rounding, what)?;
-                    vec![0; layer.out_dim]
+                    (vec![0; layer.out_dim], Vec::new())
                 };
+                if l == 0 {
+                    action_shift.extend(&shifts);
+                    state_residual.extend(residual);
+                }
                 if gptq {
                     let q = hidden[l].hidden();
                     xs = if l == 0 {
+                        // Member `m`'s rows are the last ones pushed; `reference_split` reads
+                        // the residual by row over all members so far.
+                        let r = (&state_residual[..], k);
                         xs.iter()
-                            .map(|x| q.reference_split(m, x, d, &shifts))
+                            .map(|x| q.reference_split(m, x, d, &shifts, r))
                             .collect()
                     } else {
                         xs.iter().map(|x| q.reference(m, x)).collect()
                     };
-                }
-                if l == 0 {
-                    action_shift.extend(shifts);
                 }
                 (s_in, zp_in) = (s_out, relu_zero_point(bits[l]));
             }
@@ -1175,6 +1237,8 @@ impl EnsembleBytes {
             gain,
             input_bits,
             action_shift,
+            state_residual_shift: if state_residual.is_empty() { 0 } else { k },
+            state_residual,
             hidden,
             hidden_scales,
             output,
@@ -1195,6 +1259,8 @@ impl EnsembleBytes {
             },
             input_bits: self.input_bits,
             action_shift: &self.action_shift,
+            state_residual_shift: self.state_residual_shift,
+            state_residual: &self.state_residual,
             hidden,
             output: self.output.head(),
         })
@@ -1228,7 +1294,8 @@ impl EnsembleBytes {
                     let yq = if l == 0 {
                         let o = usize::from(qlayer.out_dim);
                         let shifts = &q.action_shift[m * o..(m + 1) * o];
-                        qlayer.reference_split(m, &xq, d, shifts)
+                        let residual = (q.state_residual, q.state_residual_shift);
+                        qlayer.reference_split(m, &xq, d, shifts, residual)
                     } else {
                         qlayer.reference(m, &xq)
                     };

@@ -9,16 +9,18 @@
 //! strings and strings as a length then the bytes (borrowed, strings checked for UTF-8), structs
 //! as their fields in order, `Option` as a 0/1 byte, enums as a `u32` varint variant index,
 //! sequences as a length then the elements. The writer stays serde's (`crate::export`), so a
-//! field added to [`Payload`] must be added here too, which the test catches. A version 2
-//! payload is the same without the layers' and heads' `weight_bits` bytes, which then read as 8.
+//! field added to [`Payload`] must be added here too, which the test catches. A version 3
+//! payload is the same without the ensemble's state residual (its shift then reads as 0 and
+//! its block as empty), a version 2 one also without the layers' and heads' `weight_bits`
+//! bytes, which then read as 8.
 
 use super::{F32s, I32s, InputQuant, MAX_HIDDEN_LAYERS, Payload, QActor, QEnsemble, QHead, QLayer};
 use crate::select::{Normalisation, SelectionParams, SelectionRule};
 
-/// The payload of a file of format `version` (2 or 3) and the bytes after it, or `None` for
+/// The payload of a file of format `version` (2 to 4) and the bytes after it, or `None` for
 /// any input postcard rejects.
 pub(super) fn payload(bytes: &[u8], version: u16) -> Option<(Payload<'_>, &[u8])> {
-    let mut r = Reader(bytes, version >= 3);
+    let mut r = Reader(bytes, version);
     let p = Payload {
         task: r.str()?,
         obs_dim: r.u16()?,
@@ -43,6 +45,8 @@ pub(super) fn payload(bytes: &[u8], version: u16) -> Option<(Payload<'_>, &[u8])
                 input: r.input()?,
                 input_bits: r.byte()?,
                 action_shift: r.bytes()?,
+                state_residual_shift: if version >= 4 { r.byte()? } else { 0 },
+                state_residual: if version >= 4 { r.bytes()? } else { &[] },
                 hidden: r.layers()?,
                 output: r.head()?,
             })
@@ -55,8 +59,8 @@ pub(super) fn payload(bytes: &[u8], version: u16) -> Option<(Payload<'_>, &[u8])
 
 /// The bytes not read yet. Struct literals evaluate their fields in the order written, which is
 /// the order postcard writes them.
-/// The flag: whether layers and heads carry their weight width (format version 3).
-struct Reader<'a>(&'a [u8], bool);
+/// The format version: from 3 on, layers and heads carry their weight width.
+struct Reader<'a>(&'a [u8], u16);
 
 impl<'a> Reader<'a> {
     fn byte(&mut self) -> Option<u8> {
@@ -188,9 +192,9 @@ impl<'a> Reader<'a> {
         })
     }
 
-    /// A layer's or head's weight width: its byte in version 3, int8 before.
+    /// A layer's or head's weight width: its byte from version 3 on, int8 before.
     fn weight_bits(&mut self) -> Option<u8> {
-        if self.1 { self.byte() } else { Some(8) }
+        if self.1 >= 3 { self.byte() } else { Some(8) }
     }
 }
 
@@ -209,7 +213,8 @@ mod tests {
 
     /// Both decoders' verdicts.
     fn both(bytes: &[u8]) -> (Verdict, Verdict) {
-        let ours = payload(bytes, 3).map(|(p, rest)| (format!("{p:?}"), rest.len()));
+        let ours = payload(bytes, crate::weights::FORMAT_VERSION)
+            .map(|(p, rest)| (format!("{p:?}"), rest.len()));
         let theirs = postcard::take_from_bytes::<Payload<'_>>(bytes)
             .ok()
             .map(|(p, rest)| (format!("{p:?}"), rest.len()));
@@ -282,7 +287,7 @@ mod tests {
     #[test]
     #[cfg(target_pointer_width = "64")]
     fn varints_follow_postcards_limits() {
-        let read = |bytes: &[u8]| Reader(bytes, true).u16();
+        let read = |bytes: &[u8]| Reader(bytes, 4).u16();
         assert_eq!(read(&[0x05]), Some(5));
         assert_eq!(read(&[0x80, 0x01]), Some(128));
         assert_eq!(read(&[0xFF, 0xFF, 0x03]), Some(u16::MAX));
@@ -292,12 +297,8 @@ mod tests {
         // A usize's last byte: at most 1 bit on a 64-bit host (10 bytes), 4 bits on the target.
         let mut long = [0xFF; 10];
         long[9] = 0x01;
-        assert_eq!(
-            Reader(&long, true).len(),
-            Some(usize::MAX),
-            "on a 64-bit host"
-        );
+        assert_eq!(Reader(&long, 4).len(), Some(usize::MAX), "on a 64-bit host");
         long[9] = 0x02;
-        assert_eq!(Reader(&long, true).len(), None, "bits past usize");
+        assert_eq!(Reader(&long, 4).len(), None, "bits past usize");
     }
 }
