@@ -9,7 +9,10 @@
       eval-episodes deterministic episodes on a separate environment. The file is rewritten
       atomically after each evaluation; DIR/DONE is written at the end. DIR/config.toml (written
       first) names the run as `bex table`, `bex plot` and `bex compare` read it: task, algo =
-      "sb3-sac", seed, and the protocol and package versions.
+      "sb3-sac", seed, and the protocol and package versions. DIR/machine.toml says where it
+      ran, in bex's schema (bex::machine: vendor, vector ISA, threads, device, CPU model; one
+      segment from step 0, an anchor run never resumes): PyTorch's kernels, like libtorch's in
+      bex, round by the CPU's vendor and instruction set.
 
 Run through scripts/bench-vs-sb3.sh or scripts/sb3-anchor.sh, which make the pinned venv.
 """
@@ -94,6 +97,45 @@ class Evaluations(BaseCallback):
         return True
 
 
+def machine_toml(threads, cpuinfo_path="/proc/cpuinfo"):
+    """This machine as bex::machine writes it (the same vendor and ISA classes), one segment."""
+    try:
+        with open(cpuinfo_path) as f:
+            cpuinfo = f.read()
+    except OSError:
+        cpuinfo = ""
+
+    def field(name):
+        for line in cpuinfo.splitlines():
+            key, sep, value = line.partition(":")
+            if sep and key.strip() == name:
+                return value.strip()
+        return None
+
+    flags = set((field("flags") or "").split())
+    if {"avx512f", "avx512bw", "avx512vl", "avx512dq"} <= flags:
+        isa = "avx512"
+    elif {"avx2", "fma"} <= flags:
+        isa = "avx2"
+    elif "avx" in flags:
+        isa = "avx"
+    elif "sse4_2" in flags:
+        isa = "sse4.2"
+    else:
+        isa = "baseline"
+    quoted = lambda text: '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return (
+        "# The machine this run was trained on (scripts/sb3_sac.py, in bex::machine's schema).\n"
+        "[[segment]]\n"
+        "from_step = 0\n"
+        f"vendor = {quoted(field('vendor_id') or 'unknown')}\n"
+        f"isa = {quoted(isa)}\n"
+        f"threads = {threads}\n"
+        'device = "cpu"\n'
+        f"cpu = {quoted(field('model name') or 'unknown')}\n"
+    )
+
+
 def anchor(args):
     if os.path.exists(os.path.join(args.out, "metrics.csv")):
         sys.exit(f"sb3-anchor: {args.out} already holds a metrics.csv; choose another folder")
@@ -119,6 +161,7 @@ def anchor(args):
     )
     write_atomically(os.path.join(args.out, "config.toml"), toml)
     torch.set_num_threads(args.threads)
+    write_atomically(os.path.join(args.out, "machine.toml"), machine_toml(torch.get_num_threads()))
     model = SAC("MlpPolicy", gym.make(args.task), seed=args.seed, device="cpu", verbose=0)
     model.learn(total_timesteps=args.steps, callback=Evaluations(args))
     open(os.path.join(args.out, "DONE"), "w").close()
