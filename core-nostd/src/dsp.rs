@@ -582,7 +582,7 @@ macro_rules! fused_asm {
 /// `ssat_BITS(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored straight into `out` in
 /// the [`crate::quant::lane`] layout, so accumulators never go through memory. The saturation
 /// width is an immediate, so each `BITS` is its own copy of the code: the controller
-/// instantiates only [`crate::weights::WIDE_ACTIVATION_BITS`]. The layers past the first have
+/// instantiates only [`crate::weights::ENSEMBLE_ACTIVATION_BITS`]. The layers past the first have
 /// halfword weights ([`dot4_rows_requant16`]); int8 ones (a format version 2 file) take the
 /// per-row path, same bits.
 ///
@@ -919,7 +919,8 @@ fn rows4(
 /// four sums `a_c` become `ssat_BITS(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored
 /// straight into `out` in the [`crate::quant::lane`] layout, so accumulators never go through
 /// memory. The saturation width is an immediate, so each `BITS` is its own copy of the code: the
-/// controller instantiates only [`crate::weights::WIDE_ACTIVATION_BITS`], the exporter's width.
+/// controller instantiates only [`crate::weights::ENSEMBLE_ACTIVATION_BITS`], the exporter's
+/// width.
 ///
 /// The rows of `block` are `stride` columns of 2 bytes each, taken whole; `pre` holds the rows'
 /// biases as 4 little-endian bytes, `multipliers` the Q31 multipliers likewise, `shifts` the

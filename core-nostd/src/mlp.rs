@@ -445,7 +445,7 @@ impl QLayer<'_> {
         let acc = acc.get_mut(..o).unwrap_or(&mut []);
         #[cfg(all(feature = "dsp", target_arch = "arm"))]
         if all_fast
-            && self.output_bits == crate::weights::WIDE_ACTIVATION_BITS
+            && self.output_bits == crate::weights::ENSEMBLE_ACTIVATION_BITS
             && self.forward4_dsp(member, &window, pre, lanes_in, lanes_out)
         {
             return;
@@ -493,7 +493,7 @@ impl QLayer<'_> {
         lanes_in: &[i16],
         lanes_out: &mut [i16],
     ) -> bool {
-        const BITS: u32 = crate::weights::WIDE_ACTIVATION_BITS as u32;
+        const BITS: u32 = crate::weights::ENSEMBLE_ACTIVATION_BITS as u32;
         let (i, o) = self.dims();
         let size = weight_bytes(self.weight_bits);
         let start = member * o * i * size;
@@ -812,7 +812,7 @@ impl QHead<'_> {
 mod tests {
     use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build, build_with_activation_bits};
     use crate::quant::lane;
-    use crate::weights::{QEnsemble, QLayer};
+    use crate::weights::{ENSEMBLE_ACTIVATION_BITS, QEnsemble, QLayer};
     use crate::{Model, Rng, SelectionParams};
     use std::vec;
     use std::vec::Vec;
@@ -842,7 +842,13 @@ mod tests {
                 let model = Model::from_bytes(&bytes).unwrap();
                 let e = model.p.ensemble.as_ref().unwrap();
                 let (first, second) = (&e.hidden[0], &e.hidden[1]);
-                assert_eq!((first.output_bits, second.output_bits), (bits, bits));
+                // The default build: 12-bit inputs, 13-bit hidden layers.
+                let hidden = if bits == 12 {
+                    ENSEMBLE_ACTIVATION_BITS
+                } else {
+                    bits
+                };
+                assert_eq!((first.output_bits, second.output_bits), (hidden, hidden));
                 assert_eq!(e.input_bits, bits);
                 // 8-bit: format version 1's layer (no shifts); 12-bit: shifted rows. (At 16 bits
                 // the first layer's multipliers exceed 1, outside the fast path, so none shift.)

@@ -77,9 +77,15 @@ pub const MAX_ACTION_SHIFT: u8 = 15;
 /// `state_residual_shift`): the exporter's residual levels lie in `[-2^(k-1), 2^(k-1))`, which
 /// a byte holds up to `k = 8`.
 pub const MAX_RESIDUAL_SHIFT: u8 = 8;
-/// The width the exporter gives the ensemble's hidden layers, and the one the DSP's fused
-/// four-candidate kernel is built for (other widths take the portable fast path, same bits).
+/// The width the exporter gives the actor's hidden layers and both networks' inputs.
 pub const WIDE_ACTIVATION_BITS: u8 = 12;
+/// The width the exporter gives the ensemble's hidden layers, and the one the DSP's fused
+/// four-candidate kernels are built for (other widths, such as the 12 of files written before
+/// it, take the portable fast path, same bits). One bit past the actor's: `u` is a variance of
+/// small differences between members, and its same-candidate rate under the sharp default rule
+/// followed the activations' step more than the later layers' weights' (core README, "Format
+/// 4"); at 128 columns the reader's bound then leaves those weights 11 bits.
+pub const ENSEMBLE_ACTIVATION_BITS: u8 = 13;
 /// Bound (exclusive) on a row's worst-case dot product `sum_k |w_k| max|x_k|` over wide
 /// (more than 8-bit) inputs: the reader rejects a row that could reach it, so no accumulator can
 /// overflow and every such row is inside [`crate::quant::FastRow`]'s exact domain.
@@ -966,13 +972,13 @@ mod tests {
         let bytes = small_file(6, &[16, 32]);
         let model = Model::from_bytes(&bytes).unwrap();
         let e = model.p.ensemble.as_ref().unwrap();
-        // 16 columns of 12-bit inputs: 15 bits (16 (2^14 - 1) 2^11 < 2^29); 32 columns: 14.
+        // 16 columns of 13-bit inputs: 14 bits (16 (2^13 - 1) 2^12 < 2^29); 32 columns: 13.
         let widths = [
             e.hidden[0].weight_bits,
             e.hidden[1].weight_bits,
             e.output.weight_bits,
         ];
-        assert_eq!(widths, [8, 15, 14]);
+        assert_eq!(widths, [8, 14, 13]);
         // The actor's first layer and mean head are wide, as wide as their rows and biases
         // allow (at most 16 bits for 6 columns, 15 for 16), its log_std head int8.
         let actor = &model.p.actor;
@@ -996,15 +1002,15 @@ mod tests {
                 inconsistent("weight width out of range")
             );
         }
-        // The largest 15-bit level passes, one past it does not.
+        // The largest 14-bit level passes, one past it does not.
         let mut weights = layer.weights.to_vec();
-        weights[2..4].copy_from_slice(&16_383i16.to_le_bytes());
+        weights[2..4].copy_from_slice(&8_191i16.to_le_bytes());
         let edge = QLayer {
             weights: &weights,
             ..*layer
         };
         assert_eq!(edge.check(2, 16, true), Ok(32));
-        weights[2..4].copy_from_slice(&(-16_384i16).to_le_bytes());
+        weights[2..4].copy_from_slice(&(-8_192i16).to_le_bytes());
         let past = QLayer {
             weights: &weights,
             ..*layer

@@ -176,10 +176,12 @@ fn frame(magic: [u8; 4], version: u16, payload: &[u8]) -> Vec<u8> {
 /// Quantises and writes the model described by `spec`, and reports its quantisation error.
 /// Every layer's weights are rounded by GPTQ against its calibration inputs; they are int8 but
 /// for the ensemble's layers past the first, its output head, the actor's first layer and its
-/// mean head, which are as wide as the reader's overflow bound allows (format version 3; 12 bits
-/// at 128 columns of 12-bit inputs). Hidden activations (actor and ensemble) and the ensemble's
-/// action inputs are [`crate::weights::WIDE_ACTIVATION_BITS`] wide (a hidden layer 8 where the
-/// layer it feeds is too wide for that).
+/// mean head, which are as wide as the reader's overflow bound allows (format version 3; 11 bits
+/// at 128 columns of 13-bit inputs), and the ensemble's first layer's state residual (format
+/// version 4). The actor's hidden activations and both networks' inputs are
+/// [`crate::weights::WIDE_ACTIVATION_BITS`] wide, the ensemble's hidden activations
+/// [`crate::weights::ENSEMBLE_ACTIVATION_BITS`] (a hidden layer 8 where the layer it feeds is
+/// too wide for that).
 pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
     quantize::build(spec, None)
 }
@@ -187,8 +189,8 @@ pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
 /// [`build`] with every hidden layer (actor and ensemble) and the ensemble's action inputs
 /// `bits` wide (8 to 16) and every weight int8, rounded to nearest, for measuring what the width
 /// buys; 8 computes exactly what format version 1 did. Such a file runs the per-row path on the
-/// DSP (the fused ensemble kernel takes halfword weights at
-/// [`crate::weights::WIDE_ACTIVATION_BITS`] only), with the same bits. A width whose
+/// DSP (the fused ensemble kernels take halfword weights at
+/// [`crate::weights::ENSEMBLE_ACTIVATION_BITS`] only), with the same bits. A width whose
 /// worst-case dot products the reader rejects fails as [`BuildError::ReadBack`].
 pub fn build_with_activation_bits(spec: &ModelSpec<'_>, bits: u8) -> Result<Built, BuildError> {
     if !(8..=16).contains(&bits) {

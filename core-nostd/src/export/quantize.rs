@@ -4,8 +4,8 @@
 //! output row (`s_w = max|row| / (2^(W-1) - 1)`, `W = 8` as TFLite or wider, see below), rounded
 //! onto that grid by GPTQ against the layer's calibration inputs as the quantised network
 //! computes them ([`super::gptq`]; to nearest and int8 everywhere under
-//! [`super::build_with_activation_bits`], format version 1's quantiser); every post-ReLU activation `B` bits wide (12 where the layer it feeds
-//! allows, see [`wide_bits`]; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
+//! [`super::build_with_activation_bits`], format version 1's quantiser); every post-ReLU activation `B` bits wide (12 in the actor and 13 in the
+//! ensemble where the layer it feeds allows, see [`wide_bits`]; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
 //! channel* for the ensemble, per layer for the actor, calibrated on the calibration set
 //! (`[0, max_j]` onto the `2^B` levels, a wide channel's step at least twice its row's
 //! accumulator unit); biases int32 in units of `s_w` with the input zero point folded in;
@@ -53,9 +53,9 @@ use crate::mlp::quantise_wide;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
-    F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_ACTION_SHIFT, MAX_HIDDEN_LAYERS,
-    MAX_RESIDUAL_SHIFT, MAX_WEIGHT_BITS, MAX_WIDE_DOT, MIN_WEIGHT_BITS, Model, Payload, QActor,
-    QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS, first_row_pre_bound,
+    ENSEMBLE_ACTIVATION_BITS, F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_ACTION_SHIFT,
+    MAX_HIDDEN_LAYERS, MAX_RESIDUAL_SHIFT, MAX_WEIGHT_BITS, MAX_WIDE_DOT, MIN_WEIGHT_BITS, Model,
+    Payload, QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS, first_row_pre_bound,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -82,16 +82,13 @@ fn relu_zero_point(bits: u8) -> i32 {
     -(1i32 << (bits - 1))
 }
 
-/// The width of a hidden layer (actor or ensemble) whose outputs feed a layer (or head) of
-/// `next_in` columns: [`WIDE_ACTIVATION_BITS`] when the next layer's worst-case dot product over
-/// such inputs (`next_in * 127 * 2^(B-1)`) stays under the reader's bound, else 8.
-fn wide_bits(next_in: usize) -> u8 {
-    let wide = next_in as i64 * 127 * (1i64 << (WIDE_ACTIVATION_BITS - 1));
-    if wide < MAX_WIDE_DOT {
-        WIDE_ACTIVATION_BITS
-    } else {
-        8
-    }
+/// The width of a hidden layer whose outputs feed a layer (or head) of `next_in` columns:
+/// `bits` ([`WIDE_ACTIVATION_BITS`] in the actor, [`ENSEMBLE_ACTIVATION_BITS`] in the ensemble)
+/// when the next layer's worst-case dot product over such inputs (`next_in * 127 * 2^(B-1)`)
+/// stays under the reader's bound, else 8.
+fn wide_bits(next_in: usize, bits: u8) -> u8 {
+    let wide = next_in as i64 * 127 * (1i64 << (bits - 1));
+    if wide < MAX_WIDE_DOT { bits } else { 8 }
 }
 
 /// Error of one quantised layer against the f32 reference, over the calibration set (errors
@@ -839,7 +836,7 @@ impl ActorBytes {
             .trunk
             .layers
             .iter()
-            .map(|l| forced_bits.unwrap_or_else(|| wide_bits(l.out_dim)))
+            .map(|l| forced_bits.unwrap_or_else(|| wide_bits(l.out_dim, WIDE_ACTIVATION_BITS)))
             .collect();
         // One scale per layer for the actor: per-channel scales measured no better on trained
         // actors' deterministic action and clip more often on states past the calibration set.
@@ -1103,7 +1100,7 @@ impl EnsembleBytes {
                 .for_each(|(m, v)| *m = m.max(v.abs()));
         }
         // The inputs' width: 8-bit as in format version 1 when every layer is forced to 8 bits,
-        // else as wide as the hidden layers (12-bit by default).
+        // else 12-bit (the actor's width; 14-bit ones moved the same-candidate rate by 1 point).
         let input_bits = forced_bits.unwrap_or(WIDE_ACTIVATION_BITS);
         let step = 1.0 / f64::from((1u32 << (input_bits - 1)) - 1);
         let input_scales: Vec<f64> = max_z
@@ -1128,7 +1125,7 @@ impl EnsembleBytes {
         // Each hidden layer as wide as the layer it feeds allows (its in_dim is this out_dim).
         let bits: Vec<u8> = first[..depth]
             .iter()
-            .map(|l| forced_bits.unwrap_or_else(|| wide_bits(l.out_dim)))
+            .map(|l| forced_bits.unwrap_or_else(|| wide_bits(l.out_dim, ENSEMBLE_ACTIVATION_BITS)))
             .collect();
         let mut hidden_scales: Vec<Vec<Vec<f64>>> = max_act
             .iter()
