@@ -541,7 +541,8 @@ impl fmt::Display for Exported {
                 "\nbounded selection, int8 vs float on the same draws, {} held-out states x {} candidates:\
                  \n  ensemble u on the same candidates: Spearman median {:.3} (10th percentile {:.3}); \
                  same candidate with the float ensemble {:.1} %\
-                 \n  whole tick (float actor, ensemble and rule): same candidate {:.1} %, Spearman median {:.3}\
+                 \n  whole tick (float actor, ensemble and rule): same candidate {:.1} % (standard error {:.1} points), \
+                 Spearman median {:.3}\
                  \n  overlap of the executed candidate's distributions under the rule (int8 u vs float u): {:.1} %",
                 s.states,
                 s.candidates,
@@ -549,6 +550,7 @@ impl fmt::Display for Exported {
                 s.spearman_p10,
                 100.0 * s.same_candidate_ensemble,
                 100.0 * s.same_candidate,
+                100.0 * rate_standard_error(s.same_candidate, s.states),
                 s.spearman_pipeline_median,
                 100.0 * s.overlap,
             )?;
@@ -557,10 +559,24 @@ impl fmt::Display for Exported {
     }
 }
 
+/// The binomial standard error `sqrt(p (1 - p) / n)` of a rate `p` measured on `n` states: how
+/// far apart two exports' same-candidate rates must be to mean anything (2.5 points at 80 % on
+/// 256 states).
+fn rate_standard_error(p: f32, n: usize) -> f32 {
+    (p * (1.0 - p) / n.max(1) as f32).sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use bex_core::export::{FloatActor, FloatEnsemble};
+
+    #[test]
+    fn a_rates_standard_error_is_binomial() {
+        assert!((rate_standard_error(0.8, 256) - 0.025).abs() < 1e-6);
+        assert_eq!(rate_standard_error(1.0, 256), 0.0);
+        assert_eq!(rate_standard_error(0.5, 0), 0.5);
+    }
 
     const TASK: &str = "InvertedPendulum-v4";
 
