@@ -937,9 +937,8 @@ mod tests {
                 // fast one (as the controller runs it, only where the layer is fast) the folded
                 // one.
                 let passes = [(false, &state_acc), (true, &folded)];
-                let general = usize::from(k == 0);
-                let fast_pass = usize::from(fast);
-                for &(all_fast, pre) in passes.iter().skip(1 - general).take(general + fast_pass) {
+                let runs = |&&(all_fast, _): &&(bool, _)| if all_fast { fast } else { k == 0 };
+                for &(all_fast, pre) in passes.iter().filter(runs) {
                     lanes.fill(0);
                     let io = (&lanes_in[..4 * width], &mut lanes[..]);
                     let state = Some(&pre[..o]);

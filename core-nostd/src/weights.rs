@@ -503,8 +503,7 @@ fn check_first_rows(e: &QEnsemble<'_>, first: &QLayer<'_>, d: usize) -> Result<(
     let k = e.state_residual_shift;
     let mut residuals = e.state_residual.chunks_exact(d.max(1));
     for (row, ((w, bias), &shift)) in rows.zip(e.action_shift).enumerate() {
-        let abs =
-            |w: &[u8]| -> i64 { w.iter().map(|&w| i64::from((w as i8).unsigned_abs())).sum() };
+        let abs = |w: &[u8]| row_abs_sum(w, MIN_WEIGHT_BITS);
         let (state, action) = w.split_at(d.min(w.len()));
         let residual = abs(residuals.next().unwrap_or(&[]));
         let parts = (i64::from(bias).abs(), abs(state), residual);

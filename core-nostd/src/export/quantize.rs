@@ -1234,7 +1234,7 @@ impl EnsembleBytes {
             gain,
             input_bits,
             action_shift,
-            state_residual_shift: if state_residual.is_empty() { 0 } else { k },
+            state_residual_shift: k,
             state_residual,
             hidden,
             hidden_scales,
