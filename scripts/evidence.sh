@@ -163,6 +163,12 @@ case ${1:-} in
       fi
       "$BIN" plot --runs "${dirs[@]}" --out "docs/$study.png" >&2
     done
+    # One figure per comparison task too (docs/comparison-swimmer.png, ...), its runs only.
+    for task in Swimmer-v4 HalfCheetah-v4 Hopper-v4; do
+      compgen -G "results/comparison/$task-*/metrics.csv" >/dev/null || continue
+      name=$(echo "${task%-v4}" | tr '[:upper:]' '[:lower:]')
+      "$BIN" plot --runs results/comparison/"$task"-* --out "docs/comparison-$name.png" >&2
+    done
     ;;
   collect)
     for dir in "$runs"/*/*/; do
