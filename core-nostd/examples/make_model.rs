@@ -1,15 +1,16 @@
 //! Writes a weights file of randomly initialised networks (for benchmarks and on-target tests).
 //!
 //! `cargo run -p bex-core --features std --example make_model -- OUT [obs=17] [actions=6]
-//! [hidden=64] [model_hidden=HIDDEN] [layers=2] [members=5] [candidates=32] [draws=5] [seed=1]`
+//! [hidden=64] [model_hidden=HIDDEN] [layers=2] [members=5] [candidates=32] [draws=5] [gumbel=0] [seed=1]`
 //!
 //! `hidden` is the actor's width, `model_hidden` each ensemble member's (default: the same);
 //! `bex export`'s defaults are `hidden=256 model_hidden=128`.
 //!
 //! Calibration observations are standard normal; the quantisation report goes to stderr.
+//! `gumbel=1` draws with the Gumbel race (`bex export`'s default), 0 by inverse CDF.
 
 use bex_core::export::{FloatActor, FloatEnsemble, ModelSpec, build};
-use bex_core::{Rng, SelectionParams};
+use bex_core::{Rng, Sampler, SelectionParams};
 use std::io::Write;
 use std::process::ExitCode;
 
@@ -25,7 +26,7 @@ fn main() -> ExitCode {
 
 fn run() -> Result<(), String> {
     let mut args = std::env::args().skip(1);
-    let out = args.next().ok_or("usage: make_model OUT [obs=17] [actions=6] [hidden=64] [model_hidden=HIDDEN] [layers=2] [members=5] [candidates=32] [draws=5] [seed=1]")?;
+    let out = args.next().ok_or("usage: make_model OUT [obs=17] [actions=6] [hidden=64] [model_hidden=HIDDEN] [layers=2] [members=5] [candidates=32] [draws=5] [gumbel=0] [seed=1]")?;
     let (
         mut obs,
         mut actions,
@@ -35,8 +36,9 @@ fn run() -> Result<(), String> {
         mut members,
         mut candidates,
         mut draws,
+        mut gumbel,
         mut seed,
-    ) = (17, 6, 64, None, 2, 5, 32, 5, 1);
+    ) = (17, 6, 64, None, 2, 5, 32, 5, 0, 1);
     for arg in args {
         let (key, value) = arg
             .split_once('=')
@@ -53,6 +55,7 @@ fn run() -> Result<(), String> {
             "members" => members = value,
             "candidates" => candidates = value,
             "draws" => draws = value,
+            "gumbel" => gumbel = value,
             "seed" => seed = value,
             _ => return Err(format!("unknown key `{key}`")),
         }
@@ -68,6 +71,15 @@ fn run() -> Result<(), String> {
     let selection = SelectionParams {
         candidates: u16::try_from(candidates).map_err(|_| "candidates must fit in u16")?,
         draws: u16::try_from(draws).map_err(|_| "draws must fit in u16")?,
+        sampler: match gumbel {
+            0 => Sampler::InverseCdf,
+            1 => Sampler::Gumbel,
+            _ => {
+                return Err(format!(
+                    "gumbel={gumbel}: 0 (inverse CDF) or 1 (the Gumbel race)"
+                ));
+            }
+        },
         ..SelectionParams::default()
     };
     let spec = ModelSpec {

@@ -745,6 +745,7 @@ impl<
                 &self.log_pi[..n],
                 u,
                 params.mix,
+                params.sampler,
                 &mut self.rng,
                 &mut self.scratch,
             )?,

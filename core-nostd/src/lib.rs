@@ -69,7 +69,7 @@ pub use controller::{
     squashed_log_density, squashed_sample,
 };
 pub use rng::Rng;
-pub use select::{Normalisation, SelectError, SelectionParams, SelectionRule};
+pub use select::{Normalisation, Sampler, SelectError, SelectionParams, SelectionRule};
 pub use weights::{FormatError, Model};
 
 /// SB3's lower clamp on the actor's log standard deviation.

@@ -28,7 +28,8 @@ pub(crate) fn exp(x: f32) -> f32 {
     libm::expf(x)
 }
 
-#[inline]
+// `ln` too: the polar method's and the Gumbel race's loops would each hold a copy.
+#[inline(never)]
 pub(crate) fn ln(x: f32) -> f32 {
     libm::logf(x)
 }

@@ -27,12 +27,14 @@
 //! [`crate::quant::wide_slot`]) and its last `in % 4` columns plainly. Every layer and head may
 //! be wide but the ensemble's first layer (its per-candidate action window and action shifts
 //! are int8 only), where a width other than 8 is refused; the exporter chooses which
-//! ([`crate::export::build`]). Version 4 (this one) gave the ensemble's first layer a *state
+//! ([`crate::export::build`]). Version 4 gave the ensemble's first layer a *state
 //! residual*: a second int8 block over its state columns in units `2^-k` of the row's weights
 //! (`k` = [`QEnsemble`]'s `state_residual_shift`, 1 to [`MAX_RESIDUAL_SHIFT`]; 0 and no block
 //! for none), so its state part, accumulated once per tick, has `8 + k`-bit weights while the
-//! per-candidate action window stays int8. Version 2 and 3 files still read, as version 4 files
-//! without a residual (and, for version 2, with `W = 8` everywhere); version 1 (int8
+//! per-candidate action window stays int8. Version 5 (this one) added the selection's
+//! `sampler` (how each Gibbs draw is made, [`crate::select::Sampler`]). Version 2, 3 and 4
+//! files still read, as version 5 files drawing by inverse CDF, without a residual before
+//! version 4 (and, for version 2, with `W = 8` everywhere); version 1 (int8
 //! everywhere) is refused with [`FormatError::UnsupportedVersion`]. Wide inputs and wide
 //! weights are bounded: a row whose worst-case dot product could reach [`MAX_WIDE_DOT`] is
 //! refused with [`FormatError::RowOverflow`], so no accumulator overflows and every such row is
@@ -54,13 +56,15 @@ use serde::{Deserialize, Serialize};
 
 /// The file magic, "BEX Quantized".
 pub const MAGIC: [u8; 4] = *b"BEXQ";
-/// The format version the writer writes. Version 4 gave the ensemble's first layer its state
+/// The format version the writer writes. Version 5 gave the selection parameters their
+/// `sampler` ([`crate::select::Sampler`]); version 4 gave the ensemble's first layer its state
 /// residual ([`QEnsemble`]'s `state_residual`); version 3 gave every layer and head its weight
 /// width ([`QLayer`]'s and [`QHead`]'s `weight_bits`); version 2 gave every hidden layer its
 /// activation width ([`QLayer`]'s `output_bits`).
-pub const FORMAT_VERSION: u16 = 4;
-/// The oldest version this reader still reads: a version 3 file is a version 4 file without a
-/// state residual, a version 2 file one whose weights are all int8 too. Version 1 files are
+pub const FORMAT_VERSION: u16 = 5;
+/// The oldest version this reader still reads: a version 4 file is a version 5 file drawing by
+/// inverse CDF, a version 3 file one without a state residual too, a version 2 file one whose
+/// weights are all int8 too. Version 1 files are
 /// rejected with [`FormatError::UnsupportedVersion`] and must be exported again.
 pub const OLDEST_READABLE_VERSION: u16 = 2;
 /// Narrowest weight width (int8).

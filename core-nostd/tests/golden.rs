@@ -9,7 +9,11 @@
 //! the wide layers changed nothing for the int8 ones. `tests/fixtures/golden-v2.bexq` and
 //! `golden-actions-v2.txt` are the last format version 2 file and its actions (committed with
 //! version 2, never re-blessed), `golden-v3.bexq` and `golden-actions-v3.txt` the last of
-//! version 3: this reader must still read them and give those actions. An intended
+//! version 3, `golden-v4.bexq` and `golden-actions-v4.txt` the last of version 4: this reader
+//! must still read them and give those actions. `tests/fixtures/golden-actions-gumbel.txt` pins
+//! the same fixture's ticks with the Gumbel-max sampler (`Sampler::Gumbel`, the exporter's
+//! default for robots; the fixture itself keeps the inverse CDF, so its file stays comparable
+//! with the older versions'). An intended
 //! change re-blesses `golden.bexq` and `golden-actions.txt`: `BEX_BLESS=1 cargo test -p bex-core
 //! --features std --test golden`, then review and commit the diff with the change that caused
 //! it.
@@ -17,11 +21,15 @@
 
 mod common;
 
-use bex_core::{HostController, Mode, Model, Rng, SelectionParams};
+use bex_core::{HostController, Mode, Model, Rng, Sampler, SelectionParams};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
 fn fixture() -> common::Fixture {
+    fixture_drawing(Sampler::InverseCdf)
+}
+
+fn fixture_drawing(sampler: Sampler) -> common::Fixture {
     // Hidden 32-32 (the DSP's fused shapes), A = 3 (the first layer's two-word window), N = 10
     // (a partial last group of four).
     common::Fixture::new(
@@ -32,6 +40,7 @@ fn fixture() -> common::Fixture {
         3,
         SelectionParams {
             candidates: 10,
+            sampler,
             ..SelectionParams::default()
         },
     )
@@ -108,6 +117,43 @@ fn golden_file_and_its_actions_are_unchanged() {
     assert_eq!(from_file.lines().count(), expected.lines().count());
 }
 
+/// The fixture drawing by the Gumbel-max race: the same file but for its sampler, so its mean
+/// ticks are the golden ones and its bounded ticks pin the race (blessed with the golden file).
+#[test]
+fn the_gumbel_sampler_gives_its_committed_actions() {
+    let built = fixture_drawing(Sampler::Gumbel).bytes();
+    let computed = ticks(&built, true);
+    let file = path("golden-actions-gumbel.txt");
+    if std::env::var("BEX_BLESS").is_ok_and(|v| v == "1") {
+        std::fs::write(&file, &computed).unwrap();
+        eprintln!("BLESSED tests/fixtures/golden-actions-gumbel.txt: review the diff");
+        return;
+    }
+    let expected = std::fs::read_to_string(&file).expect("golden-actions-gumbel.txt");
+    let golden = std::fs::read_to_string(path("golden-actions.txt")).expect("golden-actions.txt");
+    for (i, (got, want)) in computed.lines().zip(expected.lines()).enumerate() {
+        assert_eq!(got, want, "tick {i}: the Gumbel sampler's actions changed");
+    }
+    assert_eq!(computed.lines().count(), expected.lines().count());
+    // Only the draws differ: the mean ticks (first) are the same, and so are the first bounded
+    // tick's candidates and u (later ticks' candidates differ: the race takes N uniforms per draw
+    // where the inverse CDF takes one, so the generator moves on differently).
+    let u = |line: &str| line.split_once(" u ").map(|(_, u)| u.to_string());
+    let mean = |text: &str| text.lines().filter(|l| l.starts_with("mean")).count();
+    assert_eq!(mean(&computed), 12);
+    let first_bounded = 12;
+    for (gumbel, inverse) in computed.lines().zip(golden.lines()).take(first_bounded + 1) {
+        assert_eq!(u(gumbel), u(inverse));
+        if gumbel.starts_with("mean") {
+            assert_eq!(gumbel, inverse);
+        }
+    }
+    assert_ne!(
+        computed, golden,
+        "the race draws other candidates than the inverse CDF"
+    );
+}
+
 /// Format version 2 with every ensemble layer 8 bits wide computes exactly what version 1 did:
 /// its actions are version 1's committed ones (not re-blessed; they pin the int8 path).
 #[test]
@@ -158,4 +204,11 @@ fn a_format_version_2_file_reads_and_gives_its_actions() {
 #[test]
 fn a_format_version_3_file_reads_and_gives_its_actions() {
     an_old_file_gives_its_actions(3);
+}
+
+/// A format version 4 file (no sampler in its payload: it draws by inverse CDF) still reads and
+/// gives the actions it gave when version 4 was current.
+#[test]
+fn a_format_version_4_file_reads_and_gives_its_actions() {
+    an_old_file_gives_its_actions(4);
 }

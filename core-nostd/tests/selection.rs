@@ -1,7 +1,7 @@
 //! The selection rule's statistics match its definition (DESIGN.md, "Bounded exploration").
 
 use bex_core::select::{authors, bounded, gibbs, uncertainty};
-use bex_core::{Normalisation, Rng, SelectionParams, SelectionRule};
+use bex_core::{Normalisation, Rng, Sampler, SelectionParams, SelectionRule};
 
 /// Pearson's chi-square statistic of `counts` against `probs` over `trials` draws.
 fn chi_square(counts: &[u32], probs: &[f32], trials: u32) -> f64 {
@@ -170,7 +170,15 @@ fn authors_rule_follows_its_mixed_softmax() {
     let mut counts = [0u32; 5];
     let trials = 50_000;
     for _ in 0..trials {
-        counts[authors(&log_pi, &UNCERTAINTY, mix, &mut rng, &mut scratch).unwrap()] += 1;
+        counts[authors(
+            &log_pi,
+            &UNCERTAINTY,
+            mix,
+            Sampler::InverseCdf,
+            &mut rng,
+            &mut scratch,
+        )
+        .unwrap()] += 1;
     }
     let chi2 = chi_square(&counts, &probs, trials);
     assert!(

@@ -193,6 +193,27 @@ pub enum Selection {
     Authors,
 }
 
+/// How an exported controller makes each Gibbs draw (`bex export --sampler`; both draw the same
+/// distribution).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Sampler {
+    /// The Gumbel-max race: on the same random numbers, the int8 robot draws what its float twin
+    /// draws whenever their probabilities nearly agree.
+    #[default]
+    Gumbel,
+    /// The trainer's: one uniform per draw through the cumulative distribution.
+    InverseCdf,
+}
+
+impl From<Sampler> for bex_core::Sampler {
+    fn from(s: Sampler) -> Self {
+        match s {
+            Sampler::Gumbel => bex_core::Sampler::Gumbel,
+            Sampler::InverseCdf => bex_core::Sampler::InverseCdf,
+        }
+    }
+}
+
 /// Which model predicts MVE's imagined transitions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -729,6 +750,9 @@ impl Config {
             normalisation: self.normalisation.into(),
             rule: self.selection.into(),
             mix: self.mix as f32,
+            // The trainer draws by inverse CDF, as every committed run did; an exported file
+            // says its own (`bex export --sampler`), the same distribution either way.
+            sampler: bex_core::Sampler::InverseCdf,
         }
     }
 

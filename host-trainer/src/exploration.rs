@@ -155,7 +155,8 @@ impl Explorer {
             copy_into("log_pi", log_pi, &[n], &mut self.log_pi)?;
         }
         // The counterfactual runs on a copy of the generator, so it sees the very draws the real
-        // choice consumes next (each draw takes one uniform whatever the probabilities).
+        // choice consumes next (each draw takes the same number of uniforms whatever the
+        // probabilities: one by inverse CDF, N by the Gumbel race).
         let without_u = self.select_bounded(false, &mut rng.clone())?;
         let index = self.select_bounded(true, rng)?;
         Ok(self.choice(index, without_u))
@@ -178,9 +179,14 @@ impl Explorer {
                 rng,
                 &mut self.scratch,
             ),
-            SelectionRule::Authors => {
-                select::authors(&self.log_pi, u, self.params.mix, rng, &mut self.scratch)
-            }
+            SelectionRule::Authors => select::authors(
+                &self.log_pi,
+                u,
+                self.params.mix,
+                self.params.sampler,
+                rng,
+                &mut self.scratch,
+            ),
         }
     }
 
@@ -302,7 +308,7 @@ fn copy_into(
 mod tests {
     use super::*;
     use crate::world_model::WorldModelConfig;
-    use bex_core::Normalisation;
+    use bex_core::{Normalisation, Sampler};
 
     const D: i64 = 4;
     const A: i64 = 2;
@@ -338,6 +344,7 @@ mod tests {
             normalisation: Normalisation::MinMax,
             rule,
             mix: 0.5,
+            sampler: Sampler::InverseCdf,
         }
     }
 
@@ -368,8 +375,13 @@ mod tests {
             let (ensemble, obs, candidates, mean, log_pi) = setup(seed);
             let u = direct_uncertainty(&ensemble, &obs, &candidates);
             let mut scratch = vec![0.0; N as usize];
-            for rule in [SelectionRule::Paper, SelectionRule::Authors] {
-                let p = params(5, 1.0, rule);
+            let rules = [SelectionRule::Paper, SelectionRule::Authors];
+            let samplers = [Sampler::InverseCdf, Sampler::Gumbel];
+            for (rule, sampler) in rules.into_iter().flat_map(|r| samplers.map(|s| (r, s))) {
+                let p = SelectionParams {
+                    sampler,
+                    ..params(5, 1.0, rule)
+                };
                 let mut explorer = Explorer::new(p, &ensemble).unwrap();
                 let mut rng = Rng::new(seed as u64);
                 let choice = explorer
@@ -387,12 +399,20 @@ mod tests {
                         &mut rng,
                         &mut scratch,
                     ),
-                    SelectionRule::Authors => {
-                        select::authors(&flat(&log_pi), &u, p.mix, &mut rng, &mut scratch)
-                    }
+                    SelectionRule::Authors => select::authors(
+                        &flat(&log_pi),
+                        &u,
+                        p.mix,
+                        p.sampler,
+                        &mut rng,
+                        &mut scratch,
+                    ),
                 }
                 .unwrap();
-                assert_eq!(choice.index, direct, "seed {seed}, rule {rule:?}");
+                assert_eq!(
+                    choice.index, direct,
+                    "seed {seed}, rule {rule:?}, {sampler:?}"
+                );
                 assert_eq!(choice.chosen_uncertainty, u[direct]);
             }
             let min_q = Tensor::randn([N], (Kind::Float, Device::Cpu));

@@ -9,7 +9,7 @@
 //! ([`write_atomic`]). Beside the weights file it hands over the float actor it was quantised from
 //! ([`FloatPolicy`], the `.bexf` file), so the comparison needs no trainer.
 
-use crate::config::{Config, SelectionArgs};
+use crate::config::{Config, Sampler, SelectionArgs};
 use crate::tasks::TaskInfo;
 use crate::world_model::ExportedEnsemble;
 use bex_core::export::{
@@ -219,6 +219,9 @@ pub struct ExportOptions {
     pub actor_only: bool,
     /// Overrides of the run's selection parameters (the flags `bex train` takes too).
     pub selection: SelectionArgs,
+    /// How the file's controller draws (the default, Gumbel, follows the float twin; the run's
+    /// inverse CDF draws the same distribution).
+    pub sampler: Sampler,
     /// The target's capacities to check.
     pub capacities: Capacities,
 }
@@ -322,7 +325,10 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
         Some(e) => (e.delta_mean.clone(), e.delta_std.clone()),
         None => (vec![0.0; d], vec![1.0; d]),
     };
-    let selection = options.selection.over(parts.selection)?;
+    let selection = SelectionParams {
+        sampler: options.sampler.into(),
+        ..options.selection.over(parts.selection)?
+    };
     let spec = ModelSpec {
         task: info.id,
         obs_dim: d,

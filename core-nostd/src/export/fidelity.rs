@@ -234,7 +234,9 @@ fn select_float(
     let mut scratch = vec![0.0; u.len()];
     Ok(match params.rule {
         SelectionRule::Paper => select::bounded(candidates, a, mean, u, params, rng, &mut scratch)?,
-        SelectionRule::Authors => select::authors(log_pi, u, params.mix, rng, &mut scratch)?,
+        SelectionRule::Authors => {
+            select::authors(log_pi, u, params.mix, params.sampler, rng, &mut scratch)?
+        }
     })
 }
 

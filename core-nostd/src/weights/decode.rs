@@ -12,12 +12,13 @@
 //! field added to [`Payload`] must be added here too, which the test catches. A version 3
 //! payload is the same without the ensemble's state residual (its shift then reads as 0 and
 //! its block as empty), a version 2 one also without the layers' and heads' `weight_bits`
-//! bytes, which then read as 8.
+//! bytes, which then read as 8. A payload before version 5 has no selection `sampler`, which
+//! then reads as [`Sampler::InverseCdf`] (the only one those files knew).
 
 use super::{F32s, I32s, InputQuant, MAX_HIDDEN_LAYERS, Payload, QActor, QEnsemble, QHead, QLayer};
-use crate::select::{Normalisation, SelectionParams, SelectionRule};
+use crate::select::{Normalisation, Sampler, SelectionParams, SelectionRule};
 
-/// The payload of a file of format `version` (2 to 4) and the bytes after it, or `None` for
+/// The payload of a file of format `version` (2 to 5) and the bytes after it, or `None` for
 /// any input postcard rejects.
 pub(super) fn payload(bytes: &[u8], version: u16) -> Option<(Payload<'_>, &[u8])> {
     let mut r = Reader(bytes, version);
@@ -153,6 +154,14 @@ impl<'a> Reader<'a> {
                 _ => SelectionRule::Authors,
             },
             mix: self.f32()?,
+            sampler: if self.1 >= 5 {
+                match self.variant(2)? {
+                    0 => Sampler::InverseCdf,
+                    _ => Sampler::Gumbel,
+                }
+            } else {
+                Sampler::InverseCdf
+            },
         })
     }
 
@@ -225,7 +234,10 @@ mod tests {
         let golden = include_bytes!("../../tests/fixtures/golden.bexq");
         let mut files = std::vec![golden.to_vec()];
         let mut rng = Rng::new(11);
-        for (members, rule) in [(0, SelectionRule::Paper), (3, SelectionRule::Authors)] {
+        for (members, rule, sampler) in [
+            (0, SelectionRule::Paper, Sampler::InverseCdf),
+            (3, SelectionRule::Authors, Sampler::Gumbel),
+        ] {
             let (d, a) = (5, 2);
             let actor = FloatActor::random(d, &[8, 8, 8], a, &mut rng);
             let ensemble = FloatEnsemble::random(members.max(1), d, &[8], a, &mut rng);
@@ -234,6 +246,7 @@ mod tests {
                 candidates: 300,
                 normalisation: Normalisation::ZScore,
                 rule,
+                sampler,
                 ..SelectionParams::default()
             };
             let ensemble = (members > 0).then_some(&ensemble);

@@ -1,5 +1,5 @@
 //! `bex export`: a trained run -> one integer (int8 and wider) weights file for the robot, and its quantisation report.
-use crate::config::SelectionArgs;
+use crate::config::{Sampler, SelectionArgs};
 use crate::export::{
     Capacities, ExportOptions, export, float_policy_path, read_calibration, write_atomic,
 };
@@ -28,6 +28,12 @@ pub struct Args {
     /// Selection parameters stored in the file (each defaults to the run's).
     #[command(flatten)]
     pub selection: SelectionArgs,
+    /// How the robot makes each Gibbs draw: gumbel (the Gumbel-max race; on the same random
+    /// numbers the int8 controller then draws what its float twin draws wherever their
+    /// probabilities nearly agree) or inverse-cdf (the trainer's; a small change of one
+    /// probability moves every later candidate's interval). Both draw the same distribution.
+    #[arg(long, value_enum, default_value_t)]
+    pub sampler: Sampler,
     /// Fail unless the model fits a controller with this observation capacity (const generic OBS).
     #[arg(long)]
     pub max_obs: Option<usize>,
@@ -72,6 +78,7 @@ pub fn run(args: Args) -> Result<()> {
         calibration,
         actor_only: args.actor_only,
         selection: args.selection,
+        sampler: args.sampler,
         capacities: Capacities {
             obs: args.max_obs,
             hidden: args.max_hidden,
