@@ -812,7 +812,7 @@ impl QHead<'_> {
 mod tests {
     use crate::export::{FloatActor, FloatEnsemble, ModelSpec, build, build_with_activation_bits};
     use crate::quant::lane;
-    use crate::weights::{ENSEMBLE_ACTIVATION_BITS, QEnsemble, QLayer};
+    use crate::weights::{ENSEMBLE_ACTIVATION_BITS, ENSEMBLE_INPUT_BITS, QEnsemble, QLayer};
     use crate::{Model, Rng, SelectionParams};
     use std::vec;
     use std::vec::Vec;
@@ -842,22 +842,22 @@ mod tests {
                 let model = Model::from_bytes(&bytes).unwrap();
                 let e = model.p.ensemble.as_ref().unwrap();
                 let (first, second) = (&e.hidden[0], &e.hidden[1]);
-                // The default build: 12-bit inputs, 13-bit hidden layers.
-                let hidden = if bits == 12 {
-                    ENSEMBLE_ACTIVATION_BITS
+                // The default build (`bits == 12` here): 14-bit inputs, 13-bit hidden layers.
+                let (inputs, hidden) = if bits == 12 {
+                    (ENSEMBLE_INPUT_BITS, ENSEMBLE_ACTIVATION_BITS)
                 } else {
-                    bits
+                    (bits, bits)
                 };
                 assert_eq!((first.output_bits, second.output_bits), (hidden, hidden));
-                assert_eq!(e.input_bits, bits);
-                // 8-bit: format version 1's layer (no shifts); 12-bit: shifted rows. (At 16 bits
+                assert_eq!(e.input_bits, inputs);
+                // 8-bit: format version 1's layer (no shifts); default: shifted rows. (At 16 bits
                 // the first layer's multipliers exceed 1, outside the fast path, so none shift.)
                 let shifted = e.action_shift.iter().any(|&s| s > 0);
                 assert!(
                     shifted == (bits == 12) || bits == 16,
                     "{bits}-bit, hidden {h}"
                 );
-                // A state residual on wide inputs where the rows are fast (always at 12 bits).
+                // A state residual on wide inputs where the rows are fast (always by default).
                 let fast = first.all_rows_fast(true);
                 let residual = e.state_residual_shift > 0;
                 assert_eq!(residual, bits > 8 && fast, "{bits}-bit, hidden {h}");

@@ -90,6 +90,13 @@ pub const WIDE_ACTIVATION_BITS: u8 = 12;
 /// followed the activations' step more than the later layers' weights' (core README, "Format
 /// 4"); at 128 columns the reader's bound then leaves those weights 11 bits.
 pub const ENSEMBLE_ACTIVATION_BITS: u8 = 13;
+/// The exporter's width of the ensemble's `(s, a)` inputs (`QEnsemble`'s `input_bits`): 14 bits,
+/// two more than the actor's ([`WIDE_ACTIVATION_BITS`]). The state part is accumulated once per
+/// tick and the action window's lanes are halfwords, so the width costs no instruction; the
+/// exporter falls back to 12 where a first-layer row would not stay under the reader's bound.
+/// Measured with format 5's sampler (core-nostd/README, "Format 5"): on the sharp rule the
+/// overlap went from 90.2 to 92.2 % and the same-candidate rate from 89.5 to 91.0 %.
+pub const ENSEMBLE_INPUT_BITS: u8 = 14;
 /// Bound (exclusive) on a row's worst-case dot product `sum_k |w_k| max|x_k|` over wide
 /// (more than 8-bit) inputs: the reader rejects a row that could reach it, so no accumulator can
 /// overflow and every such row is inside [`crate::quant::FastRow`]'s exact domain.
@@ -880,7 +887,7 @@ mod tests {
         let bytes = small_file(5, &[16, 16]);
         let model = Model::from_bytes(&bytes).unwrap();
         let e = model.p.ensemble.as_ref().unwrap();
-        assert!(e.input_bits == 12 && e.action_shift.iter().any(|&s| s > 0));
+        assert!(e.input_bits == ENSEMBLE_INPUT_BITS && e.action_shift.iter().any(|&s| s > 0));
         assert_eq!(check_first_rows(e, &e.hidden[0], d), Ok(()));
         let shifts = std::vec![MAX_ACTION_SHIFT; e.action_shift.len()];
         let shifted = QEnsemble {

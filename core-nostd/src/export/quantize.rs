@@ -53,9 +53,10 @@ use crate::mlp::quantise_wide;
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
-    ENSEMBLE_ACTIVATION_BITS, F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC, MAX_ACTION_SHIFT,
-    MAX_HIDDEN_LAYERS, MAX_RESIDUAL_SHIFT, MAX_WEIGHT_BITS, MAX_WIDE_DOT, MIN_WEIGHT_BITS, Model,
-    Payload, QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS, first_row_pre_bound,
+    ENSEMBLE_ACTIVATION_BITS, ENSEMBLE_INPUT_BITS, F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC,
+    MAX_ACTION_SHIFT, MAX_HIDDEN_LAYERS, MAX_RESIDUAL_SHIFT, MAX_WEIGHT_BITS, MAX_WIDE_DOT,
+    MIN_WEIGHT_BITS, Model, Payload, QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS,
+    first_row_pre_bound,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -369,8 +370,10 @@ impl LayerBytes {
     /// weights, still fit int8 and its worst-case accumulator stays under the reader's bound
     /// (`input_bits`-wide actions). With `k > 0` the state columns are rounded onto the finer
     /// grid `2^-k` of the row's unit (GPTQ over the whole row, each column within its own
-    /// bound) and stored as int8 weights plus the int8 state residual. Returns the rows' shifts
-    /// and their residual bytes (`d` per row; none with `k = 0`).
+    /// bound) and stored as int8 weights plus the int8 state residual. Returns the rows' shifts,
+    /// their residual bytes (`d` per row; none with `k = 0`), and whether every row's worst
+    /// case stays under the reader's bound ([`MAX_WIDE_DOT`]; the shifts are chosen under it,
+    /// so only a row at shift 0 can miss it, and the caller then narrows the inputs).
     #[allow(clippy::too_many_arguments)]
     fn push_first(
         &mut self,
@@ -381,9 +384,9 @@ impl LayerBytes {
         s_out: &[f64],
         rounding: &Rounding,
         what: &'static str,
-    ) -> Result<(Vec<u8>, Vec<u8>), BuildError> {
+    ) -> Result<(Vec<u8>, Vec<u8>, bool), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (mut shifts, mut residuals) = (Vec::new(), Vec::new());
+        let (mut shifts, mut residuals, mut bounded) = (Vec::new(), Vec::new(), true);
         for ((row, &bias), &s_out) in w.chunks_exact(in_dim).zip(b).zip(s_out) {
             let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
             let s_w = if max > 0.0 { max / 127.0 } else { 1.0 };
@@ -444,7 +447,8 @@ impl LayerBytes {
                     shift += 1;
                 }
             }
-            let (q, residual, _) = quantise(shift);
+            let (q, residual, worst) = quantise(shift);
+            bounded &= worst < MAX_WIDE_DOT;
             let bias_q = (bias / s_w).round();
             if bias_q.abs() >= f64::from(i32::MAX) {
                 return Err(BuildError::Overflow { what });
@@ -458,7 +462,7 @@ impl LayerBytes {
             shifts.push(shift);
             residuals.extend(residual.iter().map(|&r| (r as i8) as u8));
         }
-        Ok((shifts, residuals))
+        Ok((shifts, residuals, bounded))
     }
 
     /// Appends one member's output layer (input scales folded into `w`), dequantised by `s_w`
@@ -1057,19 +1061,32 @@ struct EnsembleBytes {
     /// `[layer][member]` per-channel output scales of every hidden layer.
     hidden_scales: Vec<Vec<Vec<f64>>>,
     output: LayerBytes,
+    /// Whether every first-layer row is under the reader's bound (`push_first`).
+    first_rows_bounded: bool,
 }
 
 impl EnsembleBytes {
-    /// The quantised ensemble, with a state residual in its first layer where its inputs are
-    /// wide and its rows come out on the fast path (which the reader requires of a residual;
-    /// at 16-bit activations the multipliers exceed 1, so none).
+    /// The quantised ensemble: its `(s, a)` inputs [`ENSEMBLE_INPUT_BITS`] wide, or
+    /// [`WIDE_ACTIVATION_BITS`] where a first-layer row would not stay under the reader's bound
+    /// at that width (8 when every layer is forced to 8 bits, format version 1's quantiser),
+    /// with a state residual in its first layer where its inputs are wide and its rows come out
+    /// on the fast path (which the reader requires of a residual; at 16-bit activations the
+    /// multipliers exceed 1, so none).
     fn quantise(
         ensemble: &FloatEnsemble,
         spec: &ModelSpec<'_>,
         inputs: &[Vec<f32>],
         forced_bits: Option<u8>,
     ) -> Result<Self, BuildError> {
-        let with = Self::quantise_with(ensemble, spec, inputs, forced_bits, MAX_RESIDUAL_SHIFT)?;
+        let quantise =
+            |input_bits, k| Self::quantise_with(ensemble, spec, inputs, forced_bits, input_bits, k);
+        let mut with = quantise(
+            forced_bits.unwrap_or(ENSEMBLE_INPUT_BITS),
+            MAX_RESIDUAL_SHIFT,
+        )?;
+        if !with.first_rows_bounded && forced_bits.is_none() {
+            with = quantise(WIDE_ACTIVATION_BITS, MAX_RESIDUAL_SHIFT)?;
+        }
         let fast = with
             .hidden
             .first()
@@ -1077,7 +1094,7 @@ impl EnsembleBytes {
         if with.state_residual_shift == 0 || fast {
             return Ok(with);
         }
-        Self::quantise_with(ensemble, spec, inputs, forced_bits, 0)
+        quantise(with.input_bits, 0)
     }
 
     fn quantise_with(
@@ -1085,6 +1102,7 @@ impl EnsembleBytes {
         spec: &ModelSpec<'_>,
         inputs: &[Vec<f32>],
         forced_bits: Option<u8>,
+        input_bits: u8,
         residual_shift: u8,
     ) -> Result<Self, BuildError> {
         let (d, a) = (spec.obs_dim, spec.action_dim);
@@ -1099,9 +1117,6 @@ impl EnsembleBytes {
                 .zip(&z)
                 .for_each(|(m, v)| *m = m.max(v.abs()));
         }
-        // The inputs' width: 8-bit as in format version 1 when every layer is forced to 8 bits,
-        // else 12-bit (the actor's width; 14-bit ones moved the same-candidate rate by 1 point).
-        let input_bits = forced_bits.unwrap_or(WIDE_ACTIVATION_BITS);
         let step = 1.0 / f64::from((1u32 << (input_bits - 1)) - 1);
         let input_scales: Vec<f64> = max_z
             .iter()
@@ -1171,6 +1186,7 @@ impl EnsembleBytes {
         } else {
             Vec::new()
         };
+        let mut first_rows_bounded = true;
         for (m, member) in ensemble.members.iter().enumerate() {
             let (mut s_in, mut zp_in) = (&input_scales, 0);
             let mut xs = xq0.clone();
@@ -1184,7 +1200,10 @@ impl EnsembleBytes {
                 let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
                 let (shifts, residual) = if l == 0 && input_bits > 8 {
                     let r = &rounding;
-                    hidden[l].push_first(&w, &b, (d, k), input_bits, s_out, r, what)?
+                    let (shifts, residual, bounded) =
+                        hidden[l].push_first(&w, &b, (d, k), input_bits, s_out, r, what)?;
+                    first_rows_bounded &= bounded;
+                    (shifts, residual)
                 } else {
                     hidden[l].push_hidden(&w, &b, zp_in, s_out, &rounding, what)?;
                     (vec![0; layer.out_dim], Vec::new())
@@ -1239,6 +1258,7 @@ impl EnsembleBytes {
             hidden,
             hidden_scales,
             output,
+            first_rows_bounded,
         })
     }
 
