@@ -139,12 +139,18 @@ fn export_keeps_the_ensemble_and_the_runs_selection() {
         (e.members, e.ensemble_hidden.as_slice()),
         (2, &[16, 16][..])
     );
-    // N as the run set it, S, T and the normalisation the trainer's defaults.
+    // N as the run set it, S, T and the normalisation the trainer's defaults, the draws by the
+    // exporter's default sampler (the Gumbel race; the trainer draws by inverse CDF).
     let run = Config {
         candidates: 8,
         ..Config::default()
     };
-    assert_eq!(e.selection, run.selection_params());
+    let expected = bex_core::SelectionParams {
+        sampler: bex::config::Sampler::default().into(),
+        ..run.selection_params()
+    };
+    assert_eq!(e.selection, expected);
+    assert_eq!(e.selection.sampler, bex_core::Sampler::Gumbel);
     assert_eq!(e.selection.candidates, 8);
 }
 
