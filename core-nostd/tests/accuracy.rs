@@ -97,3 +97,97 @@ fn int8_tracks_f32_on_wide_and_deep_networks() {
         SelectionParams::default(),
     ));
 }
+
+/// The largest post-ReLU activation of each of the actor's trunk layers on `obs`.
+fn trunk_peaks(actor: &bex_core::export::FloatActor, obs: &[f32]) -> Vec<f32> {
+    let mut x = obs.to_vec();
+    let mut peaks = Vec::new();
+    for layer in &actor.trunk.layers {
+        x = layer.forward(&x).into_iter().map(|v| v.max(0.0)).collect();
+        peaks.push(x.iter().copied().fold(0.0, f32::max));
+    }
+    peaks
+}
+
+#[test]
+fn a_rare_calibration_state_outside_the_subsample_is_not_clipped() {
+    // More rows than the quantiser's evenly spaced subsample (GPTQ's) takes, so that row 1 is
+    // not in it; row 1 is a rare state whose activations pass every subsampled row's. The
+    // activation ranges come from every row, so its action is as faithful as a typical one's.
+    let mut fixture = Fixture::new(
+        3,
+        11,
+        3,
+        &[64, 64],
+        5,
+        SelectionParams {
+            candidates: 16,
+            ..Default::default()
+        },
+    );
+    let d = fixture.obs_dim;
+    let mut rng = Rng::new(5);
+    let rows = 2 * bex_core::export::MAX_CALIBRATION + 2;
+    fixture.calibration = (0..rows)
+        .flat_map(|_| fixture.observation(&mut rng))
+        .collect();
+    // The quantiser's subsample: every `step`-th row from row 0.
+    let step = rows.div_ceil(bex_core::export::MAX_CALIBRATION);
+    assert!(step >= 2, "row 1 must be outside the subsample");
+    let sub_rows = |calibration: &[f32]| -> Vec<Vec<f32>> {
+        calibration
+            .chunks_exact(d)
+            .step_by(step)
+            .map(<[f32]>::to_vec)
+            .collect()
+    };
+    let subsample = sub_rows(&fixture.calibration);
+    // The rare state: the subsample's row of the highest last-layer peak, pushed 1.22x further
+    // from the centre of the subsample's input ranges: inside the inputs' headroom (1.25x), past
+    // the subsample's activation peaks.
+    let (mut lo, mut hi) = (vec![f32::INFINITY; d], vec![f32::NEG_INFINITY; d]);
+    for row in &subsample {
+        for k in 0..d {
+            lo[k] = lo[k].min(row[k]);
+            hi[k] = hi[k].max(row[k]);
+        }
+    }
+    let last = |row: &[f32]| *trunk_peaks(&fixture.actor, row).last().unwrap();
+    let peak_row = subsample
+        .iter()
+        .max_by(|a, b| last(a).total_cmp(&last(b)))
+        .unwrap();
+    let rare: Vec<f32> = (0..d)
+        .map(|k| {
+            let centre = (lo[k] + hi[k]) / 2.0;
+            centre + 1.22 * (peak_row[k] - centre)
+        })
+        .collect();
+    fixture.calibration[d..2 * d].copy_from_slice(&rare);
+    let mut peaks = vec![0.0f32; fixture.actor.trunk.layers.len()];
+    for row in &sub_rows(&fixture.calibration) {
+        for (p, v) in peaks.iter_mut().zip(trunk_peaks(&fixture.actor, row)) {
+            *p = p.max(v);
+        }
+    }
+    let rare_peaks = trunk_peaks(&fixture.actor, &rare);
+    assert!(
+        rare_peaks.iter().zip(&peaks).any(|(r, p)| *r > 1.1 * p),
+        "the rare state must pass the subsample's peaks: {rare_peaks:?} vs {peaks:?}"
+    );
+
+    let built = build(&fixture.spec()).unwrap();
+    let model = Model::from_bytes(&built.bytes).unwrap();
+    let mut controller = Box::new(HostController::new(model, 0).unwrap());
+    let action = controller.act(&rare, Mode::Mean).unwrap();
+    let (mu, _) = fixture.actor.forward(&rare);
+    for k in 0..fixture.action_dim {
+        let reference = mu[k].tanh() * fixture.action_scale[k] + fixture.action_bias[k];
+        let error = (action[k] - reference).abs() / fixture.action_scale[k];
+        assert!(
+            error <= 0.02,
+            "action {k}: int8 {} vs f32 {reference}: {error} of the half-range",
+            action[k]
+        );
+    }
+}

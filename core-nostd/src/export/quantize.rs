@@ -6,7 +6,7 @@
 //! computes them ([`super::gptq`]; to nearest and int8 everywhere under
 //! [`super::build_with_activation_bits`], format version 1's quantiser); every post-ReLU activation `B` bits wide (12 in the actor and 13 in the
 //! ensemble where the layer it feeds allows, see [`wide_bits`]; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
-//! channel* for the ensemble, per layer for the actor, calibrated on the calibration set
+//! channel* for the ensemble, per layer for the actor, calibrated on every row of the calibration set
 //! (`[0, max_j]` onto the `2^B` levels, a wide channel's step at least twice its row's
 //! accumulator unit); biases int32 in units of `s_w` with the input zero point folded in;
 //! requantisation multiplier `s_w / s_out[row]` as Q31 plus shift. A channel's scale is folded
@@ -70,8 +70,14 @@ pub const INPUT_HEADROOM: f32 = 1.25;
 /// Smallest half-range of an actor input dimension (a dimension constant over the calibration
 /// set still gets a usable scale).
 const MIN_HALF_RANGE: f32 = 1e-3;
-/// Most calibration rows used; longer sets are subsampled evenly.
+/// Most calibration rows GPTQ, the input ranges and the per-layer report use; longer sets are
+/// subsampled evenly for them, while the activation ranges take every row (up to
+/// [`MAX_RANGE_ROWS`]).
 pub const MAX_CALIBRATION: usize = 2048;
+/// Most calibration rows the activation ranges take (every row of a 100k-step run's replay
+/// buffer; a 1e6-step run's is subsampled evenly to this, which bounds the float pass's time
+/// and memory).
+pub const MAX_RANGE_ROWS: usize = 131_072;
 /// Policy actions sampled per calibration state (besides `tanh(mu)`) for the ensemble's inputs.
 const CALIBRATION_ACTIONS: usize = 3;
 /// Smallest ratio of a hidden channel's output step to its row's accumulator unit: above 2, so
@@ -686,10 +692,10 @@ fn check_ensemble(ensemble: &FloatEnsemble, d: usize, a: usize) -> Result<(), Bu
     Ok(())
 }
 
-/// Evenly spaced calibration rows, at most [`MAX_CALIBRATION`].
-fn calibration_rows(calibration: &[f32], d: usize) -> Vec<&[f32]> {
+/// Evenly spaced calibration rows, at most `max`.
+fn calibration_rows(calibration: &[f32], d: usize, max: usize) -> Vec<&[f32]> {
     let rows: Vec<&[f32]> = calibration.chunks_exact(d).collect();
-    let step = rows.len().div_ceil(MAX_CALIBRATION).max(1);
+    let step = rows.len().div_ceil(max).max(1);
     rows.into_iter().step_by(step).collect()
 }
 
@@ -725,12 +731,28 @@ pub(super) fn build(spec: &ModelSpec<'_>, forced_bits: Option<u8>) -> Result<Bui
     if let Some(e) = spec.ensemble {
         check_ensemble(e, d, a)?;
     }
-    let rows = calibration_rows(spec.calibration, d);
+    // GPTQ, the input ranges (with their headroom) and the per-layer report take an evenly
+    // spaced subsample (GPTQ's cost grows with the rows); the activation ranges, which have no
+    // headroom, take every row (up to [`MAX_RANGE_ROWS`]; a float pass), so that a rare state of
+    // the set is represented rather than clipped.
+    let rows = calibration_rows(spec.calibration, d, MAX_CALIBRATION);
+    let every = calibration_rows(spec.calibration, d, MAX_RANGE_ROWS);
 
-    let actor = ActorBytes::quantise(spec.actor, &rows, d, forced_bits)?;
+    let actor = ActorBytes::quantise(spec.actor, &rows, &every, d, forced_bits)?;
     let ensemble_inputs = spec.ensemble.map(|_| ensemble_calibration(spec, &rows));
     let ensemble = match (spec.ensemble, &ensemble_inputs) {
-        (Some(e), Some(inputs)) => Some(EnsembleBytes::quantise(e, spec, inputs, forced_bits)?),
+        (Some(e), Some(inputs)) => {
+            // The same rows give the same inputs (the draws' generator restarts).
+            let more = (every.len() > rows.len()).then(|| ensemble_calibration(spec, &every));
+            let every_inputs = more.as_deref().unwrap_or(inputs);
+            Some(EnsembleBytes::quantise(
+                e,
+                spec,
+                inputs,
+                every_inputs,
+                forced_bits,
+            )?)
+        }
         _ => None,
     };
 
@@ -786,9 +808,12 @@ struct ActorBytes {
 }
 
 impl ActorBytes {
+    /// `rows`: GPTQ's calibration subsample, which also sets the input ranges; `every`: the
+    /// whole calibration set, which sets the activation scales.
     fn quantise(
         actor: &FloatActor,
         rows: &[&[f32]],
+        every: &[&[f32]],
         d: usize,
         forced_bits: Option<u8>,
     ) -> Result<Self, BuildError> {
@@ -820,14 +845,18 @@ impl ActorBytes {
         let steps = f64::from((1u32 << (input_bits - 1)) - 1);
         let input_scales: Vec<f64> = half.iter().map(|h| h / steps).collect();
 
-        // Calibrated maximum of every trunk activation channel.
+        // Calibrated maximum of every trunk activation channel, over every calibration row: an
+        // activation has no headroom, and on trained runs the subsample's maxima clipped rare
+        // states (one HalfCheetah held-out state's second-layer peak at 1.48 times the
+        // subsample's: 22 % of the action range wrong). The inputs' headroom covers their tails,
+        // and their ranges over every row measured worse (coarser steps, no clipping saved).
         let mut max_act: Vec<Vec<f32>> = actor
             .trunk
             .layers
             .iter()
             .map(|l| vec![0.0; l.out_dim])
             .collect();
-        for row in rows {
+        for row in every {
             let mut x = row.to_vec();
             for (layer, m) in actor.trunk.layers.iter().zip(&mut max_act) {
                 x = layer.forward(&x);
@@ -1047,6 +1076,79 @@ fn normalised(spec: &ModelSpec<'_>, raw: &[f32]) -> Vec<f32> {
     x
 }
 
+/// The ensemble's calibrated ranges, measured once per export (every quantisation attempt of
+/// [`EnsembleBytes::quantise`] shares them).
+struct EnsembleRanges {
+    /// Largest |z-scored state| per state dimension, over GPTQ's subsample (widened by
+    /// [`INPUT_HEADROOM`] where it is used). As with the actor's inputs, taking it over every
+    /// row measured worse, most on InvertedPendulum, whose early falls stretch the ranges.
+    max_z: Vec<f32>,
+    /// `[layer][member][channel]` largest post-ReLU activation of every hidden layer, over every
+    /// calibration row's inputs (an activation has no headroom).
+    max_act: Vec<Vec<Vec<f32>>>,
+}
+
+impl EnsembleRanges {
+    /// `subsample`: the inputs of GPTQ's rows; `every`: those of every calibration row.
+    fn measure(
+        ensemble: &FloatEnsemble,
+        spec: &ModelSpec<'_>,
+        subsample: &[Vec<f32>],
+        every: &[Vec<f32>],
+    ) -> Self {
+        let d = spec.obs_dim;
+        let depth = ensemble.members[0].layers.len() - 1;
+        let members = ensemble.members.len();
+        let mut max_z = vec![0.0f32; d];
+        let mut max_act: Vec<Vec<Vec<f32>>> = ensemble.members[0].layers[..depth]
+            .iter()
+            .map(|l| vec![vec![0.0; l.out_dim]; members])
+            .collect();
+        for raw in subsample {
+            let x = normalised(spec, raw);
+            max_z
+                .iter_mut()
+                .zip(&x)
+                .for_each(|(m, v)| *m = m.max(v.abs()));
+        }
+        // The float pass over every row is most of an export's time: split over the cores. A
+        // maximum does not depend on the order it is taken in, so the result is the same bits
+        // on any number of threads.
+        let part_max = |part: &[Vec<f32>]| {
+            let mut max = max_act.clone();
+            for raw in part {
+                let x = normalised(spec, raw);
+                for (m, member) in ensemble.members.iter().enumerate() {
+                    for (l, y) in member.forward_trace(&x).iter().take(depth).enumerate() {
+                        track_max(&mut max[l][m], y);
+                    }
+                }
+            }
+            max
+        };
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let chunk = every.len().div_ceil(threads).max(1);
+        let parts: Vec<Vec<Vec<Vec<f32>>>> = std::thread::scope(|scope| {
+            let workers: Vec<_> = every
+                .chunks(chunk)
+                .map(|part| scope.spawn(move || part_max(part)))
+                .collect();
+            workers
+                .into_iter()
+                .map(|w| w.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        });
+        for part in &parts {
+            for (layer, part_layer) in max_act.iter_mut().zip(part) {
+                for (member, part_member) in layer.iter_mut().zip(part_layer) {
+                    track_max(member, part_member);
+                }
+            }
+        }
+        Self { max_z, max_act }
+    }
+}
+
 struct EnsembleBytes {
     members: u8,
     offset: Vec<u8>,
@@ -1076,10 +1178,13 @@ impl EnsembleBytes {
         ensemble: &FloatEnsemble,
         spec: &ModelSpec<'_>,
         inputs: &[Vec<f32>],
+        every_inputs: &[Vec<f32>],
         forced_bits: Option<u8>,
     ) -> Result<Self, BuildError> {
-        let quantise =
-            |input_bits, k| Self::quantise_with(ensemble, spec, inputs, forced_bits, input_bits, k);
+        let ranges = EnsembleRanges::measure(ensemble, spec, inputs, every_inputs);
+        let quantise = |input_bits, k| {
+            Self::quantise_with(ensemble, spec, inputs, &ranges, forced_bits, input_bits, k)
+        };
         let mut with = quantise(
             forced_bits.unwrap_or(ENSEMBLE_INPUT_BITS),
             MAX_RESIDUAL_SHIFT,
@@ -1101,41 +1206,22 @@ impl EnsembleBytes {
         ensemble: &FloatEnsemble,
         spec: &ModelSpec<'_>,
         inputs: &[Vec<f32>],
+        ranges: &EnsembleRanges,
         forced_bits: Option<u8>,
         input_bits: u8,
         residual_shift: u8,
     ) -> Result<Self, BuildError> {
         let (d, a) = (spec.obs_dim, spec.action_dim);
         let depth = ensemble.members[0].layers.len() - 1;
+        let EnsembleRanges { max_z, max_act } = ranges;
         // Per input dimension: z-scored states over their widened calibration range (at least
         // one standard deviation), actions over exactly [-1, 1].
-        let mut max_z = vec![0.0f32; d];
-        for raw in inputs {
-            let z = normalised(spec, raw);
-            max_z
-                .iter_mut()
-                .zip(&z)
-                .for_each(|(m, v)| *m = m.max(v.abs()));
-        }
         let step = 1.0 / f64::from((1u32 << (input_bits - 1)) - 1);
         let input_scales: Vec<f64> = max_z
             .iter()
             .map(|&m| f64::from((m * INPUT_HEADROOM).max(1.0)) * step)
             .chain(core::iter::repeat_n(step, a))
             .collect();
-        let members = ensemble.members.len();
-        let mut max_act: Vec<Vec<Vec<f32>>> = ensemble.members[0].layers[..depth]
-            .iter()
-            .map(|l| vec![vec![0.0; l.out_dim]; members])
-            .collect();
-        for raw in inputs {
-            let x = normalised(spec, raw);
-            for (m, member) in ensemble.members.iter().enumerate() {
-                for (l, y) in member.forward_trace(&x).iter().take(depth).enumerate() {
-                    track_max(&mut max_act[l][m], y);
-                }
-            }
-        }
         let first = &ensemble.members[0].layers;
         // Each hidden layer as wide as the layer it feeds allows (its in_dim is this out_dim).
         let bits: Vec<u8> = first[..depth]
