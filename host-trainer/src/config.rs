@@ -135,7 +135,7 @@ pub enum Exploration {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Normalisation {
-    /// Min-max to [0, 1] (default).
+    /// Min-max to [0, 1].
     MinMax,
     /// Zero mean, unit standard deviation.
     ZScore,
@@ -460,8 +460,8 @@ config_fields! {
     sample_transitions: bool = false,
     /// Stop value expansion at states the task's termination function marks terminal (MBPO, Feinberg).
     mask_termination: bool = true,
-    /// MVE's TD-k: also fit the critics on the imagined pairs, mean over the H + 1 pairs (Feinberg; the paper: off).
-    mve_td_k: bool = false,
+    /// MVE's TD-k: also fit the critics on the imagined pairs, mean over the H + 1 pairs (Feinberg; the paper describes only the real pairs' expanded targets, i.e. false; ours, true, chosen by the TD-k study of docs/results.md).
+    mve_td_k: bool = true,
 }
 
 impl Config {

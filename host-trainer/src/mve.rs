@@ -58,8 +58,9 @@ pub struct MveConfig {
     pub sample_transitions: bool,
     /// Also regress Q on the imagined pairs (s_k, a_k), k < H, towards their own expanded targets
     /// (Feinberg's TD-k trick, section 3.1): SAC's critic loss becomes the mean over the real pair
-    /// and the H imagined ones. false: the paper describes only expanded targets for the real
-    /// transitions (`--mve-td-k` turns it on; docs/results.md has the comparison).
+    /// and the H imagined ones. true: the TD-k study of docs/results.md (HalfCheetah-v4, two
+    /// seeds, higher on both); the paper describes only expanded targets for the real
+    /// transitions, which is `--mve-td-k false`.
     pub td_k: bool,
     /// Stop the expansion at states the task's termination function marks as terminal. true:
     /// MBPO and Feinberg et al. use the known termination function; without it a fallen Hopper
@@ -73,7 +74,7 @@ impl Default for MveConfig {
             horizon: 2,
             rollout_model: RolloutModel::RandomMemberPerStep,
             sample_transitions: false,
-            td_k: false,
+            td_k: true,
             mask_termination: true,
         }
     }
@@ -387,8 +388,12 @@ mod tests {
     // V_1 = 1 + 0.1 + 0.5 * 21.1 = 11.65; V_0 = 0 + 0.1 + 0.5 * 11.65 = 5.925; y = 1 + 0.5 * 5.925.
     #[test]
     fn two_step_expansion_matches_the_hand_computed_soft_target() {
-        let out = expand(&MveConfig::default(), &fake(0.0), &[0.0, 1.0], never);
-        // The second row's s' is terminal: its target is r alone.
+        let plain = MveConfig {
+            td_k: false,
+            ..MveConfig::default()
+        };
+        let out = expand(&plain, &fake(0.0), &[0.0, 1.0], never);
+        // The second row's s' is terminal: its target is r alone; without TD-k no imagined pairs.
         assert_close(&values(&out.target), &[3.9625, 1.0]);
         assert!(out.imagined.is_empty());
     }

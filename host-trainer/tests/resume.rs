@@ -150,10 +150,11 @@ fn every_algo_and_random_flag_resumes_exactly() {
             },
         ),
         (
-            "mve-qu-mean",
+            "mve-qu-mean-without-tdk",
             Config {
                 algo: Algo::SacMveQu,
                 rollout_model: RolloutModel::EnsembleMean,
+                mve_td_k: false,
                 ..tiny.clone()
             },
         ),
