@@ -12,8 +12,8 @@
 #                                        the tables to stdout, the figures to docs/*.png
 #
 # STUDY: ablation (Swimmer-v4: {normalisation, T} x S, 2 seeds, 50k steps), comparison (the paper's
-# rows at 100k steps), anchor (Stable-Baselines3 SAC, defaults, on HalfCheetah-v4 with the
-# comparison's seeds, budget and evaluation, through scripts/sb3-anchor.sh and its pinned venv),
+# rows at 100k steps), anchor (Stable-Baselines3 SAC, defaults, on HalfCheetah-v4 and Hopper-v4 with
+# the comparison's seeds, budget and evaluation, through scripts/sb3-anchor.sh and its pinned venv),
 # tdk (MVE with and without TD-k, HalfCheetah-v4, 2 seeds, 50k), or all (default). Seeds were
 # fixed before any result was seen: 100, 101 for the ablation, 0-4 (Swimmer) and 0-2
 # (HalfCheetah, Hopper, the anchor) for the comparison. An anchor run cannot resume: a killed
@@ -71,11 +71,16 @@ comparison() {
   done
 }
 
-# The external anchor: SB3 SAC on HalfCheetah-v4, lines "anchor NAME SEED STEPS EVAL_EVERY".
+# The external anchor: SB3 SAC, lines "anchor NAME TASK SEED STEPS EVAL_EVERY". HalfCheetah-v4
+# first (the issue's anchor); Hopper-v4 second, added after its comparison rows were seen because
+# bex's SAC sat in one local optimum on every seed there, and only an external SAC can tell whether
+# that is bex's defaults or the task at this budget.
 anchor() {
-  local n=$(steps 100000) e=$(every 5000) seed
-  for seed in 0 1 2; do
-    echo "anchor HalfCheetah-v4-sb3-sac-s$seed $seed $n $e"
+  local n=$(steps 100000) e=$(every 5000) seed task
+  for task in HalfCheetah-v4 Hopper-v4; do
+    for seed in 0 1 2; do
+      echo "anchor $task-sb3-sac-s$seed $task $seed $n $e"
+    done
   done
 }
 
@@ -115,9 +120,9 @@ one() { # study name flags...
   echo "start $study/$name" >&2
   local train
   if [[ $study == anchor ]]; then
-    # SEED STEPS EVAL_EVERY; SB3 does not resume, so a killed run starts again.
+    # TASK SEED STEPS EVAL_EVERY; SB3 does not resume, so a killed run starts again.
     rm -rf "${dir:?}/$name"
-    train=(scripts/sb3-anchor.sh "$1" "$2" "$dir/$name" "$3")
+    train=(scripts/sb3-anchor.sh --task "$1" "$2" "$3" "$dir/$name" "$4")
   else
     # A new run, or a killed one continued exactly; the flags must match the saved config.
     train=("$BIN" train "$@" $eval_flags --runs-dir "$dir" --name "$name" --resume)
@@ -167,7 +172,8 @@ case ${1:-} in
     for task in Swimmer-v4 HalfCheetah-v4 Hopper-v4; do
       compgen -G "results/comparison/$task-*/metrics.csv" >/dev/null || continue
       name=$(echo "${task%-v4}" | tr '[:upper:]' '[:lower:]')
-      "$BIN" plot --runs results/comparison/"$task"-* --out "docs/comparison-$name.png" >&2
+      "$BIN" plot --runs results/comparison/"$task"-* $(compgen -G "results/anchor/$task-*" || true) \
+        --out "docs/comparison-$name.png" >&2
     done
     ;;
   collect)
