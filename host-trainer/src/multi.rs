@@ -27,6 +27,8 @@
 //! seed per process). A multi-seed resume needs every seed's latest checkpoint at the same step
 //! (always true for tasks without termination, e.g. HalfCheetah and Swimmer); otherwise each run
 //! resumes alone.
+use std::sync::Barrier;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use rand::{Rng as _, RngCore};
@@ -277,9 +279,55 @@ struct Multi {
     progress: Progress,
 }
 
+/// How `threads` CPU threads serve K seeds: `workers` groups of seeds, each trained as one stack
+/// on its own thread, and `torch_threads` intra-op threads each (torch's thread pool is one per
+/// process). The groups are what makes a second core pay: one stack's kernels are K independent
+/// small matmuls (`baddbmm` does a batch of them, not a larger one), which one more intra-op
+/// thread barely speeds up, while two groups on two cores run as two processes would.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Workers {
+    pub workers: usize,
+    pub torch_threads: usize,
+}
+
+impl Workers {
+    /// min(threads, K) groups, sharing the threads evenly (at least one each).
+    pub fn new(threads: usize, seeds: usize) -> Self {
+        let workers = threads.min(seeds).max(1);
+        Self {
+            workers,
+            torch_threads: (threads / workers).max(1),
+        }
+    }
+}
+
+/// Seeds `runs` split into `workers` contiguous groups, in order, their sizes differing by at
+/// most one (the first groups the larger).
+fn groups<T>(runs: Vec<T>, workers: usize) -> Vec<Vec<T>> {
+    let n = runs.len();
+    let workers = workers.clamp(1, n.max(1));
+    let mut runs = runs.into_iter();
+    (0..workers)
+        .map(|w| {
+            let size = n / workers + usize::from(w < n % workers);
+            runs.by_ref().take(size).collect()
+        })
+        .collect()
+}
+
 /// Trains the runs in `runs` (one per seed, configs equal but for the seed; fresh or resumed from
-/// checkpoints at one step) together to their `steps`.
-pub fn train_seeds(runs: Vec<RunDir>, options: &Options) -> Result<Vec<Outcome>, TrainError> {
+/// checkpoints at one step) together to their `steps`, the seeds split into `workers` groups
+/// ([`Workers`]) that train on their own threads. The caller sets torch's intra-op threads. A group
+/// that fails stops the others at their next episode ends, with a checkpoint, as a signal does;
+/// the first error is returned.
+pub fn train_seeds(
+    runs: Vec<RunDir>,
+    options: &Options,
+    workers: usize,
+) -> Result<Vec<Outcome>, TrainError> {
+    if runs.is_empty() {
+        return Err(multi(MultiError::NoSeeds));
+    }
     let done: Vec<bool> = runs.iter().map(RunDir::is_done).collect();
     if done.iter().all(|&d| d) {
         return Ok(vec![Outcome::AlreadyDone; runs.len()]);
@@ -298,6 +346,57 @@ pub fn train_seeds(runs: Vec<RunDir>, options: &Options) -> Result<Vec<Outcome>,
             .collect();
         return Err(multi(MultiError::PartlyDone(which.join(", "))));
     }
+    same_configs(&runs)?;
+    let failed = AtomicBool::new(false);
+    let outcomes = in_groups(runs, workers, |group| {
+        let outcome = train_group(group, options, &failed);
+        if outcome.is_err() {
+            failed.store(true, Ordering::SeqCst);
+        }
+        outcome
+    })?;
+    Ok(outcomes.into_iter().flatten().collect())
+}
+
+/// `f` on each group of `runs`, each on its own thread (one group: on this one); the groups'
+/// results in seed order, or the first group's error.
+fn in_groups<T: Send>(
+    runs: Vec<RunDir>,
+    workers: usize,
+    f: impl Fn(Vec<RunDir>) -> Result<T, TrainError> + Sync,
+) -> Result<Vec<T>, TrainError> {
+    let mut groups = groups(runs, workers);
+    if groups.len() == 1 {
+        return Ok(vec![f(groups.pop().expect("one group"))?]);
+    }
+    let results: Vec<Result<T, TrainError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = groups
+            .into_iter()
+            .map(|group| scope.spawn(|| f(group)))
+            .collect();
+        join_all(handles)
+    });
+    results.into_iter().collect()
+}
+
+/// Every thread's result in order; a thread's panic goes on in this one.
+fn join_all<T>(handles: Vec<std::thread::ScopedJoinHandle<'_, T>>) -> Vec<T> {
+    handles
+        .into_iter()
+        .map(|h| {
+            h.join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+        })
+        .collect()
+}
+
+/// One group's seeds as one stack, to their `steps` (or until a stop, `stop_after`, or another
+/// group's failure).
+fn train_group(
+    runs: Vec<RunDir>,
+    options: &Options,
+    failed: &AtomicBool,
+) -> Result<Vec<Outcome>, TrainError> {
     let mut m = Multi::open(runs, options)?;
     let steps = m.seats[0].config.steps;
     let started_at = m.seats[0].step;
@@ -312,9 +411,10 @@ pub fn train_seeds(runs: Vec<RunDir>, options: &Options) -> Result<Vec<Outcome>,
                 .map(|s| Outcome::Stopped { step: s.step })
                 .collect());
         }
-        // A stop request (see `stop`) ends the invocation once every seed sits at an episode end,
-        // each with a checkpoint there (as a single run does).
-        if crate::stop::requested() && m.seats.iter().all(|s| s.obs.is_none()) {
+        // A stop request (see `stop`), or another group's failure, ends the invocation once every
+        // seed sits at an episode end, each with a checkpoint there (as a single run does).
+        let stop = crate::stop::requested() || failed.load(Ordering::SeqCst);
+        if stop && m.seats.iter().all(|s| s.obs.is_none()) {
             if m.seats[0].step > started_at {
                 for k in 0..m.seats.len() {
                     m.save_checkpoint(k)?;
@@ -337,23 +437,83 @@ pub fn train_seeds(runs: Vec<RunDir>, options: &Options) -> Result<Vec<Outcome>,
 
 /// Wall seconds and `cpu_clock` time that `steps` environment steps of every seed take after
 /// `warmup` steps (`bex bench train --seeds`): `train_seeds`'s loop without its evaluations and
-/// checkpoints.
+/// checkpoints, its groups timed together (from when every group has warmed up to when the last
+/// finishes).
 pub fn time_steps(
     runs: Vec<RunDir>,
     options: &Options,
+    workers: usize,
     warmup: u64,
     steps: u64,
-    cpu_clock: impl Fn() -> Duration,
+    cpu_clock: impl Fn() -> Duration + Sync,
 ) -> Result<(f64, Duration), TrainError> {
-    let mut m = Multi::open(runs, options)?;
-    for _ in 0..warmup {
-        m.step()?;
+    if runs.is_empty() {
+        return Err(multi(MultiError::NoSeeds));
     }
-    let (start, cpu) = (Instant::now(), cpu_clock());
-    for _ in 0..steps {
-        m.step()?;
+    same_configs(&runs)?;
+    let n = workers.clamp(1, runs.len());
+    // Every group and this thread meet twice: warmed up (the clock starts), then done.
+    let (warmed, done) = (Barrier::new(n + 1), Barrier::new(n + 1));
+    let start = std::sync::Mutex::new(None);
+    let timed = |runs: Vec<RunDir>| -> Result<(), TrainError> {
+        let opened = Multi::open(runs, options).and_then(|mut m| {
+            for _ in 0..warmup {
+                m.step()?;
+            }
+            Ok(m)
+        });
+        warmed.wait();
+        let result = opened.and_then(|mut m| {
+            for _ in 0..steps {
+                m.step()?;
+            }
+            Ok(())
+        });
+        done.wait();
+        result
+    };
+    let results: Vec<Result<(), TrainError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = groups(runs, n)
+            .into_iter()
+            .map(|group| scope.spawn(|| timed(group)))
+            .collect();
+        warmed.wait();
+        *start.lock().expect("not poisoned") = Some((Instant::now(), cpu_clock()));
+        done.wait();
+        join_all(handles)
+    });
+    let (wall, cpu) = start
+        .into_inner()
+        .expect("not poisoned")
+        .expect("set at the first meeting");
+    let elapsed = (wall.elapsed().as_secs_f64(), cpu_clock() - cpu);
+    results.into_iter().collect::<Result<Vec<()>, _>>()?;
+    Ok(elapsed)
+}
+
+/// The runs' configs equal but for the seed, and an algo `--seeds` trains.
+fn same_configs(runs: &[RunDir]) -> Result<(), TrainError> {
+    let configs = runs
+        .iter()
+        .map(RunDir::config)
+        .collect::<Result<Vec<_>, _>>()?;
+    let first = &configs[0];
+    if !supports(first.algo) {
+        return Err(multi(MultiError::Algo(first.algo)));
     }
-    Ok((start.elapsed().as_secs_f64(), cpu_clock() - cpu))
+    for c in &configs[1..] {
+        let differences: Vec<String> = c
+            .differences(&Config {
+                seed: c.seed,
+                ..first.clone()
+            })
+            .into_iter()
+            .collect();
+        if !differences.is_empty() {
+            return Err(multi(MultiError::Configs(differences.join("; "))));
+        }
+    }
+    Ok(())
 }
 
 fn multi(e: MultiError) -> TrainError {
@@ -366,26 +526,11 @@ impl Multi {
             return Err(multi(MultiError::NoSeeds));
         }
         let device = options.device;
+        same_configs(&runs)?;
         let configs = runs
             .iter()
             .map(RunDir::config)
             .collect::<Result<Vec<_>, _>>()?;
-        let first = &configs[0];
-        if !supports(first.algo) {
-            return Err(multi(MultiError::Algo(first.algo)));
-        }
-        for c in &configs[1..] {
-            let differences: Vec<String> = c
-                .differences(&Config {
-                    seed: c.seed,
-                    ..first.clone()
-                })
-                .into_iter()
-                .collect();
-            if !differences.is_empty() {
-                return Err(multi(MultiError::Configs(differences.join("; "))));
-            }
-        }
         // Each seed's networks exactly as its single run initialises them, then stacked.
         let mut agents = Vec::with_capacity(runs.len());
         let mut seats = Vec::with_capacity(runs.len());
@@ -1076,4 +1221,36 @@ fn metrics_error(run: &RunDir, source: std::io::Error) -> TrainError {
         path: run.metrics_path(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threads_go_to_groups_of_seeds_first_then_to_torch() {
+        let w = |threads, seeds| {
+            let w = Workers::new(threads, seeds);
+            (w.workers, w.torch_threads)
+        };
+        assert_eq!(w(1, 4), (1, 1));
+        assert_eq!(w(2, 4), (2, 1));
+        assert_eq!(w(2, 1), (1, 2));
+        assert_eq!(w(8, 2), (2, 4));
+        assert_eq!(w(3, 2), (2, 1));
+    }
+
+    #[test]
+    fn groups_keep_the_seed_order_and_differ_by_at_most_one() {
+        assert_eq!(
+            groups(vec![0, 1, 2, 3, 4], 2),
+            vec![vec![0, 1, 2], vec![3, 4]]
+        );
+        assert_eq!(
+            groups(vec![0, 1, 2, 3], 4),
+            vec![vec![0], vec![1], vec![2], vec![3]]
+        );
+        assert_eq!(groups(vec![0, 1], 5), vec![vec![0], vec![1]]);
+        assert_eq!(groups(vec![0, 1, 2], 1), vec![vec![0, 1, 2]]);
+    }
 }

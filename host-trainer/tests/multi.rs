@@ -87,7 +87,12 @@ fn final_checkpoint(dir: &Path) -> Vec<(String, Tensor)> {
 /// from the checkpoint at 1 000) equals a single run of seed k: every metrics column but the rate,
 /// every tensor of the final checkpoints; and `bex train --resume` of one seed's multi-seed
 /// checkpoint continues it as its single run does.
-fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config, seeds: &[u64]) {
+fn multi_seed_runs_equal_single_runs(
+    name: &str,
+    config: impl Fn(u64) -> Config,
+    seeds: &[u64],
+    workers: usize,
+) {
     tch::set_num_threads(1);
     let root = common::scratch("multi", name);
     let create = |dir: &Path| -> Vec<RunDir> {
@@ -98,7 +103,7 @@ fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config,
     };
 
     let whole = root.join("whole");
-    let outcomes = train_seeds(create(&whole), &common::options(None)).unwrap();
+    let outcomes = train_seeds(create(&whole), &common::options(None), workers).unwrap();
     assert!(
         outcomes
             .iter()
@@ -106,7 +111,7 @@ fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config,
     );
 
     let killed = root.join("killed");
-    let outcomes = train_seeds(create(&killed), &common::options(Some(1_100))).unwrap();
+    let outcomes = train_seeds(create(&killed), &common::options(Some(1_100)), workers).unwrap();
     assert!(
         outcomes
             .iter()
@@ -120,7 +125,7 @@ fn multi_seed_runs_equal_single_runs(name: &str, config: impl Fn(u64) -> Config,
         .iter()
         .map(|s| RunDir::open(&killed.join(format!("s{s}")), None).unwrap())
         .collect();
-    train_seeds(reopened, &common::options(None)).unwrap();
+    train_seeds(reopened, &common::options(None), workers).unwrap();
 
     let exact = batched_matmul_rounds_alike();
     for &seed in seeds {
@@ -309,12 +314,12 @@ fn copy_dir(from: &Path, to: &Path) {
 
 #[test]
 fn sac_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
-    multi_seed_runs_equal_single_runs("sac", small, &[3, 8]);
+    multi_seed_runs_equal_single_runs("sac", small, &[3, 8], 1);
 }
 
 #[test]
 fn sac_be_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
-    multi_seed_runs_equal_single_runs("be", |s| with_model(s, Algo::SacBe), &[3, 8]);
+    multi_seed_runs_equal_single_runs("be", |s| with_model(s, Algo::SacBe), &[3, 8], 1);
 }
 
 #[test]
@@ -324,7 +329,7 @@ fn sac_be_z_score_single_draw_seeds_equal_their_single_runs() {
         draws: 1,
         ..with_model(s, Algo::SacBe)
     };
-    multi_seed_runs_equal_single_runs("be-z1", config, &[5, 6]);
+    multi_seed_runs_equal_single_runs("be-z1", config, &[5, 6], 1);
 }
 
 #[test]
@@ -334,7 +339,14 @@ fn sac_qu_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
         model_updates_per_step: 2,
         ..with_model(s, Algo::SacQu)
     };
-    multi_seed_runs_equal_single_runs("qu", config, &[3, 8]);
+    multi_seed_runs_equal_single_runs("qu", config, &[3, 8], 1);
+}
+
+/// `--threads 2` with three seeds: two groups ([3, 8] and [9]) on two threads, each seed still its
+/// single run (and a group of one is a stack of one).
+#[test]
+fn sac_be_seeds_in_two_groups_on_two_threads_equal_their_single_runs_and_resume_exactly() {
+    multi_seed_runs_equal_single_runs("be-groups", |s| with_model(s, Algo::SacBe), &[3, 8, 9], 2);
 }
 
 #[test]
@@ -346,7 +358,8 @@ fn seeds_with_different_configs_or_algos_are_refused() {
         ..small(2)
     };
     runs.push(RunDir::create(&root.join("s2"), &other).unwrap());
-    let err = train_seeds(runs, &common::options(None))
+    // Two workers would train the two in separate groups: the check spans the groups.
+    let err = train_seeds(runs, &common::options(None), 2)
         .unwrap_err()
         .to_string();
     assert!(err.contains("batch_size"), "{err}");
@@ -355,7 +368,7 @@ fn seeds_with_different_configs_or_algos_are_refused() {
         ..small(4)
     };
     let runs = vec![RunDir::create(&root.join("mve"), &mve).unwrap()];
-    let err = train_seeds(runs, &common::options(None))
+    let err = train_seeds(runs, &common::options(None), 1)
         .unwrap_err()
         .to_string();
     assert!(err.contains("sac-mve one seed per process"), "{err}");

@@ -34,7 +34,7 @@ pub struct TrainArgs {
     /// Environment steps timed.
     #[arg(long, default_value_t = 1000)]
     steps: u64,
-    /// Threads for torch's CPU ops.
+    /// Threads for torch's CPU ops (with --seeds split as `bex train --seeds` splits them)
     #[arg(long, default_value_t = 2)]
     threads: i32,
     /// cpu, or cuda where libtorch has CUDA.
@@ -104,7 +104,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
             }
             (start.elapsed().as_secs_f64(), process_cpu_time() - cpu)
         } else {
-            time_seeds(&config, args.seeds, device, args.warmup, args.steps)?
+            let workers = crate::multi::Workers::new(args.threads as usize, args.seeds as usize);
+            tch::set_num_threads(workers.torch_threads as i32);
+            let timed = time_seeds(&config, args.seeds, workers.workers, device, &args)?;
+            tch::set_num_threads(args.threads);
+            timed
         };
         let seed_steps = args.steps as f64 * args.seeds as f64;
         // SAC's gradient updates (critics, actor and temperature together), all seeds.
@@ -124,14 +128,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// Wall seconds and process CPU time of `steps` steps of seeds 0 to `seeds` - 1 of `config` in
-/// one process, after `warmup`.
+/// Wall seconds and process CPU time of `args.steps` steps of seeds 0 to `seeds` - 1 of `config`
+/// in one process, in `workers` groups ([`crate::multi::Workers`]), after `args.warmup`.
 fn time_seeds(
     config: &Config,
     seeds: u64,
+    workers: usize,
     device: tch::Device,
-    warmup: u64,
-    steps: u64,
+    args: &TrainArgs,
 ) -> Result<(f64, Duration)> {
     let root =
         std::env::temp_dir().join(format!("bex-bench-{}-{}", std::process::id(), config.algo));
@@ -153,8 +157,9 @@ fn time_seeds(
         Ok(crate::multi::time_steps(
             runs,
             &options,
-            warmup,
-            steps,
+            workers,
+            args.warmup,
+            args.steps,
             process_cpu_time,
         )?)
     });

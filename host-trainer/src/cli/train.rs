@@ -30,7 +30,8 @@ pub struct Args {
     /// Where the networks live: cpu, or cuda where libtorch has CUDA.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// Threads for torch's CPU ops.
+    /// Threads for torch's CPU ops; with --seeds (K seeds) first split into min(threads, K)
+    /// groups of seeds, each trained on its own thread
     #[arg(long, default_value_t = 2)]
     threads: i32,
     /// No progress bar; one line per evaluation instead (for logs).
@@ -117,7 +118,19 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
     };
     crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
         .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
-    let outcomes = crate::multi::train_seeds(runs, &options)?;
+    // The threads go to groups of seeds first (`multi::Workers`), then to torch within each.
+    let workers = crate::multi::Workers::new(args.threads as usize, runs.len());
+    tch::set_num_threads(workers.torch_threads as i32);
+    if workers.workers > 1 {
+        eprintln!(
+            "bex train: {} seeds in {} groups, one thread each ({} torch thread{} per group)",
+            runs.len(),
+            workers.workers,
+            workers.torch_threads,
+            if workers.torch_threads == 1 { "" } else { "s" }
+        );
+    }
+    let outcomes = crate::multi::train_seeds(runs, &options, workers.workers)?;
     for (path, outcome) in paths.iter().zip(outcomes) {
         report(path, outcome);
     }
