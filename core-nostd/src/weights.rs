@@ -88,7 +88,8 @@ pub const WIDE_ACTIVATION_BITS: u8 = 12;
 /// it, take the portable fast path, same bits). One bit past the actor's: `u` is a variance of
 /// small differences between members, and its same-candidate rate under the sharp default rule
 /// followed the activations' step more than the later layers' weights' (core README, "Format
-/// 4"); at 128 columns the reader's bound then leaves those weights 11 bits.
+/// 4"). The reader bounds each row's worst case at these widths, and the exporter each row's step
+/// by it.
 pub const ENSEMBLE_ACTIVATION_BITS: u8 = 13;
 /// The exporter's width of the ensemble's `(s, a)` inputs (`QEnsemble`'s `input_bits`): 14 bits,
 /// two more than the actor's ([`WIDE_ACTIVATION_BITS`]). The state part is accumulated once per
@@ -982,18 +983,18 @@ mod tests {
         let bytes = small_file(6, &[16, 32]);
         let model = Model::from_bytes(&bytes).unwrap();
         let e = model.p.ensemble.as_ref().unwrap();
-        // 16 columns of 13-bit inputs: 14 bits (16 (2^13 - 1) 2^12 < 2^29); 32 columns: 13.
+        // Past the first layer 16 bits, each row's step bounded by the row itself.
         let widths = [
             e.hidden[0].weight_bits,
             e.hidden[1].weight_bits,
             e.output.weight_bits,
         ];
-        assert_eq!(widths, [8, 14, 13]);
-        // The actor's first layer and mean head are wide, as wide as their rows and biases
-        // allow (at most 16 bits for 6 columns, 15 for 16), its log_std head int8.
+        assert_eq!(widths, [8, 16, 16]);
+        // The actor's first layer and mean head are wide, as wide as their biases allow, its
+        // log_std head int8.
         let actor = &model.p.actor;
         assert!((9..=16).contains(&actor.trunk[0].weight_bits));
-        assert!((9..=15).contains(&actor.mean.weight_bits));
+        assert!((9..=16).contains(&actor.mean.weight_bits));
         assert_eq!(actor.log_std.weight_bits, 8);
         let layer = &e.hidden[1];
         assert_eq!(layer.check(2, 16, true), Ok(32));
@@ -1012,17 +1013,19 @@ mod tests {
                 inconsistent("weight width out of range")
             );
         }
-        // The largest 14-bit level passes, one past it does not.
-        let mut weights = layer.weights.to_vec();
+        // In a 14-bit layer the largest 14-bit level passes, one past it does not.
+        let mut weights = std::vec![0u8; layer.weights.len()];
         weights[2..4].copy_from_slice(&8_191i16.to_le_bytes());
         let edge = QLayer {
             weights: &weights,
+            weight_bits: 14,
             ..*layer
         };
         assert_eq!(edge.check(2, 16, true), Ok(32));
         weights[2..4].copy_from_slice(&(-8_192i16).to_le_bytes());
         let past = QLayer {
             weights: &weights,
+            weight_bits: 14,
             ..*layer
         };
         assert_eq!(

@@ -33,18 +33,19 @@
 //! once-per-tick state part, the per-candidate action window unchanged. Output layers are
 //! dequantised straight from int32.
 //!
-//! Weight widths (format version 3): halfword weights `W` bits wide, `W` the widest at which a
-//! row of all-extreme levels stays under the reader's bound ([`wide_weight_bits`]: 12 bits for
-//! 128 columns of 12-bit inputs), in the ensemble's layers past the first and its output head
-//! (with 8-bit weights their rounding was the limiter of `u`), and in the actor's first layer
-//! and mean head (the largest parts of the action error; also bounded by their biases,
-//! [`bias_weight_bits`]). The ensemble's first layer keeps int8 weights: its action part is the
+//! Weight widths (format version 3): halfword weights in the ensemble's layers past the first
+//! and its output head (with 8-bit weights their rounding was the limiter of `u`), and in every
+//! actor layer but the log_std head, 16 bits wide (at most what the actor's biases allow,
+//! [`bias_weight_bits`]), each row's step bounded by that row ([`quantise_rows`]): its
+//! `sum |w_q| 2^(B-1)` under the reader's bound. Until 2026-12-22 the width was the one at which
+//! a row of all-extreme levels would fit (11 bits at 128 columns of 13-bit inputs), and the
+//! actor's hidden layers were int8; a trained row's `sum |w|` is a fraction of the all-extreme
+//! one, and the finer steps cut a trained ensemble's output error about five times and a
+//! trained actor's action error about five times (core README, "Rows bounded one by one"), for
+//! twice the actor's hidden bytes. The ensemble's first layer keeps int8 weights: its action part is the
 //! per-candidate window with its action shifts, and its state part, the actor's kind of
 //! matrix-vector product once per tick, gets its finer levels from the state residual, which
-//! on trained runs was what the same-candidate rate lacked (core README, "Format 4"). The
-//! actor's hidden layers stay int8: they cost width
-//! squared and widening them bought a fraction of what the first layer did (core README,
-//! "Faithfulness on trained runs").
+//! on trained runs was what the same-candidate rate lacked (core README, "Format 4").
 
 use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::gptq::Rounding;
@@ -83,6 +84,13 @@ const CALIBRATION_ACTIONS: usize = 3;
 /// Smallest ratio of a hidden channel's output step to its row's accumulator unit: above 2, so
 /// every requantisation multiplier is under 1/2 (a right shift of at least 1, the fast path's).
 const MIN_OUTPUT_STEPS_PER_UNIT: f64 = 2.0 * (1.0 + 1e-6);
+
+/// The share of [`MAX_WIDE_DOT`] a halfword row's worst case and folded bias may each use
+/// ([`quantise_rows`]): the rest is the rounding's room.
+const ROW_BUDGET: f64 = 0.875;
+
+/// How much a row's step grows when its rounding left the bound ([`quantise_rows`]).
+const ROW_STEP_GROWTH: f64 = 1.03125;
 
 /// Zero point of a post-ReLU activation of `bits` bits: real 0 at the bottom of its range.
 fn relu_zero_point(bits: u8) -> i32 {
@@ -214,21 +222,6 @@ fn max_level(weight_bits: u8) -> i32 {
     (1i32 << (weight_bits - 1)) - 1
 }
 
-/// The weight width of an ensemble layer (past the first) or head of `in_dim` columns whose
-/// inputs are `input_bits` wide: the widest `W <= 16` at which even a row of all-extreme
-/// levels, `in_dim (2^(W-1) - 1) 2^(B-1)`, stays under the reader's bound, so every row the
-/// exporter can write passes [`crate::FormatError::RowOverflow`]'s check and its accumulator
-/// stays in the fast requantisation's domain whatever the rounding does (12 bits for 128
-/// columns of 12-bit inputs, 11 for 256, 13 for 64).
-fn wide_weight_bits(in_dim: usize, input_bits: u8) -> u8 {
-    let fits =
-        |w: u8| in_dim as i64 * i64::from(max_level(w)) * (1i64 << (input_bits - 1)) < MAX_WIDE_DOT;
-    (MIN_WEIGHT_BITS..=MAX_WEIGHT_BITS)
-        .rev()
-        .find(|&w| fits(w))
-        .unwrap_or(MIN_WEIGHT_BITS)
-}
-
 /// At most `top`, the widest weight width at which every row's bias in units of its weight step,
 /// `|b| (2^(W-1) - 1) / max|w|`, stays under 2^28: a finer step makes the integer bias larger,
 /// and a hidden layer's fast requantisation takes `|bias| < 2^29` only (a head's int32 sum
@@ -267,20 +260,51 @@ fn weight_bytes_of(levels: &[i32], in_dim: usize, weight_bits: u8) -> Vec<u8> {
 }
 
 /// Per-row symmetric weights of `weight_bits` bits (rounded by `rounding`) and their scales.
+///
+/// With `bound = Some(input_bits, zp_in)` (halfword weights on wide inputs) each row's step is
+/// also at least what keeps *that row* inside the reader's bound: `sum |w_q| 2^(B-1)` (the
+/// row's worst case, [`crate::FormatError::RowOverflow`]'s check) and its folded bias
+/// `|round(b / s_w) - zp_in sum w_q|` (the fast requantisation's `pre`) each under
+/// [`ROW_BUDGET`] of [`MAX_WIDE_DOT`]. A trained row's `sum |w|` is a fraction of `in_dim max |w|`,
+/// so its levels can be finer than a width chosen for a row of all-extreme levels allows; a row
+/// that the rounding pushes past the bound is rounded again on a coarser step.
 fn quantise_rows(
     weights: &[f64],
+    bias: &[f64],
     in_dim: usize,
     rounding: &Rounding,
     weight_bits: u8,
+    bound: Option<(u8, i32)>,
 ) -> (Vec<i32>, Vec<f64>) {
     let top = max_level(weight_bits);
     let mut q = Vec::with_capacity(weights.len());
     let mut scales = Vec::new();
-    for row in weights.chunks_exact(in_dim) {
+    for (row, &b) in weights.chunks_exact(in_dim).zip(bias) {
         let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
-        let scale = if max > 0.0 { max / f64::from(top) } else { 1.0 };
-        scales.push(scale);
-        q.extend(rounding.round(row, &vec![scale; in_dim], top));
+        let mut scale = if max > 0.0 { max / f64::from(top) } else { 1.0 };
+        let Some((input_bits, zp_in)) = bound.filter(|_| max > 0.0) else {
+            scales.push(scale);
+            q.extend(rounding.round(row, &vec![scale; in_dim], top));
+            continue;
+        };
+        let (max_x, budget) = (
+            (1i64 << (input_bits - 1)) as f64,
+            ROW_BUDGET * MAX_WIDE_DOT as f64,
+        );
+        let abs_sum: f64 = row.iter().map(|w| w.abs()).sum();
+        scale = scale.max(abs_sum * max_x / budget);
+        loop {
+            let levels = rounding.round(row, &vec![scale; in_dim], top);
+            let abs: i64 = levels.iter().map(|&l| i64::from(l).abs()).sum();
+            let sum: i64 = levels.iter().map(|&l| i64::from(l)).sum();
+            let pre = (b / scale).round().abs() + (i64::from(zp_in) * sum).abs() as f64;
+            if (abs as f64) * max_x < budget && pre < budget {
+                scales.push(scale);
+                q.extend(levels);
+                break;
+            }
+            scale *= ROW_STEP_GROWTH;
+        }
     }
     (q, scales)
 }
@@ -318,6 +342,9 @@ struct LayerBytes {
     output_bits: u8,
     /// The weight width (8: int8).
     weight_bits: u8,
+    /// The width of the layer's inputs when its halfword rows are bounded one by one
+    /// ([`quantise_rows`]); 0 otherwise.
+    input_bits: u8,
     weights: Vec<u8>,
     bias: Vec<u8>,
     multiplier: Vec<u8>,
@@ -345,22 +372,52 @@ impl LayerBytes {
         }
     }
 
+    /// The same with halfword rows each bounded on its own for `input_bits`-wide inputs
+    /// ([`quantise_rows`]; int8 rows keep their `max |w| / 127` steps).
+    fn on_inputs(self, input_bits: u8) -> Self {
+        Self { input_bits, ..self }
+    }
+
+    /// [`quantise_rows`] for this layer.
+    fn quantise(
+        &self,
+        w: &[f64],
+        b: &[f64],
+        rounding: &Rounding,
+        zp_in: i32,
+    ) -> (Vec<i32>, Vec<f64>) {
+        let bound = (self.weight_bits > MIN_WEIGHT_BITS && self.input_bits > 0)
+            .then_some((self.input_bits, zp_in));
+        quantise_rows(
+            w,
+            b,
+            usize::from(self.in_dim),
+            rounding,
+            self.weight_bits,
+            bound,
+        )
+    }
+
     /// Appends one member's hidden layer (`w`, `b` as f64, its input scales already folded into
-    /// `w`'s columns) requantised to the per-row output scales `s_out`.
+    /// `w`'s columns) requantised to the per-row output scales `s_out`, which a wide layer first
+    /// raises to [`MIN_OUTPUT_STEPS_PER_UNIT`] of its rows' steps ([`clamp_steps`]).
     fn push_hidden(
         &mut self,
         w: &[f64],
         b: &[f64],
         zp_in: i32,
-        s_out: &[f64],
+        s_out: &mut [f64],
         rounding: &Rounding,
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = quantise_rows(w, in_dim, rounding, self.weight_bits);
+        let (wq, scales) = self.quantise(w, b, rounding, zp_in);
+        if self.output_bits > 8 {
+            clamp_steps(s_out, &scales);
+        }
         let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         for (s_w, s_out) in scales.iter().zip(s_out) {
-            let (m, shift) = quantize_multiplier(s_w / s_out, what)?;
+            let (m, shift) = quantize_multiplier(*s_w / *s_out, what)?;
             self.multiplier.extend(m.to_le_bytes());
             self.shift.push(shift as u8);
         }
@@ -482,7 +539,7 @@ impl LayerBytes {
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = quantise_rows(w, in_dim, rounding, self.weight_bits);
+        let (wq, scales) = self.quantise(w, b, rounding, zp_in);
         let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         self.scale
             .extend(f32_bytes(scales.iter().map(|&s_w| s_w as f32)));
@@ -544,21 +601,30 @@ fn dequantised(s: f64, q: i32, bits: u8) -> f32 {
     (s * f64::from(q - relu_zero_point(bits))) as f32
 }
 
-/// Raises each output step of a wide layer (`scales`, one per row of the folded `w` of `in_dim`
-/// columns) to at least [`MIN_OUTPUT_STEPS_PER_UNIT`] times its row's accumulator unit: a wide
-/// channel with a small range would otherwise need a multiplier of 1/2 or more, which the fast
-/// requantisation does not take (and a left shift only saturates). 8-bit layers keep format
-/// version 1's scales. The unit is that of the layer's `weight_bits`-wide weights.
-fn clamp_steps(scales: &mut [f64], w: &[f64], in_dim: usize, weight_bits: u8) {
-    for (s_out, row) in scales.iter_mut().zip(w.chunks_exact(in_dim.max(1))) {
-        let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
-        let unit = if max > 0.0 {
-            max / f64::from(max_level(weight_bits))
-        } else {
-            1.0
-        };
+/// Raises each output step of a wide layer (`scales`, one per row) to at least
+/// [`MIN_OUTPUT_STEPS_PER_UNIT`] times its row's accumulator unit, the row's weight step
+/// `steps[r]` (the inputs' scales are folded into the weights): a wide channel with a small range
+/// would otherwise need a multiplier of 1/2 or more, which the fast requantisation does not take
+/// (and a left shift only saturates). 8-bit layers keep format version 1's scales.
+fn clamp_steps(scales: &mut [f64], steps: &[f64]) {
+    for (s_out, unit) in scales.iter_mut().zip(steps) {
         *s_out = s_out.max(unit * MIN_OUTPUT_STEPS_PER_UNIT);
     }
+}
+
+/// The weight steps of `w`'s rows (`in_dim` columns) at `weight_bits`, `max |row| / (2^(W-1) -
+/// 1)` (1 for a row of zeros): [`quantise_rows`]'s without a bound.
+fn unbounded_steps(w: &[f64], in_dim: usize, weight_bits: u8) -> Vec<f64> {
+    w.chunks_exact(in_dim.max(1))
+        .map(|row| {
+            let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+            if max > 0.0 {
+                max / f64::from(max_level(weight_bits))
+            } else {
+                1.0
+            }
+        })
+        .collect()
 }
 
 /// How a layer whose calibration inputs are `xs` (integers of zero point `zp`, `n` each) rounds
@@ -896,16 +962,16 @@ impl ActorBytes {
         } else {
             Vec::new()
         };
-        // Weight widths: the first layer and the mean head as wide as the reader's bound allows
-        // for every possible row (14 bits at 17 observation columns of 12-bit inputs, 11 at a
-        // head of 256 columns) and their biases allow ([`bias_weight_bits`]), the rest int8, and int8 everywhere under forced widths (format
-        // version 1's quantiser). On trained actors the first layer's int8 rounding is most of
-        // the action error (few columns: little for GPTQ to spread it over) and the mean head
-        // the next part; the hidden layers' cost more (width squared) and buy a fraction of
-        // that (core-nostd/README.md, "Faithfulness on trained runs").
-        let widths = |wide: bool, (w, b): (&[f64], &[f64]), in_dim: usize, in_bits: u8| {
+        // Weight widths: every layer but the log_std head 16 bits wide, each row's step bounded
+        // by the row ([`quantise_rows`]) and by what the biases allow ([`bias_weight_bits`]; the
+        // first layer's carries the observation's centre), and int8 everywhere under forced
+        // widths (format version 1's quantiser). On trained actors the hidden layer's int8
+        // rounding was most of the action error once the first layer was wide (core-nostd/README.md,
+        // "Rows bounded one by one"); the log_std head's error only moves the spread of the
+        // candidates.
+        let widths = |wide: bool, (w, b): (&[f64], &[f64]), in_dim: usize| {
             if wide && forced_bits.is_none() {
-                bias_weight_bits(w, b, in_dim, wide_weight_bits(in_dim, in_bits))
+                bias_weight_bits(w, b, in_dim, MAX_WEIGHT_BITS)
             } else {
                 MIN_WEIGHT_BITS
             }
@@ -925,15 +991,13 @@ impl ActorBytes {
                         .sum::<f64>();
                 }
             }
-            let weight_bits = widths(i == 0, (&w, &b), layer.in_dim, in_bits);
+            let weight_bits = widths(true, (&w, &b), layer.in_dim);
+            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, bits[i])
+                .with_weight_bits(weight_bits)
+                .on_inputs(in_bits);
             in_bits = bits[i];
-            if bits[i] > 8 {
-                clamp_steps(&mut trunk_scales[i], &w, layer.in_dim, weight_bits);
-            }
-            let s_out = &trunk_scales[i];
-            let mut bytes =
-                LayerBytes::new(layer.in_dim, layer.out_dim, bits[i]).with_weight_bits(weight_bits);
             let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
+            let s_out = &mut trunk_scales[i];
             bytes.push_hidden(&w, &b, zp_in, s_out, &rounding, "actor trunk")?;
             if gptq {
                 let q = bytes.hidden();
@@ -945,9 +1009,10 @@ impl ActorBytes {
         let head_rounding = rounding(gptq, actor.mean.in_dim, &xs, zp_in);
         let head = |layer: &FloatLayer, what, wide: bool| {
             let (w, b) = folded(layer, s_in);
-            let weight_bits = widths(wide, (&w, &b), layer.in_dim, in_bits);
-            let mut bytes =
-                LayerBytes::new(layer.in_dim, layer.out_dim, 0).with_weight_bits(weight_bits);
+            let weight_bits = widths(wide, (&w, &b), layer.in_dim);
+            let mut bytes = LayerBytes::new(layer.in_dim, layer.out_dim, 0)
+                .with_weight_bits(weight_bits)
+                .on_inputs(in_bits);
             bytes
                 .push_head(&w, &b, zp_in, &head_rounding, what)
                 .map(|()| bytes)
@@ -1241,16 +1306,23 @@ impl EnsembleBytes {
             .map(|l| match forced_bits {
                 _ if l == 0 => MIN_WEIGHT_BITS,
                 Some(_) => MIN_WEIGHT_BITS,
-                None => wide_weight_bits(first[l].in_dim, bits[l - 1]),
+                None => MAX_WEIGHT_BITS,
             })
             .collect();
+        // Each layer's input width past the first (whose rows `push_first` bounds).
+        let input_bits_of = |l: usize| if l == 0 { 0 } else { bits[l - 1] };
         let mut hidden: Vec<LayerBytes> = first[..depth]
             .iter()
-            .zip(bits.iter().zip(&weight_bits))
-            .map(|(l, (&bits, &w))| LayerBytes::new(l.in_dim, l.out_dim, bits).with_weight_bits(w))
+            .enumerate()
+            .map(|(i, l)| {
+                LayerBytes::new(l.in_dim, l.out_dim, bits[i])
+                    .with_weight_bits(weight_bits[i])
+                    .on_inputs(input_bits_of(i))
+            })
             .collect();
         let mut output = LayerBytes::new(first[depth].in_dim, first[depth].out_dim, 0)
-            .with_weight_bits(weight_bits[depth]);
+            .with_weight_bits(weight_bits[depth])
+            .on_inputs(input_bits_of(depth));
         let mut action_shift = Vec::new();
         let mut state_residual = Vec::new();
         // The state residual on wide inputs: `8 + k`-bit state weights in the first layer.
@@ -1278,22 +1350,25 @@ impl EnsembleBytes {
             let mut xs = xq0.clone();
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
-                if bits[l] > 8 {
-                    clamp_steps(&mut hidden_scales[l][m], &w, layer.in_dim, weight_bits[l]);
-                }
-                let s_out = &hidden_scales[l][m];
                 let what = "ensemble hidden layer";
                 let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
                 let (shifts, residual) = if l == 0 && input_bits > 8 {
+                    // int8 rows: their steps are known before the rounding.
+                    let s_out = &mut hidden_scales[l][m];
+                    if bits[l] > 8 {
+                        clamp_steps(s_out, &unbounded_steps(&w, layer.in_dim, weight_bits[l]));
+                    }
                     let r = &rounding;
                     let (shifts, residual, bounded) =
                         hidden[l].push_first(&w, &b, (d, k), input_bits, s_out, r, what)?;
                     first_rows_bounded &= bounded;
                     (shifts, residual)
                 } else {
+                    let s_out = &mut hidden_scales[l][m];
                     hidden[l].push_hidden(&w, &b, zp_in, s_out, &rounding, what)?;
                     (vec![0; layer.out_dim], Vec::new())
                 };
+                let s_out = &hidden_scales[l][m];
                 if l == 0 {
                     action_shift.extend(&shifts);
                     state_residual.extend(residual);
