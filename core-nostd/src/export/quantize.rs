@@ -51,7 +51,7 @@ use super::float::{FloatActor, FloatEnsemble, FloatLayer, relu};
 use super::gptq::Rounding;
 use super::{BuildError, Built, ModelSpec};
 use crate::mlp::quantise_wide;
-use crate::quant::{MAX_SHIFT, MIN_SHIFT};
+use crate::quant::{FAST_ROW_BITS_PLUS_SHIFT, MAX_SHIFT, MIN_SHIFT};
 use crate::rng::Rng;
 use crate::weights::{
     ENSEMBLE_ACTIVATION_BITS, ENSEMBLE_INPUT_BITS, F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC,
@@ -268,6 +268,11 @@ fn weight_bytes_of(levels: &[i32], in_dim: usize, weight_bits: u8) -> Vec<u8> {
 /// [`ROW_BUDGET`] of [`MAX_WIDE_DOT`]. A trained row's `sum |w|` is a fraction of `in_dim max |w|`,
 /// so its levels can be finer than a width chosen for a row of all-extreme levels allows; a row
 /// that the rounding pushes past the bound is rounded again on a coarser step.
+///
+/// `floors` (one per row, or empty) are smallest steps: a hidden row's requantisation multiplier
+/// `s_w / s_out` must keep its right shift inside [`crate::quant::fast_shift_range`], which a
+/// row of small weights feeding a channel of large activations would otherwise leave for the
+/// slow path.
 fn quantise_rows(
     weights: &[f64],
     bias: &[f64],
@@ -275,11 +280,12 @@ fn quantise_rows(
     rounding: &Rounding,
     weight_bits: u8,
     bound: Option<(u8, i32)>,
+    floors: &[f64],
 ) -> (Vec<i32>, Vec<f64>) {
     let top = max_level(weight_bits);
     let mut q = Vec::with_capacity(weights.len());
     let mut scales = Vec::new();
-    for (row, &b) in weights.chunks_exact(in_dim).zip(bias) {
+    for (r, (row, &b)) in weights.chunks_exact(in_dim).zip(bias).enumerate() {
         let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
         let mut scale = if max > 0.0 { max / f64::from(top) } else { 1.0 };
         let Some((input_bits, zp_in)) = bound.filter(|_| max > 0.0) else {
@@ -293,6 +299,9 @@ fn quantise_rows(
         );
         let abs_sum: f64 = row.iter().map(|w| w.abs()).sum();
         scale = scale.max(abs_sum * max_x / budget);
+        if let Some(&floor) = floors.get(r) {
+            scale = scale.max(floor);
+        }
         loop {
             let levels = rounding.round(row, &vec![scale; in_dim], top);
             let abs: i64 = levels.iter().map(|&l| i64::from(l).abs()).sum();
@@ -378,24 +387,27 @@ impl LayerBytes {
         Self { input_bits, ..self }
     }
 
-    /// [`quantise_rows`] for this layer.
+    /// [`quantise_rows`] for this layer, whose rows requantise to `s_out` (a hidden layer) or
+    /// are dequantised by their own steps (a head, `s_out` empty).
     fn quantise(
         &self,
         w: &[f64],
         b: &[f64],
         rounding: &Rounding,
         zp_in: i32,
+        s_out: &[f64],
     ) -> (Vec<i32>, Vec<f64>) {
         let bound = (self.weight_bits > MIN_WEIGHT_BITS && self.input_bits > 0)
             .then_some((self.input_bits, zp_in));
-        quantise_rows(
-            w,
-            b,
-            usize::from(self.in_dim),
-            rounding,
-            self.weight_bits,
-            bound,
-        )
+        // The smallest multiplier whose right shift the fast requantisation takes is
+        // 2^(B - 29): frexp's exponent must be at least B - 28.
+        let least = libm::ldexp(
+            1.0 + 1e-9,
+            i32::from(self.output_bits) - 1 - FAST_ROW_BITS_PLUS_SHIFT as i32,
+        );
+        let floors: Vec<f64> = s_out.iter().map(|s| s * least).collect();
+        let in_dim = usize::from(self.in_dim);
+        quantise_rows(w, b, in_dim, rounding, self.weight_bits, bound, &floors)
     }
 
     /// Appends one member's hidden layer (`w`, `b` as f64, its input scales already folded into
@@ -411,7 +423,7 @@ impl LayerBytes {
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = self.quantise(w, b, rounding, zp_in);
+        let (wq, scales) = self.quantise(w, b, rounding, zp_in, s_out);
         if self.output_bits > 8 {
             clamp_steps(s_out, &scales);
         }
@@ -539,7 +551,7 @@ impl LayerBytes {
         what: &'static str,
     ) -> Result<(), BuildError> {
         let in_dim = usize::from(self.in_dim);
-        let (wq, scales) = self.quantise(w, b, rounding, zp_in);
+        let (wq, scales) = self.quantise(w, b, rounding, zp_in, &[]);
         let bias = quantise_bias(b, &wq, in_dim, &scales, zp_in, what)?;
         self.scale
             .extend(f32_bytes(scales.iter().map(|&s_w| s_w as f32)));
@@ -1497,5 +1509,39 @@ impl EnsembleBytes {
         report
             .layers
             .push(output_err.finish("ensemble.output".to_string()));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A row of small weights feeding a channel of wide range (a dead unit's default scale, or a
+    /// unit driven by its bias) asks for a tiny requantisation multiplier. On the row's own
+    /// bound its step would be fine enough to put the multiplier's right shift past the fast
+    /// requantisation's range, and the whole layer would take the slow path on every tick; the
+    /// step's floor keeps it fast.
+    #[test]
+    fn a_row_of_small_weights_feeding_a_wide_channel_stays_on_the_fast_path() {
+        let (in_dim, out_dim, bits) = (32, 4, ENSEMBLE_ACTIVATION_BITS);
+        let mut rng = Rng::new(5);
+        let w: Vec<f64> = (0..in_dim * out_dim)
+            .map(|_| 1e-3 * f64::from(rng.normal()))
+            .collect();
+        let b = vec![0.0; out_dim];
+        let mut s_out = vec![1.0; out_dim];
+        let mut layer = LayerBytes::new(in_dim, out_dim, bits)
+            .with_weight_bits(MAX_WEIGHT_BITS)
+            .on_inputs(bits);
+        let zp = relu_zero_point(bits);
+        let nearest = rounding(false, in_dim, &[], zp);
+        layer
+            .push_hidden(&w, &b, zp, &mut s_out, &nearest, "test layer")
+            .unwrap();
+        assert!(
+            layer.hidden().all_rows_fast(true),
+            "shifts {:?}",
+            layer.shift
+        );
     }
 }
