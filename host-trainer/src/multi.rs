@@ -23,6 +23,10 @@
 //! `sac-qu` where they do, as with MKL on an Intel Xeon, and to rounding in the first training
 //! window where they do not, as with MKL on an AMD EPYC; see the README).
 //!
+//! Threads go to groups of seeds first ([`Workers`]): with `--threads T`, min(T, K) groups, each
+//! one such stack on its own thread with one torch thread, so a second core trains a second
+//! group rather than half of every small matmul.
+//!
 //! Scope: the model-free critic targets (`sac`, `sac-be`, `sac-qu`; value expansion trains one
 //! seed per process). A multi-seed resume needs every seed's latest checkpoint at the same step
 //! (always true for tasks without termination, e.g. HalfCheetah and Swimmer); otherwise each run
