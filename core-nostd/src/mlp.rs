@@ -842,7 +842,7 @@ mod tests {
                 let model = Model::from_bytes(&bytes).unwrap();
                 let e = model.p.ensemble.as_ref().unwrap();
                 let (first, second) = (&e.hidden[0], &e.hidden[1]);
-                // The default build (`bits == 12` here): 14-bit inputs, 13-bit hidden layers.
+                // The default build (`bits == 12` here): 14-bit inputs, 15-bit hidden layers.
                 let (inputs, hidden) = if bits == 12 {
                     (ENSEMBLE_INPUT_BITS, ENSEMBLE_ACTIVATION_BITS)
                 } else {

@@ -89,8 +89,9 @@ pub const WIDE_ACTIVATION_BITS: u8 = 12;
 /// small differences between members, and its same-candidate rate under the sharp default rule
 /// followed the activations' step more than the later layers' weights' (core README, "Format
 /// 4"). The reader bounds each row's worst case at these widths, and the exporter each row's step
-/// by it.
-pub const ENSEMBLE_ACTIVATION_BITS: u8 = 13;
+/// by it; with the rows bounded one by one, 15 bits (13 before) took a trained HalfCheetah run's
+/// same-candidate rate from 85 to 90 % (core README, "Rows bounded one by one").
+pub const ENSEMBLE_ACTIVATION_BITS: u8 = 15;
 /// The exporter's width of the ensemble's `(s, a)` inputs (`QEnsemble`'s `input_bits`): 14 bits,
 /// two more than the actor's ([`WIDE_ACTIVATION_BITS`]). The state part is accumulated once per
 /// tick and the action window's lanes are halfwords, so the width costs no instruction; the

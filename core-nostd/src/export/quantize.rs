@@ -1300,10 +1300,11 @@ impl EnsembleBytes {
             .chain(core::iter::repeat_n(step, a))
             .collect();
         let first = &ensemble.members[0].layers;
-        // Each hidden layer as wide as the layer it feeds allows (its in_dim is this out_dim).
+        // Every hidden layer ENSEMBLE_ACTIVATION_BITS wide: the layers it feeds are halfword
+        // rows, each step bounded by its row ([`quantise_rows`]), so any width fits them.
         let bits: Vec<u8> = first[..depth]
             .iter()
-            .map(|l| forced_bits.unwrap_or_else(|| wide_bits(l.out_dim, ENSEMBLE_ACTIVATION_BITS)))
+            .map(|_| forced_bits.unwrap_or(ENSEMBLE_ACTIVATION_BITS))
             .collect();
         let mut hidden_scales: Vec<Vec<Vec<f64>>> = max_act
             .iter()
