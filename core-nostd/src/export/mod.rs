@@ -174,14 +174,13 @@ fn frame(magic: [u8; 4], version: u16, payload: &[u8]) -> Vec<u8> {
 }
 
 /// Quantises and writes the model described by `spec`, and reports its quantisation error.
-/// Every layer's weights are rounded by GPTQ against its calibration inputs; they are int8 but
-/// for the ensemble's layers past the first, its output head, the actor's first layer and its
-/// mean head, which are as wide as the reader's overflow bound allows (format version 3; 11 bits
-/// at 128 columns of 13-bit inputs), and the ensemble's first layer's state residual (format
-/// version 4). The actor's hidden activations and both networks' inputs are
-/// [`crate::weights::WIDE_ACTIVATION_BITS`] wide, the ensemble's hidden activations
-/// [`crate::weights::ENSEMBLE_ACTIVATION_BITS`] (a hidden layer 8 where the layer it feeds is
-/// too wide for that).
+/// Every layer's weights are rounded by GPTQ against its calibration inputs; they are int8 in
+/// the ensemble's first layer (with its state residual, format version 4) and the actor's
+/// log_std head, and 16-bit halfwords elsewhere (format version 3), each row's step the finest
+/// the reader's overflow bound allows for that row. The actor's hidden activations and both
+/// networks' inputs are [`crate::weights::WIDE_ACTIVATION_BITS`] wide (an actor layer 8 where the
+/// layer it feeds is too wide for that), the ensemble's hidden activations
+/// [`crate::weights::ENSEMBLE_ACTIVATION_BITS`].
 pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
     quantize::build(spec, None)
 }

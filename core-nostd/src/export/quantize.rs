@@ -4,8 +4,8 @@
 //! output row (`s_w = max|row| / (2^(W-1) - 1)`, `W = 8` as TFLite or wider, see below), rounded
 //! onto that grid by GPTQ against the layer's calibration inputs as the quantised network
 //! computes them ([`super::gptq`]; to nearest and int8 everywhere under
-//! [`super::build_with_activation_bits`], format version 1's quantiser); every post-ReLU activation `B` bits wide (12 in the actor and 13 in the
-//! ensemble where the layer it feeds allows, see [`wide_bits`]; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
+//! [`super::build_with_activation_bits`], format version 1's quantiser); every post-ReLU activation `B` bits wide (12 in the actor where the layer it
+//! feeds allows, see [`wide_bits`], and 15 in the ensemble; 8 as TFLite) with zero point `-2^(B-1)` and a scale of its own *per
 //! channel* for the ensemble, per layer for the actor, calibrated on every row of the calibration set
 //! (`[0, max_j]` onto the `2^B` levels, a wide channel's step at least twice its row's
 //! accumulator unit); biases int32 in units of `s_w` with the input zero point folded in;
