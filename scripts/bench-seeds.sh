@@ -24,11 +24,8 @@ for n in "$seeds" "$threads" "$warmup" "$steps" "$reps"; do
 done
 # shellcheck source=scripts/sb3-venv.sh
 source scripts/sb3-venv.sh
-bex=${BEX_BIN:-}
-if [[ -z $bex ]]; then
-  cargo build -q --release -p host-trainer --bin bex
-  bex=$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release/bex
-fi
+# shellcheck source=scripts/bex-bin.sh
+source scripts/bex-bin.sh
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 # The rate column of a `bex bench train` table (env steps of all seeds per second).
