@@ -286,9 +286,8 @@ fn quantise_rows(
     let mut q = Vec::with_capacity(weights.len());
     let mut scales = Vec::new();
     for (r, (row, &b)) in weights.chunks_exact(in_dim).zip(bias).enumerate() {
-        let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
-        let mut scale = if max > 0.0 { max / f64::from(top) } else { 1.0 };
-        let Some((input_bits, zp_in)) = bound.filter(|_| max > 0.0) else {
+        let mut scale = unbounded_step(row, weight_bits);
+        let Some((input_bits, zp_in)) = bound.filter(|_| row.iter().any(|&w| w != 0.0)) else {
             scales.push(scale);
             q.extend(rounding.round(row, &vec![scale; in_dim], top));
             continue;
@@ -628,15 +627,18 @@ fn clamp_steps(scales: &mut [f64], steps: &[f64]) {
 /// 1)` (1 for a row of zeros): [`quantise_rows`]'s without a bound.
 fn unbounded_steps(w: &[f64], in_dim: usize, weight_bits: u8) -> Vec<f64> {
     w.chunks_exact(in_dim.max(1))
-        .map(|row| {
-            let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
-            if max > 0.0 {
-                max / f64::from(max_level(weight_bits))
-            } else {
-                1.0
-            }
-        })
+        .map(|row| unbounded_step(row, weight_bits))
         .collect()
+}
+
+/// One row's step at `weight_bits`, `max |row| / (2^(W-1) - 1)`, or 1 for a row of zeros.
+fn unbounded_step(row: &[f64], weight_bits: u8) -> f64 {
+    let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+    if max > 0.0 {
+        max / f64::from(max_level(weight_bits))
+    } else {
+        1.0
+    }
 }
 
 /// How a layer whose calibration inputs are `xs` (integers of zero point `zp`, `n` each) rounds
