@@ -525,12 +525,10 @@ fn multi(e: MultiError) -> TrainError {
 }
 
 impl Multi {
+    /// One group of `train_seeds`' or `time_steps`' runs, whose configs they checked (across
+    /// every group, with [`same_configs`]).
     fn open(runs: Vec<RunDir>, options: &Options) -> Result<Self, TrainError> {
-        if runs.is_empty() {
-            return Err(multi(MultiError::NoSeeds));
-        }
         let device = options.device;
-        same_configs(&runs)?;
         let configs = runs
             .iter()
             .map(RunDir::config)
