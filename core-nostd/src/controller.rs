@@ -655,12 +655,20 @@ impl<
         // The first layer's columns per candidate: the action part, widened to whole words
         // ending at the row's end where the row and the lanes allow (the state columns it then
         // covers read zeros), so the DSP kernel runs it without a byte tail; up to 8 actions
-        // take exactly two words, the shape of its straight-line first-layer loop.
-        let (row, words) = (d + a, a.div_ceil(4).max(2));
-        let window = if row >= 4 * words && 4 * words <= HIDDEN {
-            row - 4 * words..row
+        // take exactly two words, the shape of its straight-line first-layer loop. A halfword
+        // first layer (format 6) is padded to whole groups of four columns, and its window is
+        // whole groups: two where the row has them, from the group of the first action column
+        // where that is further left.
+        let row = usize::from(first.in_dim);
+        let window = if first.wide_weights() {
+            (d & !3).min(row.saturating_sub(8))..row
         } else {
-            d..row
+            let words = a.div_ceil(4).max(2);
+            if row >= 4 * words && 4 * words <= HIDDEN {
+                row - 4 * words..row
+            } else {
+                d..row
+            }
         };
         let width = window.len();
         let n = n.min(CANDIDATES);

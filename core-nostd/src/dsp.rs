@@ -252,32 +252,8 @@ pub(crate) fn dot4_words(w: &[u8], lanes: &[i16]) -> ([i32; 4], usize) {
     ([a0, a1, a2, a3], 4 * groups)
 }
 
-/// One group of four columns of int8 weights for four candidates: `LDR` the weight word,
-/// `SXTB16` its bytes 0 and 2, `LDM` the four candidates' `[x[k], x[k+2]]` words into r0-r3,
-/// four `SMLAD`s into r4, r5, r8, r9, then `SXTB16 ROR 8` for bytes 1 and 3, `LDM` the
-/// `[x[k+1], x[k+3]]` words, four `SMLAD`s (13 instructions per 16 MACs).
-macro_rules! group8 {
-    () => {
-        concat!(
-            "ldr {w}, [{wp}], #4\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "sxtb16 {t}, {w}\n",
-            "smlad r4, {t}, r0, r4\n",
-            "smlad r5, {t}, r1, r5\n",
-            "smlad r8, {t}, r2, r8\n",
-            "smlad r9, {t}, r3, r9\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "sxtb16 {w}, {w}, ror #8\n",
-            "smlad r4, {w}, r0, r4\n",
-            "smlad r5, {w}, r1, r5\n",
-            "smlad r8, {w}, r2, r8\n",
-            "smlad r9, {w}, r3, r9\n",
-        )
-    };
-}
-
-/// The row loop of [`dot4_rows`] and [`dot4_rows16`] around one group of four columns (`$group`:
-/// [`group8`] or [`group16`]): per row the single groups first (until the lanes pointer reaches
+/// The row loop of [`dot4_rows16`] around one group of four columns (`$group`: [`group16`]):
+/// per row the single groups first (until the lanes pointer reaches
 /// [sp, #4]), then `$rept` groups per trip (until [sp, #8]), the row's four sums stored to its
 /// `acc` entry, the weight pointer stepped by [sp, #12] to the next row, until the `acc`
 /// pointer reaches [sp, #20]. `$inputs`: the lanes base, the single groups' end, the lanes end,
@@ -337,92 +313,8 @@ macro_rules! dot4_rows_asm {
     };
 }
 
-/// [`crate::quant::dot4_rows`] on the DSP: `acc[r] = dot4(row r's window, lanes)` over the
-/// window's whole words, for `acc.len()` rows of `stride` bytes starting at `block[start..]`, in
-/// one block so no per-row work returns to the compiler. Returns the columns done (0, doing
-/// nothing, when `lanes` is not word-aligned, the rows do not fit in `block` or there are none).
-///
-/// Per row: zero the four accumulators (r4, r5, r8, r9), run the groups past a multiple of eight
-/// one at a time and the rest eight per trip (13 instructions per group of four columns, see
-/// [`dot4_words`]), `STM` the accumulators, step to the next row. Every register the compiler
-/// may hand out is live in the inner loop, so the loop bounds and row bookkeeping wait on the
-/// stack (six words, pushed at entry and popped at exit) and are compared against the lanes
-/// pointer, which runs over the same words for every row: three instructions of overhead per
-/// trip, about twenty per row.
-#[inline(always)]
-pub(crate) fn dot4_rows(
-    block: &[u8],
-    stride: usize,
-    start: usize,
-    width: usize,
-    lanes: &[i16],
-    acc: &mut [[i32; 4]],
-) -> usize {
-    let rows = acc.len();
-    let groups = (width / 4).min(lanes.len() / 16);
-    let fits = rows > 0
-        && 4 * groups <= stride
-        && (rows - 1)
-            .checked_mul(stride)
-            .and_then(|x| x.checked_add(start + 4 * groups))
-            .is_some_and(|end| end <= block.len());
-    if !fits || lanes.as_ptr() as usize % 4 != 0 {
-        return 0;
-    }
-    let base = lanes.as_ptr();
-    // Where the lanes pointer stands after the single-group trips and after all groups.
-    let mid = base.wrapping_add(16 * (groups % 8));
-    let end = base.wrapping_add(16 * groups);
-    let skip = stride - 4 * groups;
-    let acc_end = acc.as_mut_ptr().wrapping_add(rows);
-    // SAFETY: row r reads bytes `start + r stride .. start + r stride + 4 groups` of `block`
-    // (checked above to lie inside it; LDR, any alignment) and the first `32 groups <=
-    // 2 lanes.len()` bytes of `lanes` (LDM, word-aligned: checked above); it writes `acc[r]`
-    // (16 bytes, STM, `[i32; 4]` is word-aligned) for each of the `rows >= 1` rows and 24 bytes
-    // below the stack pointer, popped before it ends. Registers: r0-r5, r8, r9 are declared
-    // clobbered (r0-r5 carry the inputs pushed at entry), the four allocated ones consumed; flags
-    // are not declared preserved.
-    unsafe {
-        dot4_rows_asm!(
-            group8!(),
-            ".rept 8",
-            block.as_ptr().wrapping_add(start),
-            (base, mid, end, skip, acc.as_mut_ptr(), acc_end)
-        )
-    };
-    4 * groups
-}
-
-/// The assembler macros of the int8 fused row loop [`dot4_rows_requant`]: `BEX_GROUP` (one group
-/// of four columns for four candidates, [`group8`]), `BEX_FIRST` (the same starting the sums
-/// with `SMUAD`) and `BEX_REQUANT off` ([`requant_macro`]).
-macro_rules! fused_macros {
-    () => {
-        concat!(
-            ".macro BEX_GROUP\n",
-            group8!(),
-            ".endm\n",
-            ".macro BEX_FIRST\n",
-            "ldr {w}, [{wp}], #4\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "sxtb16 {t}, {w}\n",
-            "smuad r4, {t}, r0\n",
-            "smuad r5, {t}, r1\n",
-            "smuad r8, {t}, r2\n",
-            "smuad r9, {t}, r3\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "sxtb16 {w}, {w}, ror #8\n",
-            "smlad r4, {w}, r0, r4\n",
-            "smlad r5, {w}, r1, r5\n",
-            "smlad r8, {w}, r2, r8\n",
-            "smlad r9, {w}, r3, r9\n",
-            ".endm\n",
-            requant_macro!(),
-        )
-    };
-}
-
-/// `BEX_REQUANT off` of the fused row loops ([`dot4_rows_requant`], [`dot4_rows_requant16`]): row r's four outputs from
+/// `BEX_REQUANT off` of the fused row loops ([`dot4_rows_requant16`],
+/// [`dot4_rows_requant16_window`]): row r's four outputs from
 /// the sums in r4, r5, r8, r9, stored at `off`, `off + 4`, `off + 8`, `off + 12` bytes past the
 /// quad's output base at [sp, #28]; it steps the frame's pre, multiplier and shift pointers; its
 /// nudge is `(1 - 2^bits) << r >> 1` from the frame's `1 - 2^bits` at [sp, #36], its clamp
@@ -494,8 +386,9 @@ macro_rules! group16 {
     };
 }
 
-/// [`fused_macros`] for halfword weights ([`dot4_rows_requant16`]): `BEX_GROUP` is [`group16`],
-/// `BEX_FIRST` is empty (the wide layers are never the first layer's two-word window).
+/// The assembler macros of the fused halfword row loops ([`dot4_rows_requant16`],
+/// [`dot4_rows_requant16_window`]): `BEX_GROUP` is [`group16`], `BEX_FIRST` the same starting
+/// the sums with `SMUAD` (the first layer's two-group window).
 macro_rules! fused_macros16 {
     () => {
         concat!(
@@ -503,6 +396,18 @@ macro_rules! fused_macros16 {
             group16!(),
             ".endm\n",
             ".macro BEX_FIRST\n",
+            "ldr {t}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "smuad r4, {t}, r0\n",
+            "smuad r5, {t}, r1\n",
+            "smuad r8, {t}, r2\n",
+            "smuad r9, {t}, r3\n",
+            "ldr {w}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "smlad r4, {w}, r0, r4\n",
+            "smlad r5, {w}, r1, r5\n",
+            "smlad r8, {w}, r2, r8\n",
+            "smlad r9, {w}, r3, r9\n",
             ".endm\n",
             requant_macro!(),
         )
@@ -540,8 +445,7 @@ macro_rules! fused_quads {
     };
 }
 
-/// The `asm!` block of the fused row loops: the assembler macros `$macros` ([`fused_macros`] or
-/// [`fused_macros16`]), `BEX_ROW off` as `$row` (one row's sums into r4, r5, r8, r9, leaving the
+/// The `asm!` block of the fused row loops: the assembler macros `$macros` ([`fused_macros16`]), `BEX_ROW off` as `$row` (one row's sums into r4, r5, r8, r9, leaving the
 /// weight pointer at the next row) then `BEX_REQUANT off`, and [`fused_quads`] around it; `$wp`
 /// the first row's weights, `$lanes` the input lanes (`$groups` groups), `$skip` the bytes from
 /// one row's window end to the next row's start, `$bits` the output width, then the rows' pre,
@@ -576,118 +480,6 @@ macro_rules! fused_asm {
     }};
 }
 
-/// [`dot4_rows`] fused with [`crate::quant::FastRow`]'s requantisation, for the ensemble's first
-/// layer (int8 weights) when every row is in its domain ([`crate::weights::QLayer`]'s
-/// `all_rows_fast`) and its outputs are `BITS` wide: row `r`'s four sums `a_c` become
-/// `ssat_BITS(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`, stored straight into `out` in
-/// the [`crate::quant::lane`] layout, so accumulators never go through memory. The saturation
-/// width is an immediate, so each `BITS` is its own copy of the code: the controller
-/// instantiates only [`crate::weights::ENSEMBLE_ACTIVATION_BITS`]. The layers past the first have
-/// halfword weights ([`dot4_rows_requant16`]); int8 ones (a format version 2 file) take the
-/// per-row path, same bits.
-///
-/// `pre` holds each row's `bias + state part` as 4 little-endian bytes, `multipliers` the Q31
-/// multipliers likewise, `shifts` the shift bytes (-20..=-1); `out` gets 16 halfwords per four
-/// rows. Rows go four at a time (`rows % 4 == 0`), each with its outputs at constant offsets.
-/// Returns false, doing nothing, when a precondition fails (the caller then takes the portable
-/// path): rows a positive multiple of 4, every slice long enough, `lanes` word-aligned and
-/// covering the window's whole words, the window two words (the first layer's action columns,
-/// run straight-line without loop bookkeeping).
-///
-/// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, bytes from one
-/// row's window end to the next row's start, the pre, multiplier and shift pointers, the current
-/// quad's output base, the output end and `1 - 2^BITS` (the nudge's base).
-#[allow(clippy::too_many_arguments)]
-#[inline(never)]
-pub(crate) fn dot4_rows_requant<const BITS: u32>(
-    block: &[u8],
-    stride: usize,
-    start: usize,
-    width: usize,
-    lanes: &[i16],
-    pre: &[u8],
-    multipliers: &[u8],
-    shifts: &[u8],
-    out: &mut [i16],
-) -> bool {
-    let rows = shifts.len();
-    let groups = width / 4;
-    let fits = groups == 2
-        && (8..=16).contains(&BITS)
-        && rows > 0
-        && rows % 4 == 0
-        && width % 4 == 0
-        && 16 * groups <= lanes.len()
-        && 4 * groups <= stride
-        && pre.len() >= 4 * rows
-        && multipliers.len() >= 4 * rows
-        && out.len() >= 4 * rows
-        && (rows - 1)
-            .checked_mul(stride)
-            .and_then(|x| x.checked_add(start + 4 * groups))
-            .is_some_and(|end| end <= block.len());
-    if !fits || lanes.as_ptr() as usize % 4 != 0 {
-        return false;
-    }
-    let skip = stride - 4 * groups;
-    // SAFETY: row r reads bytes `start + r stride .. + 4 groups` of `block` (inside it, checked
-    // above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of `lanes` (LDM,
-    // word-aligned: checked above), `pre[4r..4r + 4]`, `multipliers[4r..4r + 4]` (LDR) and
-    // `shifts[r]`, all in bounds (checked above), and writes the 4 halfwords of row r inside
-    // `out[..4 rows]` (STRH at 0-30 bytes from its quad's base, which steps 32 bytes per four
-    // rows). The frame is 40 bytes below the stack pointer, released before the block ends.
-    // Registers: r0-r5, r8, r9 are declared clobbered (they carry the inputs stored to the frame
-    // at entry), the four allocated ones consumed; flags are not declared preserved. The
-    // assembler macros are purged at the end, so every copy of the block defines its own.
-    unsafe {
-        fused_asm!(
-            fused_macros!(),
-            concat!(
-                "ldr {ep}, [sp]\n",
-                "BEX_FIRST\n",
-                "BEX_GROUP\n",
-                "ldr {t}, [sp, #12]\n",
-                "add {wp}, {wp}, {t}\n",
-            ),
-            block.as_ptr().wrapping_add(start),
-            (lanes, groups, skip, BITS),
-            (pre, multipliers, shifts, out)
-        )
-    };
-    true
-}
-
-/// [`dot4_rows_requant`] with the rows' `bias + state part` as `i32`s in RAM (the ensemble's
-/// first layer) instead of the file's bias bytes.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-pub(crate) fn dot4_rows_requant_folded<const BITS: u32>(
-    block: &[u8],
-    stride: usize,
-    start: usize,
-    width: usize,
-    lanes: &[i16],
-    pre: &[i32],
-    multipliers: &[u8],
-    shifts: &[u8],
-    out: &mut [i16],
-) -> bool {
-    // SAFETY: the bytes of `pre`'s `4 pre.len()` initialised bytes, borrowed for the same
-    // lifetime; `u8` has no alignment or validity requirement.
-    let bytes = unsafe { core::slice::from_raw_parts(pre.as_ptr().cast::<u8>(), 4 * pre.len()) };
-    dot4_rows_requant::<BITS>(
-        block,
-        stride,
-        start,
-        width,
-        lanes,
-        bytes,
-        multipliers,
-        shifts,
-        out,
-    )
-}
-
 /// Four rows against one input (the actor's matrix-vector products): `acc[r] = row r . x` over
 /// the first `4 groups` columns, for `acc.len()` rows (a multiple of 4) of `stride` bytes, `ext`
 /// holding `x` widened: per group of four columns the words `[x[k], x[k+2]]`, `[x[k+1],
@@ -697,7 +489,7 @@ pub(crate) fn dot4_rows_requant_folded<const BITS: u32>(
 /// Per group: one `LDRD` of the input pair, then per row `LDR`, `SXTB16`, `SMLAD`,
 /// `SXTB16 ROR 8`, `SMLAD` (21 instructions per 16 MACs); rows 1 and 3 are addressed from rows
 /// 0 and 2 by the stride register. The group loop's bound and the block bookkeeping wait on the
-/// stack (five words), as in [`dot4_rows`].
+/// stack (five words), as in [`dot4_rows16`].
 #[inline(always)]
 pub(crate) fn dot_rows4(
     block: &[u8],
@@ -996,9 +788,82 @@ pub(crate) fn dot4_rows_requant16<const BITS: u32>(
     true
 }
 
+/// [`dot4_rows_requant16`] for the ensemble's first layer with halfword weights (format 6): the
+/// window of its rows' columns `start..start + 8` (two whole groups of four in the lanes'
+/// order, [`crate::quant::wide_slot`]; `start` a multiple of four), `pre` each row's `bias +
+/// state part` in RAM as `i32`s ([`crate::mlp`]'s `fold_state_part`), the rest as there: row
+/// `r`'s four sums `a_c` become `ssat_BITS(SMMLAR(2 pre_r + 2 a_c, M_r, nudge_r) >> right_r)`,
+/// stored into `out` in the [`crate::quant::lane`] layout. Per row [`group16`] twice, the first
+/// starting the sums with `SMUAD` (24 instructions per 32 MACs, no extension, against the int8
+/// window's 26 of format 5's int8 kernel). Returns false, doing nothing, when a precondition
+/// fails (the caller then takes the portable path): rows a positive multiple of 4, `start` a
+/// multiple of 4 with the window inside `stride` columns, every slice long enough, `lanes`
+/// word-aligned and holding the window's two groups.
+///
+/// Frame (40 bytes below the stack pointer): lanes base, (unused), lanes end, bytes from one
+/// row's window end to the next row's start, the pre, multiplier and shift pointers, the current
+/// quad's output base, the output end and `1 - 2^BITS` (the nudge's base).
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+pub(crate) fn dot4_rows_requant16_window<const BITS: u32>(
+    block: &[u8],
+    stride: usize,
+    start: usize,
+    lanes: &[i16],
+    pre: &[i32],
+    multipliers: &[u8],
+    shifts: &[u8],
+    out: &mut [i16],
+) -> bool {
+    const GROUPS: usize = 2;
+    let rows = shifts.len();
+    let fits = (8..=16).contains(&BITS)
+        && rows > 0
+        && rows % 4 == 0
+        && start % 4 == 0
+        && start + 4 * GROUPS <= stride
+        && 16 * GROUPS <= lanes.len()
+        && pre.len() >= rows
+        && multipliers.len() >= 4 * rows
+        && out.len() >= 4 * rows
+        && (rows - 1)
+            .checked_mul(2 * stride)
+            .and_then(|x| x.checked_add(2 * start + 8 * GROUPS))
+            .is_some_and(|end| end <= block.len());
+    if !fits || lanes.as_ptr() as usize % 4 != 0 {
+        return false;
+    }
+    let skip = 2 * stride - 8 * GROUPS;
+    // SAFETY: row r reads bytes `2 (start + r stride) .. + 8 groups` of `block` (inside it,
+    // checked above; LDR, any alignment), the first `32 groups <= 2 lanes.len()` bytes of
+    // `lanes` (LDM, word-aligned: checked above), `pre[r]` (its 4 bytes, LDR), `multipliers[4r..4r
+    // + 4]` (LDR) and `shifts[r]`, all in bounds (checked above), and writes the 4 halfwords of
+    // row r inside `out[..4 rows]` (STRH at 0-30 bytes from its quad's base, which steps 32 bytes
+    // per four rows). The frame is 40 bytes below the stack pointer, released before the block
+    // ends. Registers: r0-r5, r8, r9 are declared clobbered (they carry the inputs stored to the
+    // frame at entry), the four allocated ones consumed; flags are not declared preserved. The
+    // assembler macros are purged at the end, so every copy of the block defines its own.
+    unsafe {
+        fused_asm!(
+            fused_macros16!(),
+            concat!(
+                "ldr {ep}, [sp]\n",
+                "BEX_FIRST\n",
+                "BEX_GROUP\n",
+                "ldr {t}, [sp, #12]\n",
+                "add {wp}, {wp}, {t}\n",
+            ),
+            block.as_ptr().wrapping_add(2 * start),
+            (lanes, GROUPS, skip, BITS),
+            (pre, multipliers, shifts, out)
+        )
+    };
+    true
+}
+
 /// [`crate::quant::dot4_rows16`] on the DSP: `acc[r] = row r . x_c` for the four candidates of
 /// `lanes`, over the first `4 (width / 4)` columns of `acc.len()` rows of `stride` halfword
-/// columns, in one block as [`dot4_rows`] (single groups first, then four per trip; per group
+/// columns, in one block (single groups first, then four per trip; per group
 /// [`group16`]). Returns the columns done (0, doing nothing, when `lanes` is not word-aligned,
 /// the rows do not fit in `block`, there are none or `width > stride`).
 #[inline(always)]
@@ -1014,8 +879,9 @@ pub(crate) fn dot4_rows16(
     let fits = rows > 0
         && groups > 0
         && width <= stride
-        && rows
+        && (rows - 1)
             .checked_mul(2 * stride)
+            .and_then(|x| x.checked_add(8 * groups))
             .is_some_and(|end| end <= block.len());
     if !fits || lanes.as_ptr() as usize % 4 != 0 {
         return 0;

@@ -123,7 +123,8 @@ fn matvec<T: Activation>(
         .unwrap_or(&[]);
     let acc = acc.get_mut(..out_dim).unwrap_or(&mut []);
     if size == 2 {
-        // Halfword weights: only whole rows (the actor's heads).
+        // Halfword weights: from each row's first column (the actor's heads, whole rows; a
+        // halfword first layer's state part, its first `D` columns).
         matvec16(block, in_dim, x, acc, ext);
         return;
     }
@@ -138,8 +139,9 @@ fn matvec<T: Activation>(
     }
 }
 
-/// [`matvec`] for halfword weights ([`crate::quant::wide_slot`]'s column order), whole rows of
-/// `in_dim` columns. On the DSP `x` is widened into `ext`, whose order is the weights', so each
+/// [`matvec`] for halfword weights ([`crate::quant::wide_slot`]'s column order), rows of
+/// `in_dim` columns against the `x.len() <= in_dim` inputs of their first columns (all of them
+/// but in a halfword first layer's state part). On the DSP `x` is widened into `ext`, whose order is the weights', so each
 /// pair of weights meets its pair of inputs in one `SMLAD`, four rows at a time
 /// ([`crate::dsp::dot_rows4_16`]), the last `out_dim % 4` rows one by one through the same
 /// loop ([`crate::dsp::dot_row16`]); the tail columns (stored plainly), and every column
@@ -149,7 +151,7 @@ fn matvec16<T: Activation>(block: &[u8], in_dim: usize, x: &[T], acc: &mut [i32]
     let stride = 2 * in_dim.max(1);
     #[cfg(all(feature = "dsp", target_arch = "arm"))]
     let done = {
-        let whole = in_dim & !3;
+        let whole = in_dim.min(x.len()) & !3;
         if whole > 0 && ext.len() >= whole && ext.as_ptr() as usize % 4 == 0 && x.len() >= whole {
             crate::quant::widen(&x[..whole], &mut ext[..whole]);
             let ext = &ext[..whole];
@@ -423,8 +425,9 @@ impl QLayer<'_> {
     /// `out_dim` rows. The adds saturate in this order, as [`Self::forward`]'s do; when
     /// `all_fast` ([`Self::all_rows_fast`]) holds every row takes [`FastRow`]'s exact shortcut,
     /// and `pre` must then already hold the biases too ([`Self::fold_state_part`]), as the fast path
-    /// adds nothing else. A layer with wide weights (which the reader allows only past the
-    /// first) takes its rows' whole width, `window` being `0..in_dim`.
+    /// adds nothing else. A layer with wide weights takes its rows' whole width past the first
+    /// layer (`window` being `0..in_dim`) and whole groups of four columns in a halfword first
+    /// layer (format 6: `window.start` a multiple of four, ending at the padded row's end).
     #[inline(never)]
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward4(
@@ -451,15 +454,17 @@ impl QLayer<'_> {
             return;
         }
         if self.wide_weights() {
-            dot4_rows16(block, i, i, lanes_in, acc);
+            // Whole rows past the first layer; its window of whole groups (format 6).
+            let from = block.get(2 * window.start..).unwrap_or(&[]);
+            dot4_rows16(from, i, window.len(), lanes_in, acc);
         } else {
             dot4_rows(block, i, window, lanes_in, acc);
         }
         // On the DSP the fused kernels are the fast path. What they do not take runs the
         // per-row path, with the same bits, rather than more copies of the fast requantisation
-        // in flash; the one exception is the ensemble's first layer of a task with D + A < 8
-        // (InvertedPendulum), whose action window is too narrow for the kernel and which runs
-        // once per candidate and member.
+        // in flash; the one exception is an ensemble first layer the fused kernel does not take
+        // (int8, from a file before format 6, or a halfword window wider than two groups), which
+        // runs the fast requantisation once per candidate group and member.
         #[cfg(all(feature = "dsp", target_arch = "arm"))]
         match (pre, all_fast) {
             (Some(p), true) => self.requantise4_fast::<true>(member, p, acc, lanes_out),
@@ -481,9 +486,9 @@ impl QLayer<'_> {
 
     /// [`Self::forward4`] of a fast layer on the DSP: the kernel and the requantisation in one
     /// assembly loop, for the ensemble's layers past the first (halfword weights, `pre` none)
-    /// and its first layer (int8, `pre` its rows' folded biases and state parts, the window
-    /// two words). False when the layer or its shapes do not suit it (the caller then runs the
-    /// portable passes).
+    /// and its halfword first layer (`pre` its rows' folded biases and state parts, the window
+    /// two groups). False when the layer or its shapes do not suit it (the caller then runs the
+    /// portable passes, same bits): an int8 first layer (a file before format 6) is one.
     #[cfg(all(feature = "dsp", target_arch = "arm"))]
     fn forward4_dsp(
         &self,
@@ -514,17 +519,18 @@ impl QLayer<'_> {
                     lanes_out,
                 )
             }
-            (Some(folded), false) => crate::dsp::dot4_rows_requant_folded::<BITS>(
-                block,
-                i,
-                window.start,
-                window.len(),
-                lanes_in,
-                folded,
-                multipliers,
-                shifts,
-                lanes_out,
-            ),
+            (Some(folded), true) if window.len() == 8 => {
+                crate::dsp::dot4_rows_requant16_window::<BITS>(
+                    block,
+                    i,
+                    window.start,
+                    lanes_in,
+                    folded,
+                    multipliers,
+                    shifts,
+                    lanes_out,
+                )
+            }
             _ => false,
         }
     }
@@ -909,14 +915,22 @@ mod tests {
             let lanes_of = |lanes: &[i16], c: usize| -> Vec<i32> {
                 (0..h).map(|r| i32::from(lanes[lane(r, c, h)])).collect()
             };
-            // The action columns exactly (plain tail), and two words ending at the row's end
-            // whose state columns are zero (the DSP's straight-line first-layer shape).
-            for window in [d..d + a, d + a - 8..d + a] {
+            // int8: the action columns exactly (plain tail), and two words ending at the row's
+            // end whose state columns are zero (the DSP's straight-line first-layer shape).
+            // Halfword (format 6, rows padded to 12 columns): the controller's two groups, and
+            // the whole row.
+            let windows = if first.wide_weights() {
+                assert_eq!(usize::from(first.in_dim), (d + a).next_multiple_of(4));
+                [4..12, 0..12]
+            } else {
+                [d..d + a, d + a - 8..d + a]
+            };
+            for window in windows {
                 let width = window.len();
-                let mut lanes_in = [0i16; 32];
+                let mut lanes_in = [0i16; 64];
                 for (c, x) in x.iter().enumerate() {
                     for (k, col) in window.clone().enumerate() {
-                        if col >= d {
+                        if (d..d + a).contains(&col) {
                             lanes_in[lane(k, c, width)] = x[col] as i16;
                         }
                     }

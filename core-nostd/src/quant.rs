@@ -177,12 +177,11 @@ pub fn dot4(w: &[u8], lanes: &[i16]) -> [i32; 4] {
 }
 
 /// [`dot4`] for `acc.len()` rows at once: `acc[r] = dot4(&block[r stride + cols.start..][..
-/// cols.len()], lanes)`, rows of `stride` bytes (a layer's rows, or their windows). On the DSP
-/// the whole loop over rows is one assembly block; elsewhere, and for the plain tail columns,
+/// cols.len()], lanes)`, rows of `stride` bytes (a layer's rows, or their windows), through
 /// [`dot4`]'s portable loop. Rows past the end of `block` come out zero (a valid model never
-/// has them).
-// On the DSP the assembly loop (2.4 KiB) is kept once, shared by the hidden layers' fallback and
-// the output head, rather than copied into both.
+/// has them). Only int8 ensemble layers take it, which the exporter has not written since
+/// format 6 (files before it, and the 8-bit builds of format version 1's arithmetic), so the
+/// DSP has no assembly loop of its own for it any more (1.9 KiB of the controller's 32).
 #[cfg_attr(all(feature = "dsp", target_arch = "arm"), inline(never))]
 #[cfg_attr(not(all(feature = "dsp", target_arch = "arm")), inline(always))]
 pub fn dot4_rows(
@@ -192,17 +191,10 @@ pub fn dot4_rows(
     lanes: &[i16],
     acc: &mut [[i32; 4]],
 ) {
-    #[cfg(all(feature = "dsp", target_arch = "arm"))]
-    let done = crate::dsp::dot4_rows(block, stride, cols.start, cols.len(), lanes, acc);
-    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
-    let done = 0;
-    if done == cols.len() {
-        return;
-    }
     for (r, a) in acc.iter_mut().enumerate() {
         let first = r * stride + cols.start;
         match block.get(first..first + cols.len()) {
-            Some(w) => *a = portable_dot4_from(w, lanes, done, if done > 0 { *a } else { [0; 4] }),
+            Some(w) => *a = portable_dot4_from(w, lanes, 0, [0; 4]),
             None => *a = [0; 4],
         }
     }

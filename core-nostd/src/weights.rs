@@ -26,15 +26,20 @@
 //! row's whole groups of four columns in the order 0, 2, 1, 3 (the lanes' order,
 //! [`crate::quant::wide_slot`]) and its last `in % 4` columns plainly. Every layer and head may
 //! be wide but the ensemble's first layer (its per-candidate action window and action shifts
-//! are int8 only), where a width other than 8 is refused; the exporter chooses which
+//! were int8 only), where a width other than 8 is refused before version 6; the exporter chooses which
 //! ([`crate::export::build`]). Version 4 gave the ensemble's first layer a *state
 //! residual*: a second int8 block over its state columns in units `2^-k` of the row's weights
 //! (`k` = [`QEnsemble`]'s `state_residual_shift`, 1 to [`MAX_RESIDUAL_SHIFT`]; 0 and no block
 //! for none), so its state part, accumulated once per tick, has `8 + k`-bit weights while the
-//! per-candidate action window stays int8. Version 5 (this one) added the selection's
-//! `sampler` (how each Gibbs draw is made, [`crate::select::Sampler`]). Version 2, 3 and 4
-//! files still read, as version 5 files drawing by inverse CDF, without a residual before
-//! version 4 (and, for version 2, with `W = 8` everywhere); version 1 (int8
+//! per-candidate action window stays int8. Version 5 added the selection's
+//! `sampler` (how each Gibbs draw is made, [`crate::select::Sampler`]). Version 6 (this one)
+//! lets the ensemble's first layer be halfword: its rows are then padded with zero columns to a
+//! multiple of four ([`PADDED_FIRST_LAYER_VERSION`]), its state columns keep int8 levels and the
+//! residual, and its action columns may use the whole width, so the per-candidate action part,
+//! whose int8 grid was the largest part of `u`'s error (core README, "Halfword action columns"),
+//! gets the precision the row's bound allows. Version 2 to 5 files still read, as version 6
+//! files with an int8 first layer, drawing by inverse CDF before version 5, without a residual
+//! before version 4 (and, for version 2, with `W = 8` everywhere); version 1 (int8
 //! everywhere) is refused with [`FormatError::UnsupportedVersion`]. Wide inputs and wide
 //! weights are bounded: a row whose worst-case dot product could reach [`MAX_WIDE_DOT`] is
 //! refused with [`FormatError::RowOverflow`], so no accumulator overflows and every such row is
@@ -56,13 +61,21 @@ use serde::{Deserialize, Serialize};
 
 /// The file magic, "BEX Quantized".
 pub const MAGIC: [u8; 4] = *b"BEXQ";
-/// The format version the writer writes. Version 5 gave the selection parameters their
+/// The format version the writer writes. Version 6 let the ensemble's first layer be halfword
+/// ([`PADDED_FIRST_LAYER_VERSION`]); version 5 gave the selection parameters their
 /// `sampler` ([`crate::select::Sampler`]); version 4 gave the ensemble's first layer its state
 /// residual ([`QEnsemble`]'s `state_residual`); version 3 gave every layer and head its weight
 /// width ([`QLayer`]'s and [`QHead`]'s `weight_bits`); version 2 gave every hidden layer its
 /// activation width ([`QLayer`]'s `output_bits`).
-pub const FORMAT_VERSION: u16 = 5;
-/// The oldest version this reader still reads: a version 4 file is a version 5 file drawing by
+pub const FORMAT_VERSION: u16 = 6;
+/// The first version whose ensemble first layer may have halfword weights: its rows are then
+/// stored `(D + A)` rounded up to a multiple of four columns wide, the last ones zero, so the
+/// per-candidate action window is whole groups of four columns in the lanes' order
+/// ([`crate::quant::wide_slot`]), and its action columns' levels may use the whole width while
+/// its state columns keep int8 levels (plus the state residual).
+pub const PADDED_FIRST_LAYER_VERSION: u16 = 6;
+/// The oldest version this reader still reads: a version 5 file is a version 6 file whose
+/// ensemble first layer is int8, a version 4 file one drawing by
 /// inverse CDF, a version 3 file one without a state residual too, a version 2 file one whose
 /// weights are all int8 too. Version 1 files are
 /// rejected with [`FormatError::UnsupportedVersion`] and must be exported again.
@@ -430,7 +443,7 @@ fn check_weight_bits(weights: &[u8], bits: u8, wide_allowed: bool) -> Result<(),
     }
     if bits > MIN_WEIGHT_BITS && !wide_allowed {
         return Err(inconsistent(
-            "wide weights in the ensemble's first layer, which takes int8 only",
+            "wide weights in the ensemble's first layer, which takes int8 only before format 6",
         ));
     }
     if bits > MIN_WEIGHT_BITS {
@@ -501,6 +514,64 @@ pub(crate) fn first_row_pre_bound(abs: (i64, i64, i64), max_x: i64, s: u8, k: u8
     to_action_unit(fine, s, k) + i64::from(s < k)
 }
 
+/// `(sum_state |w|, sum_rest |w|)` of one stored first-layer row of `in_dim` columns
+/// (`weight_bits` wide): its first `d` columns against the others, halfword columns found
+/// through [`crate::quant::wide_slot`].
+fn first_row_abs_sums(row: &[u8], d: usize, in_dim: usize, weight_bits: u8) -> (i64, i64) {
+    if weight_bits <= MIN_WEIGHT_BITS {
+        let (state, action) = row.split_at(d.min(row.len()));
+        return (
+            row_abs_sum(state, weight_bits),
+            row_abs_sum(action, weight_bits),
+        );
+    }
+    let halfwords = row.as_chunks::<2>().0;
+    let (mut state, mut action) = (0i64, 0i64);
+    for k in 0..in_dim {
+        let w = halfwords
+            .get(crate::quant::wide_slot(k, in_dim))
+            .map_or(0, |h| i64::from(i16::from_le_bytes(*h).unsigned_abs()));
+        if k < d {
+            state += w;
+        } else {
+            action += w;
+        }
+    }
+    (state, action)
+}
+
+/// The stored width of the ensemble's first layer over `inputs = D + A` columns: `inputs`
+/// for int8 weights, rounded up to a multiple of four for halfword ones
+/// ([`PADDED_FIRST_LAYER_VERSION`]).
+pub(crate) fn first_layer_width(inputs: usize, weight_bits: u8) -> usize {
+    if weight_bits > MIN_WEIGHT_BITS {
+        inputs.next_multiple_of(4)
+    } else {
+        inputs
+    }
+}
+
+/// Rejects a halfword first layer (`in_dim` stored columns) with a non-zero weight in a padding
+/// column (`inputs..in_dim`): the controller's lanes are zero there, so such a weight would be
+/// dead, and a file that has one was not written by the exporter.
+fn check_first_padding(first: &QLayer<'_>, inputs: usize) -> Result<(), FormatError> {
+    let i = usize::from(first.in_dim);
+    if !first.wide_weights() || i == inputs {
+        return Ok(());
+    }
+    let halfwords = first.weights.as_chunks::<2>().0;
+    let padded = (inputs..i).any(|k| {
+        let slot = crate::quant::wide_slot(k, i);
+        halfwords.iter().skip(slot).step_by(i).any(|h| *h != [0, 0])
+    });
+    if padded {
+        return Err(inconsistent(
+            "non-zero padding in the ensemble's first layer",
+        ));
+    }
+    Ok(())
+}
+
 /// The ensemble's first layer with wide inputs, action shifts or a state residual: rejects a
 /// row whose worst case `pre + sum_action |w| 2^(B-1)` ([`first_row_pre_bound`]) reaches
 /// [`MAX_WIDE_DOT`], so both `pre` and the action part stay inside
@@ -509,19 +580,22 @@ fn check_first_rows(e: &QEnsemble<'_>, first: &QLayer<'_>, d: usize) -> Result<(
     if !e.wide_actions() {
         return Ok(());
     }
+    let size = weight_bytes(first.weight_bits);
     let i = usize::from(first.in_dim).max(1);
     // The largest |input| of either part (2^(B-1) bounds the 8-bit state's 127 too).
     let max_action = 1i64 << (e.input_bits - 1);
-    let rows = first.weights.chunks_exact(i).zip(first.bias.iter());
+    let rows = first
+        .weights
+        .chunks_exact((i * size).max(1))
+        .zip(first.bias.iter());
     let k = e.state_residual_shift;
     let mut residuals = e.state_residual.chunks_exact(d.max(1));
     for (row, ((w, bias), &shift)) in rows.zip(e.action_shift).enumerate() {
-        let abs = |w: &[u8]| row_abs_sum(w, MIN_WEIGHT_BITS);
-        let (state, action) = w.split_at(d.min(w.len()));
-        let residual = abs(residuals.next().unwrap_or(&[]));
-        let parts = (i64::from(bias).abs(), abs(state), residual);
+        let (state, action) = first_row_abs_sums(w, d, i, first.weight_bits);
+        let residual = row_abs_sum(residuals.next().unwrap_or(&[]), MIN_WEIGHT_BITS);
+        let parts = (i64::from(bias).abs(), state, residual);
         let pre = first_row_pre_bound(parts, max_action, shift, k);
-        if pre + abs(action) * max_action >= MAX_WIDE_DOT {
+        if pre + action * max_action >= MAX_WIDE_DOT {
             return Err(FormatError::RowOverflow {
                 what: "ensemble",
                 layer: 0,
@@ -655,11 +729,11 @@ impl<'a> Model<'a> {
             return Err(inconsistent("bytes after the postcard payload"));
         }
         let model = Self { p };
-        model.validate()?;
+        model.validate(version)?;
         Ok(model)
     }
 
-    fn validate(&self) -> Result<(), FormatError> {
+    fn validate(&self, version: u16) -> Result<(), FormatError> {
         let p = &self.p;
         let (d, a) = (usize::from(p.obs_dim), usize::from(p.action_dim));
         if d == 0 || a == 0 {
@@ -728,11 +802,16 @@ impl<'a> Model<'a> {
             if k > MAX_RESIDUAL_SHIFT || e.state_residual.len() != residual_len {
                 return Err(inconsistent("ensemble state residual"));
             }
-            let (mut width, mut bits) = (d + a, MIN_ACTIVATION_BITS);
+            // A halfword first layer (version 6 on) is stored padded to whole groups of four.
+            let wide_first = version >= PADDED_FIRST_LAYER_VERSION;
+            let first_bits = e.hidden.first().map_or(MIN_WEIGHT_BITS, |l| l.weight_bits);
+            let first_in = first_layer_width(d + a, first_bits);
+            let (mut width, mut bits) = (first_in, MIN_ACTIVATION_BITS);
             for (l, layer) in e.hidden.iter().enumerate() {
                 let in_dim = width;
-                width = layer.check(m, width, l > 0)?;
+                width = layer.check(m, width, l > 0 || wide_first)?;
                 if l == 0 {
+                    check_first_padding(layer, d + a)?;
                     check_first_rows(e, layer, d)?;
                 } else {
                     let shape = (in_dim, layer.weight_bits);
@@ -923,7 +1002,7 @@ mod tests {
         let refused = |e: QEnsemble<'_>| {
             let mut p = model.p.clone();
             p.ensemble = Some(e);
-            Model { p }.validate()
+            Model { p }.validate(FORMAT_VERSION)
         };
         let residual = FormatError::Inconsistent {
             what: "ensemble state residual",
@@ -990,7 +1069,10 @@ mod tests {
             e.hidden[1].weight_bits,
             e.output.weight_bits,
         ];
-        assert_eq!(widths, [8, 16, 16]);
+        // Format 6: the first layer halfword too, its rows padded from 6 + 2 = 8 columns (a
+        // multiple of four already).
+        assert_eq!(widths, [16, 16, 16]);
+        assert_eq!(e.hidden[0].in_dim, 8);
         // The actor's first layer and mean head are wide, as wide as their biases allow, its
         // log_std head int8.
         let actor = &model.p.actor;
@@ -1002,7 +1084,9 @@ mod tests {
         let inconsistent = |what| Err(FormatError::Inconsistent { what });
         assert_eq!(
             layer.check(2, 16, false),
-            inconsistent("wide weights in the ensemble's first layer, which takes int8 only")
+            inconsistent(
+                "wide weights in the ensemble's first layer, which takes int8 only before format 6"
+            )
         );
         for bits in [7, 17] {
             let odd = QLayer {
@@ -1039,6 +1123,68 @@ mod tests {
             ..*layer
         };
         assert_eq!(short.check(2, 16, true), inconsistent("layer weight count"));
+    }
+
+    /// Format 6's halfword first layer: its rows are padded to whole groups of four columns, the
+    /// padding zero; a non-zero padding weight, an unpadded width, or a halfword first layer in
+    /// a version 5 file are refused, each with its reason.
+    #[test]
+    fn a_halfword_first_layer_is_padded_and_version_6_only() {
+        // D + A = 7 + 3 = 10 inputs: stored 12 wide.
+        let mut rng = Rng::new(3);
+        let (d, a) = (7, 3);
+        let actor = FloatActor::random(d, &[16], a, &mut rng);
+        let ensemble = FloatEnsemble::random(2, d, &[16, 16], a, &mut rng);
+        let calibration: Vec<f32> = (0..64 * d).map(|_| rng.normal()).collect();
+        let selection = SelectionParams::default();
+        let spec = ModelSpec::unit("t", &actor, Some(&ensemble), selection, &calibration);
+        let bytes = build(&spec).unwrap().bytes;
+        let model = Model::from_bytes(&bytes).unwrap();
+        let e = model.p.ensemble.as_ref().unwrap();
+        let first = &e.hidden[0];
+        assert_eq!((first.in_dim, first.weight_bits), (12, 16));
+        // Some action level past int8: the point of the width.
+        let level = |row: usize, k: usize| {
+            let at = 2 * (row * 12 + crate::quant::wide_slot(k, 12));
+            i16::from_le_bytes([first.weights[at], first.weights[at + 1]])
+        };
+        assert!((0..32).any(|r| (d..d + a).any(|k| level(r, k).unsigned_abs() > 127)));
+        assert!((0..32).all(|r| level(r, 10) == 0 && level(r, 11) == 0));
+        assert_eq!(model.validate(FORMAT_VERSION), Ok(()));
+        let refused = |first: QLayer<'_>, version| {
+            let mut p = model.p.clone();
+            let mut e = e.clone();
+            e.hidden[0] = first;
+            p.ensemble = Some(e);
+            Model { p }.validate(version)
+        };
+        let inconsistent = |what| Err(FormatError::Inconsistent { what });
+        assert_eq!(
+            refused(*first, PADDED_FIRST_LAYER_VERSION - 1),
+            inconsistent(
+                "wide weights in the ensemble's first layer, which takes int8 only before format 6"
+            )
+        );
+        let mut weights = first.weights.to_vec();
+        let at = 2 * (5 * 12 + crate::quant::wide_slot(11, 12));
+        weights[at] = 1;
+        let padded = QLayer {
+            weights: &weights,
+            ..*first
+        };
+        assert_eq!(
+            refused(padded, FORMAT_VERSION),
+            inconsistent("non-zero padding in the ensemble's first layer")
+        );
+        let unpadded = QLayer {
+            in_dim: 10,
+            weights: &first.weights[..2 * 10 * 32],
+            ..*first
+        };
+        assert_eq!(
+            refused(unpadded, FORMAT_VERSION),
+            inconsistent("layer widths do not chain")
+        );
     }
 
     /// Halfword weights are bounded even on 8-bit inputs, where int8 rows need no check: 200

@@ -9,8 +9,9 @@
 //! the wide layers changed nothing for the int8 ones. `tests/fixtures/golden-v2.bexq` and
 //! `golden-actions-v2.txt` are the last format version 2 file and its actions (committed with
 //! version 2, never re-blessed), `golden-v3.bexq` and `golden-actions-v3.txt` the last of
-//! version 3, `golden-v4.bexq` and `golden-actions-v4.txt` the last of version 4: this reader
-//! must still read them and give those actions. `tests/fixtures/golden-actions-gumbel.txt` pins
+//! version 3, `golden-v4.bexq` and `golden-actions-v4.txt` the last of version 4,
+//! `golden-v5.bexq` and `golden-actions-v5.txt` the last of version 5 (an int8 first ensemble
+//! layer): this reader must still read them and give those actions. `tests/fixtures/golden-actions-gumbel.txt` pins
 //! the same fixture's ticks with the Gumbel-max sampler (`Sampler::Gumbel`, the exporter's
 //! default for robots; the fixture itself keeps the inverse CDF, so its file stays comparable
 //! with the older versions'). An intended
@@ -211,4 +212,11 @@ fn a_format_version_3_file_reads_and_gives_its_actions() {
 #[test]
 fn a_format_version_4_file_reads_and_gives_its_actions() {
     an_old_file_gives_its_actions(4);
+}
+
+/// A format version 5 file (an int8 first ensemble layer, its rows not padded) still reads and
+/// gives the actions it gave when version 5 was current.
+#[test]
+fn a_format_version_5_file_reads_and_gives_its_actions() {
+    an_old_file_gives_its_actions(5);
 }

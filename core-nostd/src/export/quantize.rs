@@ -56,8 +56,8 @@ use crate::rng::Rng;
 use crate::weights::{
     ENSEMBLE_ACTIVATION_BITS, ENSEMBLE_INPUT_BITS, F32s, FORMAT_VERSION, I32s, InputQuant, MAGIC,
     MAX_ACTION_SHIFT, MAX_HIDDEN_LAYERS, MAX_RESIDUAL_SHIFT, MAX_WEIGHT_BITS, MAX_WIDE_DOT,
-    MIN_WEIGHT_BITS, Model, Payload, QActor, QEnsemble, QHead, QLayer, WIDE_ACTIVATION_BITS,
-    first_row_pre_bound,
+    MIN_ACTIVATION_BITS, MIN_WEIGHT_BITS, Model, Payload, QActor, QEnsemble, QHead, QLayer,
+    WIDE_ACTIVATION_BITS, first_layer_width, first_row_pre_bound,
 };
 use crate::{LOG_STD_MAX, LOG_STD_MIN};
 use serde::Serialize;
@@ -441,8 +441,10 @@ impl LayerBytes {
     /// Appends one member's first ensemble layer (`w`, `b` as for [`Self::push_hidden`], state
     /// columns `..d`, action columns `d..`), giving each row the largest action shift `s` (at
     /// most [`MAX_ACTION_SHIFT`]) at which its action weights, in units `2^-s` of its state
-    /// weights, still fit int8 and its worst-case accumulator stays under the reader's bound
-    /// (`input_bits`-wide actions). With `k > 0` the state columns are rounded onto the finer
+    /// weights, still fit the layer's width (int8, or halfwords in format 6, where the rows are
+    /// also padded with zero columns to the layer's `in_dim`, a multiple of four) and its
+    /// worst-case accumulator stays under the reader's bound (`input_bits`-wide actions); the
+    /// state columns' levels stay int8. With `k > 0` the state columns are rounded onto the finer
     /// grid `2^-k` of the row's unit (GPTQ over the whole row, each column within its own
     /// bound) and stored as int8 weights plus the int8 state residual. Returns the rows' shifts,
     /// their residual bytes (`d` per row; none with `k = 0`), and whether every row's worst
@@ -460,8 +462,17 @@ impl LayerBytes {
         what: &'static str,
     ) -> Result<(Vec<u8>, Vec<u8>, bool), BuildError> {
         let in_dim = usize::from(self.in_dim);
+        // The row's real columns; a halfword layer's rows are padded to whole groups of four.
+        let inputs = w.len() / s_out.len().max(1);
+        let top = max_level(self.weight_bits);
         let (mut shifts, mut residuals, mut bounded) = (Vec::new(), Vec::new(), true);
-        for ((row, &bias), &s_out) in w.chunks_exact(in_dim).zip(b).zip(s_out) {
+        for ((row, &bias), &s_out) in w.chunks_exact(inputs.max(1)).zip(b).zip(s_out) {
+            let row: Vec<f64> = row
+                .iter()
+                .copied()
+                .chain(core::iter::repeat_n(0.0, in_dim - inputs))
+                .collect();
+            let row = &row[..];
             let max = row.iter().fold(0.0f64, |m, w| m.max(w.abs()));
             let s_w = if max > 0.0 { max / 127.0 } else { 1.0 };
             let max_action = row[d..].iter().fold(0.0f64, |m, w| m.max(w.abs()));
@@ -478,8 +489,14 @@ impl LayerBytes {
                         }
                     })
                     .collect();
+                // Action columns as wide as the row's weights; padding columns (a halfword
+                // row's, past `D + A`) stay zero.
                 let bounds: Vec<i32> = (0..row.len())
-                    .map(|c| if c < d { 127 << k } else { 127 })
+                    .map(|c| match c {
+                        c if c < d => 127 << k,
+                        c if c < inputs => top,
+                        _ => 0,
+                    })
                     .collect();
                 let mut q = rounding.round_within(row, &units, &bounds);
                 let half = (1i32 << k) >> 1;
@@ -513,8 +530,9 @@ impl LayerBytes {
                     quantize_multiplier(real, what)
                         .is_ok_and(|(_, e)| e < 0 && fast.contains(&(-i32::from(e) as u32)))
                 };
+                // The largest action level is `127 max_action 2^s / max`: at most `top`.
                 while shift < MAX_ACTION_SHIFT
-                    && max_action * f64::from(1u32 << (shift + 1)) <= max
+                    && 127.0 * max_action * f64::from(1u32 << (shift + 1)) <= f64::from(top) * max
                     && quantise(shift + 1).2 < MAX_WIDE_DOT
                     && in_fast_range(shift + 1)
                 {
@@ -531,7 +549,7 @@ impl LayerBytes {
             self.multiplier.extend(m.to_le_bytes());
             self.shift.push(sh as u8);
             self.weights
-                .extend(weight_bytes_of(&q, in_dim, MIN_WEIGHT_BITS));
+                .extend(weight_bytes_of(&q, in_dim, self.weight_bits));
             self.bias.extend((bias_q as i32).to_le_bytes());
             shifts.push(shift);
             residuals.extend(residual.iter().map(|&r| (r as i8) as u8));
@@ -1319,18 +1337,21 @@ impl EnsembleBytes {
         // (12 bits at 128 columns of 12-bit inputs).
         let weight_bits: Vec<u8> = (0..=depth)
             .map(|l| match forced_bits {
-                _ if l == 0 => MIN_WEIGHT_BITS,
                 Some(_) => MIN_WEIGHT_BITS,
+                None if l == 0 && input_bits <= MIN_ACTIVATION_BITS => MIN_WEIGHT_BITS,
                 None => MAX_WEIGHT_BITS,
             })
             .collect();
+        // A halfword first layer's rows are padded to whole groups of four columns.
+        let first_in = first_layer_width(d + a, weight_bits[0]);
         // Each layer's input width past the first (whose rows `push_first` bounds).
         let input_bits_of = |l: usize| if l == 0 { 0 } else { bits[l - 1] };
         let mut hidden: Vec<LayerBytes> = first[..depth]
             .iter()
             .enumerate()
             .map(|(i, l)| {
-                LayerBytes::new(l.in_dim, l.out_dim, bits[i])
+                let in_dim = if i == 0 { first_in } else { l.in_dim };
+                LayerBytes::new(in_dim, l.out_dim, bits[i])
                     .with_weight_bits(weight_bits[i])
                     .on_inputs(input_bits_of(i))
             })
@@ -1353,6 +1374,7 @@ impl EnsembleBytes {
                         .iter()
                         .zip(&input_scales)
                         .map(|(&x, s)| (f64::from(x) / s).round().clamp(-bound, bound) as i32)
+                        .chain(core::iter::repeat_n(0, first_in - (d + a)))
                         .collect()
                 })
                 .collect()
@@ -1366,12 +1388,14 @@ impl EnsembleBytes {
             for (l, layer) in member.layers[..depth].iter().enumerate() {
                 let (w, b) = folded(layer, s_in);
                 let what = "ensemble hidden layer";
-                let rounding = rounding(gptq, layer.in_dim, &xs, zp_in);
+                let in_dim = usize::from(hidden[l].in_dim);
+                let rounding = rounding(gptq, in_dim, &xs, zp_in);
                 let (shifts, residual) = if l == 0 && input_bits > 8 {
                     // int8 rows: their steps are known before the rounding.
                     let s_out = &mut hidden_scales[l][m];
                     if bits[l] > 8 {
-                        clamp_steps(s_out, &unbounded_steps(&w, layer.in_dim, weight_bits[l]));
+                        // The row's unit is its state columns' int8 step at any width.
+                        clamp_steps(s_out, &unbounded_steps(&w, layer.in_dim, MIN_WEIGHT_BITS));
                     }
                     let r = &rounding;
                     let (shifts, residual, bounded) =
