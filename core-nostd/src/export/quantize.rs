@@ -1331,10 +1331,11 @@ impl EnsembleBytes {
             .zip(&bits)
             .map(|(per, &bits)| per.iter().map(|m| relu_scales(m, bits)).collect())
             .collect();
-        // Weight widths: int8 in the first layer (its action columns get their finer units from
-        // the action shifts) and under forced widths (format version 1's quantiser); past it,
-        // and in the output head, as wide as the reader's bound allows for every possible row
-        // (12 bits at 128 columns of 12-bit inputs).
+        // Weight widths: int8 under forced widths (format version 1's quantiser) and in a first
+        // layer on 8-bit inputs; halfwords elsewhere: past the first layer and in the output
+        // head each row on its own bound ([`quantise_rows`]), and in the first layer (format 6)
+        // for its action columns, whose levels the action shifts then take as far as the
+        // row's bound allows ([`LayerBytes::push_first`]).
         let weight_bits: Vec<u8> = (0..=depth)
             .map(|l| match forced_bits {
                 Some(_) => MIN_WEIGHT_BITS,
@@ -1391,10 +1392,10 @@ impl EnsembleBytes {
                 let in_dim = usize::from(hidden[l].in_dim);
                 let rounding = rounding(gptq, in_dim, &xs, zp_in);
                 let (shifts, residual) = if l == 0 && input_bits > 8 {
-                    // int8 rows: their steps are known before the rounding.
+                    // Its rows' unit (the state columns' int8 step) is known before the
+                    // rounding.
                     let s_out = &mut hidden_scales[l][m];
                     if bits[l] > 8 {
-                        // The row's unit is its state columns' int8 step at any width.
                         clamp_steps(s_out, &unbounded_steps(&w, layer.in_dim, MIN_WEIGHT_BITS));
                     }
                     let r = &rounding;
