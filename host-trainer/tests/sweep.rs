@@ -15,7 +15,10 @@ use std::time::{Duration, Instant};
 
 const BEX: &str = env!("CARGO_BIN_EXE_bex");
 /// Four tiny runs: plain SAC with an 8-unit network on InvertedPendulum, two seeds × two gammas.
-const STEPS: u64 = 600;
+// Long enough that a run is still training when the pool is interrupted: at 600 steps a run
+// took under a second on an idle machine and the Ctrl-C test found every run finished or not
+// yet started (2 failures in 3 tries).
+const STEPS: u64 = 3000;
 
 fn study_text(runs_dir: &Path) -> String {
     format!(
@@ -322,7 +325,10 @@ fn a_runs_folder_holding_other_configs_under_the_study_names_is_refused_untouche
 
     fs::write(
         &study,
-        study_text(&dir.join("runs")).replace("steps = 600", "steps = 700"),
+        study_text(&dir.join("runs")).replace(
+            &format!("steps = {STEPS}"),
+            &format!("steps = {}", STEPS + 100),
+        ),
     )
     .unwrap();
     for args in [
@@ -342,7 +348,8 @@ fn a_runs_folder_holding_other_configs_under_the_study_names_is_refused_untouche
             "{}",
             text(&out)
         );
-        assert!(text(&out).contains("steps: 600 -> 700"), "{}", text(&out));
+        let change = format!("steps: {STEPS} -> {}", STEPS + 100);
+        assert!(text(&out).contains(&change), "{}", text(&out));
     }
     assert_eq!(fs::read(&config).unwrap(), saved);
     assert!(!dir.join("runs").join(NAMES[0]).join("train.log").exists());
