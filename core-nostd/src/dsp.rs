@@ -376,6 +376,31 @@ macro_rules! group16 {
             "smlad r5, {t}, r1, r5\n",
             "smlad r8, {t}, r2, r8\n",
             "smlad r9, {t}, r3, r9\n",
+            group16_odd!(),
+        )
+    };
+}
+
+/// [`group16`] starting the sums: its first word pair with `SMUAD` (no accumulator to read).
+macro_rules! group16_first {
+    () => {
+        concat!(
+            "ldr {t}, [{wp}], #4\n",
+            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
+            "smuad r4, {t}, r0\n",
+            "smuad r5, {t}, r1\n",
+            "smuad r8, {t}, r2\n",
+            "smuad r9, {t}, r3\n",
+            group16_odd!(),
+        )
+    };
+}
+
+/// The second half of [`group16`] and [`group16_first`]: the weight word `[w[k+1], w[k+3]]`
+/// against the four candidates' matching lane words, accumulated.
+macro_rules! group16_odd {
+    () => {
+        concat!(
             "ldr {w}, [{wp}], #4\n",
             "ldm {ep}!, {{r0, r1, r2, r3}}\n",
             "smlad r4, {w}, r0, r4\n",
@@ -387,8 +412,8 @@ macro_rules! group16 {
 }
 
 /// The assembler macros of the fused halfword row loops ([`dot4_rows_requant16`],
-/// [`dot4_rows_requant16_window`]): `BEX_GROUP` is [`group16`], `BEX_FIRST` the same starting
-/// the sums with `SMUAD` (the first layer's two-group window).
+/// [`dot4_rows_requant16_window`]): `BEX_GROUP` is [`group16`], `BEX_FIRST` [`group16_first`]
+/// (the first layer's two-group window) and `BEX_REQUANT off` ([`requant_macro`]).
 macro_rules! fused_macros16 {
     () => {
         concat!(
@@ -396,18 +421,7 @@ macro_rules! fused_macros16 {
             group16!(),
             ".endm\n",
             ".macro BEX_FIRST\n",
-            "ldr {t}, [{wp}], #4\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "smuad r4, {t}, r0\n",
-            "smuad r5, {t}, r1\n",
-            "smuad r8, {t}, r2\n",
-            "smuad r9, {t}, r3\n",
-            "ldr {w}, [{wp}], #4\n",
-            "ldm {ep}!, {{r0, r1, r2, r3}}\n",
-            "smlad r4, {w}, r0, r4\n",
-            "smlad r5, {w}, r1, r5\n",
-            "smlad r8, {w}, r2, r8\n",
-            "smlad r9, {w}, r3, r9\n",
+            group16_first!(),
             ".endm\n",
             requant_macro!(),
         )
@@ -445,19 +459,20 @@ macro_rules! fused_quads {
     };
 }
 
-/// The `asm!` block of the fused row loops: the assembler macros `$macros` ([`fused_macros16`]), `BEX_ROW off` as `$row` (one row's sums into r4, r5, r8, r9, leaving the
+/// The `asm!` block of the fused row loops: the assembler macros [`fused_macros16`], `BEX_ROW
+/// off` as `$row` (one row's sums into r4, r5, r8, r9, leaving the
 /// weight pointer at the next row) then `BEX_REQUANT off`, and [`fused_quads`] around it; `$wp`
 /// the first row's weights, `$lanes` the input lanes (`$groups` groups), `$skip` the bytes from
 /// one row's window end to the next row's start, `$bits` the output width, then the rows' pre,
 /// multiplier, shift and output slices (their checks are the caller's).
 macro_rules! fused_asm {
-    ($macros:expr, $row:expr, $wp:expr, ($lanes:expr, $groups:expr, $skip:expr, $bits:ident), ($pre:expr, $multipliers:expr, $shifts:expr, $out:expr)) => {{
+    ($row:expr, $wp:expr, ($lanes:expr, $groups:expr, $skip:expr, $bits:ident), ($pre:expr, $multipliers:expr, $shifts:expr, $out:expr)) => {{
         let base = $lanes.as_ptr();
         let end = base.wrapping_add(16 * $groups);
         let out_end = $out.as_mut_ptr().wrapping_add(4 * $shifts.len());
         let nudge_base = 1 - (1i32 << $bits.clamp(8, 16));
         asm!(
-            $macros,
+            fused_macros16!(),
             ".macro BEX_ROW off",
             $row,
             "BEX_REQUANT \\off",
@@ -765,7 +780,6 @@ pub(crate) fn dot4_rows_requant16<const BITS: u32>(
     // assembler macros are purged at the end, so every copy of the block defines its own.
     unsafe {
         fused_asm!(
-            fused_macros16!(),
             concat!(
                 "movs r4, #0\n",
                 "movs r5, #0\n",
@@ -845,7 +859,6 @@ pub(crate) fn dot4_rows_requant16_window<const BITS: u32>(
     // assembler macros are purged at the end, so every copy of the block defines its own.
     unsafe {
         fused_asm!(
-            fused_macros16!(),
             concat!(
                 "ldr {ep}, [sp]\n",
                 "BEX_FIRST\n",

@@ -22,13 +22,16 @@
 //!
 //! Rounding is to nearest (the exporter's GPTQ does better), so the rows are an emulation; the
 //! "all" rows are the check against the real files' overlap (`bex export` prints it).
-use bex_core::export::{FloatEnsemble, FloatMlp, executed_distribution, spearman_rho};
+use bex_core::export::{
+    FloatEnsemble, FloatMlp, INPUT_HEADROOM, executed_distribution, spearman_rho,
+};
 use bex_core::weights::{ENSEMBLE_ACTIVATION_BITS, ENSEMBLE_INPUT_BITS, MAX_WIDE_DOT};
 use bex_core::{Rng, SelectionParams, squashed_log_density, squashed_sample};
 use std::process::ExitCode;
 
 const HELD_OUT: usize = 256;
 const CALIBRATION: usize = 2000;
+/// The exporter's share of the reader's bound a halfword row may fill (`quantize::ROW_BUDGET`).
 const ROW_BUDGET: f64 = 0.875;
 
 /// Which parts go on the exporter's grid; `action_bits` the first layer's action columns'
@@ -110,7 +113,7 @@ impl Study {
         let step = 1.0 / f64::from((1u32 << (ENSEMBLE_INPUT_BITS - 1)) - 1);
         study.input_steps = max_z
             .iter()
-            .map(|&m| f64::from((m * 1.25).max(1.0)) * step)
+            .map(|&m| f64::from((m * INPUT_HEADROOM).max(1.0)) * step)
             .chain(std::iter::repeat_n(step, a))
             .collect();
         let members = &study.ensemble().ensemble.members;

@@ -30,7 +30,7 @@ pub use fidelity::{
 };
 pub use float::{FloatActor, FloatEnsemble, FloatLayer, FloatMlp};
 pub use policy::{FLOAT_FORMAT_VERSION, FLOAT_MAGIC, FloatPolicy, float_policy_path};
-pub use quantize::{LayerError, MAX_CALIBRATION, MAX_RANGE_ROWS, QuantReport};
+pub use quantize::{INPUT_HEADROOM, LayerError, MAX_CALIBRATION, MAX_RANGE_ROWS, QuantReport};
 
 use crate::select::{SelectError, SelectionParams};
 use crate::weights::FormatError;
