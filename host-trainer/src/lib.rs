@@ -35,9 +35,9 @@
 //! | exploration | [`exploration`] | candidates -> ensemble uncertainty -> `bex_core::select` (BE, QU) |
 //! | value expansion | [`mve`] | MVE's H-step critic targets |
 //! | memory | [`replay`] | the replay buffer |
-//! | loop | [`train`] | `Trainer::step` (the algorithm) and `train` (evaluations, checkpoints) |
+//! | loop | [`train`] | the one training loop over K >= 1 seeds: `Trainer::step` (the algorithm), `Seat::explore` (the exploration seam every rule plugs into), `train` / `train_seeds` (evaluations, checkpoints, groups of seeds on threads) |
 //! | evaluation | [`eval`] | deterministic episodes through the action map |
-//! | on disk | [`run`], [`metrics`], [`machine`], [`stop`] | run directories, checkpoints, `metrics.csv`; the machine a run was trained on; stop requests (signals) |
+//! | on disk | [`run`], [`metrics`], [`machine`], [`stop`], [`fsio`] | run directories, checkpoints and their state, `metrics.csv`; the machine a run was trained on; stop requests (signals); atomic writes, the lock and left-over temporary files (depending on nothing above them) |
 //! | many runs | [`sweep`] | study files, a local pool, Slurm job arrays, status from the markers |
 //! | reporting | [`plot`], [`table`], [`compare`] | learning curves, the paper's Table 1, method vs baseline with intervals |
 //! | deployment | [`export`] | a run -> `.bexq` (int8) and `.bexf` (float) via `bex_core::export` |
@@ -51,9 +51,9 @@ pub mod config;
 pub mod eval;
 pub mod exploration;
 pub mod export;
+pub mod fsio;
 pub mod machine;
 pub mod metrics;
-pub mod multi;
 pub mod mve;
 pub mod nn;
 pub mod plot;

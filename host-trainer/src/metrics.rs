@@ -222,7 +222,7 @@ impl MetricsWriter {
             Err(e) => return Err(e),
         };
         if !matches {
-            crate::export::write_atomic(path, saved)?;
+            crate::fsio::write_atomic(path, saved)?;
         }
         Ok((Self::open(path, Some(len))?, !matches))
     }

@@ -85,7 +85,8 @@ impl ReplayBuffer {
         self.action_dim
     }
 
-    fn width(&self) -> usize {
+    /// Floats in one stored row: s, a, r, terminated, s'.
+    pub fn width(&self) -> usize {
         self.row.len()
     }
 
@@ -205,9 +206,9 @@ impl Sampler {
         }
     }
 
-    /// Draws the rows [`Sampler::sample`] would into `rows` (`[members * batch_size, width]`,
-    /// contiguous), e.g. one seed's slice of a multi-seed batch.
-    pub fn sample_into(&mut self, buffer: &ReplayBuffer, rng: &mut Rng, rows: &Tensor) {
+    /// Draws the rows [`Sampler::sample`] returns into `rows` (`[members * batch_size, width]`,
+    /// contiguous).
+    fn sample_into(&mut self, buffer: &ReplayBuffer, rng: &mut Rng, rows: &Tensor) {
         assert!(!buffer.is_empty(), "sampling from an empty replay buffer");
         for i in self.indices.iter_mut() {
             *i = rng.random_range(0..buffer.len) as i64;

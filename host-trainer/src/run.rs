@@ -7,16 +7,20 @@
 //! last checkpoint. `LOCK` is held with `flock` while a process trains, so the OS releases it when
 //! the process dies, and two processes can never write one run.
 //!
-//! This module owns the layout, atomic writes and checkpoint files; it never trains.
-use std::fs::{self, File, OpenOptions};
+//! This module owns the layout and the checkpoint files (their tensors and [`CheckpointState`]);
+//! it never trains. The file-system helpers it writes with are [`crate::fsio`]'s.
+use std::fs::{self, File};
 use std::io;
-use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 
+use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
 use crate::config::{Config, ConfigError};
-use crate::sac::Actor;
+use crate::fsio;
+use crate::metrics::Window;
+use crate::nn::Rng;
+use crate::sac::{Actor, Temperature};
 use crate::world_model::Ensemble;
 
 /// What can go wrong with a run directory, in one sentence each.
@@ -59,7 +63,7 @@ fn io_at(path: &Path) -> impl FnOnce(io::Error) -> RunError + '_ {
 /// Writes `bytes` to `path` atomically ([`bex_core::export::write_atomic`]: temporary file,
 /// fsync, rename, folder fsync).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
-    bex_core::export::write_atomic(path, bytes).map_err(io_at(path))
+    fsio::write_atomic(path, bytes).map_err(io_at(path))
 }
 
 /// How long taking a run's lock retries (a status probe's shared lock is microseconds long; a
@@ -125,30 +129,17 @@ impl RunDir {
 
     fn lock(path: &Path) -> Result<Self, RunError> {
         let lock_path = path.join("LOCK");
-        let lock = OpenOptions::new()
-            .create(true)
-            .write(true)
-            .truncate(false)
-            .open(&lock_path)
-            .map_err(io_at(&lock_path))?;
         // `bex sweep status` probes LOCK with a shared lock held for microseconds; a trainer
         // starting at that instant retries for up to LOCK_PATIENCE before calling the run in use.
-        let started = std::time::Instant::now();
-        loop {
-            // SAFETY: flock on a file descriptor this function owns; no memory is involved.
-            let held = unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-            if held == 0 {
-                break;
-            }
-            if started.elapsed() >= LOCK_PATIENCE {
-                return Err(RunError::InUse(path.to_path_buf()));
-            }
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
+        let lock = fsio::lock_exclusive(&lock_path, LOCK_PATIENCE)
+            .map_err(io_at(&lock_path))?
+            .ok_or_else(|| RunError::InUse(path.to_path_buf()))?;
         // Holding the lock, no other process can be writing here: any temporary file is left
         // from a process killed mid-write (a checkpoint's holds the whole replay buffer).
-        remove_temporaries(path)?;
-        remove_temporaries(&path.join("checkpoints"))?;
+        for dir in [path.to_path_buf(), path.join("checkpoints")] {
+            fsio::remove_left_overs(&dir)
+                .map_err(|(path, source)| RunError::Io { path, source })?;
+        }
         Ok(Self {
             path: path.to_path_buf(),
             _lock: lock,
@@ -228,7 +219,7 @@ impl RunDir {
         let folder = self.path.join("checkpoints");
         for entry in fs::read_dir(&folder).map_err(io_at(&folder))? {
             let old = entry.map_err(io_at(&folder))?.path();
-            if !keep.contains(&old) && !is_temporary(&old) {
+            if !keep.contains(&old) && !fsio::is_hidden(&old) {
                 fs::remove_file(&old).map_err(io_at(&old))?;
             }
         }
@@ -238,7 +229,7 @@ impl RunDir {
 
 /// Saves named tensors (libtorch's format) atomically to `path`.
 pub fn save_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<(), RunError> {
-    bex_core::export::replace_atomic(path, |tmp| {
+    fsio::replace_atomic(path, |tmp| {
         Tensor::save_multi(tensors, tmp).map_err(|e| io::Error::other(e.to_string()))
     })
     .map_err(io_at(path))
@@ -246,37 +237,6 @@ pub fn save_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<(), Run
 
 fn model_checkpoint_path(dir: &Path, step: u64) -> PathBuf {
     dir.join("checkpoints").join(format!("model-{step:010}.pt"))
-}
-
-fn is_temporary(path: &Path) -> bool {
-    path.file_name()
-        .is_some_and(|n| n.to_string_lossy().starts_with('.'))
-}
-
-/// Whether `path` is a file an atomic write left behind: `.<name>.tmp-<pid>` (checkpoints,
-/// config, `DONE`) or `<name>.tmp` (the ensemble's files).
-fn is_left_over(path: &Path) -> bool {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    (name.starts_with('.') && name.contains(".tmp")) || name.ends_with(".tmp")
-}
-
-/// Removes the left-over temporary files directly in `dir` (a missing folder has none).
-fn remove_temporaries(dir: &Path) -> Result<(), RunError> {
-    let entries = match fs::read_dir(dir) {
-        Ok(entries) => entries,
-        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(io_at(dir)(e)),
-    };
-    for entry in entries {
-        let path = entry.map_err(io_at(dir))?.path();
-        if is_left_over(&path) && path.is_file() {
-            fs::remove_file(&path).map_err(io_at(&path))?;
-        }
-    }
-    Ok(())
 }
 
 fn read_config(dir: &Path) -> Result<Config, RunError> {
@@ -372,6 +332,40 @@ pub fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>, String> {
     Vec::<u8>::try_from(t.to_device(Device::Cpu)).map_err(|e| e.to_string())
 }
 
+/// Everything that evolves during training apart from tensors; saved as JSON in each checkpoint
+/// (the `state` tensor), beside the agent's tensors, the replay rows and the metrics rows.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointState {
+    /// Environment steps taken.
+    pub step: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Evaluations written to `metrics.csv`.
+    pub evaluations: u64,
+    /// The step at or after which the next checkpoint is due.
+    pub next_checkpoint: u64,
+    /// The generator behind actions, noise, sampling and resets.
+    pub rng: Rng,
+    /// core-nostd's generator behind the Gibbs draws.
+    pub select_rng: [u64; 2],
+    /// The generator behind MVE's rollout members and sampled transitions.
+    pub model_rng: Rng,
+    pub temperature: Temperature,
+    pub adam_steps: (i64, i64),
+    pub replay_cursor: usize,
+    /// Training metrics since the last row.
+    pub window: Window,
+    /// Length of `metrics.csv` when the checkpoint was taken.
+    pub metrics_bytes: u64,
+}
+
+impl CheckpointState {
+    pub fn decode(file: &CheckpointFile) -> Result<Self, RunError> {
+        let bytes = tensor_bytes(&file.need("state")?).map_err(|e| file.corrupt(e))?;
+        serde_json::from_slice(&bytes).map_err(|e| file.corrupt(format!("state: {e}")))
+    }
+}
+
 /// A trained run as `bex eval` and `bex export` need it.
 pub struct LoadedRun {
     pub config: Config,
@@ -413,7 +407,7 @@ pub fn load_run(dir: &Path, checkpoint: Option<&Path>) -> Result<LoadedRun, RunE
 /// [`load_run`] from the checkpoint at `path`.
 fn load_checkpoint(dir: &Path, config: Config, path: &Path) -> Result<LoadedRun, RunError> {
     let file = CheckpointFile::read(path, Device::Cpu)?;
-    let state = crate::train::CheckpointState::decode(&file)?;
+    let state = CheckpointState::decode(&file)?;
     let task = crate::tasks::make(&config.task).map_err(|e| file.corrupt(e.to_string()))?;
     let (obs_dim, action_dim) = (task.info().obs_dim, task.info().action_dim);
     let mut rng = crate::nn::rng(0, 0);

@@ -189,6 +189,36 @@ pub fn squash(mu: &Tensor, log_std: &Tensor, eps: &Tensor) -> (Tensor, Tensor) {
     (action, gaussian - correction)
 }
 
+/// What an exploration rule may ask of the agent it explores for (`train::Seat::explore`): the
+/// policy's Gaussian at one observation and the online critics' min Q. [`Sac`] implements it; a
+/// test can stand in its own.
+pub trait Policy {
+    /// (mu, log sigma clamped to its bounds) at one observation, `[1, A]` each.
+    fn gaussian(&self, obs: &[f32]) -> (Tensor, Tensor);
+    /// min(Q1, Q2) of the online critics: `[N, D + A]` -> `[N, 1]`.
+    fn min_q(&self, obs_actions: &Tensor) -> Tensor;
+    fn device(&self) -> Device;
+    fn action_dim(&self) -> usize;
+}
+
+impl Policy for Sac {
+    fn gaussian(&self, obs: &[f32]) -> (Tensor, Tensor) {
+        self.actor.gaussian(&self.actor.row(obs))
+    }
+
+    fn min_q(&self, obs_actions: &Tensor) -> Tensor {
+        self.critics.min_q(obs_actions)
+    }
+
+    fn device(&self) -> Device {
+        self.device
+    }
+
+    fn action_dim(&self) -> usize {
+        self.actor.action_dim
+    }
+}
+
 /// Twin Q networks evaluated as one batched MLP, with their Polyak-averaged targets.
 pub struct Critics {
     pub online: StackedMlp,

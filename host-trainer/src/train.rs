@@ -1,14 +1,25 @@
-//! The training loop: act, step the task, store, learn; then the bookkeeping around it.
+//! The training loop, once, over K >= 1 seeds: act, step the task, store, learn; then the
+//! bookkeeping around it.
 //!
-//! [`Trainer::step`] is the algorithm, top to bottom like the paper's loop. [`train`] wraps it with
-//! what a run on disk needs (evaluations into `metrics.csv`, checkpoints, progress, `DONE`) and
-//! keeps those lines out of the algorithm. Checkpoints are taken at the first episode end after
-//! every `checkpoint_every` steps: at an episode boundary the environment holds no state beyond the
-//! next reset, which is seeded from the run's generator, so a resumed run continues exactly.
-use std::time::Instant;
+//! [`Trainer::step`] is the algorithm, top to bottom like the paper's loop, for every seed of a
+//! group at once; a single run is the group of one. Each seed ([`Seat`]) keeps its own agent, task,
+//! replay buffer, random streams, world model, selection and metrics, computes with the single
+//! run's kernels and draws its random numbers in the order its single run does, so its run
+//! directory is what `bex train --seed k` writes, bit for bit on any machine. The exploration
+//! step, [`Seat::explore`], is the one seam where a rule (the float policy, BE, QU) chooses the
+//! executed action.
+//!
+//! [`train`] and [`train_seeds`] wrap the loop with what a run on disk needs (evaluations into
+//! `metrics.csv`, checkpoints, progress, `DONE`) and keep those lines out of the algorithm.
+//! Checkpoints are taken at the first episode end after every `checkpoint_every` steps: at an
+//! episode boundary the environment holds no state beyond the next reset, which is seeded from the
+//! run's generator, so a resumed run continues exactly. Threads go to groups of seeds first
+//! ([`Workers`]): each group is one loop on its own thread with one torch thread.
+use std::sync::Barrier;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 use rand::{Rng as _, RngCore};
-use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
 use crate::config::{Config, Exploration};
@@ -18,8 +29,8 @@ use crate::metrics::{MetricsWriter, Row, Window};
 use crate::mve::{self, MveError, RealTransitions};
 use crate::nn::{self, Rng};
 use crate::replay::{ReplayBuffer, Sampler};
-use crate::run::{CheckpointFile, RunDir, RunError, bytes_tensor, tensor_bytes};
-use crate::sac::{Candidates, CriticTarget, Sac};
+use crate::run::{CheckpointFile, CheckpointState, RunDir, RunError, bytes_tensor, tensor_bytes};
+use crate::sac::{self, Actor, Candidates, CriticTarget, Losses, Policy, Sac};
 use crate::tasks::{self, Task, TaskError};
 use crate::world_model::{Ensemble, WorldModelError};
 
@@ -39,9 +50,24 @@ pub enum TrainError {
     #[error(transparent)]
     Budget(#[from] crate::budget::BudgetError),
     #[error(transparent)]
-    Multi(#[from] crate::multi::MultiError),
+    Seeds(#[from] SeedsError),
     #[error("non-finite {what} at step {step}: training diverged")]
     Diverged { what: &'static str, step: u64 },
+}
+
+/// Why seeds cannot train together, one sentence each.
+#[derive(Debug, thiserror::Error)]
+pub enum SeedsError {
+    #[error("--seeds needs at least one seed")]
+    NoSeeds,
+    #[error("the runs of --seeds differ in more than the seed: {0}")]
+    Configs(String),
+    #[error(
+        "the seeds' latest checkpoints are at different steps ({0}); resume each run alone with `bex train --resume`"
+    )]
+    Misaligned(String),
+    #[error("some of the seeds' runs are finished and some are not ({0}); resume the others alone")]
+    PartlyDone(String),
 }
 
 /// Seeds of independent random streams derived from the run seed. Every random number of a run
@@ -58,45 +84,6 @@ pub mod stream {
     pub const MODEL_INIT: u64 = 4;
     /// MVE's rollout members and sampled transitions.
     pub const MODEL: u64 = 5;
-}
-
-/// Everything that evolves during training apart from tensors; saved as JSON in each checkpoint.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CheckpointState {
-    /// Environment steps taken.
-    pub step: u64,
-    /// Episodes finished.
-    pub episodes: u64,
-    /// Evaluations written to `metrics.csv`.
-    pub evaluations: u64,
-    /// The step at or after which the next checkpoint is due.
-    pub next_checkpoint: u64,
-    /// The generator behind actions, noise, sampling and resets.
-    pub rng: Rng,
-    /// core-nostd's generator behind the Gibbs draws.
-    pub select_rng: [u64; 2],
-    /// The generator behind MVE's rollout members and sampled transitions.
-    pub model_rng: Rng,
-    pub temperature: crate::sac::Temperature,
-    pub adam_steps: (i64, i64),
-    pub replay_cursor: usize,
-    /// Training metrics since the last row.
-    pub window: Window,
-    /// Length of `metrics.csv` when the checkpoint was taken.
-    pub metrics_bytes: u64,
-}
-
-impl CheckpointState {
-    pub fn decode(file: &CheckpointFile) -> Result<Self, RunError> {
-        let bytes = tensor_bytes(&file.need("state")?).map_err(|e| file.corrupt(e))?;
-        serde_json::from_slice(&bytes).map_err(|e| file.corrupt(format!("state: {e}")))
-    }
-}
-
-/// What one environment step produced, for the bookkeeping.
-pub struct StepOutcome {
-    /// The finished episode's return, when this step ended one.
-    pub episode_return: Option<f64>,
 }
 
 /// The world model and what drives it: bootstrap minibatches and the selection buffers.
@@ -138,86 +125,44 @@ impl ModelParts {
     }
 
     /// The explorer, once the ensemble has had a gradient step (before, it knows nothing).
-    pub(crate) fn ready_explorer(&mut self) -> Option<(&mut Explorer, &Ensemble)> {
+    fn ready_explorer(&mut self) -> Option<(&mut Explorer, &Ensemble)> {
         let ensemble = &self.ensemble;
         self.explorer
             .as_mut()
             .filter(|_| ensemble.updates() > 0)
             .map(|explorer| (explorer, ensemble))
     }
-
-    /// Whether the normaliser is due a refresh after `step` (learning starts at `learning_starts`,
-    /// then every `normaliser_refresh_every` steps).
-    pub(crate) fn refresh_due(config: &Config, step: u64) -> bool {
-        (step - config.learning_starts - 1).is_multiple_of(config.normaliser_refresh_every)
-    }
 }
 
-/// One observation's candidates to the executed one (BE: Gibbs draws, closest to the mean; QU:
-/// argmax of normalised min Q + beta u). `min_q` maps the `[N, D + A]` pairs to the critics'
-/// min(Q1, Q2) `[N, 1]` (read by QU only).
-pub(crate) fn choose(
-    config: &Config,
-    explorer: &mut Explorer,
-    ensemble: &Ensemble,
-    obs: &[f32],
-    candidates: &Candidates,
-    select_rng: &mut bex_core::Rng,
-    min_q: impl FnOnce(&Tensor) -> Tensor,
-) -> Result<Choice, TrainError> {
-    let state = Tensor::from_slice(obs).to_device(ensemble.device());
-    Ok(if config.algo.exploration() == Exploration::Bounded {
-        explorer.bounded(
-            ensemble,
-            &state,
-            &candidates.actions,
-            &candidates.mean,
-            &candidates.log_pi,
-            select_rng,
-        )?
-    } else {
-        let n = config.candidates as i64;
-        let pairs = Tensor::cat(
-            &[
-                &state.view([1, -1]).expand([n, -1], false),
-                &candidates.actions,
-            ],
-            -1,
-        );
-        let min_q = tch::no_grad(|| min_q(&pairs)).view(-1);
-        explorer.q_uncertainty(
-            ensemble,
-            &state,
-            &candidates.actions,
-            &candidates.mean,
-            &min_q,
-            &config.qu(),
-        )?
-    })
+/// Whether the normaliser is due a refresh after `step` (learning starts at `learning_starts`,
+/// then every `normaliser_refresh_every` steps).
+fn refresh_due(config: &Config, step: u64) -> bool {
+    (step - config.learning_starts - 1).is_multiple_of(config.normaliser_refresh_every)
 }
 
-/// The agent, its data and its environment.
-pub struct Trainer {
-    pub config: Config,
-    pub agent: Sac,
-    pub replay: ReplayBuffer,
-    model: Option<ModelParts>,
+/// One seed: its config, task, data, random streams, world model and episode bookkeeping (its
+/// agent is the trainer's).
+struct Seat {
+    config: Config,
     task: Task,
     action_map: ActionMap,
+    replay: ReplayBuffer,
     sampler: Sampler,
     rng: Rng,
     select_rng: bex_core::Rng,
     model_rng: Rng,
+    model: Option<ModelParts>,
     /// The current observation; `None` between episodes (the next step resets).
     obs: Option<Vec<f32>>,
     episode_return: f64,
-    pub step: u64,
-    pub episodes: u64,
-    pub window: Window,
+    step: u64,
+    episodes: u64,
+    window: Window,
 }
 
-impl Trainer {
-    pub fn new(config: &Config, device: Device) -> Result<Self, TrainError> {
+impl Seat {
+    /// A fresh seed of `config` and its agent, each initialised from the run's own streams.
+    fn new(config: &Config, device: Device) -> Result<(Self, Sac), TrainError> {
         let task = tasks::make(&config.task)?;
         let info = task.info().clone();
         crate::budget::check(config, info.obs_dim, info.action_dim)?;
@@ -231,16 +176,13 @@ impl Trainer {
         // A run never holds more than `steps` transitions: a smaller buffer is the same buffer.
         let capacity = config.buffer_size.min(config.steps as usize);
         let replay = ReplayBuffer::new(capacity, info.obs_dim, info.action_dim, device);
-        let sampler = Sampler::new(&replay, config.batch_size);
-        let model = ModelParts::new(config, &replay, device)?;
-        Ok(Self {
+        let seat = Self {
+            sampler: Sampler::new(&replay, config.batch_size),
+            model: ModelParts::new(config, &replay, device)?,
             config: config.clone(),
-            agent,
-            replay,
-            model,
             task,
             action_map: eval::action_map(&info),
-            sampler,
+            replay,
             rng: nn::rng(config.seed, stream::TRAIN),
             select_rng: bex_core::Rng::new(config.seed ^ stream::SELECT),
             model_rng: nn::rng(config.seed, stream::MODEL),
@@ -249,24 +191,25 @@ impl Trainer {
             step: 0,
             episodes: 0,
             window: Window::default(),
-        })
+        };
+        Ok((seat, agent))
     }
 
-    /// One environment step and the learning that follows it.
-    pub fn step(&mut self) -> Result<StepOutcome, TrainError> {
-        let config = &self.config;
+    /// Steps 1-3 of the loop for this seed: act, step the task in its own units, store. Returns
+    /// whether the episode ended, and s'.
+    fn act(&mut self, policy: &dyn Policy) -> Result<(bool, Vec<f32>), TrainError> {
         let obs = match self.obs.take() {
             Some(obs) => obs,
             None => f32s(&self.task.reset(Some(self.rng.next_u64()))),
         };
 
         // 1. Act: uniform random actions until learning starts, then the exploration rule.
-        let action: Vec<f32> = if self.step < config.learning_starts {
+        let action: Vec<f32> = if self.step < self.config.learning_starts {
             (0..self.replay.action_dim())
                 .map(|_| self.rng.random_range(-1.0f32..1.0))
                 .collect()
         } else {
-            self.explore(&obs)?
+            self.explore(policy, &obs)?
         };
 
         // 2. Step the task in its own units.
@@ -284,49 +227,30 @@ impl Trainer {
         );
         self.step += 1;
         self.episode_return += step.reward;
-
-        // 4. Learn once past learning_starts (SB3 trains when num_timesteps > learning_starts):
-        //    the world model on its own bootstrap minibatches, then G SAC gradient steps.
-        if self.step > self.config.learning_starts {
-            self.learn_model()?;
-            for _ in 0..self.config.updates_per_step {
-                let losses = self.learn_agent()?;
-                if !losses.critic.is_finite() || !losses.actor.is_finite() {
-                    return Err(TrainError::Diverged {
-                        what: "loss",
-                        step: self.step,
-                    });
-                }
-                self.window.add_update(&losses);
-            }
-        }
-
-        // 5. Episode end: the next step resets.
-        let episode_return = if step.terminated || step.truncated {
-            self.episodes += 1;
-            self.window.add_episode(self.episode_return);
-            Some(std::mem::take(&mut self.episode_return))
-        } else {
-            self.obs = Some(next_obs);
-            None
-        };
-        Ok(StepOutcome { episode_return })
+        Ok((step.terminated || step.truncated, next_obs))
     }
 
-    /// The training action for `obs`: a policy sample (SAC, MVE), or one of N candidates chosen by
-    /// world-model uncertainty (BE: Gibbs draws, closest to the mean; QU: argmax of normalised
-    /// min Q + beta u). An ensemble that has not had a gradient step yet (the first step after
-    /// `learning_starts`) knows nothing, so that step takes a plain policy sample.
-    fn explore(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
+    /// The exploration step, the one seam where a rule chooses the executed action for `obs`: a
+    /// policy sample (SAC, MVE), or one of N candidates chosen by world-model uncertainty (BE:
+    /// Gibbs draws, closest to the mean; QU: argmax of normalised min Q + beta u). An ensemble
+    /// that has not had a gradient step yet (the first step after `learning_starts`) knows
+    /// nothing, so that step takes a plain policy sample.
+    fn explore(&mut self, policy: &dyn Policy, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
+        let (device, a) = (policy.device(), policy.action_dim());
         let Some((explorer, ensemble)) = self.model.as_mut().and_then(ModelParts::ready_explorer)
         else {
-            return Ok(self.agent.actor.act(obs, &mut self.rng));
+            let eps = nn::normal(&mut self.rng, 1, a, device);
+            let action = tch::no_grad(|| {
+                let (mu, log_std) = policy.gaussian(obs);
+                sac::squash(&mu, &log_std, &eps).0
+            });
+            return Ok(nn::to_vec(&action));
         };
-        let candidates = self
-            .agent
-            .actor
-            .candidates(obs, self.config.candidates, &mut self.rng);
-        let critics = &self.agent.critics;
+        let eps = nn::normal(&mut self.rng, self.config.candidates, a, device);
+        let candidates = tch::no_grad(|| {
+            let (mu, log_std) = policy.gaussian(obs);
+            Candidates::around(&mu, &log_std, &eps)
+        });
         let choice = choose(
             &self.config,
             explorer,
@@ -334,23 +258,42 @@ impl Trainer {
             obs,
             &candidates,
             &mut self.select_rng,
-            |pairs| critics.min_q(pairs),
+            |pairs| policy.min_q(pairs),
         )?;
         self.window.add_choice(&choice);
         Ok(nn::to_vec(&candidates.actions.get(choice.index as i64)))
     }
 
-    /// The ensemble's gradient steps for this environment step, with its normaliser refreshed from
-    /// the replay buffer when learning starts and every `normaliser_refresh_every` steps after.
-    fn learn_model(&mut self) -> Result<(), TrainError> {
-        let Some(model) = self.model.as_mut() else {
-            return Ok(());
-        };
-        if ModelParts::refresh_due(&self.config, self.step) {
+    /// Step 5: the episode's end (the next step resets), or its next observation.
+    fn end_step(&mut self, ended: bool, next_obs: Vec<f32>) {
+        if ended {
+            self.episodes += 1;
+            self.window
+                .add_episode(std::mem::take(&mut self.episode_return));
+        } else {
+            self.obs = Some(next_obs);
+        }
+    }
+
+    /// The normaliser refreshed from the replay buffer when learning starts and every
+    /// `normaliser_refresh_every` steps after (with a world model).
+    fn refresh_normaliser(&mut self) -> Result<(), TrainError> {
+        if let Some(model) = self.model.as_mut()
+            && refresh_due(&self.config, self.step)
+        {
             model
                 .ensemble
                 .refresh_normaliser(&self.replay.states(), &self.replay.next_states())?;
         }
+        Ok(())
+    }
+
+    /// The ensemble's gradient steps for this environment step, on its own.
+    fn learn_model(&mut self) -> Result<(), TrainError> {
+        self.refresh_normaliser()?;
+        let Some(model) = self.model.as_mut() else {
+            return Ok(());
+        };
         for _ in 0..self.config.model_updates_per_step {
             let batch = model.sampler.sample(&self.replay, &mut self.rng);
             let stats = model.ensemble.update(
@@ -364,12 +307,13 @@ impl Trainer {
         Ok(())
     }
 
-    /// One SAC gradient step; with MVE the critic target is the value expansion through the model.
-    fn learn_agent(&mut self) -> Result<crate::sac::Losses, TrainError> {
+    /// One SAC gradient step of this seed's own agent; with MVE the critic target is the value
+    /// expansion through the model.
+    fn learn_agent(&mut self, agent: &mut Sac) -> Result<Losses, TrainError> {
         let batch = self.sampler.sample(&self.replay, &mut self.rng);
         let model = match &self.model {
             Some(model) if self.config.algo.uses_value_expansion() => &model.ensemble,
-            _ => return Ok(self.agent.update(&batch, &mut self.rng)),
+            _ => return Ok(agent.update(&batch, &mut self.rng)),
         };
         let (mve, task, model_rng) = (self.config.mve(), &self.task, &mut self.model_rng);
         let expanded = |sac: &Sac, alpha: f64, rng: &mut Rng| {
@@ -409,70 +353,38 @@ impl Trainer {
                 imagined: expansion.imagined,
             })
         };
-        Ok(self
-            .agent
-            .update_with_target(&batch, &mut self.rng, expanded)?)
+        Ok(agent.update_with_target(&batch, &mut self.rng, expanded)?)
     }
 
-    /// Whether the trainer sits between episodes (where checkpoints are exact).
-    pub fn between_episodes(&self) -> bool {
-        self.obs.is_none()
-    }
-
-    /// Tensors and state of a checkpoint, the ensemble's own file written first; only valid
-    /// between episodes.
-    fn checkpoint(
+    /// The checkpoint state of this seed, whose agent's temperature and step counts are given.
+    fn state(
         &self,
-        run: &RunDir,
-        evaluations: u64,
-        next_checkpoint: u64,
+        temperature: &sac::Temperature,
+        adam_steps: (i64, i64),
+        book: &Book,
         metrics_bytes: u64,
-    ) -> Result<Vec<(String, Tensor)>, TrainError> {
-        debug_assert!(self.between_episodes());
-        if let Some(model) = &self.model {
-            model.ensemble.save(&run.model_checkpoint_path(self.step))?;
-        }
-        let state = CheckpointState {
+    ) -> CheckpointState {
+        CheckpointState {
             step: self.step,
             episodes: self.episodes,
-            evaluations,
-            next_checkpoint,
+            evaluations: book.evaluations,
+            next_checkpoint: book.next_checkpoint,
             rng: self.rng.clone(),
             select_rng: self.select_rng.state(),
             model_rng: self.model_rng.clone(),
-            temperature: self.agent.temperature.clone(),
-            adam_steps: self.agent.adam_steps(),
+            temperature: temperature.clone(),
+            adam_steps,
             replay_cursor: self.replay.cursor(),
             window: self.window.clone(),
             metrics_bytes,
-        };
-        let json = serde_json::to_vec(&state).expect("checkpoint state serialises");
-        let mut tensors = self.agent.tensors();
-        tensors.push(("replay".into(), self.replay.rows()));
-        tensors.push(("state".into(), bytes_tensor(&json)));
-        Ok(tensors)
+        }
     }
 
-    /// Restores a checkpoint written by [`Trainer::checkpoint`] into a freshly made trainer.
-    fn restore(
-        &mut self,
-        run: &RunDir,
-        file: &CheckpointFile,
-    ) -> Result<CheckpointState, TrainError> {
-        let state = CheckpointState::decode(file)?;
-        let get = |name: &str| file.get(name);
-        self.agent
-            .load(&get, state.adam_steps)
-            .map_err(|e| file.corrupt(e))?;
-        self.agent.temperature = state.temperature.clone();
+    /// Puts back what [`Seat::state`] and the checkpoint's `replay` saved (not the agent's part).
+    fn restore(&mut self, file: &CheckpointFile, state: &CheckpointState) -> Result<(), RunError> {
         self.replay
             .restore(&file.need("replay")?, state.replay_cursor)
             .map_err(|e| file.corrupt(e.to_string()))?;
-        if let Some(model) = self.model.as_mut() {
-            model
-                .ensemble
-                .load(&run.model_checkpoint_path(state.step))?;
-        }
         self.rng = state.rng.clone();
         self.select_rng = bex_core::Rng::from_state(state.select_rng).ok_or_else(|| {
             file.corrupt("select_rng: the all-zero state is not a generator state".into())
@@ -483,14 +395,185 @@ impl Trainer {
         self.window = state.window.clone();
         self.obs = None;
         self.episode_return = 0.0;
-        Ok(state)
+        Ok(())
+    }
+}
+
+/// One observation's candidates to the executed one (BE: Gibbs draws, closest to the mean; QU:
+/// argmax of normalised min Q + beta u). `min_q` maps the `[N, D + A]` pairs to the critics'
+/// min(Q1, Q2) `[N, 1]` (read by QU only).
+fn choose(
+    config: &Config,
+    explorer: &mut Explorer,
+    ensemble: &Ensemble,
+    obs: &[f32],
+    candidates: &Candidates,
+    select_rng: &mut bex_core::Rng,
+    min_q: impl FnOnce(&Tensor) -> Tensor,
+) -> Result<Choice, TrainError> {
+    let state = Tensor::from_slice(obs).to_device(ensemble.device());
+    Ok(if config.algo.exploration() == Exploration::Bounded {
+        explorer.bounded(
+            ensemble,
+            &state,
+            &candidates.actions,
+            &candidates.mean,
+            &candidates.log_pi,
+            select_rng,
+        )?
+    } else {
+        let n = config.candidates as i64;
+        let pairs = Tensor::cat(
+            &[
+                &state.view([1, -1]).expand([n, -1], false),
+                &candidates.actions,
+            ],
+            -1,
+        );
+        let min_q = tch::no_grad(|| min_q(&pairs)).view(-1);
+        explorer.q_uncertainty(
+            ensemble,
+            &state,
+            &candidates.actions,
+            &candidates.mean,
+            &min_q,
+            &config.qu(),
+        )?
+    })
+}
+
+/// The agents of a group of seeds and their data: the algorithm, with nothing on disk.
+pub struct Trainer {
+    seats: Vec<Seat>,
+    /// Seed k's agent, updated with its single run's kernels.
+    agents: Vec<Sac>,
+}
+
+impl Trainer {
+    /// Fresh seeds of `configs` (equal but for the seed; [`train_seeds`] checks), each initialised
+    /// exactly as its single run.
+    pub fn new(configs: &[Config], device: Device) -> Result<Self, TrainError> {
+        if configs.is_empty() {
+            return Err(SeedsError::NoSeeds.into());
+        }
+        let (seats, agents) = configs
+            .iter()
+            .map(|config| Seat::new(config, device))
+            .collect::<Result<Vec<_>, _>>()?
+            .into_iter()
+            .unzip();
+        Ok(Self { seats, agents })
+    }
+
+    /// Environment steps taken by each seed (the seeds of a group step together).
+    pub fn steps_taken(&self) -> u64 {
+        self.seats[0].step
+    }
+
+    /// One environment step of every seed and the learning that follows it.
+    pub fn step(&mut self) -> Result<(), TrainError> {
+        // 1-3. Every seed acts, steps its task and stores.
+        let mut ends = Vec::with_capacity(self.seats.len());
+        for (seat, agent) in self.seats.iter_mut().zip(&self.agents) {
+            ends.push(seat.act(agent)?);
+        }
+
+        // 4. Learn once past learning_starts (SB3 trains when num_timesteps > learning_starts):
+        //    the world models on their own bootstrap minibatches, then G SAC gradient steps.
+        let config = &self.seats[0].config;
+        if self.seats[0].step > config.learning_starts {
+            let updates = config.updates_per_step;
+            for seat in &mut self.seats {
+                seat.learn_model()?;
+            }
+            for _ in 0..updates {
+                for (seat, agent) in self.seats.iter_mut().zip(&mut self.agents) {
+                    let losses = seat.learn_agent(agent)?;
+                    if !losses.critic.is_finite() || !losses.actor.is_finite() {
+                        return Err(TrainError::Diverged {
+                            what: "loss",
+                            step: seat.step,
+                        });
+                    }
+                    seat.window.add_update(&losses);
+                }
+            }
+        }
+
+        // 5. Episode ends: the next step resets.
+        for (seat, (ended, next_obs)) in self.seats.iter_mut().zip(ends) {
+            seat.end_step(ended, next_obs);
+        }
+        Ok(())
+    }
+
+    /// Whether every seed sits between episodes (where checkpoints are exact).
+    fn between_episodes(&self) -> bool {
+        self.seats.iter().all(|s| s.obs.is_none())
+    }
+
+    /// Seed `k`'s actor (for evaluation).
+    fn actor(&self, k: usize) -> &Actor {
+        &self.agents[k].actor
+    }
+
+    /// Seed `k`'s checkpoint tensors in the single run's layout and order, its ensemble's own file
+    /// written first; only valid between episodes.
+    fn checkpoint(
+        &mut self,
+        k: usize,
+        run: &RunDir,
+        book: &Book,
+    ) -> Result<Vec<(String, Tensor)>, TrainError> {
+        let seat = &mut self.seats[k];
+        debug_assert!(seat.obs.is_none());
+        if let Some(model) = &seat.model {
+            model.ensemble.save(&run.model_checkpoint_path(seat.step))?;
+        }
+        let metrics_bytes = book
+            .metrics
+            .bytes_written()
+            .map_err(|e| metrics_error(run, e))?;
+        let agent = &self.agents[k];
+        let state = seat.state(&agent.temperature, agent.adam_steps(), book, metrics_bytes);
+        let mut tensors = agent.tensors();
+        let json = serde_json::to_vec(&state).expect("checkpoint state serialises");
+        tensors.push(("replay".into(), seat.replay.rows()));
+        tensors.push(("state".into(), bytes_tensor(&json)));
+        // The rows so far, so a resume can put back a damaged metrics.csv exactly.
+        tensors.push(("metrics".into(), bytes_tensor(book.metrics.contents())));
+        Ok(tensors)
+    }
+
+    /// Restores seed `k` from a checkpoint a single run or a group wrote.
+    fn restore(
+        &mut self,
+        k: usize,
+        run: &RunDir,
+        file: &CheckpointFile,
+        state: &CheckpointState,
+    ) -> Result<(), TrainError> {
+        let get = |name: &str| file.get(name);
+        let seat = &mut self.seats[k];
+        self.agents[k]
+            .load(&get, state.adam_steps)
+            .map_err(|e| file.corrupt(e))?;
+        self.agents[k].temperature = state.temperature.clone();
+        seat.restore(file, state)?;
+        if let Some(model) = seat.model.as_mut() {
+            model
+                .ensemble
+                .load(&run.model_checkpoint_path(state.step))?;
+        }
+        Ok(())
     }
 }
 
 /// How `train` reports progress.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Progress {
-    /// An indicatif bar with steps/s, ETA and the latest evaluation.
+    /// An indicatif bar with steps/s, ETA and the latest evaluation (one seed; several print
+    /// lines).
     Bar,
     /// One line per evaluation on stderr (for logs).
     Lines,
@@ -519,51 +602,234 @@ pub enum Outcome {
     AlreadyDone,
 }
 
+/// How `threads` CPU threads serve K seeds: `workers` groups of seeds, each trained as one loop
+/// on its own thread, and `torch_threads` intra-op threads each (torch's thread pool is one per
+/// process). The groups are what makes a second core pay: a seed's kernels are small matmuls,
+/// which one more intra-op thread barely speeds up, while two groups on two cores run as two
+/// processes would.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Workers {
+    pub workers: usize,
+    pub torch_threads: usize,
+}
+
+impl Workers {
+    /// min(threads, K) groups, sharing the threads evenly (at least one each).
+    pub fn new(threads: usize, seeds: usize) -> Self {
+        let workers = threads.min(seeds).max(1);
+        Self {
+            workers,
+            torch_threads: (threads / workers).max(1),
+        }
+    }
+}
+
+/// `items` split into `workers` contiguous groups, in order, their sizes differing by at most one
+/// (the first groups the larger).
+fn groups<T>(items: &[T], workers: usize) -> Vec<&[T]> {
+    let n = items.len();
+    let workers = workers.clamp(1, n.max(1));
+    let mut rest = items;
+    (0..workers)
+        .map(|w| {
+            let (group, tail) = rest.split_at(n / workers + usize::from(w < n % workers));
+            rest = tail;
+            group
+        })
+        .collect()
+}
+
 /// Trains the run in `run` (fresh or resumed from its last checkpoint) to `config.steps`.
 pub fn train(run: &RunDir, options: &Options) -> Result<Outcome, TrainError> {
-    if run.is_done() {
-        return Ok(Outcome::AlreadyDone);
+    let mut outcomes = train_seeds(std::slice::from_ref(run), options, 1)?;
+    Ok(outcomes.pop().expect("one outcome per run"))
+}
+
+/// Trains `runs` (one per seed, configs equal but for the seed; fresh or resumed from checkpoints
+/// at one step) to their `steps`, the seeds split into `workers` groups ([`Workers`]) that train
+/// on their own threads. The caller sets torch's intra-op threads. A group that fails stops the
+/// others at their next episode ends, with a checkpoint, as a signal does; the first error is
+/// returned.
+pub fn train_seeds(
+    runs: &[RunDir],
+    options: &Options,
+    workers: usize,
+) -> Result<Vec<Outcome>, TrainError> {
+    let configs = configs(runs)?;
+    let done: Vec<bool> = runs.iter().map(RunDir::is_done).collect();
+    if done.iter().all(|&d| d) {
+        return Ok(vec![Outcome::AlreadyDone; runs.len()]);
     }
-    let mut session = Session::open(run, options)?;
-    let (steps, started_at) = (session.config.steps, session.trainer.step);
-    while session.trainer.step < steps {
-        if options
-            .stop_after
-            .is_some_and(|n| session.trainer.step - started_at >= n)
-        {
-            session.bar.abandon();
-            return Ok(Outcome::Stopped {
-                step: session.trainer.step,
-            });
+    if done.iter().any(|&d| d) {
+        let which: Vec<String> = runs
+            .iter()
+            .zip(&done)
+            .map(|(r, d)| {
+                let state = if *d { "done" } else { "not" };
+                format!("{}: {state}", r.path().display())
+            })
+            .collect();
+        return Err(SeedsError::PartlyDone(which.join(", ")).into());
+    }
+    let failed = AtomicBool::new(false);
+    let pairs: Vec<(&RunDir, Config)> = runs.iter().zip(configs).collect();
+    let named = runs.len() > 1;
+    let outcomes = in_groups(&pairs, workers, |group| {
+        let outcome = train_group(group, options, named, &failed);
+        if outcome.is_err() {
+            failed.store(true, Ordering::SeqCst);
         }
-        // A stop request (SIGTERM, SIGUSR1; see `stop`) ends the invocation at the next episode
-        // end with a checkpoint there, so nothing since the last one is lost.
-        if crate::stop::requested() && session.trainer.between_episodes() {
-            if session.trainer.step > started_at {
-                session.save_checkpoint()?;
+        outcome
+    })?;
+    Ok(outcomes.into_iter().flatten().collect())
+}
+
+/// `f` on each group of `items`, each on its own thread (one group: on this one); the groups'
+/// results in order, or the first group's error.
+fn in_groups<I: Sync, T: Send>(
+    items: &[I],
+    workers: usize,
+    f: impl Fn(&[I]) -> Result<T, TrainError> + Sync,
+) -> Result<Vec<T>, TrainError> {
+    let groups = groups(items, workers);
+    if groups.len() == 1 {
+        return Ok(vec![f(groups[0])?]);
+    }
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = groups
+            .into_iter()
+            .map(|group| scope.spawn(|| f(group)))
+            .collect();
+        join_all(handles)
+    })
+    .into_iter()
+    .collect()
+}
+
+/// Every thread's result in order; a thread's panic goes on in this one.
+fn join_all<T>(handles: Vec<std::thread::ScopedJoinHandle<'_, T>>) -> Vec<T> {
+    handles
+        .into_iter()
+        .map(|h| {
+            h.join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+        })
+        .collect()
+}
+
+/// One group's seeds as one loop, to their `steps` (or until a stop, `stop_after`, or another
+/// group's failure); `named`: progress lines say which seed they are about.
+fn train_group(
+    runs: &[(&RunDir, Config)],
+    options: &Options,
+    named: bool,
+    failed: &AtomicBool,
+) -> Result<Vec<Outcome>, TrainError> {
+    let mut session = Session::open(runs, options, named)?;
+    let (steps, started_at) = (runs[0].1.steps, session.trainer.steps_taken());
+    let stopped = |session: &Session| {
+        let step = session.trainer.steps_taken();
+        vec![Outcome::Stopped { step }; session.books.len()]
+    };
+    while session.trainer.steps_taken() < steps {
+        let step = session.trainer.steps_taken();
+        if options.stop_after.is_some_and(|n| step - started_at >= n) {
+            session.bar.abandon();
+            return Ok(stopped(&session));
+        }
+        // A stop request (SIGTERM, SIGUSR1; see `stop`), or another group's failure, ends the
+        // invocation once every seed sits at an episode end, each with a checkpoint there, so
+        // nothing since the last one is lost.
+        let stop = crate::stop::requested() || failed.load(Ordering::SeqCst);
+        if stop && session.trainer.between_episodes() {
+            if step > started_at {
+                for k in 0..session.books.len() {
+                    session.save_checkpoint(k)?;
+                }
             }
             session.bar.abandon();
-            return Ok(Outcome::Stopped {
-                step: session.trainer.step,
-            });
+            return Ok(stopped(&session));
         }
         session.trainer.step()?;
         session.bar.inc(1);
-        session.evaluate_if_due()?;
-        session.checkpoint_if_due()?;
+        for k in 0..session.books.len() {
+            session.evaluate_if_due(k)?;
+            session.checkpoint_if_due(k)?;
+        }
     }
     session.finish()
 }
 
-/// One invocation of [`train`]: the trainer and the run's files around it.
-struct Session<'a> {
+/// Wall seconds and `cpu_clock` time that `steps` environment steps of every seed of `configs`
+/// take after `warmup` steps (`bex bench train`): the loop of [`train_seeds`] without its
+/// evaluations and checkpoints, in `workers` groups timed together (from when every group has
+/// warmed up to when the last finishes).
+pub fn time_steps(
+    configs: &[Config],
+    device: Device,
+    workers: usize,
+    warmup: u64,
+    steps: u64,
+    cpu_clock: impl Fn() -> Duration + Sync,
+) -> Result<(f64, Duration), TrainError> {
+    let groups = groups(configs, workers);
+    // Every group and this thread meet twice: warmed up (the clock starts), then done.
+    let (warmed, done) = (
+        Barrier::new(groups.len() + 1),
+        Barrier::new(groups.len() + 1),
+    );
+    let timed = |configs: &[Config]| -> Result<(), TrainError> {
+        let opened = Trainer::new(configs, device).and_then(|mut trainer| {
+            (0..warmup).try_for_each(|_| trainer.step())?;
+            Ok(trainer)
+        });
+        warmed.wait();
+        let result = opened.and_then(|mut trainer| (0..steps).try_for_each(|_| trainer.step()));
+        done.wait();
+        result
+    };
+    let (results, elapsed) = std::thread::scope(|scope| {
+        let handles: Vec<_> = groups
+            .into_iter()
+            .map(|group| scope.spawn(|| timed(group)))
+            .collect();
+        warmed.wait();
+        let (wall, cpu) = (Instant::now(), cpu_clock());
+        done.wait();
+        let elapsed = (wall.elapsed().as_secs_f64(), cpu_clock() - cpu);
+        (join_all(handles), elapsed)
+    });
+    results.into_iter().collect::<Result<Vec<()>, _>>()?;
+    Ok(elapsed)
+}
+
+/// The runs' configs, equal but for the seed.
+fn configs(runs: &[RunDir]) -> Result<Vec<Config>, TrainError> {
+    let configs = runs
+        .iter()
+        .map(RunDir::config)
+        .collect::<Result<Vec<_>, _>>()?;
+    let Some(first) = configs.first() else {
+        return Err(SeedsError::NoSeeds.into());
+    };
+    for c in &configs[1..] {
+        let differences = c.differences(&Config {
+            seed: c.seed,
+            ..first.clone()
+        });
+        if !differences.is_empty() {
+            return Err(SeedsError::Configs(differences.join("; ")).into());
+        }
+    }
+    Ok(configs)
+}
+
+/// One seed's run on disk in an invocation: its directory, metrics file, evaluation task and
+/// counters.
+struct Book<'a> {
     run: &'a RunDir,
-    config: Config,
-    trainer: Trainer,
     metrics: MetricsWriter,
     eval_task: Task,
-    progress: Progress,
-    bar: indicatif::ProgressBar,
     /// Evaluations written so far (they seed the evaluation episodes).
     evaluations: u64,
     next_checkpoint: u64,
@@ -572,121 +838,164 @@ struct Session<'a> {
     window_start: (Instant, u64),
 }
 
+/// One invocation of a group: the trainer and the runs' files around it.
+struct Session<'a> {
+    trainer: Trainer,
+    books: Vec<Book<'a>>,
+    progress: Progress,
+    bar: indicatif::ProgressBar,
+    /// Whether progress lines start with the seed (`--seeds`).
+    named: bool,
+}
+
 impl<'a> Session<'a> {
-    /// A fresh trainer, restored from the run's latest checkpoint when it has one, and the metrics
-    /// file cut back to what that checkpoint had seen.
-    fn open(run: &'a RunDir, options: &Options) -> Result<Self, TrainError> {
-        let config = run.config()?;
-        let mut trainer = Trainer::new(&config, options.device)?;
-        let (mut evaluations, mut next_checkpoint, mut metrics_bytes) =
-            (0, config.checkpoint_every, None);
-        let mut saved_metrics = None;
-        if let Some(path) = run.latest_checkpoint()? {
+    /// A fresh trainer, every seed restored from its run's latest checkpoint when the runs have
+    /// them (all at one step), and each metrics file cut back to what its checkpoint had seen.
+    fn open(
+        runs: &[(&'a RunDir, Config)],
+        options: &Options,
+        named: bool,
+    ) -> Result<Self, TrainError> {
+        let configs: Vec<Config> = runs.iter().map(|(_, c)| c.clone()).collect();
+        let mut trainer = Trainer::new(&configs, options.device)?;
+        let mut kept = Vec::with_capacity(runs.len());
+        let mut steps = Vec::with_capacity(runs.len());
+        for (k, (run, config)) in runs.iter().enumerate() {
+            let Some(path) = run.latest_checkpoint()? else {
+                kept.push((None, None, 0, config.checkpoint_every));
+                steps.push(None);
+                continue;
+            };
             let file = CheckpointFile::read(&path, options.device)?;
-            let state = trainer.restore(run, &file)?;
-            evaluations = state.evaluations;
-            next_checkpoint = state.next_checkpoint;
-            metrics_bytes = Some(state.metrics_bytes);
-            saved_metrics = saved_metrics_rows(&file, state.metrics_bytes)?;
+            let state = CheckpointState::decode(&file)?;
+            trainer.restore(k, run, &file, &state)?;
+            let model_steps = trainer.seats[k]
+                .model
+                .as_ref()
+                .map_or(0, |m| m.ensemble.updates());
+            steps.push(Some((state.step, state.adam_steps, model_steps)));
+            let saved = saved_metrics_rows(&file, state.metrics_bytes)?;
+            kept.push((
+                Some(state.metrics_bytes),
+                saved,
+                state.evaluations,
+                state.next_checkpoint,
+            ));
         }
-        let metrics = open_metrics(run, metrics_bytes, saved_metrics, options.progress)?;
-        record_machine(run, trainer.step, options)?;
-        let eval_task = tasks::make(&config.task)?;
-        let bar = progress_bar(options.progress, &config, trainer.step);
-        let window_start = (Instant::now(), trainer.step);
+        if steps.windows(2).any(|w| w[0] != w[1]) {
+            let listed: Vec<String> = runs
+                .iter()
+                .zip(&steps)
+                .map(|((run, _), step)| match step {
+                    Some((step, ..)) => format!("{}: {step}", run.path().display()),
+                    None => format!("{}: none", run.path().display()),
+                })
+                .collect();
+            return Err(SeedsError::Misaligned(listed.join(", ")).into());
+        }
+        let mut books = Vec::with_capacity(runs.len());
+        for ((run, config), (keep, saved, evaluations, next_checkpoint)) in runs.iter().zip(kept) {
+            let step = trainer.steps_taken();
+            books.push(Book {
+                metrics: open_metrics(run, keep, saved, options.progress)?,
+                eval_task: tasks::make(&config.task)?,
+                evaluations,
+                next_checkpoint,
+                last_eval: None,
+                window_start: (Instant::now(), step),
+                run,
+            });
+            record_machine(run, step, options)?;
+        }
+        let progress = match options.progress {
+            Progress::Bar if named => Progress::Lines,
+            progress => progress,
+        };
+        let bar = progress_bar(progress, &runs[0].1, trainer.steps_taken());
         Ok(Self {
-            run,
-            config,
             trainer,
-            metrics,
-            eval_task,
-            progress: options.progress,
+            books,
+            progress,
             bar,
-            evaluations,
-            next_checkpoint,
-            last_eval: None,
-            window_start,
+            named,
         })
     }
 
-    /// Every `eval_every` steps: deterministic episodes, and one row of `metrics.csv` closing the
-    /// training window.
-    fn evaluate_if_due(&mut self) -> Result<(), TrainError> {
-        let step = self.trainer.step;
-        if !step.is_multiple_of(self.config.eval_every) {
+    /// Every `eval_every` steps: seed `k`'s deterministic episodes, and one row of its
+    /// `metrics.csv` closing the training window.
+    fn evaluate_if_due(&mut self, k: usize) -> Result<(), TrainError> {
+        let config = &self.trainer.seats[k].config;
+        let (step, seed) = (self.trainer.seats[k].step, config.seed);
+        if !step.is_multiple_of(config.eval_every) {
             return Ok(());
         }
-        let (since, from_step) = self.window_start;
+        let episodes = config.eval_episodes;
+        let book = &mut self.books[k];
+        let (since, from_step) = book.window_start;
         let steps_per_s = (step - from_step) as f64 / since.elapsed().as_secs_f64();
-        let seed = eval::eval_seed(self.config.seed, self.evaluations);
         let returns = eval::evaluate(
-            &self.trainer.agent.actor,
-            &mut self.eval_task,
-            self.config.eval_episodes,
-            seed,
+            self.trainer.actor(k),
+            &mut book.eval_task,
+            episodes,
+            eval::eval_seed(seed, book.evaluations),
         )?;
-        let row = self.trainer.window.take(step, &returns, steps_per_s);
-        self.metrics
+        let row = self.trainer.seats[k]
+            .window
+            .take(step, &returns, steps_per_s);
+        book.metrics
             .write(&row)
-            .map_err(|e| metrics_error(self.run, e))?;
-        self.evaluations += 1;
-        self.last_eval = Some(row.eval_return_mean);
-        report(&self.bar, self.progress, &row);
-        self.window_start = (Instant::now(), step);
+            .map_err(|e| metrics_error(book.run, e))?;
+        book.evaluations += 1;
+        book.last_eval = Some(row.eval_return_mean);
+        let prefix = self.named.then(|| format!("s{seed} "));
+        report(&self.bar, self.progress, prefix.as_deref(), &row);
+        self.books[k].window_start = (Instant::now(), step);
         Ok(())
     }
 
-    /// A checkpoint at the first episode end after every `checkpoint_every` steps, and at the end.
-    fn checkpoint_if_due(&mut self) -> Result<(), TrainError> {
-        let step = self.trainer.step;
-        let finished = step == self.config.steps;
-        if self.trainer.between_episodes() && (step >= self.next_checkpoint || finished) {
-            let every = self.config.checkpoint_every;
-            self.next_checkpoint = (step / every + 1) * every;
-            self.save_checkpoint()?;
+    /// A checkpoint of seed `k` at its first episode end after every `checkpoint_every` steps,
+    /// and at the end.
+    fn checkpoint_if_due(&mut self, k: usize) -> Result<(), TrainError> {
+        let seat = &self.trainer.seats[k];
+        let finished = seat.step == seat.config.steps;
+        if seat.obs.is_none() && (seat.step >= self.books[k].next_checkpoint || finished) {
+            let every = seat.config.checkpoint_every;
+            self.books[k].next_checkpoint = (seat.step / every + 1) * every;
+            self.save_checkpoint(k)?;
         }
         Ok(())
     }
 
-    fn save_checkpoint(&mut self) -> Result<(), TrainError> {
-        let metrics_bytes = self
-            .metrics
-            .bytes_written()
-            .map_err(|e| metrics_error(self.run, e))?;
-        let mut tensors = self.trainer.checkpoint(
-            self.run,
-            self.evaluations,
-            self.next_checkpoint,
-            metrics_bytes,
-        )?;
-        // The rows so far, so a resume can put back a damaged metrics.csv exactly.
-        tensors.push(("metrics".into(), bytes_tensor(self.metrics.contents())));
-        self.run.save_checkpoint(self.trainer.step, &tensors)?;
+    fn save_checkpoint(&mut self, k: usize) -> Result<(), TrainError> {
+        let book = &self.books[k];
+        let tensors = self.trainer.checkpoint(k, book.run, book)?;
+        book.run
+            .save_checkpoint(self.trainer.seats[k].step, &tensors)?;
         Ok(())
     }
 
-    /// All steps done: the final checkpoint (if the last step fell inside an episode, it marks
-    /// the episode as ended there), then `DONE`.
-    fn finish(mut self) -> Result<Outcome, TrainError> {
-        if !self.trainer.between_episodes() {
-            self.trainer.obs = None;
-            self.save_checkpoint()?;
+    /// All steps done: each seed's final checkpoint (if its last step fell inside an episode, it
+    /// marks the episode as ended there), then its `DONE`.
+    fn finish(mut self) -> Result<Vec<Outcome>, TrainError> {
+        let mut outcomes = Vec::with_capacity(self.books.len());
+        for k in 0..self.books.len() {
+            if self.trainer.seats[k].obs.take().is_some() {
+                self.save_checkpoint(k)?;
+            }
+            self.books[k].run.mark_done()?;
+            outcomes.push(Outcome::Finished {
+                step: self.trainer.seats[k].step,
+                last_eval: self.books[k].last_eval,
+            });
         }
-        self.run.mark_done()?;
         self.bar.finish();
-        Ok(Outcome::Finished {
-            step: self.trainer.step,
-            last_eval: self.last_eval,
-        })
+        Ok(outcomes)
     }
 }
 
 /// The copy of `metrics.csv` a checkpoint carries (checkpoints written before it carried one
 /// have none; their runs resume only onto an intact file).
-pub(crate) fn saved_metrics_rows(
-    file: &CheckpointFile,
-    len: u64,
-) -> Result<Option<Vec<u8>>, TrainError> {
+fn saved_metrics_rows(file: &CheckpointFile, len: u64) -> Result<Option<Vec<u8>>, TrainError> {
     let Some(tensor) = file.get("metrics") else {
         return Ok(None);
     };
@@ -703,7 +1012,7 @@ pub(crate) fn saved_metrics_rows(
 }
 
 /// `metrics.csv` opened for appending, holding exactly the rows the checkpoint had seen.
-pub(crate) fn open_metrics(
+fn open_metrics(
     run: &RunDir,
     keep_bytes: Option<u64>,
     saved: Option<Vec<u8>>,
@@ -729,9 +1038,9 @@ pub(crate) fn open_metrics(
 
 /// Records in `machine.toml` that `run` trains from `step` on this machine, printing the warning
 /// when its earlier steps ran on a machine that rounds differently ([`crate::machine`]); the
-/// warning is printed in every progress mode (the multi-seed CLI's own display is `Silent` here),
-/// since it says that the run stops being reproducible.
-pub(crate) fn record_machine(run: &RunDir, step: u64, options: &Options) -> Result<(), TrainError> {
+/// warning is printed in every progress mode, since it says that the run stops being
+/// reproducible.
+fn record_machine(run: &RunDir, step: u64, options: &Options) -> Result<(), TrainError> {
     let here = crate::machine::Machine::here(options.device);
     if let Some(warning) = crate::machine::record(run, step, &here)? {
         eprintln!("{}: {warning}", run.path().display());
@@ -763,10 +1072,14 @@ fn progress_bar(progress: Progress, config: &Config, start: u64) -> indicatif::P
     bar
 }
 
-fn report(bar: &indicatif::ProgressBar, progress: Progress, row: &Row) {
+fn report(bar: &indicatif::ProgressBar, progress: Progress, prefix: Option<&str>, row: &Row) {
     let line = format!(
-        "step {} eval {:.1} ± {:.1}  ({:.0} steps/s)",
-        row.step, row.eval_return_mean, row.eval_return_std, row.steps_per_s
+        "{}step {} eval {:.1} ± {:.1}  ({:.0} steps/s)",
+        prefix.unwrap_or(""),
+        row.step,
+        row.eval_return_mean,
+        row.eval_return_std,
+        row.steps_per_s
     );
     match progress {
         Progress::Bar => bar.set_message(format!("eval {:.1}", row.eval_return_mean)),
@@ -785,5 +1098,31 @@ pub fn tune_allocator() {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threads_go_to_groups_of_seeds_first_then_to_torch() {
+        let w = |threads, seeds| {
+            let w = Workers::new(threads, seeds);
+            (w.workers, w.torch_threads)
+        };
+        assert_eq!(w(1, 4), (1, 1));
+        assert_eq!(w(2, 4), (2, 1));
+        assert_eq!(w(2, 1), (1, 2));
+        assert_eq!(w(8, 2), (2, 4));
+        assert_eq!(w(3, 2), (2, 1));
+    }
+
+    #[test]
+    fn groups_keep_the_seed_order_and_differ_by_at_most_one() {
+        assert_eq!(groups(&[0, 1, 2, 3, 4], 2), [&[0, 1, 2][..], &[3, 4]]);
+        assert_eq!(groups(&[0, 1, 2, 3], 4), [&[0][..], &[1], &[2], &[3]]);
+        assert_eq!(groups(&[0, 1], 5), [&[0][..], &[1]]);
+        assert_eq!(groups(&[0, 1, 2], 1), [&[0, 1, 2][..]]);
     }
 }

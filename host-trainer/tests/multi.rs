@@ -1,21 +1,16 @@
-//! `bex train --seeds` (`sac`, `sac-be`, `sac-qu`): seed k of a K-seed process writes what a single
-//! run of seed k writes, and a killed multi-seed process resumes exactly.
+//! `bex train --seeds` (every algo): seed k of a K-seed process writes what a single run of seed k
+//! writes, and a killed multi-seed process resumes exactly.
 //!
-//! "What a single run writes" is bit for bit where libtorch's batched matmul rounds a batch of
-//! 2K matrices as it rounds each of them in a batch of 2 (measured: this libtorch's MKL on an
-//! Intel Xeon, AVX-512). Where it does not (MKL on an AMD EPYC, AVX2: the first row differs from
-//! the 8th significant digit), the two runs start apart by rounding and then diverge as two seeds
-//! do; there the first training window's losses and diagnostics must agree to a relative 1e-6
-//! and the multi-seed runs must still equal each other (killed and resumed against
-//! uninterrupted) bit for bit. [`batched_matmul_rounds_alike`] tells which case this machine is.
+//! Every seed keeps its own agent and computes with its single run's kernels, so "what a single run
+//! writes" is bit for bit on every machine: every metrics column but the wall-clock rate and
+//! every tensor of the final checkpoints.
 mod common;
 
 use std::path::Path;
 
-use bex::config::{Algo, Config, Layers, Normalisation};
-use bex::multi::train_seeds;
+use bex::config::{Algo, Config, Exploration, Layers, Normalisation};
 use bex::run::{CheckpointFile, RunDir, load_run};
-use bex::train::{Outcome, train};
+use bex::train::{Outcome, train, train_seeds};
 use tch::{Device, Tensor};
 
 /// Swimmer never terminates, so every seed's checkpoints fall on the same steps.
@@ -103,7 +98,7 @@ fn multi_seed_runs_equal_single_runs(
     };
 
     let whole = root.join("whole");
-    let outcomes = train_seeds(create(&whole), &common::options(None), workers).unwrap();
+    let outcomes = train_seeds(&create(&whole), &common::options(None), workers).unwrap();
     assert!(
         outcomes
             .iter()
@@ -111,7 +106,7 @@ fn multi_seed_runs_equal_single_runs(
     );
 
     let killed = root.join("killed");
-    let outcomes = train_seeds(create(&killed), &common::options(Some(1_100)), workers).unwrap();
+    let outcomes = train_seeds(&create(&killed), &common::options(Some(1_100)), workers).unwrap();
     assert!(
         outcomes
             .iter()
@@ -125,45 +120,33 @@ fn multi_seed_runs_equal_single_runs(
         .iter()
         .map(|s| RunDir::open(&killed.join(format!("s{s}")), None).unwrap())
         .collect();
-    train_seeds(reopened, &common::options(None), workers).unwrap();
+    train_seeds(&reopened, &common::options(None), workers).unwrap();
+    drop(reopened);
 
-    let exact = batched_matmul_rounds_alike();
     for &seed in seeds {
         let single = root.join(format!("single-s{seed}"));
         let run = RunDir::create(&single, &config(seed)).unwrap();
         train(&run, &common::options(None)).unwrap();
         drop(run);
-        let mut expected = common::curve(&single);
+        let expected = common::curve(&single);
         assert_eq!(expected.len(), 4);
-        if config(seed).algo != Algo::Sac {
+        let algo = config(seed).algo;
+        if algo != Algo::Sac {
             // The rows check the model's loss and the selection's diagnostics too.
+            let selects = algo.exploration() != Exploration::Policy;
             assert!(
                 expected
                     .iter()
-                    .all(|r| r.model_loss.is_some() && r.u_percentile.is_some())
+                    .all(|r| r.model_loss.is_some() && r.u_percentile.is_some() == selects)
             );
         }
-        let mut expected_tensors = final_checkpoint(&single);
+        let expected_tensors = final_checkpoint(&single);
         let mut dirs = vec![
             whole.join(format!("s{seed}")),
             killed.join(format!("s{seed}")),
         ];
         if seed == seeds[0] {
             dirs.push(alone.clone());
-        }
-        if !exact {
-            // The single run starts where the stacked one does, to rounding; from then on the
-            // uninterrupted multi-seed run is the reference (every row of `alone` was written
-            // by the multi-seed process before the kill, its last 50 steps ran alone).
-            let whole_rows = common::curve(&dirs[0]);
-            assert_first_window_close(&whole_rows[0], &expected[0], seed);
-            expected = whole_rows;
-            expected_tensors = final_checkpoint(&dirs[0]);
-            if seed == seeds[0] {
-                dirs.retain(|d| *d != alone);
-                let rows = common::curve(&alone);
-                assert_eq!(rows, expected, "seed {seed}: {}", alone.display());
-            }
         }
         for dir in dirs {
             assert_eq!(
@@ -182,121 +165,6 @@ fn multi_seed_runs_equal_single_runs(
         }
     }
     std::fs::remove_dir_all(&root).unwrap();
-}
-
-/// Whether this machine's batched matmul rounds a stack as the single run's kernels round its
-/// parts, forward and backward: an actor layer (a stack of two seeds' `baddbmm` against each
-/// seed's `linear`) and a critic layer (a stack of four against two stacks of two, a two-seed
-/// process's critics against a single run's twin critics).
-fn batched_matmul_rounds_alike() -> bool {
-    let mut rng = bex::nn::rng(11, 0);
-    let mut draw = |shape: &[i64]| {
-        let n = shape.iter().product::<i64>() as usize;
-        bex::nn::normal(&mut rng, n, 1, Device::Cpu).view(shape)
-    };
-    // out = f(x, w, b) and d(sum(out * g))/d(w, b, x), every input a fresh leaf.
-    let with_grads = |f: &dyn Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
-                      x: &Tensor,
-                      w: &Tensor,
-                      b: &Tensor,
-                      g: &Tensor|
-     -> Vec<Tensor> {
-        let leaf = |t: &Tensor| t.detach().copy().set_requires_grad(true);
-        let (x, w, b) = (leaf(x), leaf(w), leaf(b));
-        let out = f(&x, &w, &b);
-        let grads = Tensor::run_backward(
-            &[(&out * g).sum(tch::Kind::Float)],
-            &[&x, &w, &b],
-            false,
-            false,
-        );
-        std::iter::once(out.detach()).chain(grads).collect()
-    };
-    // Element for element, whatever the shapes (a stacked bias gradient is `[1, out]`, a
-    // single one `[out]`).
-    let same = |a: Vec<Tensor>, b: Vec<Tensor>| {
-        a.len() == b.len()
-            && a.iter()
-                .zip(&b)
-                .all(|(a, b)| a.flatten(0, -1).equal(&b.flatten(0, -1)))
-    };
-
-    // Actor layer: two seeds, [B, in] = [32, 8] -> 32, weights [out, in].
-    let (x, w, b, g) = (
-        draw(&[2, 32, 8]),
-        draw(&[2, 32, 8]),
-        draw(&[2, 1, 32]),
-        draw(&[2, 32, 32]),
-    );
-    let stacked = with_grads(
-        &|x, w, b| b.baddbmm(x, &w.transpose(1, 2), 1, 1),
-        &x,
-        &w,
-        &b,
-        &g,
-    );
-    let actor_alike = (0..2).all(|k| {
-        let single = with_grads(
-            &|x, w, b| x.linear(w, Some(b)),
-            &x.get(k),
-            &w.get(k),
-            &b.get(k).view([-1]),
-            &g.get(k),
-        );
-        same(stacked.iter().map(|t| t.get(k)).collect(), single)
-    });
-
-    // Critic layer: [4, 32, 10] -> 32 against two stacks of two, weights [in, out].
-    let (x, w, b, g) = (
-        draw(&[4, 32, 10]),
-        draw(&[4, 10, 32]),
-        draw(&[4, 1, 32]),
-        draw(&[4, 32, 32]),
-    );
-    let layer = |x: &Tensor, w: &Tensor, b: &Tensor| b.baddbmm(x, w, 1, 1);
-    let stacked = with_grads(&layer, &x, &w, &b, &g);
-    let critic_alike = [0, 2].iter().all(|&k| {
-        let part = |t: &Tensor| t.narrow(0, k, 2);
-        let pair = with_grads(&layer, &part(&x), &part(&w), &part(&b), &part(&g));
-        same(stacked.iter().map(part).collect(), pair)
-    });
-    actor_alike && critic_alike
-}
-
-/// The first training window of a multi-seed run and of the single run agree to rounding: every
-/// loss and selection diagnostic to a relative 1e-6 (the evaluation return is left out: a
-/// 1 000-step episode of a chaotic system amplifies a last-digit difference in the policy).
-fn assert_first_window_close(multi: &bex::metrics::Row, single: &bex::metrics::Row, seed: u64) {
-    let pairs = [
-        ("critic_loss", multi.critic_loss, single.critic_loss),
-        ("actor_loss", multi.actor_loss, single.actor_loss),
-        ("alpha", multi.alpha, single.alpha),
-        ("alpha_loss", multi.alpha_loss, single.alpha_loss),
-        ("model_loss", multi.model_loss, single.model_loss),
-        ("u_percentile", multi.u_percentile, single.u_percentile),
-        (
-            "executed_distance",
-            multi.executed_distance,
-            single.executed_distance,
-        ),
-        (
-            "policy_distance",
-            multi.policy_distance,
-            single.policy_distance,
-        ),
-        ("u_visited", multi.u_visited, single.u_visited),
-    ];
-    assert_eq!(multi.step, single.step);
-    for (name, m, s) in pairs {
-        match (m, s) {
-            (Some(m), Some(s)) => assert!(
-                (m - s).abs() <= 1e-6 * s.abs().max(1e-3),
-                "seed {seed}: first window's {name}: {m} (multi-seed) against {s} (single run)"
-            ),
-            (None, None) => {}
-            _ => panic!("seed {seed}: {name} is in one run's first row only"),
-        }
-    }
 }
 
 fn copy_dir(from: &Path, to: &Path) {
@@ -343,14 +211,20 @@ fn sac_qu_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
 }
 
 /// `--threads 2` with three seeds: two groups ([3, 8] and [9]) on two threads, each seed still its
-/// single run (and a group of one is a stack of one).
+/// single run.
 #[test]
 fn sac_be_seeds_in_two_groups_on_two_threads_equal_their_single_runs_and_resume_exactly() {
     multi_seed_runs_equal_single_runs("be-groups", |s| with_model(s, Algo::SacBe), &[3, 8, 9], 2);
 }
 
+/// Value expansion trains with `--seeds` too.
 #[test]
-fn seeds_with_different_configs_or_algos_are_refused() {
+fn sac_mve_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
+    multi_seed_runs_equal_single_runs("mve", |s| with_model(s, Algo::SacMve), &[3, 8], 1);
+}
+
+#[test]
+fn seeds_with_different_configs_are_refused() {
     let root = common::scratch("multi", "refused");
     let mut runs = create(&root, &[1]);
     let other = Config {
@@ -359,18 +233,9 @@ fn seeds_with_different_configs_or_algos_are_refused() {
     };
     runs.push(RunDir::create(&root.join("s2"), &other).unwrap());
     // Two workers would train the two in separate groups: the check spans the groups.
-    let err = train_seeds(runs, &common::options(None), 2)
+    let err = train_seeds(&runs, &common::options(None), 2)
         .unwrap_err()
         .to_string();
     assert!(err.contains("batch_size"), "{err}");
-    let mve = Config {
-        algo: Algo::SacMve,
-        ..small(4)
-    };
-    let runs = vec![RunDir::create(&root.join("mve"), &mve).unwrap()];
-    let err = train_seeds(runs, &common::options(None), 1)
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("sac-mve one seed per process"), "{err}");
     std::fs::remove_dir_all(&root).unwrap();
 }

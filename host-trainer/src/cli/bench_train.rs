@@ -4,16 +4,12 @@
 //! environment step (G of them with `--preset paper`, which also sets N, M and H as `bex train
 //! --preset paper` does; the table then gives the SAC updates per second too), no evaluation or
 //! checkpoints: the loop of `bex train` and nothing else. With
-//! `--seeds K` the loop of `bex train --seeds 0,..,K-1` (seeds 0 to K - 1 in one process, in
-//! run folders under the temporary directory that are removed after), its rate in environment
-//! steps of all seeds together.
-use std::time::{Duration, Instant};
-
+//! `--seeds K` the loop of `bex train --seeds 0,..,K-1` (seeds 0 to K - 1 in one process), its
+//! rate in environment steps of all seeds together.
 use anyhow::Result;
 
 use crate::config::{Algo, Config, Preset};
-use crate::run::RunDir;
-use crate::train::{self, Options, Progress, Trainer};
+use crate::train;
 
 use super::bench::process_cpu_time;
 
@@ -67,11 +63,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
     } else {
         args.algos.clone()
     };
-    if args.seeds > 1
-        && let Some(algo) = algos.iter().find(|a| !crate::multi::supports(**a))
-    {
-        return Err(crate::multi::MultiError::Algo(*algo).into());
-    }
     println!(
         "{:<16} {:<12} {:>8} {:>12} {:>14} {:>17} {:>10} {:>6}",
         "task",
@@ -93,23 +84,25 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 .ok_or_else(|| anyhow::anyhow!("--warmup plus --steps overflows"))?,
             ..Config::with_preset(args.preset)
         };
-        let (seconds, cpu) = if args.seeds == 1 {
-            let mut trainer = Trainer::new(&config, device)?;
-            for _ in 0..args.warmup {
-                trainer.step()?;
-            }
-            let (start, cpu) = (Instant::now(), process_cpu_time());
-            for _ in 0..args.steps {
-                trainer.step()?;
-            }
-            (start.elapsed().as_secs_f64(), process_cpu_time() - cpu)
-        } else {
-            let workers = crate::multi::Workers::new(args.threads as usize, args.seeds as usize);
-            tch::set_num_threads(workers.torch_threads as i32);
-            let timed = time_seeds(&config, args.seeds, workers.workers, device, &args)?;
-            tch::set_num_threads(args.threads);
-            timed
-        };
+        // Seeds 0 to K - 1 in `workers` groups, as `bex train --seeds` trains them (K = 1: `bex
+        // train`), its threads split the same way.
+        let workers = train::Workers::new(args.threads as usize, args.seeds as usize);
+        tch::set_num_threads(workers.torch_threads as i32);
+        let configs: Vec<Config> = (0..args.seeds)
+            .map(|seed| Config {
+                seed,
+                ..config.clone()
+            })
+            .collect();
+        let (seconds, cpu) = train::time_steps(
+            &configs,
+            device,
+            workers.workers,
+            args.warmup,
+            args.steps,
+            process_cpu_time,
+        )?;
+        tch::set_num_threads(args.threads);
         let seed_steps = args.steps as f64 * args.seeds as f64;
         // SAC's gradient updates (critics, actor and temperature together), all seeds.
         let updates = seed_steps * config.updates_per_step as f64;
@@ -126,43 +119,4 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
     }
     Ok(())
-}
-
-/// Wall seconds and process CPU time of `args.steps` steps of seeds 0 to `seeds` - 1 of `config`
-/// in one process, in `workers` groups ([`crate::multi::Workers`]), after `args.warmup`.
-fn time_seeds(
-    config: &Config,
-    seeds: u64,
-    workers: usize,
-    device: tch::Device,
-    args: &TrainArgs,
-) -> Result<(f64, Duration)> {
-    let root =
-        std::env::temp_dir().join(format!("bex-bench-{}-{}", std::process::id(), config.algo));
-    let runs = (0..seeds)
-        .map(|seed| {
-            let config = Config {
-                seed,
-                ..config.clone()
-            };
-            RunDir::create(&root.join(format!("s{seed}")), &config)
-        })
-        .collect::<Result<Vec<_>, _>>();
-    let options = Options {
-        device,
-        progress: Progress::Silent,
-        stop_after: None,
-    };
-    let seconds = runs.map_err(anyhow::Error::from).and_then(|runs| {
-        Ok(crate::multi::time_steps(
-            runs,
-            &options,
-            workers,
-            args.warmup,
-            args.steps,
-            process_cpu_time,
-        )?)
-    });
-    let _ = std::fs::remove_dir_all(&root);
-    seconds
 }

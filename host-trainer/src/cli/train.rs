@@ -41,9 +41,9 @@ pub struct Args {
     /// start again with --resume).
     #[arg(long)]
     stop_after: Option<u64>,
-    /// Train these seeds (comma-separated) as independent runs in this one process, the networks
-    /// stacked so each kernel does every seed's work; each run is <runs-dir>/<task>-<algo>-s<seed>,
-    /// what `--seed <seed>` writes (`sac`, `sac-be`, `sac-qu`).
+    /// Train these seeds (comma-separated) as independent runs in this one process (every algo),
+    /// in min(--threads, K) groups on their own threads; each run is
+    /// <runs-dir>/<task>-<algo>-s<seed>, bit for bit what `--seed <seed>` writes.
     #[arg(long, value_delimiter = ',', conflicts_with_all = ["name", "seed"])]
     seeds: Vec<u64>,
     #[command(flatten)]
@@ -72,16 +72,13 @@ fn open_or_create(args: &Args, path: &std::path::Path, config: &Config) -> Resul
     })
 }
 
-/// `--seeds`: one run per seed, trained together by `multi`.
+/// `--seeds`: one run per seed, trained together (`train::train_seeds`).
 fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
     let mut seen = std::collections::BTreeSet::new();
     anyhow::ensure!(
         args.seeds.iter().all(|s| seen.insert(*s)),
         "--seeds lists a seed twice"
     );
-    if !crate::multi::supports(config.algo) {
-        return Err(crate::multi::MultiError::Algo(config.algo).into());
-    }
     let mut runs = Vec::with_capacity(args.seeds.len());
     for &seed in &args.seeds {
         let config = Config {
@@ -118,8 +115,8 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
     };
     crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
         .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
-    // The threads go to groups of seeds first (`multi::Workers`), then to torch within each.
-    let workers = crate::multi::Workers::new(args.threads as usize, runs.len());
+    // The threads go to groups of seeds first (`train::Workers`), then to torch within each.
+    let workers = train::Workers::new(args.threads as usize, runs.len());
     tch::set_num_threads(workers.torch_threads as i32);
     if workers.workers > 1 {
         eprintln!(
@@ -130,7 +127,7 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
             if workers.torch_threads == 1 { "" } else { "s" }
         );
     }
-    let outcomes = crate::multi::train_seeds(runs, &options, workers.workers)?;
+    let outcomes = train::train_seeds(&runs, &options, workers.workers)?;
     for (path, outcome) in paths.iter().zip(outcomes) {
         report(path, outcome);
     }
