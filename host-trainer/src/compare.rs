@@ -12,6 +12,8 @@ use std::path::{Path, PathBuf};
 
 use crate::metrics::{self, Row};
 
+pub mod stats;
+
 /// What stops a comparison, one sentence each.
 #[derive(Debug, thiserror::Error)]
 pub enum CompareError {
