@@ -1,11 +1,17 @@
 //! Whether a method beat its baseline, with the uncertainty an honest reader needs: per task and
 //! method (runs grouped by the config values that tell them apart), the final performance over
-//! seeds, its difference to the baseline with a Welch 95 % confidence interval, and the
-//! exploration diagnostics that say whether the uncertainty acted at all.
+//! seeds, its difference to the baseline with a Welch 95 % confidence interval and a percentile
+//! bootstrap one, the probability of improvement over pairs of runs, the seeds a test of the
+//! observed difference would need, and the exploration diagnostics that say whether the
+//! uncertainty acted at all ([`markdown`]). Beside it: escape rates of a bimodal outcome with
+//! Fisher's exact test ([`escape_markdown`]), and the aggregate over tasks after Agarwal et al.
+//! 2021 (interquartile mean of returns normalised by SB3's SAC, probability of improvement,
+//! stratified bootstrap intervals: [`aggregate`]).
 //!
 //! A run's final performance is the mean of its last K evaluations (the paper's Table 1 statistic),
-//! so seeds are the unit of replication: the interval is over seeds, never over evaluations of one
-//! run, which are not independent. Owns the statistics only; never writes into a run.
+//! so seeds are the unit of replication: every interval is over seeds, never over evaluations of
+//! one run, which are not independent. The statistics themselves are pure functions in [`stats`]
+//! (Welch's interval and Student's t here). Owns the statistics only; never writes into a run.
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -13,6 +19,11 @@ use std::path::{Path, PathBuf};
 use crate::metrics::{self, Row};
 
 pub mod stats;
+
+use stats::{
+    Interval, RESAMPLES, bootstrap_difference, fisher_exact, interquartile_mean,
+    probability_of_improvement, seeds_for_observed_power, stratified_bootstrap,
+};
 
 /// What stops a comparison, one sentence each.
 #[derive(Debug, thiserror::Error)]
@@ -412,33 +423,58 @@ fn ln_gamma(x: f64) -> f64 {
     0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + sum.ln()
 }
 
+/// The group of `task` whose algo is `baseline` (the first, if its settings split it).
+fn baseline_of<'a>(groups: &'a [Group], task: &str, baseline: &str) -> Option<&'a Group> {
+    groups.iter().find(|g| g.task == task && g.algo == baseline)
+}
+
 /// The comparison as a Markdown table: per task and group, seeds, final return (mean ± sample std
-/// over seeds), the difference to the task's `baseline` algo with its Welch 95 % interval, and the
-/// means of the exploration diagnostics.
+/// over seeds), the difference to the task's `baseline` algo with its Welch 95 % interval and its
+/// percentile bootstrap 95 % interval ([`RESAMPLES`] resamples of each group), the probability of
+/// improvement P(group > baseline) over pairs of runs, the seeds per group a test of the observed
+/// difference would need at 80 % power ([`stats::seeds_for_power`]; "—" for a zero difference or
+/// a group of one seed), and the means of the exploration diagnostics.
 pub fn markdown(groups: &[Group], baseline: &str, last: usize) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "| task | method | seeds | final return | Δ vs {baseline} [95 % CI] | u percentile | u changed | executed / policy distance | u visited |"
+        "| task | method | seeds | final return | Δ vs {baseline} [Welch 95 % CI] | bootstrap 95 % CI | P(> {baseline}) | seeds for 80 % power | u percentile | u changed | executed / policy distance | u visited |"
     );
-    let _ = writeln!(out, "|---|---|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(
+        out,
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    );
     for group in groups {
         let finals = group.final_returns(last);
         let (mean, std) = mean_and_sample_std(&finals);
-        let base = groups
-            .iter()
-            .find(|g| g.task == group.task && g.algo == baseline);
-        let delta = match base {
-            Some(b) if !std::ptr::eq(b, group) => {
-                let d = welch(&finals, &b.final_returns(last), 0.95);
-                if d.low.is_finite() {
-                    format!("{:+.1} [{:+.1}, {:+.1}]", d.estimate, d.low, d.high)
-                } else {
-                    format!("{:+.1} [n < 2]", d.estimate)
+        let [delta, bootstrap, improvement, power] =
+            match baseline_of(groups, &group.task, baseline) {
+                Some(b) if !std::ptr::eq(b, group) => {
+                    let base = b.final_returns(last);
+                    let d = welch(&finals, &base, 0.95);
+                    let few = finals.len() < 2 || base.len() < 2;
+                    let delta = if few {
+                        format!("{:+.1} [n < 2]", d.estimate)
+                    } else {
+                        format!("{:+.1} [{:+.1}, {:+.1}]", d.estimate, d.low, d.high)
+                    };
+                    let bootstrap = if few {
+                        "n < 2".to_string()
+                    } else {
+                        let ci = bootstrap_difference(&finals, &base, RESAMPLES, 0.95);
+                        format!("[{:+.1}, {:+.1}]", ci.low, ci.high)
+                    };
+                    let power = seeds_for_observed_power(&finals, &base)
+                        .map_or("—".to_string(), |n| n.to_string());
+                    [
+                        delta,
+                        bootstrap,
+                        format!("{:.2}", probability_of_improvement(&finals, &base)),
+                        power,
+                    ]
                 }
-            }
-            _ => "—".into(),
-        };
+                _ => ["—", "—", "—", "—"].map(String::from),
+            };
         let diag = |column: fn(&Row) -> Option<f64>, digits: usize| {
             let values: Vec<f64> = group
                 .runs
@@ -464,7 +500,7 @@ pub fn markdown(groups: &[Group], baseline: &str, last: usize) -> String {
         };
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {mean:.1} ± {std:.1} | {delta} | {} | {} | {distances} | {} |",
+            "| {} | {} | {} | {mean:.1} ± {std:.1} | {delta} | {bootstrap} | {improvement} | {power} | {} | {} | {distances} | {} |",
             group.task,
             group.label(),
             group.runs.len(),
@@ -472,6 +508,231 @@ pub fn markdown(groups: &[Group], baseline: &str, last: usize) -> String {
             diag(|r| r.u_changed_decision, 3),
             diag(|r| r.u_visited, 4),
         );
+    }
+    out
+}
+
+/// A two-sided p for a table: three decimals, or three significant digits below 0.001.
+fn p_value(p: f64) -> String {
+    if p >= 0.001 {
+        format!("{p:.3}")
+    } else {
+        format!("{p:.2e}")
+    }
+}
+
+/// Escape rates on `task`, for an outcome that is bimodal (a run leaves a plateau or does not): per
+/// group of the task, the runs whose final return is above `threshold`, their fraction, and the
+/// two-sided p of Fisher's exact test on the 2 × 2 table (escaped or not, this group or the task's
+/// `baseline`). Empty of rows when no group is of `task`.
+pub fn escape_markdown(
+    groups: &[Group],
+    task: &str,
+    threshold: f64,
+    baseline: &str,
+    last: usize,
+) -> String {
+    let escaped = |g: &Group| {
+        let finals = g.final_returns(last);
+        let k = finals.iter().filter(|&&f| f > threshold).count() as u64;
+        (k, finals.len() as u64)
+    };
+    let base = baseline_of(groups, task, baseline);
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "| task | method | seeds | final return > {threshold} | escape rate | Fisher p vs {baseline} (two-sided) |"
+    );
+    let _ = writeln!(out, "|---|---|---:|---:|---:|---:|");
+    for group in groups.iter().filter(|g| g.task == task) {
+        let (k, n) = escaped(group);
+        let p = match base {
+            Some(b) if !std::ptr::eq(b, group) => {
+                let (kb, nb) = escaped(b);
+                p_value(fisher_exact(k, n - k, kb, nb - kb))
+            }
+            _ => "—".to_string(),
+        };
+        let _ = writeln!(
+            out,
+            "| {task} | {} | {n} | {k} / {n} | {:.2} | {p} |",
+            group.label(),
+            k as f64 / n as f64,
+        );
+    }
+    out
+}
+
+/// The algo whose mean final return per task normalises the aggregate: Stable-Baselines3's SAC
+/// (`scripts/sb3-anchor.sh`), an external reference no bex method is.
+pub const REFERENCE: &str = "sb3-sac";
+
+/// One method's aggregate over the tasks that have a reference.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AggregateRow {
+    /// The group label, `sac-be` (groups of the same label on several tasks are one method).
+    pub method: String,
+    /// The tasks whose runs it pools, sorted.
+    pub tasks: Vec<String>,
+    pub runs: usize,
+    /// Interquartile mean of the pooled normalised final returns, with its stratified bootstrap
+    /// 95 % interval.
+    pub iqm: f64,
+    pub iqm_interval: Interval,
+    /// P(method > baseline) averaged over the tasks both ran, its stratified bootstrap 95 %
+    /// interval, and the number of those tasks; None for the baseline and for a method that shares
+    /// no task with it.
+    pub improvement: Option<(f64, Interval, usize)>,
+}
+
+/// The aggregate across tasks and what it leaves out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Aggregate {
+    pub rows: Vec<AggregateRow>,
+    /// Tasks not in the aggregate, with why: no [`REFERENCE`] run loaded, or a reference mean not
+    /// above zero (a ratio to it would not order the runs).
+    pub left_out: Vec<(String, &'static str)>,
+}
+
+/// The aggregate across tasks, after Agarwal et al. 2021: each run's final return divided by its
+/// task's mean [`REFERENCE`] final return (held fixed, not resampled), and per method the
+/// interquartile mean of its pooled normalised returns ([`stats::interquartile_mean`]) and the
+/// probability of improvement over `baseline` averaged over tasks, each with a stratified
+/// bootstrap 95 % interval ([`RESAMPLES`] resamples of the runs within each task, and within each
+/// method). Methods in the order of the paper, then by settings.
+pub fn aggregate(groups: &[Group], baseline: &str, last: usize) -> Aggregate {
+    let mut tasks: Vec<&str> = groups.iter().map(|g| g.task.as_str()).collect();
+    tasks.sort();
+    tasks.dedup();
+    let mut references = BTreeMap::new();
+    let mut left_out = Vec::new();
+    for task in tasks {
+        let reference: Vec<f64> = groups
+            .iter()
+            .filter(|g| g.task == task && g.algo == REFERENCE)
+            .flat_map(|g| g.final_returns(last))
+            .collect();
+        if reference.is_empty() {
+            left_out.push((task.to_string(), "no sb3-sac run to normalise by"));
+        } else {
+            let (mean, _) = mean_and_sample_std(&reference);
+            if mean > 0.0 {
+                references.insert(task, mean);
+            } else {
+                left_out.push((
+                    task.to_string(),
+                    "sb3-sac's mean final return is not above 0",
+                ));
+            }
+        }
+    }
+    // Per method (its order, its label): each task's group with its normalised final returns.
+    type PerTask<'a> = Vec<(&'a Group, Vec<f64>)>;
+    let mut methods: BTreeMap<(usize, String), PerTask> = BTreeMap::new();
+    for group in groups {
+        if let Some(reference) = references.get(group.task.as_str()) {
+            let normalised = group
+                .final_returns(last)
+                .iter()
+                .map(|f| f / reference)
+                .collect();
+            methods
+                .entry((crate::plot::method_name(&group.algo).0, group.label()))
+                .or_default()
+                .push((group, normalised));
+        }
+    }
+    let rows = methods
+        .into_iter()
+        .map(|((_, method), members)| {
+            let pooled: Vec<f64> = members.iter().flat_map(|(_, n)| n.clone()).collect();
+            let strata: Vec<Vec<&[f64]>> =
+                members.iter().map(|(_, n)| vec![n.as_slice()]).collect();
+            let iqm_interval = stratified_bootstrap(
+                &strata,
+                |s| {
+                    let all: Vec<f64> = s.iter().flat_map(|t| t[0].iter().copied()).collect();
+                    interquartile_mean(&all)
+                },
+                RESAMPLES,
+                0.95,
+                stats::BOOTSTRAP_SEED,
+            );
+            let pairs: Vec<(Vec<f64>, Vec<f64>)> = members
+                .iter()
+                .filter_map(|(g, _)| {
+                    let b = baseline_of(groups, &g.task, baseline)?;
+                    (!std::ptr::eq(b, *g)).then(|| (g.final_returns(last), b.final_returns(last)))
+                })
+                .collect();
+            let improvement = (!pairs.is_empty()).then(|| {
+                let average = |s: &[Vec<Vec<f64>>]| {
+                    s.iter()
+                        .map(|t| probability_of_improvement(&t[0], &t[1]))
+                        .sum::<f64>()
+                        / s.len() as f64
+                };
+                let strata: Vec<Vec<&[f64]>> = pairs
+                    .iter()
+                    .map(|(x, y)| vec![x.as_slice(), y.as_slice()])
+                    .collect();
+                let observed: Vec<Vec<Vec<f64>>> = pairs
+                    .iter()
+                    .map(|(x, y)| vec![x.clone(), y.clone()])
+                    .collect();
+                let interval =
+                    stratified_bootstrap(&strata, average, RESAMPLES, 0.95, stats::BOOTSTRAP_SEED);
+                (average(&observed), interval, pairs.len())
+            });
+            AggregateRow {
+                method,
+                tasks: members.iter().map(|(g, _)| g.task.clone()).collect(),
+                runs: pooled.len(),
+                iqm: interquartile_mean(&pooled),
+                iqm_interval,
+                improvement,
+            }
+        })
+        .collect();
+    Aggregate { rows, left_out }
+}
+
+/// The aggregate as one Markdown table, then (after a blank line) the tasks it leaves out.
+pub fn aggregate_markdown(aggregate: &Aggregate, baseline: &str) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "| method | tasks | runs | IQM of final return / {REFERENCE} [95 % CI] | P(> {baseline}) over tasks [95 % CI] |"
+    );
+    let _ = writeln!(out, "|---|---|---:|---:|---:|");
+    for row in &aggregate.rows {
+        let improvement = match row.improvement {
+            Some((p, ci, tasks)) => format!(
+                "{p:.2} [{:.2}, {:.2}] ({tasks} task{})",
+                ci.low,
+                ci.high,
+                if tasks == 1 { "" } else { "s" }
+            ),
+            None => "—".to_string(),
+        };
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {:.2} [{:.2}, {:.2}] | {improvement} |",
+            row.method,
+            row.tasks.join(", "),
+            row.runs,
+            row.iqm,
+            row.iqm_interval.low,
+            row.iqm_interval.high,
+        );
+    }
+    if !aggregate.left_out.is_empty() {
+        let named: Vec<String> = aggregate
+            .left_out
+            .iter()
+            .map(|(task, why)| format!("{task} ({why})"))
+            .collect();
+        let _ = writeln!(out, "\nLeft out of the aggregate: {}.", named.join("; "));
     }
     out
 }
@@ -510,7 +771,8 @@ mod tests {
         assert!(one.low.is_infinite() && one.high.is_infinite());
     }
 
-    fn run(task: &str, algo: &str, seed: i64, draws: i64, returns: &[f64]) -> Run {
+    /// A run of `returns` evaluations (shared with the submodules' tests).
+    pub(super) fn run(task: &str, algo: &str, seed: i64, draws: i64, returns: &[f64]) -> Run {
         let mut config = toml::Table::new();
         config.insert("task".into(), task.into());
         config.insert("algo".into(), algo.into());
@@ -614,5 +876,142 @@ mod tests {
             table.contains("| HalfCheetah-v4 | sb3-sac | 1 | 120.2"),
             "{table}"
         );
+    }
+
+    /// One group per (task, algo) of single-evaluation runs with these final returns.
+    fn finals(cells: &[(&str, &str, &[f64])]) -> Vec<Group> {
+        let runs: Vec<Run> = cells
+            .iter()
+            .flat_map(|(task, algo, returns)| {
+                returns
+                    .iter()
+                    .enumerate()
+                    .map(|(seed, &r)| run(task, algo, seed as i64, 1, &[r]))
+            })
+            .collect();
+        groups(&runs)
+    }
+
+    #[test]
+    fn every_cell_gets_bootstrap_improvement_and_power() {
+        let groups = finals(&[
+            ("T", "sac", &[1.0, 2.0, 3.0]),
+            ("T", "sac-be", &[4.0, 6.0, 8.0]),
+            ("T", "sac-qu", &[2.0]),
+        ]);
+        let table = markdown(&groups, "sac", 1);
+        let lines: Vec<&str> = table.lines().collect();
+        assert!(lines[0].contains(
+            "| Δ vs sac [Welch 95 % CI] | bootstrap 95 % CI | P(> sac) | seeds for 80 % power |"
+        ));
+        let columns =
+            |line: &str| -> Vec<String> { line.split('|').map(|c| c.trim().to_string()).collect() };
+        let sac = columns(lines[2]);
+        assert_eq!(sac[5..9], ["—", "—", "—", "—"], "{table}");
+        // sac-be: Δ = 4; every pair of runs improves; σ² pooled = 5/2, so 15.68 · 2.5 / 16 = 2.45
+        // rounds up to 3 seeds.
+        let be = columns(lines[3]);
+        assert_eq!(be[4], "6.0 ± 2.0");
+        let d = welch(&[4.0, 6.0, 8.0], &[1.0, 2.0, 3.0], 0.95);
+        assert_eq!(be[5], format!("+4.0 [{:+.1}, {:+.1}]", d.low, d.high));
+        let ci = bootstrap_difference(&[4.0, 6.0, 8.0], &[1.0, 2.0, 3.0], RESAMPLES, 0.95);
+        assert_eq!(be[6], format!("[{:+.1}, {:+.1}]", ci.low, ci.high));
+        assert!(d.low < ci.low && ci.low < 4.0 && 4.0 < ci.high && ci.high < d.high);
+        assert_eq!(be[7..9], ["1.00", "3"], "{table}");
+        // One seed: no interval and no power, but pairs still count (2 > 1, 2 = 2, 2 < 3).
+        let qu = columns(lines[4]);
+        assert_eq!(qu[5..9], ["+0.0 [n < 2]", "n < 2", "0.50", "—"], "{table}");
+        // The output is a function of the runs alone.
+        assert_eq!(table, markdown(&groups, "sac", 1));
+    }
+
+    #[test]
+    fn escape_rates_with_fishers_test() {
+        let groups = finals(&[
+            ("Hopper-v4", "sac", &[300.0, 310.0, 320.0]),
+            ("Hopper-v4", "sac-be", &[500.0, 600.0, 700.0]),
+            // 450 itself did not escape: above the threshold means above.
+            ("Hopper-v4", "sac-qu", &[450.0, 500.0, 460.0]),
+            ("Swimmer-v4", "sac", &[1000.0]),
+        ]);
+        let table = escape_markdown(&groups, "Hopper-v4", 450.0, "sac", 1);
+        assert_eq!(
+            table,
+            "| task | method | seeds | final return > 450 | escape rate | Fisher p vs sac (two-sided) |\n\
+             |---|---|---:|---:|---:|---:|\n\
+             | Hopper-v4 | sac | 3 | 0 / 3 | 0.00 | — |\n\
+             | Hopper-v4 | sac-be | 3 | 3 / 3 | 1.00 | 0.100 |\n\
+             | Hopper-v4 | sac-qu | 3 | 2 / 3 | 0.67 | 0.400 |\n"
+        );
+        // Small p in three significant digits: 8 of 8 against 0 of 8.
+        let groups = finals(&[("T", "sac", &[0.0; 8]), ("T", "sac-be", &[1.0; 8])]);
+        let table = escape_markdown(&groups, "T", 0.5, "sac", 1);
+        assert!(
+            table.contains("| T | sac-be | 8 | 8 / 8 | 1.00 | 1.55e-4 |"),
+            "{table}"
+        );
+    }
+
+    #[test]
+    fn the_aggregate_normalises_by_sb3_and_pools_tasks() {
+        let groups = finals(&[
+            ("A", "sac", &[50.0, 100.0]),
+            ("A", "sac-be", &[150.0]),
+            ("A", "sb3-sac", &[100.0, 100.0]),
+            ("B", "sac", &[200.0, 400.0]),
+            ("B", "sac-be", &[300.0]),
+            ("B", "sb3-sac", &[200.0, 200.0]),
+            ("C", "sac", &[1.0]),
+            ("D", "sac", &[1.0]),
+            ("D", "sb3-sac", &[-5.0]),
+        ]);
+        let aggregate = aggregate(&groups, "sac", 1);
+        assert_eq!(
+            aggregate.left_out,
+            [
+                ("C".to_string(), "no sb3-sac run to normalise by"),
+                (
+                    "D".to_string(),
+                    "sb3-sac's mean final return is not above 0"
+                ),
+            ]
+        );
+        let methods: Vec<&str> = aggregate.rows.iter().map(|r| r.method.as_str()).collect();
+        assert_eq!(methods, ["sac", "sac-be", "sb3-sac"]);
+        let [sac, be, sb3] = &aggregate.rows[..] else {
+            panic!()
+        };
+        // sac: 0.5, 1.0 (A) and 1.0, 2.0 (B): the IQM is the mean of the middle two.
+        assert_eq!((sac.runs, sac.iqm), (4, 1.0));
+        assert_eq!(sac.tasks, ["A", "B"]);
+        assert!(sac.iqm_interval.contains(1.0) && sac.iqm_interval.low < sac.iqm_interval.high);
+        assert_eq!(sac.improvement, None);
+        // sac-be: 1.5 (A), 1.5 (B); P(> sac) is 1 on A and 1/2 on B.
+        assert_eq!(be.iqm, 1.5);
+        let (p, ci, tasks) = be.improvement.unwrap();
+        assert_eq!((p, tasks), (0.75, 2));
+        assert!(ci.contains(0.75) && ci.low < ci.high, "{ci:?}");
+        // The reference normalises itself to 1 in every resample; P(> sac) = (3/4 + 1/4) / 2.
+        assert_eq!(
+            (sb3.iqm, sb3.iqm_interval),
+            (
+                1.0,
+                Interval {
+                    low: 1.0,
+                    high: 1.0
+                }
+            )
+        );
+        assert_eq!(sb3.improvement.map(|(p, _, _)| p), Some(0.5));
+        let table = aggregate_markdown(&aggregate, "sac");
+        assert!(table.contains("| sac-be | A, B | 2 | 1.50 ["), "{table}");
+        assert!(
+            table.contains("| sb3-sac | A, B | 4 | 1.00 [1.00, 1.00] | 0.50 ["),
+            "{table}"
+        );
+        assert!(table.ends_with(
+            "\n\nLeft out of the aggregate: C (no sb3-sac run to normalise by); D (sb3-sac's mean final return is not above 0).\n"
+        ), "{table}");
+        assert_eq!(super::aggregate(&groups, "sac", 1), aggregate);
     }
 }

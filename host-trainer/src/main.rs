@@ -33,7 +33,12 @@ enum Command {
     Plot(bex::cli::plot::Args),
     /// Tabulate runs as the paper's Table 1 (Markdown, optionally CSV).
     Table(bex::cli::table::Args),
-    /// Each method against a baseline per task: Welch 95 % intervals over seeds, exploration diagnostics.
+    /// Each method against a baseline per task: intervals over seeds, P(improvement), power.
+    ///
+    /// Per task and method: Welch and bootstrap 95 % intervals of the difference to the baseline,
+    /// the probability of improvement, the seeds 80 % power would need, the exploration
+    /// diagnostics; escape rates with Fisher's exact test (--escape), the aggregate across tasks
+    /// (--aggregate).
     Compare(bex::cli::compare::Args),
     /// Run a study (grid of tasks, algos, seeds, config values) locally or as a Slurm job array.
     #[command(subcommand)]
