@@ -4,9 +4,9 @@
 //! bootstrap one, the probability of improvement over pairs of runs, the seeds a test of the
 //! observed difference would need, and the exploration diagnostics that say whether the
 //! uncertainty acted at all ([`markdown`]). Beside it: escape rates of a bimodal outcome with
-//! Fisher's exact test ([`escape_markdown`]), and the aggregate over tasks after Agarwal et al.
-//! 2021 (interquartile mean of returns normalised by SB3's SAC, probability of improvement,
-//! stratified bootstrap intervals: [`aggregate`]).
+//! Fisher's exact test ([`escape_markdown`]), the aggregate over tasks after Agarwal et al. 2021
+//! (interquartile mean of returns normalised by SB3's SAC, probability of improvement, stratified
+//! bootstrap intervals: [`aggregate`]), and the paper's Table 1 beside bex's runs ([`paper`]).
 //!
 //! A run's final performance is the mean of its last K evaluations (the paper's Table 1 statistic),
 //! so seeds are the unit of replication: every interval is over seeds, never over evaluations of
@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 
 use crate::metrics::{self, Row};
 
+pub mod paper;
 pub mod stats;
 
 use stats::{
@@ -39,6 +40,8 @@ pub enum CompareError {
     NoRuns(PathBuf),
     #[error("{0} has no evaluations yet")]
     NoEvaluations(PathBuf),
+    #[error("{task}: runs of several settings ({}) where one experiment is wanted; give the runs of one", labels.join(", "))]
+    Ambiguous { task: String, labels: Vec<String> },
 }
 
 /// One run: its config as a TOML table and its rows.

@@ -38,7 +38,7 @@ enum Command {
     /// Per task and method: Welch and bootstrap 95 % intervals of the difference to the baseline,
     /// the probability of improvement, the seeds 80 % power would need, the exploration
     /// diagnostics; escape rates with Fisher's exact test (--escape), the aggregate across tasks
-    /// (--aggregate).
+    /// (--aggregate), the paper's Table 1 beside bex's runs (--paper).
     Compare(bex::cli::compare::Args),
     /// Run a study (grid of tasks, algos, seeds, config values) locally or as a Slurm job array.
     #[command(subcommand)]

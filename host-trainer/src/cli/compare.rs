@@ -1,8 +1,8 @@
 //! `bex compare`: each method against a baseline per task, with Welch and bootstrap 95 % intervals
 //! over seeds, the probability of improvement, the seeds 80 % power would need and the exploration
 //! diagnostics; with `--escape`, escape rates and Fisher's exact test; with `--aggregate`, the
-//! interquartile mean and probability of improvement across tasks (Markdown on stdout, one table
-//! per block).
+//! interquartile mean and probability of improvement across tasks; with `--paper`, the paper's
+//! Table 1 beside bex's runs (Markdown on stdout, one table per block).
 use std::path::PathBuf;
 
 use anyhow::{Result, bail};
@@ -41,6 +41,11 @@ pub struct Args {
     /// over tasks, with stratified bootstrap 95 % intervals.
     #[arg(long)]
     aggregate: bool,
+    /// Instead of the comparison, the paper's Table 1 from FILE (docs/paper-table1.toml) in its
+    /// layout, each cell beside bex's final return at the runs given (mean ± sd over seeds, seeds,
+    /// steps) or "not run".
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["escape", "aggregate", "baseline"])]
+    paper: Option<PathBuf>,
 }
 
 /// `Hopper-v4=450` as (`Hopper-v4`, 450).
@@ -62,6 +67,12 @@ pub fn run(args: Args) -> Result<()> {
     if args.last == 0 {
         bail!("--last must be at least 1 evaluation");
     }
+    // Read the paper's table first: a bad file is an error before any run is read.
+    let paper = args
+        .paper
+        .as_deref()
+        .map(compare::paper::load)
+        .transpose()?;
     let paths = match &args.study {
         Some(study) => crate::sweep::Study::load(study)?
             .runs
@@ -85,6 +96,10 @@ pub fn run(args: Args) -> Result<()> {
         bail!("none of the runs has an evaluation yet");
     }
     let groups = compare::groups(&runs);
+    if let Some(paper) = paper {
+        print!("{}", compare::paper::markdown(&paper, &groups, args.last)?);
+        return Ok(());
+    }
     for (task, _) in &args.escape {
         if !groups.iter().any(|g| &g.task == task) {
             bail!("--escape {task}: no run of that task is loaded");
