@@ -12,9 +12,12 @@
 #                                        the tables to stdout, the figures to docs/*.png
 #
 # STUDY: ablation (Swimmer-v4: {normalisation, T} x S, 2 seeds, 50k steps), comparison (the paper's
-# rows at 100k steps), anchor (Stable-Baselines3 SAC, defaults, on HalfCheetah-v4 and Hopper-v4 with
-# the comparison's seeds, budget and evaluation, through scripts/sb3-anchor.sh and its pinned venv),
-# tdk (MVE with and without TD-k, HalfCheetah-v4, 2 seeds, 50k), or all (default). Seeds were
+# rows at 100k steps), anchor (Stable-Baselines3 SAC, defaults, on HalfCheetah-v4, Hopper-v4,
+# Walker2d-v4 and Ant-v4 with the campaigns' seeds, budget and evaluation, through
+# scripts/sb3-anchor.sh and its pinned venv), tdk (MVE with and without TD-k, HalfCheetah-v4, 2
+# seeds, 50k), campaign2 (the second campaign's bex runs: `bex sweep run studies/campaign2.toml`,
+# then studies/campaign2-mve.toml, into runs/campaign2), or all (default: every one but campaign2,
+# whose study files list their runs). Seeds were
 # fixed before any result was seen: 100, 101 for the ablation, 0-4 (Swimmer) and 0-2
 # (HalfCheetah, Hopper, the anchor) for the comparison. An anchor run cannot resume: a killed
 # one starts again from scratch.
@@ -82,6 +85,16 @@ anchor() {
       echo "anchor $task-sb3-sac-s$seed $task $seed $n $e"
     done
   done
+  # The second campaign (docs/results.md): Hopper-v4 settled by seeds, then the baseline of the
+  # two new model-free tasks.
+  for seed in 3 4 5 6 7; do
+    echo "anchor Hopper-v4-sb3-sac-s$seed Hopper-v4 $seed $n $e"
+  done
+  for task in Walker2d-v4 Ant-v4; do
+    for seed in 0 1 2; do
+      echo "anchor $task-sb3-sac-s$seed $task $seed $n $e"
+    done
+  done
 }
 
 # MVE's TD-k (Feinberg et al.) on and off, the evidence behind its default.
@@ -132,6 +145,19 @@ one() { # study name flags...
     || { echo "FAILED $study/$name (log: $dir/$name.log)" >&2; return 1; }
 }
 
+# The second campaign's finished runs (runs/campaign2, the study files' runs_dir) to
+# results/campaign2.
+collect_campaign2() {
+  local src name
+  for src in runs/campaign2/*/; do
+    name=$(basename "$src")
+    [[ -f $src/DONE ]] || continue
+    mkdir -p "results/campaign2/$name"
+    cp "$src/config.toml" "$src/metrics.csv" "results/campaign2/$name/"
+    if [[ -f $src/machine.toml ]]; then cp "$src/machine.toml" "results/campaign2/$name/"; fi
+  done
+}
+
 collect_one() {
   local src="$runs/$1/$2" dst="results/$1/$2"
   [[ -f $src/DONE ]] || return 0
@@ -147,6 +173,14 @@ case ${1:-} in
     # Stopping this script stops its runs (they resume from their last checkpoint next time).
     trap 'trap - INT TERM; kill 0' INT TERM
     BIN=$(bin); export BIN runs eval_flags fresh
+    if [[ ${2:-} == campaign2 ]]; then
+      # bex sweep trains and resumes the study's runs itself; each finished run is collected.
+      for study in studies/campaign2.toml studies/campaign2-mve.toml; do
+        nice -n 19 "$BIN" sweep run "$study" --jobs "$jobs" || true
+        collect_campaign2
+      done
+      exit 0
+    fi
     export -f one collect_one
     list "${2:-all}" | xargs -P "$jobs" -L 1 bash -c 'one "$@"' _
     ;;
@@ -168,19 +202,26 @@ case ${1:-} in
       fi
       "$BIN" plot --runs "${dirs[@]}" --out "docs/$study.png" >&2
     done
-    # One figure per comparison task too (docs/comparison-swimmer.png, ...), its runs only.
-    for task in Swimmer-v4 HalfCheetah-v4 Hopper-v4; do
-      compgen -G "results/comparison/$task-*/metrics.csv" >/dev/null || continue
+    # One figure per task of the comparison (docs/comparison-swimmer.png, ...): its bex runs of
+    # both campaigns and the SB3 curve where there is one.
+    for task in Swimmer-v4 HalfCheetah-v4 Hopper-v4 Walker2d-v4 Ant-v4; do
+      runs_of=$(compgen -G "results/comparison/$task-*" ; compgen -G "results/campaign2/$task-*" ; \
+        compgen -G "results/anchor/$task-*") || true
+      [[ -n $runs_of ]] || continue
       name=$(echo "${task%-v4}" | tr '[:upper:]' '[:lower:]')
-      "$BIN" plot --runs results/comparison/"$task"-* $(compgen -G "results/anchor/$task-*" || true) \
-        --out "docs/comparison-$name.png" >&2
+      # shellcheck disable=SC2086
+      "$BIN" plot --runs $runs_of --out "docs/comparison-$name.png" >&2
     done
+    # The page's data-driven blocks (Table 1, every cell's statistics, what is left, the facts
+    # its prose cites), rewritten in place.
+    python3 scripts/results_page.py "$BIN" docs/results.md
     ;;
   collect)
     for dir in "$runs"/*/*/; do
       [[ -d $dir ]] || continue
       study=$(basename "$(dirname "$dir")"); collect_one "$study" "$(basename "$dir")"
     done
+    collect_campaign2
     ;;
   *) sed -n '2,20p' "$0" >&2; exit 2 ;;
 esac
