@@ -11,3 +11,6 @@ cargo build -p bex-core --target thumbv7em-none-eabihf
 mkdir -p target && cargo run -q -p bex-core --features std --example make_model -- target/board-ci.bexq >/dev/null
 (cd core-nostd/board-stm32f4 && BEX_MODEL=../../target/board-ci.bexq cargo build --release --locked)
 cargo test --workspace
+# docs/results.md's generated blocks (Table 1, every cell's statistics, the facts its prose cites)
+# must be what the committed runs give.
+python3 scripts/results_page.py target/debug/bex docs/results.md --check
