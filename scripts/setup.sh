@@ -6,6 +6,8 @@
 #   the Cortex-M4F Rust target (thumbv7em-none-eabihf), via rustup
 #   qemu-system-arm (Debian), for the processor-in-the-loop and on-target checks
 #   fonts-dejavu-core (Debian), the font bex plot draws its labels with
+#   libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg (Debian), for headless videos (bex record,
+#     firmware-sim --record: MuJoCo's renderer on EGL or OSMesa; ffmpeg for MP4)
 #   slurmctld slurmd slurm-client munge (Debian), for the one-node Slurm cluster of bex sweep's test
 # Wheels are cached per user in ~/.cache/bex/wheels (override with BEX_CACHE); unpacked files live
 # in the ignored project folder .deps/. A step that is already done is skipped.
@@ -99,6 +101,15 @@ if [[ -z ${BEX_FONT:-} && ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ]
   say "installing fonts-dejavu-core (Debian), for bex plot"
   { apt-get update -qq && apt-get install -y -qq --no-install-recommends fonts-dejavu-core; } >/dev/null 2>&1 \
     || die "could not install fonts-dejavu-core with apt-get (or set BEX_FONT to a .ttf file)"
+fi
+
+# bex record and firmware-sim --record render with MuJoCo on a headless EGL (or OSMesa) context
+# from Mesa, and encode MP4 with ffmpeg (GIF needs nothing more).
+if [[ ${BEX_SKIP_VIDEO:-0} != 1 ]] && ! { ldconfig -p | grep -q 'libEGL_mesa.so.0' && ldconfig -p | grep -q 'libOSMesa.so.8' && command -v ffmpeg; } >/dev/null; then
+  say "installing libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg (Debian), for headless videos"
+  if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg; } >/dev/null 2>&1; then
+    die "could not install the Mesa GL libraries and ffmpeg with apt-get (set BEX_SKIP_VIDEO=1 to go on without them: the video tests and bex record then fail with one message)"
+  fi
 fi
 
 if [[ ${BEX_SKIP_QEMU:-0} != 1 ]] && ! command -v qemu-system-arm >/dev/null; then

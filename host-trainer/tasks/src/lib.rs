@@ -380,6 +380,11 @@ impl Task {
         })
     }
 
+    /// The MuJoCo model the task steps (read only: `bex-video` renders from a copy of it).
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
     /// The current joint positions (Gymnasium's `data.qpos`).
     pub fn qpos(&self) -> &[f64] {
         self.data.qpos()
