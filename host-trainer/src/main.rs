@@ -38,6 +38,8 @@ enum Command {
     /// Run a study (grid of tasks, algos, seeds, config values) locally or as a Slurm job array.
     #[command(subcommand)]
     Sweep(bex::cli::sweep::Sweep),
+    /// Render episodes of runs or exported policies headless to a GIF or MP4 (several: a grid).
+    Record(Box<bex::cli::record::Args>),
 }
 
 fn main() -> ExitCode {
@@ -75,5 +77,6 @@ fn run(command: Command) -> Result<()> {
         Command::Table(args) => bex::cli::table::run(args),
         Command::Compare(args) => bex::cli::compare::run(args),
         Command::Sweep(command) => bex::cli::sweep::run(command),
+        Command::Record(args) => bex::cli::record::run(*args),
     }
 }

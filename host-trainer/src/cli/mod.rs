@@ -5,6 +5,7 @@ pub mod compare;
 pub mod eval;
 pub mod export;
 pub mod plot;
+pub mod record;
 pub mod rollout;
 pub mod sweep;
 pub mod table;
