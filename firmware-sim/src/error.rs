@@ -49,6 +49,10 @@ impl ExitCode {
 /// A failure that stops a run before it produces a report.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
+    /// `--record`: the video could not be made (no headless GL, a bad size or output path,
+    /// ffmpeg missing for an MP4, ...).
+    #[error("--record: {0}")]
+    Record(String),
     /// Flags that cannot be used together.
     #[error("{0}")]
     Usage(String),
@@ -183,7 +187,8 @@ impl SimError {
             | Self::Pil(_)
             | Self::Hil(_)
             | Self::Compare { .. }
-            | Self::WriteReport { .. } => ExitCode::Failure,
+            | Self::WriteReport { .. }
+            | Self::Record(_) => ExitCode::Failure,
         }
     }
 }

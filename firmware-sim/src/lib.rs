@@ -134,6 +134,22 @@ pub struct Args {
     /// Longest wait for one answer from the board, milliseconds.
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..), requires = "hil")]
     pub hil_timeout_ms: u64,
+    /// Also write the episodes as a video (.gif, or .mp4 with ffmpeg), rendered headless: the
+    /// native controller's, or with --pil the emulated Cortex-M4's, replayed on the task.
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<PathBuf>,
+    /// The video's width in pixels.
+    #[arg(long, default_value_t = 480, requires = "record")]
+    pub record_width: u32,
+    /// The video's height in pixels.
+    #[arg(long, default_value_t = 480, requires = "record")]
+    pub record_height: u32,
+    /// The video's frames per second [default: the task's render_fps, at most 50 for a GIF].
+    #[arg(long, requires = "record")]
+    pub record_fps: Option<f64>,
+    /// `default` (Gymnasium's camera, following the body), `free`, or a camera of the task's model.
+    #[arg(long, default_value = "default", requires = "record")]
+    pub record_camera: String,
 }
 
 /// A flag that must be a positive finite number (NaN, infinities, zero and negatives mean nothing
@@ -184,12 +200,21 @@ pub fn load_float_policy(path: &Path) -> Result<FloatPolicy, SimError> {
 /// load the model, fit it to the task, run it natively, then on the emulated MCU and the float
 /// policy where asked, and report.
 pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Report, SimError> {
+    if let Some(path) = &args.record {
+        // A video that cannot be written fails now, not after the episodes.
+        bex_video::preflight(path, &record_options(args, 0))
+            .map_err(|e| SimError::Record(e.to_string()))?;
+    }
     let bytes = read_model_file(&args.model, args.max_model_bytes)?;
     let model = Model::from_bytes(&bytes).map_err(|source| SimError::InvalidModel {
         path: args.model.clone(),
         source,
     })?;
     let mut setup = Setup::new(&model, args)?;
+    if args.record.is_some() {
+        bex_video::check_camera(&setup.task, &record_options(args, 0).camera)
+            .map_err(|e| SimError::Record(e.to_string()))?;
+    }
     let mut native = Native::new(host_controller(model.clone(), args)?, setup.mode);
     if let (Mode::Bounded, Some(us)) = (setup.mode, args.deadline_us) {
         if args.pil {
@@ -209,12 +234,81 @@ pub fn simulate(args: &Args, float: Option<(&FloatPolicy, String)>) -> Result<Re
     let hil = hil::HilOptions::from_args(args)
         .map(|options| hil::run(&options, &mut setup, &episodes))
         .transpose()?;
+    if let Some(path) = &args.record {
+        let recorded = pil.as_ref().map_or(&episodes, |(_, runs)| runs);
+        record(args, &setup, recorded, pil.is_some(), path)?;
+    }
     let float = float
         .map(|(policy, source)| compare_float(&mut setup, policy, source, &model, &episodes, args))
         .transpose()?;
     let mut report = report(args, &bytes, &model, &setup, &episodes, pil, float);
     report.native.candidates = candidates;
     Ok(Report { hil, ..report })
+}
+
+/// The video `--record` asks for.
+fn record_options(args: &Args, max_steps: usize) -> bex_video::Options {
+    bex_video::Options {
+        width: args.record_width,
+        height: args.record_height,
+        fps: args.record_fps,
+        camera: bex_video::CameraChoice::parse(&args.record_camera),
+        seed: args.seed,
+        episodes: args.episodes,
+        max_steps: (max_steps > 0).then_some(max_steps),
+        overlay: true,
+    }
+}
+
+/// `--record`: the episodes as run, replayed on the task from their seeds and recorded actions
+/// (the task is deterministic: the same seed and actions are the same episode, which the replay's
+/// returns must show bit for bit).
+fn record(
+    args: &Args,
+    setup: &Setup,
+    episodes: &[Episode],
+    on_mcu: bool,
+    path: &Path,
+) -> Result<(), SimError> {
+    let width = setup.task.info().action_dim;
+    let actions = episodes.iter().map(|e| e.actions.clone()).collect();
+    let mode = match (setup.mode, on_mcu) {
+        (Mode::Mean, false) => "int8 mean, native",
+        (Mode::Bounded, false) => "int8 bounded, native",
+        (Mode::Mean, true) => "Cortex-M4 (QEMU), mean",
+        (Mode::Bounded, true) => "Cortex-M4 (QEMU), bounded",
+    };
+    let title = args
+        .model
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned());
+    let panel = bex_video::Panel {
+        task: setup.task_id.clone(),
+        title,
+        mode: mode.into(),
+        actor: Box::new(bex_video::Replay::new(actions, width)),
+    };
+    let recording = bex_video::record(vec![panel], &record_options(args, setup.max_steps), path)
+        .map_err(|e| SimError::Record(e.to_string()))?;
+    let replayed = &recording.panels[0];
+    for (k, e) in episodes.iter().enumerate() {
+        if replayed.returns[k].to_bits() != e.ret.to_bits() || replayed.steps[k] != e.steps {
+            return Err(SimError::Record(format!(
+                "episode {k} replayed to return {} in {} steps, but ran to {} in {}: the video \
+                 would not show the run",
+                replayed.returns[k], replayed.steps[k], e.ret, e.steps
+            )));
+        }
+    }
+    eprintln!(
+        "firmware-sim: wrote {} ({} frames of {} x {} at {} fps)",
+        path.display(),
+        recording.frames,
+        recording.width,
+        recording.height,
+        recording.fps
+    );
+    Ok(())
 }
 
 /// The weights file, refused past `limit` bytes (or endless) before it is read whole.

@@ -220,12 +220,7 @@ pub fn record(
     out: &Path,
 ) -> Result<Recording, VideoError> {
     let started = Instant::now();
-    let format = Format::of(out)?;
-    if format == Format::Mp4 {
-        encode::check_ffmpeg()?;
-    }
-    encode::check_writable(out)?;
-    render::check_size(options.width, options.height)?;
+    let format = preflight(out, options)?;
     if panels.is_empty() {
         return Err(VideoError::Other(
             "nothing to record: no run or model given".into(),
@@ -236,9 +231,6 @@ pub fn record(
     let (width, height) = (columns * options.width, rows * options.height);
     if width > MAX_FRAME_SIDE || height > MAX_FRAME_SIDE {
         return Err(VideoError::Size { width, height });
-    }
-    if options.episodes == 0 {
-        return Err(VideoError::Other("--episodes must be at least 1".into()));
     }
     let mut states = Vec::with_capacity(panels.len());
     for panel in panels {
@@ -316,6 +308,31 @@ pub fn record(
         encode_seconds: clock.encode,
         total_seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// What can be checked of a recording before anything runs (firmware-sim calls it before its
+/// episodes): the format and ffmpeg, the output's folder, the panel size, the frame rate's range
+/// and the episode count. [`record`] checks the rest (tasks, camera) when it makes the panels.
+pub fn preflight(out: &Path, options: &Options) -> Result<Format, VideoError> {
+    let format = Format::of(out)?;
+    if format == Format::Mp4 {
+        encode::check_ffmpeg()?;
+    }
+    encode::check_writable(out)?;
+    render::check_size(options.width, options.height)?;
+    if options.episodes == 0 {
+        return Err(VideoError::Other("--episodes must be at least 1".into()));
+    }
+    // Any dt gives the same verdict on an asked rate; the default is always valid.
+    frame_rate(format, options.fps, 0.01)?;
+    Ok(format)
+}
+
+/// Whether `camera` names a camera of `task` (one message listing its cameras if not).
+pub fn check_camera(task: &Task, camera: &CameraChoice) -> Result<(), VideoError> {
+    camera::Camera::new(task.info().id, task.model(), camera)
+        .map(drop)
+        .map_err(VideoError::Camera)
 }
 
 /// The video's frame rate: `asked`, or the task's `render_fps` (at most 50 for a GIF).
