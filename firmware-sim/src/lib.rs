@@ -257,6 +257,7 @@ fn record_options(args: &Args, max_steps: usize) -> bex_video::Options {
         episodes: args.episodes,
         max_steps: (max_steps > 0).then_some(max_steps),
         overlay: true,
+        quality: bex_video::Quality::Fast,
     }
 }
 

@@ -19,6 +19,8 @@ pub enum Bench {
     /// Environment steps per second of each algo's training loop (one update per step, G with
     /// `--preset paper`), with CPU time and SAC updates per second.
     Train(super::bench_train::TrainArgs),
+    /// Seconds to render and encode one recorded episode headless, as GIF and MP4.
+    Video(super::bench_video::VideoArgs),
 }
 
 #[derive(clap::Args)]
@@ -41,6 +43,7 @@ pub fn run(bench: Bench) -> Result<()> {
     match bench {
         Bench::Env(args) => env(args),
         Bench::Train(args) => super::bench_train::run(args),
+        Bench::Video(args) => super::bench_video::run(args),
     }
 }
 

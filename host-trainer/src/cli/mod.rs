@@ -1,6 +1,7 @@
 //! One module per `bex` subcommand: argument parsing and user-facing output only.
 pub mod bench;
 pub mod bench_train;
+pub mod bench_video;
 pub mod compare;
 pub mod eval;
 pub mod export;

@@ -58,6 +58,25 @@ pub struct Args {
     /// No step / return / mode text over the frames.
     #[arg(long)]
     no_overlay: bool,
+    /// `fast`: no shadows, no multisampling (several times faster in software); `full`: MuJoCo's
+    /// defaults, as Gymnasium renders.
+    #[arg(long, value_enum, default_value_t = QualityArg::Fast)]
+    quality: QualityArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum QualityArg {
+    Fast,
+    Full,
+}
+
+impl From<QualityArg> for bex_video::Quality {
+    fn from(q: QualityArg) -> Self {
+        match q {
+            QualityArg::Fast => Self::Fast,
+            QualityArg::Full => Self::Full,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -135,6 +154,7 @@ pub fn run(args: Args) -> Result<()> {
         episodes: args.episodes,
         max_steps: args.max_steps,
         overlay: !args.no_overlay,
+        quality: args.quality.into(),
     };
     let recording = bex_video::record(panels, &options, &args.out)?;
     print!("{recording}");

@@ -1,6 +1,6 @@
 //! One headless frame of a task after its reset, as a binary PPM: `cargo run -p bex-video
-//! --example frame -- Hopper-v4 out.ppm [camera] [width] [height]`.
-use bex_video::{CameraChoice, Overlay, Renderer};
+//! --example frame -- Hopper-v4 out.ppm [camera] [width] [height] [fast|full]`.
+use bex_video::{CameraChoice, Overlay, Quality, Renderer};
 use std::io::Write;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -10,9 +10,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let camera = CameraChoice::parse(args.get(3).map_or("default", String::as_str));
     let width = args.get(4).map_or(Ok(480), |s| s.parse())?;
     let height = args.get(5).map_or(Ok(480), |s| s.parse())?;
+    let quality = match args.get(6).map(String::as_str) {
+        Some("full") => Quality::Full,
+        _ => Quality::Fast,
+    };
     let mut task = bex_tasks::make(id)?;
     task.reset(Some(0));
-    let mut renderer = Renderer::new(&task, width, height, &camera)?;
+    let mut renderer = Renderer::new(&task, width, height, &camera, quality)?;
     renderer.start(&task);
     let overlay = Overlay {
         lines: vec![("task".into(), id.into())],

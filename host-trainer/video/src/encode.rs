@@ -85,6 +85,86 @@ pub fn check_writable(path: &Path) -> Result<(), VideoError> {
     }
 }
 
+/// A [`Sink`] on its own thread: frames are encoded while the next ones render (a bounded queue,
+/// so a slow encoder holds the renderer back rather than piling frames up).
+pub struct Encoder {
+    frames: Option<std::sync::mpsc::SyncSender<Vec<u8>>>,
+    spare: std::sync::mpsc::Receiver<Vec<u8>>,
+    thread: Option<std::thread::JoinHandle<Result<f64, VideoError>>>,
+}
+
+impl Encoder {
+    pub fn open(
+        format: Format,
+        tmp: &Path,
+        width: u32,
+        height: u32,
+        fps: f64,
+    ) -> Result<Self, VideoError> {
+        let mut sink = Sink::open(format, tmp, width, height, fps)?;
+        let (send, receive) = std::sync::mpsc::sync_channel::<Vec<u8>>(4);
+        let (give_back, spare) = std::sync::mpsc::channel::<Vec<u8>>();
+        let thread = std::thread::spawn(move || {
+            let mut seconds = 0.0;
+            for frame in receive {
+                let start = std::time::Instant::now();
+                sink.push(&frame)?;
+                seconds += start.elapsed().as_secs_f64();
+                let _ = give_back.send(frame);
+            }
+            let start = std::time::Instant::now();
+            sink.finish()?;
+            Ok(seconds + start.elapsed().as_secs_f64())
+        });
+        Ok(Self {
+            frames: Some(send),
+            spare,
+            thread: Some(thread),
+        })
+    }
+
+    /// Queues a copy of `rgb`; a failed encoder's error comes back here or from [`Self::finish`].
+    pub fn push(&mut self, rgb: &[u8]) -> Result<(), VideoError> {
+        let mut frame = self.spare.try_recv().unwrap_or_default();
+        frame.clear();
+        frame.extend_from_slice(rgb);
+        let sent = self.frames.as_ref().map(|f| f.send(frame));
+        match sent {
+            Some(Ok(())) => Ok(()),
+            // The thread stopped: its error says why.
+            _ => Err(self
+                .join()
+                .err()
+                .unwrap_or_else(|| VideoError::Encode("the encoder stopped".into()))),
+        }
+    }
+
+    fn join(&mut self) -> Result<f64, VideoError> {
+        drop(self.frames.take());
+        match self.thread.take().map(std::thread::JoinHandle::join) {
+            Some(Ok(result)) => result,
+            Some(Err(_)) => Err(VideoError::Encode("the encoder thread panicked".into())),
+            None => Err(VideoError::Encode("the encoder already stopped".into())),
+        }
+    }
+
+    /// Finishes the file; the seconds the encoder spent.
+    pub fn finish(mut self) -> Result<f64, VideoError> {
+        self.join()
+    }
+}
+
+impl Drop for Encoder {
+    fn drop(&mut self) {
+        // An abandoned recording: let the thread end (its sink removes nothing; the caller's
+        // temporary file is removed by replace_atomic).
+        drop(self.frames.take());
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
 /// Where frames go.
 pub enum Sink {
     Gif(Box<GifSink>),
@@ -255,7 +335,7 @@ impl Mp4Sink {
                 "-c:v",
                 "libx264",
                 "-preset",
-                "veryfast",
+                "ultrafast",
             ])
             .args([
                 "-crf",

@@ -20,7 +20,7 @@ pub mod render;
 pub use camera::CameraChoice;
 pub use encode::Format;
 pub use policy::{Actor, ModelFile, Replay};
-pub use render::{MAX_SIDE, Overlay, Renderer};
+pub use render::{MAX_SIDE, Overlay, Quality, Renderer};
 
 use bex_tasks::Task;
 use std::fmt;
@@ -121,6 +121,7 @@ pub struct Options {
     pub max_steps: Option<usize>,
     /// Draw the step / return / mode overlay.
     pub overlay: bool,
+    pub quality: Quality,
 }
 
 impl Default for Options {
@@ -134,6 +135,7 @@ impl Default for Options {
             episodes: 1,
             max_steps: None,
             overlay: true,
+            quality: Quality::Fast,
         }
     }
 }
@@ -160,7 +162,8 @@ pub struct Recording {
     pub height: u32,
     pub backend: &'static str,
     pub panels: Vec<PanelResult>,
-    /// Seconds in MuJoCo's renderer (scene, draw, read back) and in the encoder.
+    /// Seconds in MuJoCo's renderer (scene, draw, read back) and in the encoder (its own
+    /// thread, overlapping the rendering).
     pub render_seconds: f64,
     pub encode_seconds: f64,
     pub total_seconds: f64,
@@ -235,7 +238,13 @@ pub fn record(
     let mut states = Vec::with_capacity(panels.len());
     for panel in panels {
         let task = bex_tasks::make(&panel.task)?;
-        let renderer = Renderer::new(&task, options.width, options.height, &options.camera)?;
+        let renderer = Renderer::new(
+            &task,
+            options.width,
+            options.height,
+            &options.camera,
+            options.quality,
+        )?;
         states.push(State {
             panel,
             task,
@@ -261,7 +270,7 @@ pub fn record(
     let mut failure = None;
     let written = bex_core::export::replace_atomic(out, |tmp| {
         let mut run = || -> Result<(), VideoError> {
-            let mut sink = encode::Sink::open(format, tmp, width, height, fps)?;
+            let mut sink = encode::Encoder::open(format, tmp, width, height, fps)?;
             let mut grid = Grid::new(columns, options.width, options.height, width, height);
             for k in 0..options.episodes {
                 let seed = options.seed.wrapping_add(k);
@@ -277,9 +286,7 @@ pub fn record(
                     &mut results,
                 )?;
             }
-            let start = Instant::now();
-            sink.finish()?;
-            clock.encode += start.elapsed().as_secs_f64();
+            clock.encode = sink.finish()?;
             Ok(())
         };
         run().map_err(|e| {
@@ -416,7 +423,7 @@ fn episode(
     seed: u64,
     fps: f64,
     grid: &mut Grid,
-    sink: &mut encode::Sink,
+    sink: &mut encode::Encoder,
     clock: &mut Clock,
     results: &mut [PanelResult],
 ) -> Result<(), VideoError> {
@@ -447,9 +454,7 @@ fn episode(
         // Frame every instant of video time the simulation has reached.
         while (step as f64) * dt >= next_frame - 1e-9 || (all_done && last_framed != Some(step)) {
             frame(states, options, k, grid, clock)?;
-            let start = Instant::now();
             sink.push(&grid.rgb)?;
-            clock.encode += start.elapsed().as_secs_f64();
             clock.frames += 1;
             last_framed = Some(step);
             next_frame += 1.0 / fps;

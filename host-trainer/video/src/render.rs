@@ -9,14 +9,26 @@ use crate::camera::{Camera, CameraChoice};
 use crate::gl::{self, GlContext};
 use bex_tasks::Task;
 use mujoco_rs::prelude::{
-    MjData, MjModel, MjrContext, MjrRectangle, MjtFont, MjtFontScale, MjtGridPos, MjvOption,
-    MjvPerturb, MjvScene,
+    MjData, MjModel, MjrContext, MjrRectangle, MjtFont, MjtFontScale, MjtGridPos, MjtRndFlag,
+    MjvOption, MjvPerturb, MjvScene,
 };
 use std::rc::Rc;
 
 /// The largest width or height of one panel, in pixels: what every OpenGL the renderer runs on
 /// can allocate as an offscreen buffer, and far more than a video needs.
 pub const MAX_SIDE: u32 = 4096;
+
+/// How much of MuJoCo's renderer a frame gets. Mesa renders in software here, where shadows and
+/// multisampling cost most of a frame's time.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Quality {
+    /// MuJoCo's scene without shadows and without multisampling (reflections, skybox and
+    /// lighting as they are): several times faster than `Full` in software.
+    #[default]
+    Fast,
+    /// MuJoCo's defaults, as Gymnasium renders: shadows, reflections, 4x multisampling.
+    Full,
+}
 
 /// Text drawn over a frame, in MuJoCo's overlay font.
 #[derive(Clone, Debug, Default)]
@@ -43,12 +55,13 @@ pub struct Renderer {
 }
 
 impl Renderer {
-    /// A renderer of `task` at `width` x `height` pixels through `camera`.
+    /// A renderer of `task` at `width` x `height` pixels through `camera`, at `quality`.
     pub fn new(
         task: &Task,
         width: u32,
         height: u32,
         camera: &CameraChoice,
+        quality: Quality,
     ) -> Result<Self, VideoError> {
         check_size(width, height)?;
         let id = task.info().id;
@@ -59,9 +72,16 @@ impl Renderer {
             let global = &mut model.ffi_mut().vis.global;
             global.offwidth = global.offwidth.max(width as i32);
             global.offheight = global.offheight.max(height as i32);
+            if quality == Quality::Fast {
+                model.ffi_mut().vis.quality.offsamples = 0;
+            }
         }
         let gl = gl::current()?;
-        let scene = MjvScene::new(&model, model.ffi().ngeom as usize + 100);
+        let mut scene = MjvScene::new(&model, model.ffi().ngeom as usize + 100);
+        if quality == Quality::Fast {
+            // SAFETY: a render flag is a byte MuJoCo reads as on or off.
+            unsafe { scene.ffi_mut().flags[MjtRndFlag::mjRND_SHADOW as usize] = 0 };
+        }
         // SAFETY: `gl` is current on this thread and outlives the context (field order).
         let mut context = unsafe { MjrContext::new(&model) };
         context.change_font(font_scale(height));

@@ -1,5 +1,5 @@
 //! Headless rendering of every task, and what a recorded GIF holds.
-use bex_video::{Actor, CameraChoice, Options, Overlay, Panel, Renderer, VideoError};
+use bex_video::{Actor, CameraChoice, Options, Overlay, Panel, Quality, Renderer, VideoError};
 use std::path::Path;
 
 /// A bang-bang open-loop actor: every actuator at alternating ends of its range, so every body
@@ -60,9 +60,15 @@ fn richness(rgb: &[u8]) -> (usize, f64) {
 
 #[test]
 fn every_task_renders_frames_that_are_not_blank_and_move() {
-    for &id in bex_tasks::ids() {
+    // Both qualities on alternate tasks: each preset renders every family at least once.
+    for (i, &id) in bex_tasks::ids().iter().enumerate() {
+        let quality = if i % 2 == 0 {
+            Quality::Fast
+        } else {
+            Quality::Full
+        };
         let mut task = bex_tasks::make(id).unwrap();
-        let mut renderer = Renderer::new(&task, 96, 96, &CameraChoice::Default).unwrap();
+        let mut renderer = Renderer::new(&task, 96, 96, &CameraChoice::Default, quality).unwrap();
         task.reset(Some(0));
         renderer.start(&task);
         let first = renderer
@@ -110,7 +116,8 @@ fn every_task_renders_frames_that_are_not_blank_and_move() {
 #[test]
 fn the_overlay_draws_text() {
     let mut task = bex_tasks::make("Hopper-v4").unwrap();
-    let mut renderer = Renderer::new(&task, 200, 160, &CameraChoice::Default).unwrap();
+    let mut renderer =
+        Renderer::new(&task, 200, 160, &CameraChoice::Default, Quality::Fast).unwrap();
     task.reset(Some(0));
     renderer.start(&task);
     let plain = renderer
