@@ -216,6 +216,8 @@ pub struct GifSink {
     quant: Option<color_quant::NeuQuant>,
     table: Vec<u16>,
     indices: Vec<u8>,
+    /// The previous frame's indices: a frame stores only the rectangle that changed.
+    previous: Vec<u8>,
 }
 
 const UNMAPPED: u16 = u16::MAX;
@@ -237,6 +239,7 @@ impl GifSink {
             quant: None,
             table: vec![UNMAPPED; 1 << 15],
             indices: vec![0; width as usize * height as usize],
+            previous: Vec::new(),
         })
     }
 
@@ -275,9 +278,30 @@ impl GifSink {
         // Delays in whole centiseconds that add up to the right clock: frame k ends at k+1 / fps.
         let at = |k: u64| (k as f64 * 100.0 / self.fps).round() as u64;
         let delay = (at(self.frames + 1) - at(self.frames)).max(2);
-        let mut frame =
-            gif::Frame::from_indexed_pixels(self.width, self.height, self.indices.as_slice(), None);
+        // Only the rectangle that changed (at least one pixel), drawn over the previous frame.
+        let (w, h) = (usize::from(self.width), usize::from(self.height));
+        let (left, top, right, bottom) = if self.previous.is_empty() {
+            (0, 0, w, h)
+        } else {
+            changed(&self.previous, &self.indices, w, h).unwrap_or((0, 0, 1, 1))
+        };
+        let pixels: Vec<u8> = (top..bottom)
+            .flat_map(|y| self.indices[y * w + left..y * w + right].iter().copied())
+            .collect();
+        let mut frame = gif::Frame::from_indexed_pixels(
+            (right - left) as u16,
+            (bottom - top) as u16,
+            pixels,
+            None,
+        );
+        frame.left = left as u16;
+        frame.top = top as u16;
+        frame.dispose = gif::DisposalMethod::Keep;
         frame.delay = u16::try_from(delay).unwrap_or(u16::MAX);
+        std::mem::swap(&mut self.previous, &mut self.indices);
+        if self.indices.is_empty() {
+            self.indices = vec![0; w * h];
+        }
         self.encoder
             .as_mut()
             .expect("made with the palette")
@@ -294,6 +318,24 @@ impl GifSink {
         let mut file = encoder.into_inner().map_err(gif_error)?;
         file.flush().map_err(|e| VideoError::Encode(e.to_string()))
     }
+}
+
+/// The bounding box `(left, top, right, bottom)` (exclusive) of the pixels that differ between
+/// two `w x h` index images, `None` when none do.
+fn changed(a: &[u8], b: &[u8], w: usize, h: usize) -> Option<(usize, usize, usize, usize)> {
+    let row_differs = |y: usize| a[y * w..(y + 1) * w] != b[y * w..(y + 1) * w];
+    let top = (0..h).find(|&y| row_differs(y))?;
+    let bottom = (top..h)
+        .rev()
+        .find(|&y| row_differs(y))
+        .map_or(top + 1, |y| y + 1);
+    let column_differs = |x: usize| (top..bottom).any(|y| a[y * w + x] != b[y * w + x]);
+    let left = (0..w).find(|&x| column_differs(x)).unwrap_or(0);
+    let right = (left..w)
+        .rev()
+        .find(|&x| column_differs(x))
+        .map_or(left + 1, |x| x + 1);
+    Some((left, top, right, bottom))
 }
 
 fn gif_error(e: gif::EncodingError) -> VideoError {
@@ -405,5 +447,20 @@ impl Drop for Mp4Sink {
             let _ = child.kill();
             let _ = child.wait();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::changed;
+
+    #[test]
+    fn the_changed_rectangle_bounds_every_difference() {
+        let a = vec![0u8; 5 * 4];
+        let mut b = a.clone();
+        assert_eq!(changed(&a, &b, 5, 4), None);
+        b[5 + 3] = 1; // x 3, y 1
+        b[2 * 5 + 1] = 1; // x 1, y 2
+        assert_eq!(changed(&a, &b, 5, 4), Some((1, 1, 4, 3)));
     }
 }

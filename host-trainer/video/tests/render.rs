@@ -148,7 +148,8 @@ fn decode_frames(path: &Path) -> (u16, u16, usize, Vec<u16>) {
     let (w, h) = (decoder.width(), decoder.height());
     let mut delays = Vec::new();
     while let Some(frame) = decoder.read_next_frame().unwrap() {
-        assert_eq!((frame.width, frame.height), (w, h));
+        // Each frame is the rectangle that changed, inside the canvas.
+        assert!(frame.left + frame.width <= w && frame.top + frame.height <= h);
         delays.push(frame.delay);
     }
     (w, h, delays.len(), delays)
