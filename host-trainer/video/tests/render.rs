@@ -303,3 +303,36 @@ fn bad_sizes_cameras_and_outputs_are_one_message_and_leave_no_file() {
     assert!(out.is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn every_task_records_a_gif_of_the_right_length() {
+    let dir = std::env::temp_dir().join(format!("bex-video-all-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for &id in bex_tasks::ids() {
+        let info = bex_tasks::make(id).unwrap().info().clone();
+        let out = dir.join(format!("{id}.gif"));
+        let panel = Panel {
+            task: id.into(),
+            title: Some(id.into()),
+            mode: "zero".into(),
+            actor: Box::new(Still(info.action_dim)),
+        };
+        let steps = 5;
+        let options = Options {
+            width: 40,
+            height: 32,
+            max_steps: Some(steps),
+            ..Options::default()
+        };
+        let recording = bex_video::record(vec![panel], &options, &out).unwrap();
+        assert_eq!(recording.panels[0].steps, [steps], "{id}");
+        // A frame at every 1/fps of simulated time from the reset on, and the last state.
+        let fps = (1.0 / info.dt).round().min(50.0);
+        let span = steps as f64 * info.dt * fps;
+        let expected = span.floor() as usize + 1 + usize::from(span.fract() > 1e-6);
+        let (_, _, frames, _) = decode_frames(&out);
+        assert_eq!(frames, expected, "{id}: fps {fps}, dt {}", info.dt);
+        assert_eq!(frames as u64, recording.frames, "{id}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
