@@ -15,7 +15,7 @@ sac=${SAC:-docs/media/hopper-v4-sac.bexf}
 out=${OUT:-docs/media/hopper-v4-sac-be-vs-sac.gif}
 step=${STEP:-}
 steps=${STEPS:-300}
-size=${SIZE:-320}
+size=${SIZE:-256}
 fps=${FPS:-25}
 seed=${SEED:-0}
 
