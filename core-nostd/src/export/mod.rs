@@ -21,7 +21,9 @@ mod quantize;
 mod random;
 
 pub use action::ActionMap;
-pub use atomic::{replace_atomic, write_atomic};
+pub use atomic::{
+    DiskFull, disk_full_at, disk_full_in, is_disk_full, replace_atomic, write_atomic,
+};
 pub use bounded::read_bounded;
 pub use compare::{ACTION_ERROR_TARGET, ActionError, compare_actions};
 pub use fidelity::{
