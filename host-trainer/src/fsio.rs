@@ -10,9 +10,18 @@ use std::fs::{self, File, OpenOptions};
 use std::io;
 use std::os::fd::AsRawFd;
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-pub use bex_core::export::{replace_atomic, write_atomic};
+use tch::{Device, Tensor};
+
+pub use bex_core::export::{
+    DiskFull, disk_full_at, disk_full_in, is_disk_full, replace_atomic, write_atomic,
+};
+
+/// The exit code of `bex` (every subcommand) and `firmware-sim` when a write found the disk full
+/// (README's "Exit codes"): the file named in the one error line was left as it was.
+pub const DISK_FULL_EXIT: u8 = 11;
 
 /// Opens (creating it) the lock file `path` and takes an exclusive `flock` on it, retrying for up
 /// to `patience` while another process holds it; `Ok(None)` when it stayed held. The OS releases
@@ -68,4 +77,60 @@ pub fn remove_left_overs(dir: &Path) -> Result<(), (std::path::PathBuf, io::Erro
         }
     }
     Ok(())
+}
+
+/// Writes named tensors (libtorch's archive format, as `Tensor::save_multi` writes it) to `path`
+/// atomically. The archive is built in memory and written with Rust's own I/O: libtorch's file
+/// writer throws from its archive's destructor when a write fails (a full disk), which nothing
+/// can catch and which aborts the process; here a failed write is an ordinary [`io::Error`] (a
+/// [`DiskFull`] when out of space) and leaves `path` as it was. It holds the archive in memory
+/// once more while writing (a checkpoint's replay buffer, briefly twice).
+pub fn write_tensors<S: AsRef<str>, T: AsRef<Tensor>>(
+    path: &Path,
+    tensors: &[(S, T)],
+) -> io::Result<()> {
+    write_atomic(path, &tensors_to_bytes(tensors)?)
+}
+
+/// The archive `Tensor::save_multi` would write, as bytes.
+pub fn tensors_to_bytes<S: AsRef<str>, T: AsRef<Tensor>>(
+    tensors: &[(S, T)],
+) -> io::Result<Vec<u8>> {
+    /// libtorch's stream writer wants an owned (`'static`) writer; this one shares its buffer.
+    struct Shared(Arc<Mutex<Vec<u8>>>);
+    impl io::Write for Shared {
+        fn write(&mut self, bytes: &[u8]) -> io::Result<usize> {
+            self.0
+                .lock()
+                .map_err(|_| io::Error::other("poisoned buffer"))?
+                .extend_from_slice(bytes);
+            Ok(bytes.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+    let buffer = Arc::new(Mutex::new(Vec::new()));
+    Tensor::save_multi_to_stream(tensors, Shared(Arc::clone(&buffer)))
+        .map_err(|e| io::Error::other(first_line(&e.to_string())))?;
+    let bytes = std::mem::take(
+        &mut *buffer
+            .lock()
+            .map_err(|_| io::Error::other("poisoned buffer"))?,
+    );
+    Ok(bytes)
+}
+
+/// Reads named tensors written by [`write_tensors`] (or `Tensor::save_multi`) onto `device`: the
+/// file is read with Rust's I/O and parsed from memory, so no libtorch file call is involved. The
+/// error is one line (libtorch appends its C++ frames to its messages): the I/O error's, or
+/// libtorch's first line for bytes that are not an archive (kind `InvalidData`).
+pub fn read_tensors(path: &Path, device: Device) -> io::Result<Vec<(String, Tensor)>> {
+    let bytes = fs::read(path)?;
+    Tensor::load_multi_from_stream_with_device(io::Cursor::new(bytes), device)
+        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, first_line(&e.to_string())))
+}
+
+fn first_line(message: &str) -> String {
+    message.lines().next().unwrap_or_default().to_string()
 }

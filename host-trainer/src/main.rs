@@ -1,6 +1,7 @@
 //! `bex`: the researcher's command line (train, evaluate, plot, tabulate, export, check tasks).
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use std::io::Write;
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -9,6 +10,8 @@ use std::process::ExitCode;
     version,
     about = "SAC with bounded exploration, from MuJoCo to int8 on a microcontroller",
     after_help = "Exit codes: 0 ok; 1 error (one line on stderr, never a backtrace); 2 usage; \
+                  11 disk full (the file named is left as it was, and a run resumes from its \
+                  last checkpoint with --resume); \
                   141 stdout closed early (SIGPIPE, after every output file was written)."
 )]
 struct Cli {
@@ -51,6 +54,23 @@ fn main() -> ExitCode {
     match run(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
+            // One message for a full disk, whichever writer met it and however it was wrapped.
+            let cause: &(dyn std::error::Error + 'static) = e.as_ref();
+            if let Some(full) = bex::fsio::disk_full_in(cause) {
+                // Not eprintln!: a stderr on the full disk (a sweep's log) must not turn this
+                // into a panic.
+                let _ = writeln!(std::io::stderr(), "bex: {full}");
+                return ExitCode::from(bex::fsio::DISK_FULL_EXIT);
+            }
+            // A full disk met outside the writers that name their file: the whole message.
+            if e.chain().any(|cause| {
+                cause
+                    .downcast_ref::<std::io::Error>()
+                    .is_some_and(bex::fsio::is_disk_full)
+            }) {
+                let _ = writeln!(std::io::stderr(), "bex: disk full: {e:#}");
+                return ExitCode::from(bex::fsio::DISK_FULL_EXIT);
+            }
             // Display, not Debug: with RUST_BACKTRACE set, anyhow's Debug prints a stack trace,
             // and a user's mistake is a message, not a bug.
             eprintln!("bex: {e:#}");

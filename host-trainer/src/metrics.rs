@@ -166,6 +166,7 @@ pub fn mean_std(values: &[f64]) -> (f64, f64) {
 /// exactly the rows its checkpoint had seen whatever happened to the file in between.
 pub struct MetricsWriter {
     file: File,
+    path: std::path::PathBuf,
     written: Vec<u8>,
 }
 
@@ -204,7 +205,11 @@ impl MetricsWriter {
             }
         };
         file.seek(SeekFrom::End(0))?;
-        let mut writer = Self { file, written };
+        let mut writer = Self {
+            file,
+            path: path.to_path_buf(),
+            written,
+        };
         if writer.written.is_empty() {
             writer.append(&header_bytes()?)?;
         }
@@ -227,10 +232,19 @@ impl MetricsWriter {
         Ok((Self::open(path, Some(len))?, !matches))
     }
 
+    /// Appends whole rows or nothing: a write that fails (a full disk) cuts the file back to the
+    /// rows before it, so no half row is left, and a full disk is a [`crate::fsio::DiskFull`].
     fn append(&mut self, bytes: &[u8]) -> io::Result<()> {
-        self.file.write_all(bytes)?;
-        self.file.flush()?;
-        self.file.sync_data()?;
+        let appended = (|| {
+            self.file.write_all(bytes)?;
+            self.file.flush()?;
+            self.file.sync_data()
+        })();
+        if let Err(e) = appended {
+            let _ = self.file.set_len(self.written.len() as u64);
+            let _ = self.file.seek(SeekFrom::End(0));
+            return Err(crate::fsio::disk_full_at(&self.path, e));
+        }
         self.written.extend_from_slice(bytes);
         Ok(())
     }

@@ -323,6 +323,13 @@ pub fn plot(runs: &[RunCurve], out: &Path) -> Result<(), CurvesError> {
         match drawn {
             Ok(Some(svg)) => fs::write(tmp, svg),
             Ok(None) => Ok(()),
+            // The bitmap encoder reports its file's I/O errors as text only: a full disk is
+            // known by the OS error's number in it, and is the write's error, not the drawing's.
+            Err(reason)
+                if reason.contains("(os error 28)") || reason.contains("(os error 122)") =>
+            {
+                Err(std::io::Error::from_raw_os_error(28))
+            }
             Err(reason) => {
                 drawing = Some(reason);
                 Err(std::io::Error::other("drawing failed"))

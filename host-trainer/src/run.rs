@@ -53,10 +53,11 @@ pub enum RunError {
     CorruptMachine { path: PathBuf, reason: String },
 }
 
+/// An I/O error at `path` (a full disk becomes [`fsio::DiskFull`] naming it).
 fn io_at(path: &Path) -> impl FnOnce(io::Error) -> RunError + '_ {
     move |source| RunError::Io {
         path: path.to_path_buf(),
-        source,
+        source: fsio::disk_full_at(path, source),
     }
 }
 
@@ -95,7 +96,13 @@ impl RunDir {
         ));
         let _ = fs::remove_dir_all(&staging);
         fs::create_dir_all(staging.join("checkpoints")).map_err(io_at(path))?;
-        let staged = write_atomic(&staging.join("config.toml"), config.to_toml().as_bytes())
+        // Errors name the file the user will look for, not the staging folder's.
+        let config_path = path.join("config.toml");
+        let staged = fsio::write_atomic(&staging.join("config.toml"), config.to_toml().as_bytes())
+            .map_err(|e| match fsio::disk_full_in(&e) {
+                Some(_) => io_at(&config_path)(io::Error::from(io::ErrorKind::StorageFull)),
+                None => io_at(&config_path)(e),
+            })
             .and_then(|()| fs::rename(&staging, path).map_err(io_at(path)));
         if let Err(e) = staged {
             let _ = fs::remove_dir_all(&staging);
@@ -228,11 +235,10 @@ impl RunDir {
 }
 
 /// Saves named tensors (libtorch's format) atomically to `path`.
+/// Serialised in memory and written with Rust's I/O ([`fsio::write_tensors`]), so a full disk is
+/// an error, never libtorch's abort.
 pub fn save_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<(), RunError> {
-    fsio::replace_atomic(path, |tmp| {
-        Tensor::save_multi(tensors, tmp).map_err(|e| io::Error::other(e.to_string()))
-    })
-    .map_err(io_at(path))
+    fsio::write_tensors(path, tensors).map_err(io_at(path))
 }
 
 fn model_checkpoint_path(dir: &Path, step: u64) -> PathBuf {
@@ -282,12 +288,11 @@ pub struct CheckpointFile {
 
 impl CheckpointFile {
     pub fn read(path: &Path, device: Device) -> Result<Self, RunError> {
-        let tensors = Tensor::load_multi_with_device(path, device).map_err(|e| {
-            RunError::CorruptCheckpoint {
+        let tensors =
+            fsio::read_tensors(path, device).map_err(|e| RunError::CorruptCheckpoint {
                 path: path.to_path_buf(),
                 reason: first_line(&e.to_string()),
-            }
-        })?;
+            })?;
         Ok(Self {
             path: path.to_path_buf(),
             tensors,

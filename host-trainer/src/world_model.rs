@@ -605,13 +605,11 @@ impl Ensemble {
     }
 
     /// Writes weights, normaliser and optimiser state to `path` atomically
-    /// ([`bex_core::export::replace_atomic`]), so a crash leaves either the old checkpoint or the new one.
+    /// ([`crate::fsio::write_tensors`]: serialised in memory, written with Rust's I/O), so a crash
+    /// leaves either the old checkpoint or the new one, and a full disk is an error, not an abort.
     pub fn save(&self, path: &Path) -> Result<(), WorldModelError> {
         let named = self.named_tensors();
-        bex_core::export::replace_atomic(path, |tmp| {
-            Tensor::save_multi(&named, tmp).map_err(|e| std::io::Error::other(e.to_string()))
-        })
-        .map_err(|source| WorldModelError::Io {
+        crate::fsio::write_tensors(path, &named).map_err(|source| WorldModelError::Io {
             path: path.to_path_buf(),
             source,
         })
@@ -624,7 +622,7 @@ impl Ensemble {
             path: path.to_path_buf(),
             reason,
         };
-        let loaded = Tensor::load_multi_with_device(path, self.device)
+        let loaded = crate::fsio::read_tensors(path, self.device)
             // libtorch appends its C++ frames to the message: the first line is the reason.
             .map_err(|e| {
                 let message = e.to_string();

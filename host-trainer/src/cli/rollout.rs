@@ -168,8 +168,15 @@ fn write_lines(out: &mut impl Write, steps: &[Step]) -> Result<()> {
 /// Writes `path` through [`bex_core::export::replace_atomic`], so the file is either complete or
 /// absent.
 fn write_atomically(path: &Path, write: impl FnOnce(&mut File) -> Result<()>) -> Result<()> {
+    // An I/O error stays one (a full disk then becomes `DiskFull` naming `path`).
     bex_core::export::replace_atomic(path, |tmp| {
-        write(&mut File::create(tmp)?).map_err(|e| std::io::Error::other(format!("{e:#}")))
+        write(&mut File::create(tmp)?).map_err(|e| match e.downcast::<std::io::Error>() {
+            Ok(io) => io,
+            Err(e) => match e.downcast::<serde_json::Error>() {
+                Ok(json) => json.into(),
+                Err(e) => std::io::Error::other(format!("{e:#}")),
+            },
+        })
     })
-    .map_err(|e| anyhow!("could not write {}: {e}", path.display()))
+    .with_context(|| format!("could not write {}", path.display()))
 }

@@ -196,6 +196,16 @@ pub fn run(study: &Study, jobs: usize, bex: &PathBuf) -> io::Result<Summary> {
             if run.dir.join("DONE").exists() {
                 summary.done += 1;
                 say(format!("{}: done", run.name));
+            } else if exit.code() == Some(i32::from(crate::fsio::DISK_FULL_EXIT)) {
+                // The disk is full: every other run would fail the same way, and retrying fills
+                // its log. The sweep stops (its runs resume from their checkpoints on a rerun).
+                bars.clear().ok();
+                return Err(io::Error::new(
+                    io::ErrorKind::StorageFull,
+                    crate::fsio::DiskFull {
+                        path: run.dir.clone(),
+                    },
+                ));
             } else if stopping > 0 || exit.success() {
                 summary.stopped += 1;
                 say(format!(
@@ -241,10 +251,12 @@ fn spawn(study: &Study, i: usize, bex: &PathBuf) -> io::Result<(Child, u64)> {
         Err(e) if e.kind() != io::ErrorKind::NotFound => return Err(e),
         _ => {}
     }
+    let log_path = run.dir.join(LOG);
     let log = OpenOptions::new()
         .create(true)
         .append(true)
-        .open(run.dir.join(LOG))?;
+        .open(&log_path)
+        .map_err(|e| crate::fsio::disk_full_at(&log_path, e))?;
     let log_from = log.metadata()?.len();
     let parent = std::process::id() as libc::pid_t;
     let mut command = Command::new(bex);
