@@ -35,6 +35,9 @@ pub enum ExitCode {
     HilTimeout = 9,
     /// `--hil`: the board's answer is not a valid frame (garbage, or the wrong answer).
     HilFrame = 10,
+    /// A file (the `--report`) could not be written: the disk is full. The file was left as it
+    /// was. The same code as `bex`'s.
+    DiskFull = 11,
     /// Stopped by Ctrl-C (128 + SIGINT, as shells report it).
     Interrupted = 130,
 }
@@ -177,6 +180,9 @@ impl SimError {
             Self::HilFrame { .. } => ExitCode::HilFrame,
             Self::Interrupted => ExitCode::Interrupted,
             Self::Usage(_) => ExitCode::Usage,
+            Self::WriteReport { source, .. } if bex_core::export::is_disk_full(source) => {
+                ExitCode::DiskFull
+            }
             Self::NoEnsemble { .. }
             | Self::Task(_)
             | Self::Tick { .. }
@@ -194,7 +200,7 @@ mod tests {
 
     #[test]
     fn exit_codes_are_distinct() {
-        let codes: [ExitCode; 12] = [
+        let codes: [ExitCode; 13] = [
             Ok,
             Failure,
             Usage,
@@ -206,6 +212,7 @@ mod tests {
             SerialDevice,
             HilTimeout,
             HilFrame,
+            DiskFull,
             Interrupted,
         ];
         let mut numbers: Vec<u8> = codes.iter().map(|c| c.code()).collect();

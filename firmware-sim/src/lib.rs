@@ -79,7 +79,7 @@ impl From<ModeArg> for Mode {
     after_help = "Exit codes: 0 ok; 1 other failure; 2 usage; 3 model file missing, unreadable, too large or invalid; \
                   4 model dims do not fit the task; 5 deadline missed; 6 PIL tools missing; 7 PIL or board disagrees with native; \
                   8 serial device missing, busy or lost; 9 board did not answer in time; 10 framing error in the board's answer; \
-                  130 interrupted. A closed stdout is not a failure: the report file is written first."
+                  11 disk full (the --report file named was left as it was); 130 interrupted. A closed stdout is not a failure: the report file is written first."
 )]
 pub struct Args {
     /// The weights file (from `bex export`).

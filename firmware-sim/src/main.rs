@@ -31,7 +31,11 @@ fn main() -> std::process::ExitCode {
                     verdict.code
                 }
                 Err(e) => {
-                    eprintln!("firmware-sim: {e}");
+                    // A full disk is one message naming the file, whatever wraps it.
+                    match bex_core::export::disk_full_in(&e) {
+                        Some(full) => eprintln!("firmware-sim: {full}"),
+                        None => eprintln!("firmware-sim: {e}"),
+                    }
                     e.exit_code()
                 }
             }

@@ -3,6 +3,8 @@
 //! writers of one report and kills at random moments. The contract: no panic, abort or hang;
 //! the documented exit code; a report file that is complete or absent, never partial.
 mod common;
+#[path = "../../host-trainer/tests/small_disk/mod.rs"]
+mod small_disk;
 
 use common::Scratch;
 use firmware_sim::synthetic::{Shape, model};
@@ -360,8 +362,42 @@ fn the_readme_exit_code_table_and_help_agree() {
         ExitCode::SerialDevice,
         ExitCode::HilTimeout,
         ExitCode::HilFrame,
+        ExitCode::DiskFull,
         ExitCode::Interrupted,
     ];
     let codes: Vec<u32> = codes.iter().map(|c| u32::from(c.code())).collect();
     assert_eq!(listed, codes);
+}
+
+#[test]
+fn a_report_on_a_full_disk_is_exit_11_naming_it_and_keeps_the_old_report() {
+    let dir = Scratch::new("hostile", "full");
+    let model = write_model(&dir);
+    let Some(disk) = small_disk::SmallDisk::mount("firmware-sim-report", 16 * 1024) else {
+        return;
+    };
+    let report = disk.join("r.json");
+    std::fs::write(&report, b"the good report").unwrap();
+    disk.fill();
+    let args = [
+        "--model",
+        model.to_str().unwrap(),
+        "--max-steps",
+        "20",
+        "--report",
+        report.to_str().unwrap(),
+    ];
+    let out = sim(&args);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.signal(), None, "{err}");
+    assert_eq!(out.status.code(), Some(11), "{err}");
+    assert_eq!(
+        err.trim_end(),
+        format!(
+            "firmware-sim: disk full: {} (no space left on device)",
+            report.display()
+        )
+    );
+    assert_eq!(std::fs::read(&report).unwrap(), b"the good report");
+    assert!(small_disk::SmallDisk::temporaries(&disk).is_empty());
 }
