@@ -345,3 +345,48 @@ fn exports_plots_tables_and_rollouts_on_a_full_disk_name_the_file_and_keep_the_o
     assert!(SmallDisk::temporaries(&disk).is_empty());
     let _ = std::fs::remove_dir_all(&work);
 }
+
+#[test]
+fn a_sweep_on_a_disk_that_fills_stops_with_disk_full_and_a_rerun_on_room_finishes_it() {
+    let Some(disk) = SmallDisk::mount("sweep", 48 * 1024) else {
+        return;
+    };
+    let runs = disk.join("runs");
+    let study = |runs: &Path| {
+        format!(
+            "runs_dir = \"{}\"\nthreads = 1\n[base]\ntask = \"InvertedPendulum-v4\"\nsteps = 600\n\
+             hidden = [32, 32]\nbatch_size = 32\neval_every = 200\neval_episodes = 1\n\
+             checkpoint_every = 200\n[grid]\nalgo = [\"sac\"]\nseed = [0, 1]\n",
+            runs.display()
+        )
+    };
+    let work = roomy("sweep");
+    let file = work.join("study.toml");
+    std::fs::write(&file, study(&runs)).unwrap();
+    let out = bex(&["sweep", "run", s(&file), "--jobs", "1"], &work);
+    // The run's training (its checkpoints, its log) met the full disk: the sweep names the run.
+    assert_disk_full(&out, "sweep run", &runs, None);
+    assert!(
+        SmallDisk::temporaries(&disk).is_empty(),
+        "{:?}",
+        SmallDisk::temporaries(&disk)
+    );
+    // The sbatch script on the full disk: named, not half-written.
+    disk.fill();
+    let out = bex(&["sweep", "slurm", s(&file)], &work);
+    let script = assert_disk_full(&out, "sweep slurm", &runs, None);
+    assert!(!script.exists(), "{script:?}");
+    assert!(SmallDisk::temporaries(&disk).is_empty());
+    // On a roomy disk the sweep continues every run to the end.
+    let moved = work.join("runs");
+    copy_dir(&runs, &moved);
+    std::fs::write(&file, study(&moved)).unwrap();
+    let out = bex(&["sweep", "run", s(&file), "--jobs", "1"], &work);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let done = std::fs::read_dir(&moved)
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().join("DONE").exists())
+        .count();
+    assert_eq!(done, 2);
+    let _ = std::fs::remove_dir_all(&work);
+}
