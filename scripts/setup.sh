@@ -7,6 +7,7 @@
 #   qemu-system-arm (Debian), for the processor-in-the-loop and on-target checks
 #   fonts-dejavu-core (Debian), the font bex plot draws its labels with
 #   slurmctld slurmd slurm-client munge (Debian), for the one-node Slurm cluster of bex sweep's test
+#   a nightly Rust toolchain and cargo-fuzz (rustup, cargo install), for scripts/fuzz.sh
 # Wheels are cached per user in ~/.cache/bex/wheels (override with BEX_CACHE); unpacked files live
 # in the ignored project folder .deps/. A step that is already done is skipped.
 set -euo pipefail
@@ -92,6 +93,18 @@ fi
 if ! rustup target list --installed 2>/dev/null | grep -qx thumbv7em-none-eabihf; then
   say "adding the Rust target thumbv7em-none-eabihf"
   rustup target add thumbv7em-none-eabihf >&2 || die "rustup could not add thumbv7em-none-eabihf"
+fi
+
+# scripts/fuzz.sh (and test.sh's short fuzz stage): cargo-fuzz on a nightly toolchain.
+if [[ ${BEX_SKIP_FUZZ:-0} != 1 ]]; then
+  if ! rustup toolchain list 2>/dev/null | grep -q '^nightly'; then
+    say "installing the nightly Rust toolchain (minimal), for cargo-fuzz"
+    rustup toolchain install nightly --profile minimal >&2 || die "rustup could not install nightly (set BEX_SKIP_FUZZ=1 to skip fuzzing)"
+  fi
+  if ! cargo fuzz --version >/dev/null 2>&1; then
+    say "installing cargo-fuzz (cargo install)"
+    cargo install cargo-fuzz --locked >&2 || die "could not install cargo-fuzz (set BEX_SKIP_FUZZ=1 to skip fuzzing)"
+  fi
 fi
 
 # bex plot renders its labels with a TrueType font (BEX_FONT may name another file).

@@ -11,3 +11,7 @@ cargo build -p bex-core --target thumbv7em-none-eabihf
 mkdir -p target && cargo run -q -p bex-core --features std --example make_model -- target/board-ci.bexq >/dev/null
 (cd core-nostd/board-stm32f4 && BEX_MODEL=../../target/board-ci.bexq cargo build --release --locked)
 cargo test --workspace
+# Every fuzz target for a few seconds (50 s of fuzzing in all): a crash fails the suite.
+if [[ ${BEX_SKIP_FUZZ:-0} != 1 ]]; then
+  scripts/fuzz.sh 10
+fi
