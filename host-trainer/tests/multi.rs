@@ -202,7 +202,7 @@ fn sac_be_z_score_single_draw_seeds_equal_their_single_runs() {
 
 #[test]
 fn sac_qu_seeds_of_one_process_equal_their_single_runs_and_resume_exactly() {
-    // Two model steps per env step: the stacked ensemble's step runs in a loop too.
+    // Two model steps per env step: the ensemble's steps run in a loop too.
     let config = |s| Config {
         model_updates_per_step: 2,
         ..with_model(s, Algo::SacQu)
