@@ -41,13 +41,16 @@ for entry in "${targets[@]}"; do
     continue
   fi
   dir="$root/$crate/fuzz"
+  # The instrumented builds live in the per-user cache, so a fresh clone (CI's) rebuilds only
+  # the project's own crates (BEX_CACHE overrides the cache, as for scripts/setup.sh).
+  tdir=(--target-dir "${BEX_CACHE:-$HOME/.cache/bex}/fuzz-target/$crate")
   mkdir -p "$dir/corpus/$target" "$dir/seeds/$target"
   say "building $target ($crate, sanitizer $sanitizer)"
-  (cd "$dir" && cargo +nightly fuzz build -s "$sanitizer" "$target" >&2)
+  (cd "$dir" && cargo +nightly fuzz build "${tdir[@]}" -s "$sanitizer" "$target" >&2)
   log=$(mktemp)
   say "running $target for ${seconds}s"
   set +e
-  (cd "$dir" && cargo +nightly fuzz run -s "$sanitizer" "$target" "corpus/$target" "seeds/$target" -- \
+  (cd "$dir" && cargo +nightly fuzz run "${tdir[@]}" -s "$sanitizer" "$target" "corpus/$target" "seeds/$target" -- \
     -max_total_time="$seconds" -timeout=10 -rss_limit_mb=2048 -print_final_stats=1 >"$log" 2>&1)
   status=$?
   set -e
@@ -60,7 +63,7 @@ for entry in "${targets[@]}"; do
     crash=$(grep -oE 'artifacts/[^ ]+' "$log" | tail -1 || true)
     if [[ -n $crash && -f "$dir/$crash" ]]; then
       say "minimising $crash"
-      (cd "$dir" && cargo +nightly fuzz tmin -s "$sanitizer" "$target" "$crash" >&2) || true
+      (cd "$dir" && cargo +nightly fuzz tmin "${tdir[@]}" -s "$sanitizer" "$target" "$crash" >&2) || true
     fi
     say "error: $target failed (exit $status) after ${execs:-?} executions: ${crash:-see the log above}"
     rm -f "$log"
