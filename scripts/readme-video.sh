@@ -6,6 +6,12 @@
 #   scripts/readme-video.sh                        # docs/media/hopper-v4-{sac-be,sac}.bexf
 #   BE=a.bexf SAC=b.bexf STEP=100k OUT=x.gif scripts/readme-video.sh
 #
+# The committed actors came from (then `bex export --run runs/<name> --out docs/media/<name>.bexq`):
+#   bex train --task Hopper-v4 --algo sac --steps 100000 --hidden 64,64 --threads 1
+#   bex train --task Hopper-v4 --algo sac-be --steps 100000 --hidden 64,64 --members 3 \
+#     --model-hidden 64,64 --candidates 20 --threads 1
+# (and --checkpoint-every 10000 --eval-every 10000 --eval-episodes 2).
+#
 # BEX_BIN names a bex binary (default: a release build of this checkout).
 set -euo pipefail
 cd "$(dirname "$0")/.."
