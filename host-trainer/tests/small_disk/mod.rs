@@ -46,7 +46,9 @@ impl SmallDisk {
                 std::env::var_os("CI").is_none(),
                 "{name}: CI runs the tests as root and must mount a tmpfs: {why}"
             );
-            eprintln!(
+            // Straight to the file descriptor: libtest captures eprintln! of passing tests.
+            let _ = writeln!(
+                std::io::stderr(),
                 "SKIPPED {name}: cannot mount a {bytes}-byte tmpfs here ({why}); run the tests as root to check a full disk"
             );
             return None;
