@@ -519,13 +519,8 @@ impl Trainer {
 
     /// Seed `k`'s checkpoint tensors in the single run's layout and order, its ensemble's own file
     /// written first; only valid between episodes.
-    fn checkpoint(
-        &mut self,
-        k: usize,
-        run: &RunDir,
-        book: &Book,
-    ) -> Result<Vec<(String, Tensor)>, TrainError> {
-        let seat = &mut self.seats[k];
+    fn checkpoint(&self, k: usize, book: &Book) -> Result<Vec<(String, Tensor)>, TrainError> {
+        let (seat, run) = (&self.seats[k], book.run);
         debug_assert!(seat.obs.is_none());
         if let Some(model) = &seat.model {
             model.ensemble.save(&run.model_checkpoint_path(seat.step))?;
@@ -968,7 +963,7 @@ impl<'a> Session<'a> {
 
     fn save_checkpoint(&mut self, k: usize) -> Result<(), TrainError> {
         let book = &self.books[k];
-        let tensors = self.trainer.checkpoint(k, book.run, book)?;
+        let tensors = self.trainer.checkpoint(k, book)?;
         book.run
             .save_checkpoint(self.trainer.seats[k].step, &tensors)?;
         Ok(())
