@@ -42,6 +42,24 @@
 //!   controller's PRNG (the firmware starts with seed 0, as if `Reset { seed: 0 }` had been sent).
 //! - `Request::Stop` -> no response; the firmware exits QEMU with status 0.
 //!
+//! **Training sessions** (`bex train --explorer pil|hil`): the host learns while the firmware
+//! explores, and pushes fresh weights without stopping it.
+//! - `Request::Hello` -> `Response::Hello(Hello)`: the controller's capacities, the RAM slot's
+//!   size and the live model's dims and version; the host refuses a model that cannot fit before
+//!   training starts.
+//! - A push: `Begin { version, len, crc }`, then `Chunk { offset, bytes }`s in order (each at most
+//!   [`MAX_CHUNK`] bytes), each answered `Received { bytes }`; then `Commit { version }` ->
+//!   `Committed { version }`. The firmware receives into the spare of its two RAM slots while the
+//!   live model keeps ticking, verifies the whole file at `Commit` (CRC, format, the session's
+//!   `D` and `A`, its capacities) and swaps between two requests, never inside a tick. A refused
+//!   or interrupted upload leaves the live model as it was; the error codes are the `UPLOAD_*`
+//!   constants.
+//! - `Request::SetRng { state }` -> `Ready`: the sampler's state, so a resumed run continues the
+//!   same draws.
+//! - `Request::Explore { obs, budget }` -> `Response::Explored { action, instructions, scored,
+//!   version }`: the bounded rule, within the budget if one is given, and the version of the model
+//!   that chose the action, so no transition is stored without it.
+//!
 //! A malformed frame gets `Response::Error { code: FRAME_ERROR }` and the firmware exits with a
 //! non-zero status, since the stream can no longer be trusted.
 
@@ -58,8 +76,22 @@ pub const ACT_PATH: &str = "bex-act.fifo";
 pub const MAX_FRAME: usize = 1024;
 /// Most observation or action values a frame carries.
 pub const MAX_VALUES: usize = 128;
+/// Most model bytes one [`Request::Chunk`] carries (its frame stays within [`MAX_FRAME`]).
+pub const MAX_CHUNK: usize = 1000;
 /// `Response::Error` code for a frame that does not decode.
 pub const FRAME_ERROR: u8 = 100;
+/// `Response::Error` code: the announced model is larger than the firmware's slot.
+pub const UPLOAD_TOO_LARGE: u8 = 20;
+/// `Response::Error` code: a chunk without a `Begin`, or not at the next offset, or past the end.
+pub const UPLOAD_OUT_OF_ORDER: u8 = 21;
+/// `Response::Error` code: `Commit` before every byte arrived, or with another version.
+pub const UPLOAD_INCOMPLETE: u8 = 22;
+/// `Response::Error` code: the received bytes fail the announced CRC.
+pub const UPLOAD_CRC: u8 = 23;
+/// `Response::Error` code: the model's `D` or `A` differ from the session's.
+pub const UPLOAD_DIMS: u8 = 24;
+/// `Response::Error` code: `SetRng` with the all-zero state.
+pub const BAD_RNG_STATE: u8 = 25;
 
 /// Host -> firmware.
 // One message exists at a time and there is no heap to box into: the size difference is free.
@@ -80,6 +112,56 @@ pub enum Request {
         /// The new seed.
         seed: u64,
     },
+    /// Start of a training session: answered with [`Response::Hello`] (the firmware's
+    /// capacities, its model slot and the live model). Changes nothing.
+    Hello,
+    /// Start receiving a model of `len` bytes (its CRC-32 over all `len` bytes is `crc`) into
+    /// the spare slot, to become model `version`. Discards any upload in progress; the live model
+    /// keeps ticking. Answered with [`Response::Received`] `{ bytes: 0 }`, or `Error` with
+    /// [`UPLOAD_TOO_LARGE`] when `len` exceeds the slot.
+    Begin {
+        /// Version the model will carry once committed (chosen by the host, never 0).
+        version: u32,
+        /// File length in bytes.
+        len: u32,
+        /// [`crate::crc::crc32`] of the whole file.
+        crc: u32,
+    },
+    /// The next piece of the upload, starting at byte `offset` (which must equal the bytes
+    /// received so far). Answered with [`Response::Received`], or `Error` with
+    /// [`UPLOAD_OUT_OF_ORDER`] (no upload begun, a gap, an overlap or past `len`; the upload is
+    /// then discarded).
+    Chunk {
+        /// Where these bytes go in the file.
+        offset: u32,
+        /// At most [`MAX_CHUNK`] bytes.
+        bytes: heapless::Vec<u8, MAX_CHUNK>,
+    },
+    /// Verify the upload (all `len` bytes, the CRC, a valid weights file, the session's `D`
+    /// and `A`, the firmware's capacities) and, if it passes, make it the live model at this
+    /// tick boundary. The sampler's state carries over. Answered with [`Response::Committed`];
+    /// otherwise `Error` with [`UPLOAD_INCOMPLETE`], [`UPLOAD_CRC`], [`UPLOAD_DIMS`],
+    /// [`crate::Error::code`] 1 (not a weights file) or 2 (exceeds a capacity), and the old model
+    /// keeps running. Either way the upload is over.
+    Commit {
+        /// Must equal the `Begin`'s version.
+        version: u32,
+    },
+    /// Set the sampler's state (a training session's start and resume; [`crate::Rng::state`]).
+    /// Answered with [`Response::Ready`]; an all-zero state is `Error` with [`BAD_RNG_STATE`].
+    SetRng {
+        /// The xoshiro state.
+        state: [u64; 2],
+    },
+    /// One exploration tick of a training session: the bounded rule on this raw observation,
+    /// scoring as many candidates as fit `budget` clock counts (`None`: all `N`; see
+    /// [`crate::Controller::act_within`]). Answered with [`Response::Explored`].
+    Explore {
+        /// Raw observation, `D` values.
+        obs: heapless::Vec<f32, MAX_VALUES>,
+        /// Tick budget in the clock's units (instructions under QEMU, cycles on a board).
+        budget: Option<u64>,
+    },
 }
 
 impl Request {
@@ -87,6 +169,23 @@ impl Request {
     pub fn tick(mode: Mode, obs: &[f32]) -> Result<Self, PilError> {
         let obs = heapless::Vec::from_slice(obs).map_err(|()| PilError::TooLong)?;
         Ok(Self::Tick { mode, obs })
+    }
+
+    /// An exploration tick for `obs` (at most [`MAX_VALUES`] values, else [`PilError::TooLong`]).
+    pub fn explore(obs: &[f32], budget: Option<u64>) -> Result<Self, PilError> {
+        let obs = heapless::Vec::from_slice(obs).map_err(|()| PilError::TooLong)?;
+        Ok(Self::Explore { obs, budget })
+    }
+
+    /// The upload chunk of `file` at `offset` (at most [`MAX_CHUNK`] bytes of it).
+    pub fn chunk(file: &[u8], offset: usize) -> Self {
+        let end = file.len().min(offset.saturating_add(MAX_CHUNK));
+        let piece = file.get(offset..end).unwrap_or(&[]);
+        Self::Chunk {
+            offset: offset as u32,
+            // Never longer than MAX_CHUNK, so this cannot fail.
+            bytes: heapless::Vec::from_slice(piece).unwrap_or_default(),
+        }
     }
 }
 
@@ -107,13 +206,66 @@ pub enum Response {
         /// Error code.
         code: u8,
     },
-    /// Answer to `Reset`.
+    /// Answer to `Reset` and `SetRng`.
     Ready {
         /// The model's observation dimension.
         obs_dim: u16,
         /// The model's action dimension.
         action_dim: u16,
     },
+    /// Answer to `Hello`.
+    Hello(Hello),
+    /// Answer to `Begin` and `Chunk`: the upload holds its first `bytes` bytes.
+    Received {
+        /// Bytes received so far.
+        bytes: u32,
+    },
+    /// Answer to `Commit`: model `version` is live from the next tick on.
+    Committed {
+        /// The live model's version.
+        version: u32,
+    },
+    /// Answer to `Explore`.
+    Explored {
+        /// Action in env units, `A` values.
+        action: heapless::Vec<f32, MAX_VALUES>,
+        /// The tick's cost, as in [`Response::Action`].
+        instructions: u64,
+        /// `N'`, the candidates scored (0: the budget fit none and the policy mean ran).
+        scored: u16,
+        /// The version of the model that chose it (0: the firmware's embedded model).
+        version: u32,
+    },
+}
+
+/// What a firmware tells the host at a training session's start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Hello {
+    /// The controller's compiled capacities: obs, hidden, members, candidates, actions.
+    pub capacities: [u16; 5],
+    /// Largest model file a push may carry (one RAM slot), bytes; 0: no slot (pushes refused).
+    pub slot_bytes: u32,
+    /// The live model's `D`.
+    pub obs_dim: u16,
+    /// The live model's `A`.
+    pub action_dim: u16,
+    /// The live model's version (0: embedded in flash).
+    pub version: u32,
+}
+
+impl Hello {
+    /// The capacities as the controller's own type.
+    pub fn capacities(&self) -> crate::Capacities {
+        let [obs, hidden, members, candidates, actions] = self.capacities.map(usize::from);
+        crate::Capacities {
+            obs,
+            hidden,
+            members,
+            candidates,
+            actions,
+        }
+    }
 }
 
 /// Why a frame could not be encoded or decoded.
