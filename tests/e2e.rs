@@ -55,11 +55,7 @@ fn trained() -> &'static Trained {
         };
         let run = root.join("run");
         let dir = RunDir::create(&run, &config).unwrap();
-        let options = Options {
-            device: tch::Device::Cpu,
-            progress: Progress::Silent,
-            stop_after: None,
-        };
+        let options = Options::new(tch::Device::Cpu, Progress::Silent, None);
         assert!(matches!(
             train(&dir, &options).unwrap(),
             Outcome::Finished { step: 300, .. }

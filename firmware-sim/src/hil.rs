@@ -130,6 +130,8 @@ enum Stage {
     Reset { episode: usize },
     /// Tick `tick` of episode `episode`.
     Tick { episode: usize, tick: usize },
+    /// A training session's request.
+    Session { request: &'static str },
 }
 
 impl std::fmt::Display for Stage {
@@ -137,6 +139,7 @@ impl std::fmt::Display for Stage {
         match self {
             Self::Reset { episode } => write!(f, "Reset before episode {episode}"),
             Self::Tick { episode, tick } => write!(f, "tick {tick} of episode {episode}"),
+            Self::Session { request } => write!(f, "{request}"),
         }
     }
 }
@@ -352,6 +355,49 @@ impl Policy for Board {
             }
             other => Err(TickFailure::Sim(self.unexpected(stage, &other))),
         }
+    }
+}
+
+impl crate::robot::Wire for Board {
+    fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
+        let what = match request {
+            Request::Tick { .. } => "Tick",
+            Request::Stop => "Stop",
+            Request::Reset { .. } => "Reset",
+            Request::Hello => "Hello",
+            Request::Begin { .. } => "Begin",
+            Request::Chunk { .. } => "Chunk",
+            Request::Commit { .. } => "Commit",
+            Request::SetRng { .. } => "SetRng",
+            Request::Explore { .. } => "Explore",
+        };
+        if matches!(request, Request::Stop) {
+            let len = wire::encode(request, &mut self.frame)
+                .map_err(|e| SimError::Hil(format!("cannot encode Stop: {e}")))?;
+            self.port
+                .write_all(&self.frame[..len])
+                .map_err(|e| self.lost(&e.to_string()))?;
+            return Ok(Response::Ready {
+                obs_dim: 0,
+                action_dim: 0,
+            });
+        }
+        Board::exchange(self, request, Stage::Session { request: what })
+    }
+
+    fn name(&self) -> String {
+        format!("the board on {}", self.path.display())
+    }
+
+    fn inject(&mut self, bytes: &[u8]) -> Result<(), SimError> {
+        self.port
+            .write_all(bytes)
+            .map_err(|e| self.lost(&e.to_string()))
+    }
+
+    fn kill(&mut self) {
+        // A host cannot reset a board over its data line; closing our end is the nearest fault.
+        let _ = termios::tcflush(self.port.as_fd(), FlushArg::TCIOFLUSH);
     }
 }
 

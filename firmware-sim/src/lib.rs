@@ -22,6 +22,7 @@ pub mod error;
 pub mod hil;
 pub mod pil;
 pub mod report;
+pub mod robot;
 pub mod stats;
 pub mod synthetic;
 

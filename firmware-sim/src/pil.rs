@@ -166,7 +166,7 @@ fn tail(text: &str, lines: usize) -> String {
 }
 
 /// What an error code from the firmware means (`bex_core::Error::code`, `pil::FRAME_ERROR`).
-pub(crate) fn describe_firmware_error(code: u8) -> &'static str {
+pub fn describe_firmware_error(code: u8) -> &'static str {
     match code {
         1 => "invalid weights file",
         2 => "model exceeds the firmware's capacities",
@@ -175,6 +175,12 @@ pub(crate) fn describe_firmware_error(code: u8) -> &'static str {
         5 => "bounded mode needs the ensemble",
         6 => "selection failed",
         wire::FRAME_ERROR => "the firmware could not decode a frame",
+        wire::UPLOAD_TOO_LARGE => "the model is larger than the firmware's RAM slot",
+        wire::UPLOAD_OUT_OF_ORDER => "an upload chunk arrived out of order",
+        wire::UPLOAD_INCOMPLETE => "the upload was committed before all of it arrived",
+        wire::UPLOAD_CRC => "the uploaded bytes fail their CRC (corrupted on the link)",
+        wire::UPLOAD_DIMS => "the uploaded model's dims differ from the session's",
+        wire::BAD_RNG_STATE => "the all-zero sampler state",
         _ => "unknown error",
     }
 }
@@ -403,6 +409,36 @@ impl Policy for Session {
                 "unexpected answer to Tick: {other:?}"
             )))),
         }
+    }
+}
+
+impl crate::robot::Wire for Session {
+    fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
+        if matches!(request, Request::Stop) {
+            let len = wire::encode(request, &mut self.frame)
+                .map_err(|e| SimError::Pil(format!("cannot encode: {e}")))?;
+            let _ = self.requests.write_all(&self.frame[..len]);
+            return Ok(Response::Ready {
+                obs_dim: 0,
+                action_dim: 0,
+            });
+        }
+        Session::exchange(self, request)
+    }
+
+    fn name(&self) -> String {
+        "the emulated Cortex-M4 (QEMU)".into()
+    }
+
+    fn inject(&mut self, bytes: &[u8]) -> Result<(), SimError> {
+        self.requests
+            .write_all(bytes)
+            .map_err(|e| self.failure(&format!("cannot send to the firmware ({e})")))
+    }
+
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 

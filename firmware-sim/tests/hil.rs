@@ -268,6 +268,8 @@ fn serve(mut master: File, script: Script, stop: &AtomicBool) {
                     instructions: 1234,
                 }
             }
+            // A training session's requests; firmware-sim's closed loop never sends them.
+            other => panic!("unexpected request {other:?}"),
         };
         match script {
             Script::Silent => {}

@@ -802,6 +802,7 @@ mod tests {
                 u_visited: None,
                 u_executed: None,
                 steps_per_s: 1.0,
+                robot: None,
             })
             .collect();
         Run {

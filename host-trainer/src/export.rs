@@ -315,42 +315,9 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
     } else {
         parts.ensemble.as_ref()
     };
-    // An actor-only file still stores statistics (the format has them); the replay states' own
-    // z-score is the honest value, and zero/one deltas say "no model".
-    let (obs_mean, obs_std) = match ensemble {
-        Some(e) => (e.obs_mean.clone(), e.obs_std.clone()),
-        None => zscore(&parts.states, d),
-    };
-    let (delta_mean, delta_std) = match ensemble {
-        Some(e) => (e.delta_mean.clone(), e.delta_std.clone()),
-        None => (vec![0.0; d], vec![1.0; d]),
-    };
-    let selection = SelectionParams {
-        sampler: options.sampler.into(),
-        ..options.selection.over(parts.selection)?
-    };
-    let spec = ModelSpec {
-        task: info.id,
-        obs_dim: d,
-        action_dim: a,
-        actor: &parts.actor,
-        ensemble: ensemble.map(|e| &e.ensemble),
-        obs_mean: &obs_mean,
-        obs_std: &obs_std,
-        delta_mean: &delta_mean,
-        delta_std: &delta_std,
-        action_scale: &actions.scale,
-        action_bias: &actions.bias,
-        selection,
-        calibration: &calibration,
-    };
-    let built = build(&spec)?;
+    let (built, selection) = build_file(parts, info, &calibration, options)?;
     let model =
         Model::from_bytes(&built.bytes).map_err(|e| ExportError::Build(BuildError::ReadBack(e)))?;
-    options
-        .capacities
-        .check(&model, built.bytes.len())
-        .map_err(ExportError::Capacity)?;
     let cannot_run = |e| ExportError::Capacity(format!("the host controller cannot run it: {e}"));
     let selection_fidelity = match ensemble {
         Some(e) => {
@@ -388,6 +355,73 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
             actions,
         },
     })
+}
+
+/// Quantises `parts` into a weights file calibrated on `calibration` (`K x D`), checked against
+/// `options.capacities`: the file [`export`] writes, without its measurements (a trainer's
+/// pushes to a controller in its loop take this path). Returns the file and the selection
+/// parameters stored.
+pub fn quantise(
+    parts: &Parts,
+    calibration: &[f32],
+    options: &ExportOptions,
+) -> Result<(Vec<u8>, SelectionParams), ExportError> {
+    let task = crate::tasks::make(&parts.task)?;
+    let (built, selection) = build_file(parts, task.info(), calibration, options)?;
+    Ok((built.bytes, selection))
+}
+
+fn build_file(
+    parts: &Parts,
+    info: &TaskInfo,
+    calibration: &[f32],
+    options: &ExportOptions,
+) -> Result<(bex_core::export::Built, SelectionParams), ExportError> {
+    let (d, a) = (info.obs_dim, info.action_dim);
+    let actions = crate::eval::action_map(info);
+    let ensemble = if options.actor_only {
+        None
+    } else {
+        parts.ensemble.as_ref()
+    };
+    // An actor-only file still stores statistics (the format has them); the replay states' own
+    // z-score is the honest value, and zero/one deltas say "no model".
+    let (obs_mean, obs_std) = match ensemble {
+        Some(e) => (e.obs_mean.clone(), e.obs_std.clone()),
+        None => zscore(&parts.states, d),
+    };
+    let (delta_mean, delta_std) = match ensemble {
+        Some(e) => (e.delta_mean.clone(), e.delta_std.clone()),
+        None => (vec![0.0; d], vec![1.0; d]),
+    };
+    let selection = SelectionParams {
+        sampler: options.sampler.into(),
+        ..options.selection.over(parts.selection)?
+    };
+    let spec = ModelSpec {
+        task: info.id,
+        obs_dim: d,
+        action_dim: a,
+        actor: &parts.actor,
+        ensemble: ensemble.map(|e| &e.ensemble),
+        obs_mean: &obs_mean,
+        obs_std: &obs_std,
+        delta_mean: &delta_mean,
+        delta_std: &delta_std,
+        action_scale: &actions.scale,
+        action_bias: &actions.bias,
+        selection,
+        calibration,
+    };
+    let built = build(&spec)?;
+    let model =
+        Model::from_bytes(&built.bytes).map_err(|e| ExportError::Build(BuildError::ReadBack(e)))?;
+    options
+        .capacities
+        .check(&model, built.bytes.len())
+        .map_err(ExportError::Capacity)?;
+    drop(model);
+    Ok((built, selection))
 }
 
 /// Shuffles the rows of `states` (deterministically) into calibration and held-out sets: a

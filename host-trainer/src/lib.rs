@@ -11,11 +11,7 @@
 //! let config = Config { task: "Hopper-v4".into(), algo: Algo::SacBe, steps: 10_000, ..Config::default() };
 //! config.validate()?;
 //! let run = bex::run::RunDir::create("runs/hopper-be".as_ref(), &config)?;
-//! let options = bex::train::Options {
-//!     device: tch::Device::Cpu,
-//!     progress: bex::train::Progress::Lines,
-//!     stop_after: None,
-//! };
+//! let options = bex::train::Options::new(tch::Device::Cpu, bex::train::Progress::Lines, None);
 //! bex::train::train(&run, &options)?;
 //! let parts = bex::export::parts_from_run("runs/hopper-be".as_ref(), None, false)?;
 //! let exported = bex::export::export(&parts, &Default::default())?;
@@ -59,6 +55,7 @@ pub mod nn;
 pub mod plot;
 pub mod preflight;
 pub mod replay;
+pub mod robot;
 pub mod run;
 pub mod sac;
 pub mod stop;

@@ -12,6 +12,9 @@ use std::process::ExitCode;
     after_help = "Exit codes: 0 ok; 1 error (one line on stderr, never a backtrace); 2 usage; \
                   11 disk full (the file named is left as it was, and a run resumes from its \
                   last checkpoint with --resume); \
+                  12-15 the controller in the loop (--explorer): 12 lost and not reached again, \
+                  13 pushes refused, 14 a tick over its deadline with --on-deadline-miss stop, \
+                  15 the model cannot run on it (each run resumes with --resume); \
                   141 stdout closed early (SIGPIPE, after every output file was written)."
 )]
 struct Cli {
@@ -72,6 +75,15 @@ fn main() -> ExitCode {
             }) {
                 let _ = writeln!(std::io::stderr(), "bex: disk full: {e:#}");
                 return ExitCode::from(bex::fsio::DISK_FULL_EXIT);
+            }
+            // The controller in the loop's failures each have their own code (README's "Exit
+            // codes").
+            if let Some(failure) = e
+                .chain()
+                .find_map(|c| c.downcast_ref::<bex::robot::RobotFailure>())
+            {
+                eprintln!("bex: {e:#}");
+                return ExitCode::from(failure.exit_code());
             }
             // Display, not Debug: with RUST_BACKTRACE set, anyhow's Debug prints a stack trace,
             // and a user's mistake is a message, not a bug.

@@ -72,6 +72,10 @@ pub struct Row {
     /// Environment steps per second of wall time over the window (evaluation excluded); the one
     /// column that depends on the machine rather than on the config.
     pub steps_per_s: f64,
+    /// The controller's columns ([`crate::robot::COLUMNS`], after `steps_per_s`), for runs with
+    /// a controller in the loop only; read them with [`read_robot`].
+    #[serde(skip)]
+    pub robot: Option<crate::robot::RobotColumns>,
 }
 
 /// Running sums since the last row; saved in checkpoints so a resumed run writes the same row.
@@ -147,6 +151,7 @@ impl Window {
             u_visited: per(self.u_visited, self.choices),
             u_executed: per(self.u_executed, self.choices),
             steps_per_s,
+            robot: None,
         };
         *self = Window::default();
         row
@@ -168,6 +173,8 @@ pub struct MetricsWriter {
     file: File,
     path: std::path::PathBuf,
     written: Vec<u8>,
+    /// The header line: [`HEADER`], then the controller's columns for a run with one.
+    header: Vec<u8>,
 }
 
 impl MetricsWriter {
@@ -177,6 +184,12 @@ impl MetricsWriter {
     /// it back would write a file `bex table` cannot read. [`MetricsWriter::restore`] repairs it
     /// from a checkpoint's copy instead.
     pub fn open(path: &Path, keep_bytes: Option<u64>) -> io::Result<Self> {
+        Self::open_with(path, keep_bytes, false)
+    }
+
+    /// [`Self::open`] for a run whose rows carry the controller's columns (`robot`) or not.
+    pub fn open_with(path: &Path, keep_bytes: Option<u64>, robot: bool) -> io::Result<Self> {
+        let header = header_bytes(robot)?;
         let mut file = OpenOptions::new()
             .create(true)
             .read(true)
@@ -186,7 +199,7 @@ impl MetricsWriter {
         let written = match keep_bytes {
             Some(len) => {
                 let prefix = read_prefix(&mut file, len)?;
-                if !is_rows(&prefix, len) {
+                if !is_rows(&prefix, len, &header) {
                     return Err(io::Error::new(
                         io::ErrorKind::InvalidData,
                         format!(
@@ -209,9 +222,11 @@ impl MetricsWriter {
             file,
             path: path.to_path_buf(),
             written,
+            header,
         };
         if writer.written.is_empty() {
-            writer.append(&header_bytes()?)?;
+            let header = writer.header.clone();
+            writer.append(&header)?;
         }
         Ok(writer)
     }
@@ -220,6 +235,11 @@ impl MetricsWriter {
     /// when it was taken: the file is cut back to them when it still starts with them, and else
     /// rewritten with them (atomically). Returns whether it had to be rewritten.
     pub fn restore(path: &Path, saved: &[u8]) -> io::Result<(Self, bool)> {
+        Self::restore_with(path, saved, false)
+    }
+
+    /// [`Self::restore`] for a run with or without the controller's columns.
+    pub fn restore_with(path: &Path, saved: &[u8], robot: bool) -> io::Result<(Self, bool)> {
         let len = saved.len() as u64;
         let matches = match File::open(path) {
             Ok(mut file) => read_prefix(&mut file, len)? == saved,
@@ -229,7 +249,7 @@ impl MetricsWriter {
         if !matches {
             crate::fsio::write_atomic(path, saved)?;
         }
-        Ok((Self::open(path, Some(len))?, !matches))
+        Ok((Self::open_with(path, Some(len), robot)?, !matches))
     }
 
     /// Appends whole rows or nothing: a write that fails (a full disk) cuts the file back to the
@@ -259,7 +279,18 @@ impl MetricsWriter {
             .has_headers(false)
             .from_writer(Vec::new());
         csv.serialize(row).map_err(io::Error::other)?;
-        let bytes = csv.into_inner().map_err(|e| e.into_error())?;
+        let mut bytes = csv.into_inner().map_err(|e| e.into_error())?;
+        if let Some(robot) = &row.robot {
+            let mut more = csv::WriterBuilder::new()
+                .has_headers(false)
+                .from_writer(Vec::new());
+            more.serialize(robot).map_err(io::Error::other)?;
+            let more = more.into_inner().map_err(|e| e.into_error())?;
+            // One record: the row's fields, then the controller's.
+            bytes.pop();
+            bytes.push(b',');
+            bytes.extend_from_slice(&more);
+        }
         self.append(&bytes)
     }
 
@@ -269,10 +300,11 @@ impl MetricsWriter {
     }
 }
 
-/// The header line as the file starts with it.
-fn header_bytes() -> io::Result<Vec<u8>> {
+/// The header line as the file starts with it (with the controller's columns for `robot`).
+fn header_bytes(robot: bool) -> io::Result<Vec<u8>> {
     let mut csv = csv::Writer::from_writer(Vec::new());
-    csv.write_record(HEADER)?;
+    let extra: &[&str] = if robot { &crate::robot::COLUMNS } else { &[] };
+    csv.write_record(HEADER.iter().chain(extra))?;
     csv.into_inner().map_err(|e| e.into_error())
 }
 
@@ -287,10 +319,9 @@ fn read_prefix(file: &mut File, len: u64) -> io::Result<Vec<u8>> {
 
 /// Whether `prefix` is `len` bytes of a metrics file cut at a row boundary: the header, then
 /// whole lines of text.
-fn is_rows(prefix: &[u8], len: u64) -> bool {
-    let header = header_bytes().unwrap_or_default();
+fn is_rows(prefix: &[u8], len: u64, header: &[u8]) -> bool {
     prefix.len() as u64 == len
-        && prefix.starts_with(&header)
+        && prefix.starts_with(header)
         && prefix.ends_with(b"\n")
         && !prefix.contains(&0)
 }
@@ -318,6 +349,11 @@ pub const HEADER: [&str; 17] = [
 
 /// Reads every row of a `metrics.csv`.
 pub fn read(path: &Path) -> Result<Vec<Row>, csv::Error> {
+    csv::Reader::from_path(path)?.deserialize().collect()
+}
+
+/// The controller's columns of every row of a run with a controller in the loop.
+pub fn read_robot(path: &Path) -> Result<Vec<crate::robot::RobotColumns>, csv::Error> {
     csv::Reader::from_path(path)?.deserialize().collect()
 }
 

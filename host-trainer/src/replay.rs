@@ -131,6 +131,21 @@ impl ReplayBuffer {
             .narrow(1, d + self.action_dim as i64 + 2, d)
     }
 
+    /// The `n` most recently stored observations (fewer when fewer are stored), oldest first,
+    /// `K x D` row-major (a controller's calibration states).
+    pub fn recent_states(&self, n: usize) -> Vec<f32> {
+        let k = n.min(self.len);
+        let rows: Vec<i64> = (0..k)
+            .map(|i| ((self.next + self.capacity - k + i) % self.capacity) as i64)
+            .collect();
+        let index = Tensor::from_slice(&rows).to_device(self.data.device());
+        let states = self
+            .data
+            .index_select(0, &index)
+            .narrow(1, 0, self.obs_dim as i64);
+        crate::nn::to_vec(&states)
+    }
+
     /// Every stored row, `[len, width]`, for checkpoints.
     pub fn rows(&self) -> Tensor {
         self.data.narrow(0, 0, self.len as i64)

@@ -362,6 +362,10 @@ pub struct CheckpointState {
     pub window: Window,
     /// Length of `metrics.csv` when the checkpoint was taken.
     pub metrics_bytes: u64,
+    /// The controller in the loop (`--explorer int8|pil|hil`); its live model is the tensor
+    /// `robot_model`.
+    #[serde(default)]
+    pub robot: Option<crate::robot::RobotState>,
 }
 
 impl CheckpointState {

@@ -199,6 +199,8 @@ pub trait Policy {
     fn min_q(&self, obs_actions: &Tensor) -> Tensor;
     fn device(&self) -> Device;
     fn action_dim(&self) -> usize;
+    /// The actor as float networks (what a controller in the loop is pushed, quantised).
+    fn float_actor(&self) -> bex_core::export::FloatActor;
 }
 
 impl Policy for Sac {
@@ -216,6 +218,10 @@ impl Policy for Sac {
 
     fn action_dim(&self) -> usize {
         self.actor.action_dim
+    }
+
+    fn float_actor(&self) -> bex_core::export::FloatActor {
+        self.actor.export()
     }
 }
 

@@ -51,6 +51,8 @@ pub enum TrainError {
     Budget(#[from] crate::budget::BudgetError),
     #[error(transparent)]
     Seeds(#[from] SeedsError),
+    #[error(transparent)]
+    Robot(#[from] crate::robot::RobotFailure),
     #[error("non-finite {what} at step {step}: training diverged")]
     Diverged { what: &'static str, step: u64 },
 }
@@ -84,6 +86,8 @@ pub mod stream {
     pub const MODEL_INIT: u64 = 4;
     /// MVE's rollout members and sampled transitions.
     pub const MODEL: u64 = 5;
+    /// The states a controller in the loop starts on (its first weights file's calibration).
+    pub const PROBE: u64 = 6;
 }
 
 /// The world model and what drives it: bootstrap minibatches and the selection buffers.
@@ -134,6 +138,15 @@ impl ModelParts {
     }
 }
 
+/// An executed action in the policy's `[-1, 1]` (what the buffer stores) and in the task's units
+/// (what the task steps with).
+type Executed = (Vec<f32>, Vec<f32>);
+
+/// Recent replay states a push to a controller in the loop is calibrated on.
+const PUSH_CALIBRATION_STATES: usize = 1000;
+/// Random steps whose states calibrate a controller's first weights file (before any data).
+const PROBE_STATES: usize = 200;
+
 /// Whether the normaliser is due a refresh after `step` (learning starts at `learning_starts`,
 /// then every `normaliser_refresh_every` steps).
 fn refresh_due(config: &Config, step: u64) -> bool {
@@ -158,6 +171,8 @@ struct Seat {
     step: u64,
     episodes: u64,
     window: Window,
+    /// The controller that explores instead of the float rule (`--explorer int8|pil|hil`).
+    robot: Option<crate::robot::RobotSeat>,
 }
 
 impl Seat {
@@ -191,6 +206,7 @@ impl Seat {
             step: 0,
             episodes: 0,
             window: Window::default(),
+            robot: None,
         };
         Ok((seat, agent))
     }
@@ -200,20 +216,32 @@ impl Seat {
     fn act(&mut self, policy: &dyn Policy) -> Result<(bool, Vec<f32>), TrainError> {
         let obs = match self.obs.take() {
             Some(obs) => obs,
-            None => f32s(&self.task.reset(Some(self.rng.next_u64()))),
+            None => {
+                if let Some(robot) = self.robot.as_mut() {
+                    robot.episode_started();
+                }
+                f32s(&self.task.reset(Some(self.rng.next_u64())))
+            }
         };
 
-        // 1. Act: uniform random actions until learning starts, then the exploration rule.
-        let action: Vec<f32> = if self.step < self.config.learning_starts {
-            (0..self.replay.action_dim())
+        // 1. Act: uniform random actions until learning starts, then the exploration rule (the
+        //    controller's choice, in its own units, when one explores).
+        let (action, env_action) = if self.step < self.config.learning_starts {
+            let action: Vec<f32> = (0..self.replay.action_dim())
                 .map(|_| self.rng.random_range(-1.0f32..1.0))
-                .collect()
+                .collect();
+            let env = self.action_map.to_env(&action);
+            (action, env)
+        } else if let Some(executed) = self.robot_explore(policy, &obs)? {
+            executed
         } else {
-            self.explore(policy, &obs)?
+            let action = self.explore(policy, &obs)?;
+            let env = self.action_map.to_env(&action);
+            (action, env)
         };
 
         // 2. Step the task in its own units.
-        let step = self.task.step(&self.action_map.to_env(&action))?;
+        let step = self.task.step(&env_action)?;
         let next_obs = f32s(&step.obs);
 
         // 3. Store. Only termination cuts the bootstrap; a time-limit truncation is stored as a
@@ -262,6 +290,46 @@ impl Seat {
         )?;
         self.window.add_choice(&choice);
         Ok(nn::to_vec(&candidates.actions.get(choice.index as i64)))
+    }
+
+    /// The exploration step when a controller explores (`None`: it does not, or its ensemble
+    /// has not learned yet, and the float rule's first step runs): a push of fresh weights when
+    /// due, then the controller's bounded choice, in the policy's units (stored) and its own
+    /// (executed).
+    fn robot_explore(
+        &mut self,
+        policy: &dyn Policy,
+        obs: &[f32],
+    ) -> Result<Option<Executed>, TrainError> {
+        let (Some(robot), Some(model)) = (self.robot.as_mut(), self.model.as_ref()) else {
+            return Ok(None);
+        };
+        if model.ensemble.updates() == 0 {
+            return Ok(None);
+        }
+        if robot.push_due(self.step) {
+            let source = crate::robot::PushSource {
+                actor: policy.float_actor(),
+                ensemble: model.ensemble.export()?,
+                states: self.replay.recent_states(PUSH_CALIBRATION_STATES),
+                selection: self.config.selection_params(),
+                task: &self.config.task,
+            };
+            robot.push(self.step, &source)?;
+        }
+        let select_rng = &mut self.select_rng;
+        let next_state = || {
+            let seed = (u64::from(select_rng.next_u32()) << 32) | u64::from(select_rng.next_u32());
+            bex_core::Rng::new(seed).state()
+        };
+        let networks = || {
+            Some(crate::robot::FloatNetworks {
+                actor: policy.float_actor(),
+                ensemble: model.ensemble.export().ok()?,
+            })
+        };
+        let env = robot.explore(self.step, obs, next_state, networks)?;
+        Ok(Some((robot.to_policy(&env), env)))
     }
 
     /// Step 5: the episode's end (the next step resets), or its next observation.
@@ -377,6 +445,7 @@ impl Seat {
             replay_cursor: self.replay.cursor(),
             window: self.window.clone(),
             metrics_bytes,
+            robot: self.robot.as_ref().map(|r| r.state().clone()),
         }
     }
 
@@ -397,6 +466,29 @@ impl Seat {
         self.episode_return = 0.0;
         Ok(())
     }
+}
+
+/// The observations of [`PROBE_STATES`] uniform random steps on a task of `config`'s own (its
+/// PROBE stream, so the training task and streams are untouched).
+fn probe_states(config: &Config, info: &tasks::TaskInfo) -> Result<Vec<f32>, TrainError> {
+    let mut task = tasks::make(&config.task)?;
+    let mut rng = nn::rng(config.seed, stream::PROBE);
+    let map = eval::action_map(info);
+    let mut states = Vec::with_capacity(PROBE_STATES * info.obs_dim);
+    let mut obs = f32s(&task.reset(Some(rng.next_u64())));
+    for _ in 0..PROBE_STATES {
+        states.extend_from_slice(&obs);
+        let action: Vec<f32> = (0..info.action_dim)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        let step = task.step(&map.to_env(&action))?;
+        obs = if step.terminated || step.truncated {
+            f32s(&task.reset(Some(rng.next_u64())))
+        } else {
+            f32s(&step.obs)
+        };
+    }
+    Ok(states)
 }
 
 /// One observation's candidates to the executed one (BE: Gibbs draws, closest to the mean; QU:
@@ -463,6 +555,49 @@ impl Trainer {
             .into_iter()
             .unzip();
         Ok(Self { seats, agents })
+    }
+
+    /// Puts a controller in the loop of every seed (`runs[k]` is seed k's directory): each
+    /// starts on its fresh agent's weights (calibrated on random-action states of a task of its
+    /// own), and the session is opened and the model checked now, before any step.
+    pub fn attach_robots(
+        &mut self,
+        spec: &crate::robot::RobotSpec,
+        runs: &[&std::path::Path],
+        faults: &[crate::robot::Fault],
+    ) -> Result<(), TrainError> {
+        for ((seat, agent), run) in self.seats.iter_mut().zip(&self.agents).zip(runs) {
+            let config = &seat.config;
+            let Some(model) = seat
+                .model
+                .as_ref()
+                .filter(|_| config.algo.exploration() == Exploration::Bounded)
+            else {
+                return Err(crate::robot::RobotFailure::Spec(format!(
+                    "--explorer {} runs the bounded rule on the controller: it needs a BE algo (sac-be, sac-mve-be), not {}",
+                    spec.explorer, config.algo
+                ))
+                .into());
+            };
+            let info = seat.task.info().clone();
+            let states = probe_states(config, &info)?;
+            let source = crate::robot::PushSource {
+                actor: agent.float_actor(),
+                ensemble: model.ensemble.export()?,
+                states,
+                selection: config.selection_params(),
+                task: &config.task,
+            };
+            let initial = crate::robot::quantise(&source)?;
+            seat.robot = Some(crate::robot::RobotSeat::start(
+                spec,
+                &info,
+                initial,
+                run,
+                faults.to_vec(),
+            )?);
+        }
+        Ok(())
     }
 
     /// Environment steps taken by each seed (the seeds of a group step together).
@@ -537,6 +672,9 @@ impl Trainer {
         tensors.push(("state".into(), bytes_tensor(&json)));
         // The rows so far, so a resume can put back a damaged metrics.csv exactly.
         tensors.push(("metrics".into(), bytes_tensor(book.metrics.contents())));
+        if let Some(live) = seat.robot.as_ref().and_then(|r| r.live()) {
+            tensors.push(("robot_model".into(), bytes_tensor(live)));
+        }
         Ok(tensors)
     }
 
@@ -555,6 +693,15 @@ impl Trainer {
             .map_err(|e| file.corrupt(e))?;
         self.agents[k].temperature = state.temperature.clone();
         seat.restore(file, state)?;
+        if let (Some(robot), Some(saved)) = (seat.robot.as_mut(), &state.robot) {
+            let live = match file.get("robot_model") {
+                Some(t) => Some(
+                    tensor_bytes(&t).map_err(|e| file.corrupt(format!("`robot_model`: {e}")))?,
+                ),
+                None => None,
+            };
+            robot.restore(saved.clone(), live)?;
+        }
         if let Some(model) = seat.model.as_mut() {
             model
                 .ensemble
@@ -576,13 +723,31 @@ pub enum Progress {
     Silent,
 }
 
-/// Options of one training invocation that do not change the result.
-#[derive(Clone, Copy, Debug)]
+/// Options of one training invocation.
+#[derive(Clone, Debug)]
 pub struct Options {
     pub device: Device,
     pub progress: Progress,
     /// Return after this many steps in this invocation without a final checkpoint, as a kill would.
     pub stop_after: Option<u64>,
+    /// A controller explores instead of the float rule (`--explorer int8|pil|hil`). It changes
+    /// the result, so a run keeps it in `explorer.toml` and a resume without it uses that.
+    pub robot: Option<crate::robot::RobotSpec>,
+    /// Faults to inject into the controller's session (tests only).
+    pub faults: Vec<crate::robot::Fault>,
+}
+
+impl Options {
+    /// The float explorer, no faults.
+    pub fn new(device: Device, progress: Progress, stop_after: Option<u64>) -> Self {
+        Self {
+            device,
+            progress,
+            stop_after,
+            robot: None,
+            faults: Vec::new(),
+        }
+    }
 }
 
 /// How an invocation of [`train`] ended.
@@ -853,6 +1018,11 @@ impl<'a> Session<'a> {
     ) -> Result<Self, TrainError> {
         let configs: Vec<Config> = runs.iter().map(|(_, c)| c.clone()).collect();
         let mut trainer = Trainer::new(&configs, options.device)?;
+        let robot = robot_spec(runs, options)?;
+        if let Some(spec) = &robot {
+            let dirs: Vec<&std::path::Path> = runs.iter().map(|(run, _)| run.path()).collect();
+            trainer.attach_robots(spec, &dirs, &options.faults)?;
+        }
         let mut kept = Vec::with_capacity(runs.len());
         let mut steps = Vec::with_capacity(runs.len());
         for (k, (run, config)) in runs.iter().enumerate() {
@@ -892,7 +1062,7 @@ impl<'a> Session<'a> {
         for ((run, config), (keep, saved, evaluations, next_checkpoint)) in runs.iter().zip(kept) {
             let step = trainer.steps_taken();
             books.push(Book {
-                metrics: open_metrics(run, keep, saved, options.progress)?,
+                metrics: open_metrics(run, keep, saved, options.progress, robot.is_some())?,
                 eval_task: tasks::make(&config.task)?,
                 evaluations,
                 next_checkpoint,
@@ -934,9 +1104,9 @@ impl<'a> Session<'a> {
             episodes,
             eval::eval_seed(seed, book.evaluations),
         )?;
-        let row = self.trainer.seats[k]
-            .window
-            .take(step, &returns, steps_per_s);
+        let seat = &mut self.trainer.seats[k];
+        let mut row = seat.window.take(step, &returns, steps_per_s);
+        row.robot = seat.robot.as_mut().map(|r| r.take_columns());
         book.metrics
             .write(&row)
             .map_err(|e| metrics_error(book.run, e))?;
@@ -988,6 +1158,46 @@ impl<'a> Session<'a> {
     }
 }
 
+/// The runs' controller explorer: the one in their `explorer.toml`, or the one `options` gives
+/// (then saved there); both given must agree, and a run started with the float explorer keeps it.
+fn robot_spec(
+    runs: &[(&RunDir, Config)],
+    options: &Options,
+) -> Result<Option<crate::robot::RobotSpec>, TrainError> {
+    use crate::robot::{RobotFailure, RobotSpec};
+    let mut spec = None;
+    for (run, _) in runs {
+        let saved = RobotSpec::load(run.path())?;
+        let chosen = match (saved, &options.robot) {
+            (Some(saved), Some(given)) if saved != *given => {
+                return Err(RobotFailure::Spec(format!(
+                    "{}: the explorer flags differ from the run's {} ({saved:?}); resume with the                      same flags, or with none",
+                    run.path().display(),
+                    crate::robot::SPEC_FILE
+                ))
+                .into());
+            }
+            (Some(saved), _) => Some(saved),
+            (None, Some(given)) => {
+                if run.latest_checkpoint()?.is_some() {
+                    return Err(RobotFailure::Spec(format!(
+                        "{} was started with the float explorer; a controller cannot take over a run",
+                        run.path().display()
+                    ))
+                    .into());
+                }
+                given
+                    .save(run.path())
+                    .map_err(|e| RobotFailure::Spec(format!("{}: {e}", run.path().display())))?;
+                Some(given.clone())
+            }
+            (None, None) => None,
+        };
+        spec = chosen;
+    }
+    Ok(spec)
+}
+
 /// The copy of `metrics.csv` a checkpoint carries (checkpoints written before it carried one
 /// have none; their runs resume only onto an intact file).
 fn saved_metrics_rows(file: &CheckpointFile, len: u64) -> Result<Option<Vec<u8>>, TrainError> {
@@ -1012,12 +1222,13 @@ fn open_metrics(
     keep_bytes: Option<u64>,
     saved: Option<Vec<u8>>,
     progress: Progress,
+    robot: bool,
 ) -> Result<MetricsWriter, TrainError> {
     let path = run.metrics_path();
     let writer = match saved {
         Some(rows) => {
-            let (writer, rewritten) =
-                MetricsWriter::restore(&path, &rows).map_err(|e| metrics_error(run, e))?;
+            let (writer, rewritten) = MetricsWriter::restore_with(&path, &rows, robot)
+                .map_err(|e| metrics_error(run, e))?;
             if rewritten && progress != Progress::Silent {
                 eprintln!(
                     "{}: did not match the checkpoint; restored its rows from the checkpoint",
@@ -1026,7 +1237,9 @@ fn open_metrics(
             }
             writer
         }
-        None => MetricsWriter::open(&path, keep_bytes).map_err(|e| metrics_error(run, e))?,
+        None => {
+            MetricsWriter::open_with(&path, keep_bytes, robot).map_err(|e| metrics_error(run, e))?
+        }
     };
     Ok(writer)
 }

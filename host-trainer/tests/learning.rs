@@ -22,11 +22,7 @@ fn best_evaluation(seed: u64, root: &std::path::Path) -> f64 {
     };
     let dir = root.join(format!("seed-{seed}"));
     let run = RunDir::create(&dir, &config).unwrap();
-    let options = Options {
-        device: Device::Cpu,
-        progress: Progress::Silent,
-        stop_after: None,
-    };
+    let options = Options::new(Device::Cpu, Progress::Silent, None);
     assert!(matches!(
         train(&run, &options).unwrap(),
         Outcome::Finished { step: 20_000, .. }

@@ -38,11 +38,7 @@ fn train_fixture(fixture: &Path, tag: &str) -> (Vec<Row>, Vec<u8>) {
     ));
     let _ = std::fs::remove_dir_all(&dir);
     let run = RunDir::create(&dir, &config).unwrap();
-    let options = Options {
-        device: Device::Cpu,
-        progress: Progress::Silent,
-        stop_after: None,
-    };
+    let options = Options::new(Device::Cpu, Progress::Silent, None);
     assert!(matches!(
         train(&run, &options).unwrap(),
         Outcome::Finished { .. }

@@ -81,7 +81,6 @@ pub fn compare_selection(
     let (d, a) = (model.obs_dim(), model.action_dim());
     let params = model.selection();
     let n = usize::from(params.candidates);
-    let m = ensemble.members.len();
     let (obs_mean, obs_std): (Vec<f32>, Vec<f32>) = (
         model.obs_mean().iter().collect(),
         model.obs_std().iter().collect(),
@@ -89,24 +88,13 @@ pub fn compare_selection(
     let mut controller = Box::new(HostController::new(model.clone(), SEED)?);
     let (mut spearman, mut spearman_pipeline) = (Vec::new(), Vec::new());
     let (mut same, mut same_ensemble, mut overlap) = (0usize, 0usize, 0.0f64);
-    let (mut eps, mut candidates, mut log_pi) = (vec![0.0; a], vec![0.0; n * a], vec![0.0; n]);
-    let (mut u_float, mut u_same) = (vec![0.0; n], vec![0.0; n]);
-    let mut predictions = vec![0.0; m * d];
-    // The f32 ensemble's u of `candidates` (`N x A`) at `obs`.
-    let mut score = |obs: &[f32], candidates: &[f32], u: &mut [f32]| -> Result<(), Error> {
-        let z = obs
-            .iter()
-            .zip(obs_mean.iter().zip(&obs_std))
-            .map(|(s, (mean, std))| (s - mean) / std);
-        let mut input: Vec<f32> = z.chain(core::iter::repeat_n(0.0, a)).collect();
-        for (candidate, u) in candidates.chunks_exact(a).zip(u) {
-            input[d..].copy_from_slice(candidate);
-            for (out, member) in predictions.chunks_exact_mut(d).zip(&ensemble.members) {
-                out.copy_from_slice(&member.forward(&input));
-            }
-            select::uncertainty(&predictions, m, 1, d, core::slice::from_mut(u))?;
-        }
-        Ok(())
+    let mut u_same = vec![0.0; n];
+    let twin = FloatTwin {
+        params,
+        actor,
+        ensemble,
+        obs_mean: &obs_mean,
+        obs_std: &obs_std,
     };
     for obs in states.chunks_exact(d) {
         let rng_before = controller.rng_mut().clone();
@@ -115,24 +103,15 @@ pub fn compare_selection(
 
         // The float pipeline on the same draws: candidates, u, then steps 3-5.
         let mut rng = rng_before;
-        let (mu, log_std) = actor.forward(obs);
-        let sigma: Vec<f32> = log_std.iter().map(|l| libm::expf(*l)).collect();
-        let mean: Vec<f32> = mu.iter().map(|x| libm::tanhf(*x)).collect();
-        for (candidate, log_pi) in candidates.chunks_exact_mut(a).zip(&mut log_pi) {
-            eps.iter_mut().for_each(|e| *e = rng.normal());
-            squashed_sample(&mu, &sigma, &eps, candidate);
-            *log_pi = squashed_log_density(&sigma, &eps, candidate);
-        }
-        let selection_draws = rng.clone();
-        score(obs, &candidates, &mut u_float)?;
-        let chosen = select_float(&params, &candidates, a, &mean, &u_float, &log_pi, &mut rng)?;
+        let float = twin.tick(obs, &mut rng)?;
+        let (chosen, u_float, selection_draws) = (float.chosen, float.u, float.selection_draws);
         same += usize::from(tick.chosen == Some(chosen));
         spearman_pipeline.push(spearman_rho(tick.uncertainty, &u_float));
 
         // The float ensemble on the int8 tick's own candidates, mean and log-densities: the
         // ensemble's share alone.
         let (own, u_own) = (tick.candidates, &mut u_same[..tick.uncertainty.len()]);
-        score(obs, own, u_own)?;
+        twin.uncertainty(obs, own, u_own)?;
         let mut rng = selection_draws;
         let alone = select_float(&params, own, a, tick.mean, u_own, tick.log_pi, &mut rng)?;
         same_ensemble += usize::from(tick.chosen == Some(alone));
@@ -160,6 +139,84 @@ pub fn compare_selection(
         spearman_pipeline_median: quantile(&spearman_pipeline, 0.5),
         overlap: (overlap / states.max(1) as f64) as f32,
     })
+}
+
+/// The float pipeline of a model's rule (`params`): the f32 actor and ensemble (with the
+/// ensemble's observation normalisation) and the float rule, drawing from a given PRNG state as
+/// the int8 tick does, so the two can be compared on the same draws (here, and by a trainer with
+/// the controller in its loop).
+pub struct FloatTwin<'a> {
+    /// The rule's parameters (a model's [`Model::selection`]).
+    pub params: crate::SelectionParams,
+    /// The f32 actor.
+    pub actor: &'a FloatActor,
+    /// The f32 ensemble.
+    pub ensemble: &'a FloatEnsemble,
+    /// The ensemble's observation mean, `D` values.
+    pub obs_mean: &'a [f32],
+    /// Its standard deviation.
+    pub obs_std: &'a [f32],
+}
+
+/// One state's float tick ([`FloatTwin::tick`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FloatTick {
+    /// The `N` candidates, `N x A`.
+    pub candidates: Vec<f32>,
+    /// Their uncertainties.
+    pub u: Vec<f32>,
+    /// The executed candidate's index.
+    pub chosen: usize,
+    /// The PRNG as it was after the candidates' noise, before the selection's draws.
+    pub selection_draws: crate::Rng,
+}
+
+impl FloatTwin<'_> {
+    /// The f32 ensemble's `u` of `candidates` (`N' x A`, one `u` each) at `obs`.
+    pub fn uncertainty(&self, obs: &[f32], candidates: &[f32], u: &mut [f32]) -> Result<(), Error> {
+        let (d, m) = (obs.len(), self.ensemble.members.len());
+        let a = candidates.len() / u.len().max(1);
+        let z = obs
+            .iter()
+            .zip(self.obs_mean.iter().zip(self.obs_std))
+            .map(|(s, (mean, std))| (s - mean) / std);
+        let mut input: Vec<f32> = z.chain(core::iter::repeat_n(0.0, a)).collect();
+        let mut predictions = vec![0.0; m * d];
+        for (candidate, u) in candidates.chunks_exact(a.max(1)).zip(u) {
+            input[d..].copy_from_slice(candidate);
+            for (out, member) in predictions.chunks_exact_mut(d).zip(&self.ensemble.members) {
+                out.copy_from_slice(&member.forward(&input));
+            }
+            select::uncertainty(&predictions, m, 1, d, core::slice::from_mut(u))?;
+        }
+        Ok(())
+    }
+
+    /// The whole float tick at `obs`, drawing from `rng` as the int8 tick draws from its own:
+    /// `N` candidates `tanh(mu + sigma eps)`, their `u`, then the rule's draws.
+    pub fn tick(&self, obs: &[f32], rng: &mut crate::Rng) -> Result<FloatTick, Error> {
+        let n = usize::from(self.params.candidates);
+        let (mu, log_std) = self.actor.forward(obs);
+        let a = mu.len();
+        let sigma: Vec<f32> = log_std.iter().map(|l| libm::expf(*l)).collect();
+        let mean: Vec<f32> = mu.iter().map(|x| libm::tanhf(*x)).collect();
+        let (mut eps, mut candidates, mut log_pi) = (vec![0.0; a], vec![0.0; n * a], vec![0.0; n]);
+        for (candidate, log_pi) in candidates.chunks_exact_mut(a.max(1)).zip(&mut log_pi) {
+            eps.iter_mut().for_each(|e| *e = rng.normal());
+            squashed_sample(&mu, &sigma, &eps, candidate);
+            *log_pi = squashed_log_density(&sigma, &eps, candidate);
+        }
+        let selection_draws = rng.clone();
+        let mut u = vec![0.0; n];
+        self.uncertainty(obs, &candidates, &mut u)?;
+        let chosen = select_float(&self.params, &candidates, a, &mean, &u, &log_pi, rng)?;
+        Ok(FloatTick {
+            candidates,
+            u,
+            chosen,
+            selection_draws,
+        })
+    }
 }
 
 /// The exact probability with which the model's rule executes each of the `N` candidates

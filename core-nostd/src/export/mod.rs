@@ -27,8 +27,8 @@ pub use atomic::{
 pub use bounded::read_bounded;
 pub use compare::{ACTION_ERROR_TARGET, ActionError, compare_actions};
 pub use fidelity::{
-    SAME_CANDIDATE_TARGET, SPEARMAN_TARGET, SelectionFidelity, compare_selection,
-    executed_distribution, spearman_rho,
+    FloatTick, FloatTwin, SAME_CANDIDATE_TARGET, SPEARMAN_TARGET, SelectionFidelity,
+    compare_selection, executed_distribution, spearman_rho,
 };
 pub use float::{FloatActor, FloatEnsemble, FloatLayer, FloatMlp};
 pub use policy::{FLOAT_FORMAT_VERSION, FLOAT_MAGIC, FloatPolicy, float_policy_path};

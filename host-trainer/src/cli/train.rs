@@ -48,6 +48,77 @@ pub struct Args {
     seeds: Vec<u64>,
     #[command(flatten)]
     overrides: Overrides,
+    #[command(flatten)]
+    explorer: ExplorerArgs,
+}
+
+/// Who chooses the exploration actions: the float rule here, or the int8 controller in the loop.
+#[derive(clap::Args, Clone, Debug, Default)]
+#[command(next_help_heading = "Controller in the loop (saved in explorer.toml)")]
+pub struct ExplorerArgs {
+    /// float (the host's rule, default), int8 (bex-core's controller in this process), pil (the
+    /// controller firmware on the emulated Cortex-M4, QEMU) or hil:DEVICE (the firmware on a
+    /// board behind this serial device); not float: each exploration action is the
+    /// controller's bounded choice (BE algos)
+    #[arg(long)]
+    explorer: Option<crate::robot::Explorer>,
+    /// Environment steps between pushes of fresh weights to the controller [default: 1000]
+    #[arg(long)]
+    push_every: Option<u64>,
+    /// Tick deadline, microseconds of the controller's clock: the anytime selection scores only
+    /// the candidates that fit [default: none; ticks are measured against the task's period]
+    #[arg(long)]
+    deadline_us: Option<f64>,
+    /// What a tick over its deadline does [default: warn]
+    #[arg(long, value_enum)]
+    on_deadline_miss: Option<crate::robot::OnMiss>,
+    /// Steps between checked ticks (int8 twin, float rule on the same draws) [default: 100]
+    #[arg(long)]
+    check_every: Option<u64>,
+    /// The microcontroller's clock, MHz (pil, hil: counts to microseconds) [default: 168]
+    #[arg(long)]
+    mcu_mhz: Option<f64>,
+    /// hil: the serial line rate [default: 115200]
+    #[arg(long, value_parser = firmware_sim::hil::parse_baud)]
+    baud: Option<u32>,
+    /// hil: longest wait for an answer, milliseconds [default: 2000]
+    #[arg(long)]
+    hil_timeout_ms: Option<u64>,
+}
+
+impl ExplorerArgs {
+    /// The controller spec these flags give (`None`: the float explorer, or none given: a
+    /// resume then uses the run's own `explorer.toml`).
+    fn spec(&self) -> Result<Option<crate::robot::RobotSpec>> {
+        use crate::robot::{Explorer, RobotSpec};
+        let any_tuning = self.push_every.is_some()
+            || self.deadline_us.is_some()
+            || self.on_deadline_miss.is_some()
+            || self.check_every.is_some()
+            || self.mcu_mhz.is_some()
+            || self.baud.is_some()
+            || self.hil_timeout_ms.is_some();
+        let explorer = match &self.explorer {
+            None | Some(Explorer::Float) => {
+                anyhow::ensure!(
+                    !any_tuning,
+                    "--push-every, --deadline-us, --on-deadline-miss, --check-every, --mcu-mhz, --baud and                      --hil-timeout-ms need --explorer int8, pil or hil:DEVICE"
+                );
+                return Ok(None);
+            }
+            Some(explorer) => explorer.clone(),
+        };
+        let mut spec = RobotSpec::new(explorer);
+        spec.push_every = self.push_every.unwrap_or(spec.push_every);
+        spec.deadline_us = self.deadline_us.or(spec.deadline_us);
+        spec.on_deadline_miss = self.on_deadline_miss.unwrap_or(spec.on_deadline_miss);
+        spec.check_every = self.check_every.unwrap_or(spec.check_every);
+        spec.mcu_mhz = self.mcu_mhz.unwrap_or(spec.mcu_mhz);
+        spec.baud = self.baud.unwrap_or(spec.baud);
+        spec.timeout_ms = self.hil_timeout_ms.unwrap_or(spec.timeout_ms);
+        spec.validate().map_err(anyhow::Error::msg)?;
+        Ok(Some(spec))
+    }
 }
 
 /// The device named on the command line, checked against what libtorch offers.
@@ -104,15 +175,13 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
     }
     let runs: Vec<RunDir> = runs.into_iter().map(|(run, _)| run).collect();
     let paths: Vec<_> = runs.iter().map(|r| r.path().to_path_buf()).collect();
-    let options = Options {
-        device,
-        progress: if args.quiet {
-            Progress::Lines
-        } else {
-            Progress::Silent
-        },
-        stop_after: args.stop_after,
+    let progress = if args.quiet {
+        Progress::Lines
+    } else {
+        Progress::Silent
     };
+    let mut options = Options::new(device, progress, args.stop_after);
+    options.robot = args.explorer.spec()?;
     crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
         .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
     // The threads go to groups of seeds first (`train::Workers`), then to torch within each.
@@ -218,11 +287,8 @@ pub fn run(args: Args) -> Result<()> {
     // run at the next episode end with a checkpoint; `--resume` continues from there.
     crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
         .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
-    let options = Options {
-        device,
-        progress,
-        stop_after: args.stop_after,
-    };
+    let mut options = Options::new(device, progress, args.stop_after);
+    options.robot = args.explorer.spec()?;
     let outcome = match train::train(&run, &options) {
         Ok(outcome) => outcome,
         // A folder this command made and that holds nothing yet would only block the next start.

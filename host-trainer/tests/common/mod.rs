@@ -17,11 +17,7 @@ pub fn scratch(test: &str, name: &str) -> PathBuf {
 
 /// Training on the CPU, silently, stopping after `stop_after` steps if given (a kill).
 pub fn options(stop_after: Option<u64>) -> Options {
-    Options {
-        device: Device::Cpu,
-        progress: Progress::Silent,
-        stop_after,
-    }
+    Options::new(Device::Cpu, Progress::Silent, stop_after)
 }
 
 /// Every metrics column of the run in `dir` except the wall-clock rate.

@@ -1,0 +1,270 @@
+//! The controller in the training loop (`--explorer int8|pil`): pushes happen, every stored
+//! action is the controller's choice for that observation under the model that was live, a
+//! corrupted push is refused while the old model keeps ticking, the faults of a session (a dead
+//! controller, a garbled frame, a link lost mid-push) lose and duplicate no transition, a
+//! deadline missed on every tick is never silent, and a killed run resumes exactly.
+mod common;
+
+use std::path::Path;
+
+use bex::config::{Algo, Config, Layers};
+use bex::robot::{
+    Explorer, Fault, OnMiss, PushRecord, RobotFailure, RobotSpec, model_path, read_pushes,
+};
+use bex::run::{CheckpointFile, RunDir};
+use bex::train::{Options, Outcome, TrainError, train};
+use tch::Device;
+
+fn small() -> Config {
+    Config {
+        task: "InvertedPendulum-v4".into(),
+        algo: Algo::SacBe,
+        seed: 5,
+        steps: 500,
+        hidden: Layers(vec![16, 16]),
+        model_hidden: Layers(vec![16, 16]),
+        members: 3,
+        candidates: 8,
+        batch_size: 32,
+        model_batch_size: 32,
+        eval_every: 250,
+        eval_episodes: 1,
+        checkpoint_every: 200,
+        normaliser_refresh_every: 100,
+        ..Config::default()
+    }
+}
+
+/// Every tick checked (so the host sets the sampler before each: the test can follow it).
+fn spec(explorer: Explorer) -> RobotSpec {
+    RobotSpec {
+        push_every: 100,
+        check_every: 1,
+        ..RobotSpec::new(explorer)
+    }
+}
+
+fn options(spec: &RobotSpec, faults: Vec<Fault>, stop_after: Option<u64>) -> Options {
+    let mut options = common::options(stop_after);
+    options.robot = Some(spec.clone());
+    options.faults = faults;
+    options
+}
+
+fn run(root: &Path, name: &str, spec: &RobotSpec, faults: Vec<Fault>) -> std::path::PathBuf {
+    let dir = root.join(name);
+    let run = RunDir::create(&dir, &small()).unwrap();
+    let outcome = train(&run, &options(spec, faults, None)).unwrap();
+    assert!(matches!(outcome, Outcome::Finished { .. }), "{outcome:?}");
+    dir
+}
+
+/// The replay buffer of the run's last checkpoint: `(obs, action)` per transition, in order.
+fn transitions(dir: &Path) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let run = RunDir::open(dir, None).unwrap();
+    let path = run.latest_checkpoint().unwrap().unwrap();
+    let file = CheckpointFile::read(&path, Device::Cpu).unwrap();
+    let rows = file.need("replay").unwrap();
+    let (n, width) = (rows.size()[0] as usize, rows.size()[1] as usize);
+    let flat: Vec<f32> = Vec::<f32>::try_from(rows.reshape([-1])).unwrap();
+    let (d, a) = (4, 1);
+    assert_eq!(width, d + a + 2 + d);
+    (0..n)
+        .map(|t| {
+            let row = &flat[t * width..(t + 1) * width];
+            (row[..d].to_vec(), row[d..d + a].to_vec())
+        })
+        .collect()
+}
+
+/// The committed pushes: (step from which it chose, version).
+fn live_versions(pushes: &[PushRecord]) -> Vec<(u64, u32)> {
+    pushes
+        .iter()
+        .filter(|p| p.outcome == "ok")
+        .map(|p| (p.step, p.version))
+        .collect()
+}
+
+/// Every stored action from the first controller tick on is what the host's own int8 controller
+/// chooses for that observation, with the model live at that step and the sampler state the
+/// host set (every tick is checked, so one state of the SELECT stream per tick).
+fn assert_stored_actions_are_the_controllers(dir: &Path, config: &Config) {
+    let pushes = read_pushes(dir).unwrap();
+    let live = live_versions(&pushes);
+    assert!(live.len() >= 3, "pushes: {pushes:?}");
+    let first = live[0].0;
+    let mut select = bex_core::Rng::new(config.seed ^ bex::train::stream::SELECT);
+    let (scale, bias) = (3.0f32, 0.0f32);
+    for (t, (obs, action)) in transitions(dir).iter().enumerate() {
+        let t = t as u64;
+        if t < first {
+            continue;
+        }
+        let version = live.iter().rev().find(|(s, _)| *s <= t).unwrap().1;
+        let file = std::fs::read(model_path(dir, version)).unwrap();
+        let seed = (u64::from(select.next_u32()) << 32) | u64::from(select.next_u32());
+        let state = bex_core::Rng::new(seed).state();
+        let (env, _, _) = firmware_sim::robot::host_tick(&file, state, obs).unwrap();
+        let expected = ((env[0] - bias) / scale).clamp(-1.0, 1.0);
+        assert_eq!(
+            action[0].to_bits(),
+            expected.to_bits(),
+            "step {t}: stored {} but model {version} chose {expected}",
+            action[0]
+        );
+    }
+}
+
+#[test]
+fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
+    tch::set_num_threads(1);
+    let root = common::scratch("robot", "int8");
+    let dir = run(&root, "int8", &spec(Explorer::Int8), vec![]);
+    assert_stored_actions_are_the_controllers(&dir, &small());
+    let columns = bex::metrics::read_robot(&dir.join("metrics.csv")).unwrap();
+    assert_eq!(columns.len(), 2);
+    let ticks: u64 = columns.iter().map(|c| c.ticks).sum();
+    assert!(ticks > 300, "{columns:?}");
+    assert!(
+        columns.iter().all(|c| c.twin_mismatches == 0),
+        "{columns:?}"
+    );
+    assert!(columns.iter().map(|c| c.checks).sum::<u64>() > 300);
+    let same = columns[1].same_candidate.unwrap();
+    assert!((0.0..=1.0).contains(&same));
+    assert_eq!(columns.iter().map(|c| c.pushes).sum::<u64>(), 4);
+
+    // A session's faults lose and duplicate nothing: the run equals the clean one bit for bit.
+    let faulty = run(
+        &root,
+        "faults",
+        &spec(Explorer::Int8),
+        vec![
+            Fault::KillAt(230),
+            Fault::GarbleAt(333),
+            Fault::DropDuringPush(3),
+        ],
+    );
+    assert_eq!(common::curve(&faulty), common::curve(&dir));
+    assert_eq!(transitions(&faulty), transitions(&dir));
+    let restarts: u64 = bex::metrics::read_robot(&faulty.join("metrics.csv"))
+        .unwrap()
+        .iter()
+        .map(|c| c.restarts)
+        .sum();
+    assert_eq!(restarts, 3);
+
+    // A corrupted push is refused, the old model keeps choosing, and the next step pushes again.
+    let corrupt = run(
+        &root,
+        "corrupt",
+        &spec(Explorer::Int8),
+        vec![Fault::CorruptPush(2)],
+    );
+    let pushes = read_pushes(&corrupt).unwrap();
+    let refused: Vec<&PushRecord> = pushes.iter().filter(|p| p.outcome != "ok").collect();
+    assert_eq!(refused.len(), 1, "{pushes:?}");
+    assert!(refused[0].outcome.contains("CRC"), "{}", refused[0].outcome);
+    let retried = pushes
+        .iter()
+        .find(|p| p.version == refused[0].version && p.outcome == "ok");
+    assert_eq!(retried.map(|p| p.step), Some(refused[0].step + 1));
+    assert_stored_actions_are_the_controllers(&corrupt, &small());
+
+    // Killed and resumed: the same run.
+    let killed = root.join("killed");
+    let run_dir = RunDir::create(&killed, &small()).unwrap();
+    let spec = spec(Explorer::Int8);
+    assert_eq!(
+        train(&run_dir, &options(&spec, vec![], Some(370))).unwrap(),
+        Outcome::Stopped { step: 370 }
+    );
+    drop(run_dir);
+    // Resumed without the flags: the run's explorer.toml says how it explores.
+    let run_dir = RunDir::open(&killed, None).unwrap();
+    assert!(matches!(
+        train(&run_dir, &common::options(None)).unwrap(),
+        Outcome::Finished { .. }
+    ));
+    drop(run_dir);
+    assert_eq!(common::curve(&killed), common::curve(&dir));
+    assert_eq!(transitions(&killed), transitions(&dir));
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_deadline_missed_on_every_tick_stops_or_is_counted_never_silent() {
+    tch::set_num_threads(1);
+    let root = common::scratch("robot", "deadline");
+    let mut tight = spec(Explorer::Int8);
+    tight.deadline_us = Some(0.001);
+    tight.on_deadline_miss = OnMiss::Stop;
+    let run_dir = RunDir::create(&root.join("stop"), &small()).unwrap();
+    let err = train(&run_dir, &options(&tight, vec![], None)).unwrap_err();
+    let TrainError::Robot(failure @ RobotFailure::Deadline { .. }) = &err else {
+        panic!("{err}");
+    };
+    assert_eq!(failure.exit_code(), bex::robot::EXIT_DEADLINE);
+    assert!(err.to_string().contains("deadline"), "{err}");
+    drop(run_dir);
+
+    tight.on_deadline_miss = OnMiss::Warn;
+    let dir = run(&root, "warn", &tight, vec![]);
+    let columns = bex::metrics::read_robot(&dir.join("metrics.csv")).unwrap();
+    for c in &columns[1..] {
+        assert_eq!(c.ticks_missed, c.ticks, "{c:?}");
+        // Nothing fits 1 ns: the anytime rule runs the policy mean.
+        assert_eq!(c.scored_mean, Some(0.0), "{c:?}");
+    }
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_controller_explorer_needs_a_bounded_algo_and_a_model_that_fits() {
+    tch::set_num_threads(1);
+    let root = common::scratch("robot", "refused");
+    let config = Config {
+        algo: Algo::SacQu,
+        ..small()
+    };
+    let run_dir = RunDir::create(&root.join("qu"), &config).unwrap();
+    let err = train(&run_dir, &options(&spec(Explorer::Int8), vec![], None)).unwrap_err();
+    assert!(err.to_string().contains("BE algo"), "{err}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+/// The same run with the controller firmware on the emulated Cortex-M4: every stored action is
+/// the firmware's choice (equal to the in-process controller's, bit for bit), and a corrupted push
+/// is refused while the old model keeps ticking.
+#[test]
+fn pil_in_the_loop_on_qemu_equals_int8_and_refuses_a_corrupted_push() {
+    if firmware_sim::pil::check_qemu().is_err() {
+        eprintln!("skipped: qemu-system-arm is not installed (scripts/setup.sh installs it)");
+        return;
+    }
+    tch::set_num_threads(1);
+    let root = common::scratch("robot", "pil");
+    let pil = run(
+        &root,
+        "pil",
+        &spec(Explorer::Pil),
+        vec![Fault::CorruptPush(2)],
+    );
+    let int8 = run(
+        &root,
+        "int8",
+        &spec(Explorer::Int8),
+        vec![Fault::CorruptPush(2)],
+    );
+    assert_stored_actions_are_the_controllers(&pil, &small());
+    assert_eq!(transitions(&pil), transitions(&int8));
+    assert_eq!(common::curve(&pil), common::curve(&int8));
+    let refused = read_pushes(&pil)
+        .unwrap()
+        .into_iter()
+        .filter(|p| p.outcome != "ok")
+        .count();
+    assert_eq!(refused, 1);
+    std::fs::remove_dir_all(&root).unwrap();
+}
