@@ -156,9 +156,9 @@ pub fn squashed_log_density(sigma: &[f32], eps: &[f32], action: &[f32]) -> f32 {
 ///
 /// Capacities: `OBS` >= observation dim `D`; `HIDDEN` >= every hidden width; `MEMBERS` >= `M`;
 /// `CANDIDATES` >= `N`; `ACTIONS` >= action dim `A`. Memory is about
-/// `4 (N A + 3 N + M HIDDEN + 4 M D + 6 HIDDEN + 6 A) + 2 D` bytes (with the capacities in
-/// place of the dims) plus the [`Model`] view; e.g. 5.4 KiB for D = 17, A = 6, hidden 64,
-/// M = 5, N = 32.
+/// `4 (N A + 3 N + M HIDDEN + 4 M D + 10 HIDDEN + 6 A) + 18 D` bytes (with the capacities in
+/// place of the dims) plus the [`Model`] view (about 0.7 KiB on a 32-bit target); e.g.
+/// 7,576 bytes on the Cortex-M4 for D = 17, A = 6, hidden 64, M = 5, N = 32.
 pub struct Controller<
     'm,
     const OBS: usize,
@@ -354,8 +354,10 @@ impl<
         actions: ACTIONS,
     };
 
-    /// A controller for `model`, its PRNG seeded with `seed`. Fails when the model exceeds a capacity.
-    pub fn new(model: Model<'m>, seed: u64) -> Result<Self, Error> {
+    /// Whether `model` fits this type's capacities: exactly the check [`Self::new`] makes (so a
+    /// model that passes it always builds), without building anything. [`Error::Capacity`]
+    /// names the first capacity it exceeds.
+    pub fn check_fits(model: &Model<'_>) -> Result<(), Error> {
         fits("OBS", model.obs_dim(), OBS)?;
         fits("ACTIONS", model.action_dim(), ACTIONS)?;
         fits("HIDDEN", model.max_hidden(), HIDDEN)?;
@@ -367,6 +369,13 @@ impl<
                 CANDIDATES,
             )?;
         }
+        Ok(())
+    }
+
+    /// A controller for `model`, its PRNG seeded with `seed`. Fails when the model exceeds a
+    /// capacity ([`Self::check_fits`]).
+    pub fn new(model: Model<'m>, seed: u64) -> Result<Self, Error> {
+        Self::check_fits(&model)?;
         let mut actor_fast = [false; MAX_HIDDEN_LAYERS];
         // The reader bounds the rows of every layer whose inputs are wide.
         let mut bounded = model.p.actor.input_bits > 8;
