@@ -1,9 +1,11 @@
 //! The processor-in-the-loop (PIL) protocol between a host simulator and the firmware.
 //!
 //! Owns the wire format and, in [`serve`], the firmware's loop over it (one request, one tick,
-//! one answer); the firmwares (`core-nostd/firmware`, binaries `pil` and `pil-uart`, and the
-//! board's in `core-nostd/board-stm32f4`) run that loop over their own transport and
-//! firmware-sim's host side drives it. It must never depend on how bytes are transported.
+//! one answer, weight pushes swapped in between two requests): [`serve::run`], the one entry
+//! point the firmwares (`core-nostd/firmware`, binaries `pil` and `pil-uart`, and the board's in
+//! `core-nostd/board-stm32f4`) run over their own transport, and which a host runs on a thread as
+//! the reference of the same exchange. firmware-sim's host side drives it. It must never depend
+//! on how bytes are transported.
 //!
 //! **Transport.** Build the server around a weights file, then run it under QEMU with
 //! semihosting, in a working directory holding the two FIFOs:
@@ -46,22 +48,44 @@
 //! explores, and pushes fresh weights without stopping it.
 //! - `Request::Hello` -> `Response::Hello(Hello)`: the controller's capacities, the RAM slot's
 //!   size and the live model's dims and version; the host refuses a model that cannot fit before
-//!   training starts.
-//! - A push: `Begin { version, len, crc }`, then `Chunk { offset, bytes }`s in order (each at most
-//!   [`MAX_CHUNK`] bytes), each answered `Received { bytes }`; then `Commit { version }` ->
-//!   `Committed { version }`. The firmware receives into the spare of its two RAM slots while the
-//!   live model keeps ticking, verifies the whole file at `Commit` (CRC, format, the session's
-//!   `D` and `A`, its capacities) and swaps between two requests, never inside a tick. A refused
-//!   or interrupted upload leaves the live model as it was; the error codes are the `UPLOAD_*`
-//!   constants.
+//!   training starts. Changes nothing.
+//! - A push: `Begin { version, len, crc }` -> `Received { bytes: 0 }` (or [`UPLOAD_TOO_LARGE`]
+//!   when `len` exceeds the slot), then `Chunk { offset, bytes }`s in order (each at most
+//!   [`MAX_CHUNK`] bytes, `offset` the bytes received so far), each answered
+//!   `Received { bytes }` (or [`UPLOAD_OUT_OF_ORDER`], which discards the upload); then
+//!   `Commit { version }` -> `Committed { version }`. The firmware receives into the spare of its
+//!   two RAM slots while the live model keeps ticking (the live bytes are never written), checks
+//!   the whole file at `Commit`, in this order: all `len` bytes arrived and the version is the
+//!   `Begin`'s ([`UPLOAD_INCOMPLETE`]), the CRC ([`UPLOAD_CRC`]), a valid weights file
+//!   ([`crate::Error::code`] 1), the live model's `D` and `A` ([`UPLOAD_DIMS`]), the controller's
+//!   capacities (code 2); only then does it answer `Committed` and swap, between two requests,
+//!   never inside a tick. Either way the upload is over. A refused or interrupted upload leaves
+//!   the live model and its version as they were; a new `Begin` discards any upload in progress.
 //! - `Request::SetRng { state }` -> `Ready`: the sampler's state, so a resumed run continues the
-//!   same draws.
+//!   same draws ([`BAD_RNG_STATE`] for the all-zero state). A swap keeps the sampler's state.
 //! - `Request::Explore { obs, budget }` -> `Response::Explored { action, instructions, scored,
-//!   version }`: the bounded rule, within the budget if one is given, and the version of the model
-//!   that chose the action, so no transition is stored without it.
+//!   version }`: the bounded rule (`budget: None`: exactly a bounded `Tick`, `scored = N`; a
+//!   budget in the clock's units: [`crate::Controller::act_within`], `scored = N'`), the tick's
+//!   cost as `Tick` reports it, and the version of the model that chose the action, so no
+//!   transition is stored without it. Errors are `Tick`'s. The budget trusts the controller's
+//!   own measurements: the first budgeted tick after a session start or a swap (a fresh
+//!   controller) scores its first group of four unchecked, so it may overrun by one group.
 //!
-//! A malformed frame gets `Response::Error { code: FRAME_ERROR }` and the firmware exits with a
-//! non-zero status, since the stream can no longer be trusted.
+//! **The slot.** A push may carry at most `Hello::slot_bytes` bytes, the shorter of the
+//! firmware's two RAM slots (`BEX_SLOT_BYTES` at build time: 768 KiB each under QEMU, 40 KiB on
+//! the NUCLEO-F446RE, whose 128 KiB of RAM also hold the controller and the stack; its README
+//! lists which models fit). The pushed model must fit the firmware's compiled capacities, which
+//! are those of its embedded model: build the firmware around a model of the architecture the
+//! trainer pushes.
+//!
+//! **Sessions.** Every session (each [`serve::run`]) starts on the embedded model at version 0,
+//! the sampler seeded 0, no upload. QEMU's firmware exits at its end; the board never exits:
+//! after `Stop` (or a broken stream, drained first) it starts a new session on its flash model,
+//! so a host pushes its weights at each session's start.
+//!
+//! A malformed frame gets `Response::Error { code: FRAME_ERROR }` and ends the session
+//! ([`serve::Ended::Broken`]), since the stream can no longer be trusted: QEMU's firmware exits
+//! with a non-zero status, the board drains its input and starts a new session.
 
 use crate::controller::Mode;
 use serde::{Deserialize, Serialize};
