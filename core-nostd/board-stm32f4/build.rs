@@ -1,5 +1,6 @@
 //! Places the linker's memory map, embeds the model (`../firmware/embed_model.rs`, shared with
-//! the QEMU firmware) and fixes the serial line rate (`BEX_BAUD`, default 115200).
+//! the QEMU firmware, with the push slots' size `BEX_SLOT_BYTES`, default 40 KiB) and fixes the
+//! serial line rate (`BEX_BAUD`, default 115200).
 
 use std::{env, fs, path::PathBuf, process};
 
@@ -8,6 +9,11 @@ include!("../firmware/embed_model.rs");
 /// The line rate when `BEX_BAUD` is unset: what every serial terminal and the ST-LINK's virtual
 /// COM port agree on.
 const DEFAULT_BAUD: u32 = 115_200;
+
+/// Each RAM slot when `BEX_SLOT_BYTES` is unset: two of them take 80 KiB of the 128 KiB of SRAM,
+/// leaving the rest for the controller (on the stack), the frame buffers and defmt (`src/main.rs`
+/// checks at compile time that it all fits).
+const DEFAULT_SLOT_BYTES: usize = 40 * 1024;
 
 fn fail(message: String) -> ! {
     eprintln!("error: {message}");
@@ -21,7 +27,7 @@ fn main() {
     println!("cargo:rustc-link-search={}", out.display());
     println!("cargo:rerun-if-changed=memory.x");
     println!("cargo:rerun-if-changed=../firmware/embed_model.rs");
-    embed_model(&out).unwrap_or_else(|e| fail(e));
+    embed_model(&out, DEFAULT_SLOT_BYTES).unwrap_or_else(|e| fail(e));
 
     println!("cargo:rerun-if-env-changed=BEX_BAUD");
     let baud = match env::var("BEX_BAUD") {

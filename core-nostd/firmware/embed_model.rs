@@ -6,9 +6,11 @@
 ///
 /// Reads the file with `bex_core::Model::from_bytes` at build time, so an invalid file fails the
 /// build with the reader's message, writes `caps.rs` into `out` with the model's dims as the
-/// controller's const-generic capacities (the smallest RAM that model can run in), and sets
-/// `BEX_MODEL_PATH` for `include_bytes!`.
-fn embed_model(out: &std::path::Path) -> Result<(), String> {
+/// controller's const-generic capacities (the smallest RAM that model can run in) and
+/// `SLOT_BYTES`, the size of each of the two RAM slots a weight push is received into
+/// (`BEX_SLOT_BYTES`, else `default_slot`), and sets `BEX_MODEL_PATH` for `include_bytes!`.
+/// Whether the slots fit the RAM beside the controller is the firmware's compile-time check.
+fn embed_model(out: &std::path::Path, default_slot: usize) -> Result<(), String> {
     use std::{env, fs, path::PathBuf};
     println!("cargo:rerun-if-env-changed=BEX_MODEL");
     let Some(path) = env::var_os("BEX_MODEL") else {
@@ -34,6 +36,23 @@ fn embed_model(out: &std::path::Path) -> Result<(), String> {
         m = members.max(1),
         n = candidates,
         a = model.action_dim(),
+    );
+    println!("cargo:rerun-if-env-changed=BEX_SLOT_BYTES");
+    let slot = match env::var("BEX_SLOT_BYTES") {
+        Err(_) => default_slot,
+        Ok(text) => text
+            .parse::<u32>()
+            .map_err(|_| format!("BEX_SLOT_BYTES={text}: give each RAM slot's size in bytes (0 refuses every push), at most {}", u32::MAX))?
+            as usize,
+    };
+    if slot != 0 && slot < bytes.len() {
+        println!(
+            "cargo:warning=BEX_SLOT_BYTES={slot} is smaller than the embedded model ({} bytes): a push of a model like it will be refused",
+            bytes.len()
+        );
+    }
+    let caps = format!(
+        "{caps}/// Bytes of each of the two RAM slots a weight push is received into (BEX_SLOT_BYTES).\npub const SLOT_BYTES: usize = {slot};\n"
     );
     fs::write(out.join("caps.rs"), caps).map_err(|e| format!("writing caps.rs: {e}"))?;
     println!("cargo:rustc-env=BEX_MODEL_PATH={}", path.display());

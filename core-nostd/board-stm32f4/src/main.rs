@@ -9,7 +9,14 @@
 //!
 //! Unlike QEMU's server it never exits: `Stop` ends a host session and the board waits for the
 //! next one; a frame that does not decode (or a line error) is answered or logged, the input is
-//! drained until the line has been idle for [`RESYNC_IDLE_MS`], and serving resumes.
+//! drained until the line has been idle for [`RESYNC_IDLE_MS`], and serving resumes. Each session
+//! (each call of [`bex_core::pil::serve::run`]) starts again on the flash model at version 0
+//! with the sampler seeded 0: a host that pushed weights pushes them again in its next session.
+//!
+//! Weight pushes (training sessions) are received into two RAM slots of [`SLOT_BYTES`] each
+//! (`BEX_SLOT_BYTES` at build time, default 40 KiB); the controller lives on the stack inside
+//! `run`. A compile-time check fails the build when the slots, the controller and a stack reserve
+//! do not fit the 128 KiB of SRAM.
 //!
 //! Build and flash (from this folder, board on USB, `probe-rs` installed):
 //!
@@ -20,8 +27,9 @@
 #![no_std]
 #![no_main]
 
-use bex_core::pil::serve::{Clock, Link, LinkError, Served, Server};
+use bex_core::pil::serve::{Clock, Ended, Link, LinkError, Server, run};
 use bex_core::{Controller, Model};
+use core::sync::atomic::{AtomicBool, Ordering};
 use cortex_m::peripheral::DWT;
 use cortex_m_rt::entry;
 use defmt_rtt as _;
@@ -46,6 +54,36 @@ const RESYNC_IDLE_MS: u32 = 20;
 
 /// The controller sized exactly for [`MODEL`].
 type Ctl = Controller<'static, OBS, HIDDEN, MEMBERS, CANDIDATES, ACTIONS>;
+
+/// SRAM1 + SRAM2 (`memory.x`).
+const RAM_BYTES: usize = 128 * 1024;
+
+/// What the stack and the statics need besides the slots and the controller: the server's
+/// frame buffers (2 KiB, static), defmt's RTT buffer (1 KiB) and the serve loop's stack besides
+/// the controller (7.8 KiB measured by stack painting under QEMU, `../firmware`'s `pil`, over a
+/// training session; 2026-12-24), with room for the HAL's and defmt's frames.
+const RESERVE: usize = 16 * 1024;
+
+// The two push slots, the controller (built in place in `run`'s frame) and the reserve must fit
+// the SRAM; a `BEX_SLOT_BYTES` too large for the model fails the build here.
+const _: () = assert!(
+    2 * SLOT_BYTES + core::mem::size_of::<Ctl>() + RESERVE <= RAM_BYTES,
+    "BEX_SLOT_BYTES: two slots, the controller and the stack do not fit the 128 KiB of SRAM"
+);
+
+/// The two RAM slots weight pushes are received into ([`SLOT_BYTES`] each, in `.bss`); `None`
+/// after the first call.
+fn take_slots() -> Option<[&'static mut [u8]; 2]> {
+    static TAKEN: AtomicBool = AtomicBool::new(false);
+    static mut SLOTS: [[u8; SLOT_BYTES]; 2] = [[0; SLOT_BYTES]; 2];
+    if TAKEN.swap(true, Ordering::AcqRel) {
+        return None;
+    }
+    // SAFETY: `TAKEN` lets this line run once, so this is the only reference ever made to
+    // `SLOTS`, and it lives as long as the program.
+    let [first, second] = unsafe { (&raw mut SLOTS).as_mut() }?;
+    Some([first, second])
+}
 
 /// The DWT cycle counter, widened to 64 bits (it wraps every 25.6 s at 168 MHz; a reading per
 /// tick is far more often than that).
@@ -133,35 +171,31 @@ fn main() -> ! {
         model.members(),
         model.selection().candidates
     );
-    let Some((controller, server)) =
-        cortex_m::singleton!(: (Option<Ctl>, Server) = (Ctl::new(model, 0).ok(), Server::new()))
+    let (Some(server), Some([first, second])) =
+        (cortex_m::singleton!(: Server = Server::new()), take_slots())
     else {
         panic!("main entered twice")
     };
-    let Some(controller) = controller.as_mut() else {
-        panic!("the model does not fit the controller's capacities")
-    };
+    defmt::info!("push slots: 2 x {} bytes", SLOT_BYTES);
     let mut clock = Cycles { last: 0, high: 0 };
-    let mut ticks: u32 = 0;
     loop {
-        match server.serve_one(controller, &mut link, &mut clock) {
-            Served::Answered => ticks = ticks.wrapping_add(1),
-            Served::Stop => {
-                defmt::info!("host session ended after {} requests", ticks);
-                ticks = 0;
-            }
-            Served::Broken(e) => {
-                defmt::warn!("request {} did not decode ({}): resynchronising", ticks, e);
+        let slots = [&mut first[..], &mut second[..]];
+        let end = run::<OBS, HIDDEN, MEMBERS, CANDIDATES, ACTIONS>(
+            server, MODEL, slots, &mut link, &mut clock,
+        );
+        let version = server.version();
+        match end {
+            Ended::Stop => defmt::info!("host session ended (model version {})", version),
+            Ended::Broken(e) => {
+                defmt::warn!("a request did not decode ({}): resynchronising", e);
                 link.drain();
             }
-            Served::Link(e) => {
-                defmt::warn!(
-                    "serial line error ({}) at request {}: resynchronising",
-                    e,
-                    ticks
-                );
+            Ended::Link(e) => {
+                defmt::warn!("serial line error ({}): resynchronising", e);
                 link.drain();
             }
+            Ended::Initial(e) => panic!("the flash model cannot run: {}", e),
+            Ended::Rebuild(e) => panic!("the committed model cannot run: {}", e),
         }
     }
 }

@@ -28,11 +28,19 @@
 //! The PIL server is the same with `--bin pil`, started in a directory holding the two FIFOs
 //! named in [`bex_core::pil`]; `--bin pil-uart` with `-serial pty` added to QEMU's command line
 //! (QEMU prints the pseudo-terminal it opened: `char device redirected to /dev/pts/N`).
+//!
+//! **Weight pushes** (training sessions, see [`bex_core::pil`]): both PIL binaries receive pushed
+//! models into two static RAM slots of [`SLOT_BYTES`] each ([`take_slots`]), set at build time by
+//! `BEX_SLOT_BYTES` (default 768 KiB, enough for every model of the board README's table; two of
+//! them take 1.5 MiB of QEMU's 4 MiB). A compile-time check fails the build when the slots, the
+//! controller and a 64 KiB stack reserve do not fit the RAM. The controller is sized exactly for
+//! the embedded model, so a pushed model must have its architecture (same `D` and `A`, hidden
+//! widths, members and `N` at most the embedded model's). The controller lives on the stack,
+//! inside [`bex_core::pil::serve::run`]; [`Server`] is a static.
 #![no_std]
 
-use bex_core::Model;
-use bex_core::pil::serve::{Clock, Link, LinkError, Served, Server};
-use core::sync::atomic::{AtomicU32, Ordering};
+use bex_core::pil::serve::{Clock, Ended, Link, LinkError, Server, run};
+use core::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use cortex_m::peripheral::SYST;
 use cortex_m::peripheral::syst::SystClkSource;
 use cortex_m_rt::exception;
@@ -203,47 +211,63 @@ impl Clock for Instructions {
     }
 }
 
-/// Serves [`MODEL`] over `link` with [`bex_core::pil::serve`] until the host sends `Stop`
-/// (exit status 0) or the stream breaks (a message, then a non-zero status).
+/// QEMU `mps2-an386`'s data RAM (`memory.x`).
+const RAM_BYTES: usize = 4 * 1024 * 1024;
+
+/// What the stack needs besides the controller: the serve loop's frames, decoded requests and
+/// responses and semihosting, measured at 7.8 KiB with [`stack`] painting over a training
+/// session (2026-12-24); generous, since QEMU's RAM is.
+const STACK_RESERVE: usize = 64 * 1024;
+
+// The two push slots, the controller (built in place in `run`'s frame: the stack's high-water
+// mark is the controller plus 7.8 KiB) and the stack's reserve must fit the RAM; a
+// `BEX_SLOT_BYTES` too large for the model fails the build here.
+const _: () = assert!(
+    2 * SLOT_BYTES + core::mem::size_of::<Ctl>() + STACK_RESERVE <= RAM_BYTES,
+    "BEX_SLOT_BYTES: two slots, the controller and the stack do not fit QEMU's 4 MiB of RAM"
+);
+
+/// The two RAM slots weight pushes are received into ([`SLOT_BYTES`] each, in `.bss`); `None`
+/// after the first call.
+pub fn take_slots() -> Option<[&'static mut [u8]; 2]> {
+    static TAKEN: AtomicBool = AtomicBool::new(false);
+    static mut SLOTS: [[u8; SLOT_BYTES]; 2] = [[0; SLOT_BYTES]; 2];
+    if TAKEN.swap(true, Ordering::AcqRel) {
+        return None;
+    }
+    // SAFETY: `TAKEN` lets this line run once, so this is the only reference ever made to
+    // `SLOTS`, and it lives as long as the program.
+    let [first, second] = unsafe { (&raw mut SLOTS).as_mut() }?;
+    Some([first, second])
+}
+
+/// Serves over `link` with [`bex_core::pil::serve::run`]: [`MODEL`] from flash as the initial
+/// model (version 0), pushes received into the two [`SLOT_BYTES`] slots of [`take_slots`]
+/// (`Hello` reports that size), until the host sends `Stop` (exit status 0) or the stream breaks
+/// (a message, then a non-zero status). The controller lives on the stack, inside `run`.
 pub fn serve(link: &mut impl Link) -> ! {
     let Some(peripherals) = cortex_m::Peripherals::take() else {
         exit(false)
     };
     let mut clock = Instructions::start(peripherals.SYST);
-    let model = match Model::from_bytes(MODEL) {
-        Ok(m) => m,
-        Err(e) => {
-            hprintln!("bex-pil error: {}", e);
-            exit(false)
-        }
-    };
-    let Some((controller, server)) = cortex_m::singleton!(
-        : (Option<Ctl>, Server) = (Ctl::new(model, 0).ok(), Server::new())
-    ) else {
+    let (Some(server), Some(slots)) =
+        (cortex_m::singleton!(: Server = Server::new()), take_slots())
+    else {
         exit(false)
     };
-    let Some(controller) = controller.as_mut() else {
-        hprintln!("bex-pil error: the model does not fit the controller");
-        exit(false)
-    };
-    loop {
-        match server.serve_one(controller, link, &mut clock) {
-            Served::Answered => {}
-            Served::Stop => exit(true),
-            Served::Broken(e) => {
-                hprintln!("bex-pil error: broken frame stream ({})", e);
-                exit(false)
-            }
-            Served::Link(LinkError::Closed) => {
-                hprintln!("bex-pil error: request stream closed without Stop");
-                exit(false)
-            }
-            Served::Link(LinkError::Line) => {
-                hprintln!("bex-pil error: the link failed");
-                exit(false)
-            }
+    let end =
+        run::<OBS, HIDDEN, MEMBERS, CANDIDATES, ACTIONS>(server, MODEL, slots, link, &mut clock);
+    match end {
+        Ended::Stop => exit(true),
+        Ended::Broken(e) => hprintln!("bex-pil error: broken frame stream ({})", e),
+        Ended::Link(LinkError::Closed) => {
+            hprintln!("bex-pil error: request stream closed without Stop")
         }
+        Ended::Link(LinkError::Line) => hprintln!("bex-pil error: the link failed"),
+        Ended::Initial(e) => hprintln!("bex-pil error: the embedded model: {}", e),
+        Ended::Rebuild(e) => hprintln!("bex-pil error: the committed model: {}", e),
     }
+    exit(false)
 }
 
 /// The two semihosting FIFOs of the `pil` binary as a [`Link`].
