@@ -205,7 +205,10 @@ fn main() -> ! {
     // The ensemble's four-candidate kernel alone: the same matrix against four candidates, one
     // `dot4` per row, the candidates in the `lane` layout the ensemble's layers write.
     let mut lanes = Lanes([0i16; 4 * HIDDEN]);
-    lanes.0.iter_mut().for_each(|x| *x = i16::from(fill.next_u32() as i8));
+    lanes
+        .0
+        .iter_mut()
+        .for_each(|x| *x = i16::from(fill.next_u32() as i8));
     let t0 = counter::now();
     for _ in 0..KERNEL_REPS {
         let x = core::hint::black_box(&lanes.0[..]);
