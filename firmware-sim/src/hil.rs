@@ -236,6 +236,12 @@ impl Board {
 
     /// Sends `request` and reads the board's answer.
     fn exchange(&mut self, request: &Request, stage: Stage) -> Result<Response, SimError> {
+        self.send(request, stage)?;
+        self.receive(stage)
+    }
+
+    /// Sends one request without waiting for its answer.
+    fn send(&mut self, request: &Request, stage: Stage) -> Result<(), SimError> {
         let len = wire::encode(request, &mut self.frame)
             .map_err(|e| SimError::Hil(format!("cannot encode {stage}: {e}")))?;
         let deadline = Instant::now() + self.timeout;
@@ -250,6 +256,12 @@ impl Board {
                 Err(e) => return Err(self.lost(&e.to_string())),
             }
         }
+        Ok(())
+    }
+
+    /// The answer to the oldest request not yet answered, within the timeout.
+    fn receive(&mut self, stage: Stage) -> Result<Response, SimError> {
+        let deadline = Instant::now() + self.timeout;
         let mut prefix = [0u8; 4];
         self.read_exact(&mut prefix, deadline, stage)?;
         let body = wire::body_len(prefix).map_err(|e| SimError::HilFrame {
@@ -358,31 +370,36 @@ impl Policy for Board {
     }
 }
 
+/// A request's name, for messages.
+fn request_name(request: &Request) -> &'static str {
+    match request {
+        Request::Tick { .. } => "Tick",
+        Request::Stop => "Stop",
+        Request::Reset { .. } => "Reset",
+        Request::Hello => "Hello",
+        Request::Begin { .. } => "Begin",
+        Request::Chunk { .. } => "Chunk",
+        Request::Commit { .. } => "Commit",
+        Request::SetRng { .. } => "SetRng",
+        Request::Explore { .. } => "Explore",
+    }
+}
+
 impl crate::robot::Wire for Board {
-    fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
-        let what = match request {
-            Request::Tick { .. } => "Tick",
-            Request::Stop => "Stop",
-            Request::Reset { .. } => "Reset",
-            Request::Hello => "Hello",
-            Request::Begin { .. } => "Begin",
-            Request::Chunk { .. } => "Chunk",
-            Request::Commit { .. } => "Commit",
-            Request::SetRng { .. } => "SetRng",
-            Request::Explore { .. } => "Explore",
+    fn send(&mut self, request: &Request) -> Result<(), SimError> {
+        let stage = Stage::Session {
+            request: request_name(request),
         };
-        if matches!(request, Request::Stop) {
-            let len = wire::encode(request, &mut self.frame)
-                .map_err(|e| SimError::Hil(format!("cannot encode Stop: {e}")))?;
-            self.port
-                .write_all(&self.frame[..len])
-                .map_err(|e| self.lost(&e.to_string()))?;
-            return Ok(Response::Ready {
-                obs_dim: 0,
-                action_dim: 0,
-            });
-        }
-        Board::exchange(self, request, Stage::Session { request: what })
+        Board::send(self, request, stage)
+    }
+
+    fn receive(&mut self) -> Result<Response, SimError> {
+        Board::receive(
+            self,
+            Stage::Session {
+                request: "the last request",
+            },
+        )
     }
 
     fn name(&self) -> String {

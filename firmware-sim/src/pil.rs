@@ -280,11 +280,22 @@ impl Session {
 
     /// Sends one request and, unless it is `Stop`, returns the firmware's response.
     fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
+        self.send(request)?;
+        self.receive()
+    }
+
+    /// Sends one request without waiting for its answer.
+    fn send(&mut self, request: &Request) -> Result<(), SimError> {
         let len = wire::encode(request, &mut self.frame)
             .map_err(|e| SimError::Pil(format!("cannot encode: {e}")))?;
         if let Err(e) = self.requests.write_all(&self.frame[..len]) {
             return Err(self.failure(&format!("cannot send to the firmware ({e})")));
         }
+        Ok(())
+    }
+
+    /// The answer to the oldest request not yet answered.
+    fn receive(&mut self) -> Result<Response, SimError> {
         let deadline = Instant::now() + RESPONSE_TIMEOUT;
         let mut prefix = [0u8; 4];
         self.read_exact(&mut prefix, deadline)?;
@@ -413,17 +424,12 @@ impl Policy for Session {
 }
 
 impl crate::robot::Wire for Session {
-    fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
-        if matches!(request, Request::Stop) {
-            let len = wire::encode(request, &mut self.frame)
-                .map_err(|e| SimError::Pil(format!("cannot encode: {e}")))?;
-            let _ = self.requests.write_all(&self.frame[..len]);
-            return Ok(Response::Ready {
-                obs_dim: 0,
-                action_dim: 0,
-            });
-        }
-        Session::exchange(self, request)
+    fn send(&mut self, request: &Request) -> Result<(), SimError> {
+        Session::send(self, request)
+    }
+
+    fn receive(&mut self) -> Result<Response, SimError> {
+        Session::receive(self)
     }
 
     fn name(&self) -> String {

@@ -19,8 +19,21 @@ use std::time::{Duration, Instant};
 
 /// A link that answers each request with one response: the transport of a session.
 pub trait Wire: Send {
-    /// Sends `request` and returns the answer (`Stop` has none: the wire closes).
-    fn exchange(&mut self, request: &Request) -> Result<Response, SimError>;
+    /// Sends `request` without waiting for its answer (requests are answered in order).
+    fn send(&mut self, request: &Request) -> Result<(), SimError>;
+    /// The answer to the oldest request not yet answered.
+    fn receive(&mut self) -> Result<Response, SimError>;
+    /// Sends `request` and returns its answer (none is due to `Stop`: the wire closes).
+    fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
+        self.send(request)?;
+        if matches!(request, Request::Stop) {
+            return Ok(Response::Ready {
+                obs_dim: 0,
+                action_dim: 0,
+            });
+        }
+        self.receive()
+    }
     /// What is at the other end, for messages.
     fn name(&self) -> String;
     /// Writes `bytes` as they are (fault tests: a garbled frame).
@@ -286,9 +299,31 @@ impl Robot {
 
     /// One exploration tick on `obs`, within `budget` clock counts if given.
     pub fn explore(&mut self, obs: &[f32], budget: Option<u64>) -> Result<Explored, RobotError> {
+        self.send_explore(obs, budget)?;
+        self.receive_explored()
+    }
+
+    /// Sends an exploration tick without waiting: the controller computes while the host does
+    /// something else (learns); [`Self::receive_explored`] takes the answer.
+    pub fn send_explore(&mut self, obs: &[f32], budget: Option<u64>) -> Result<(), RobotError> {
         let request = Request::explore(obs, budget)
             .map_err(|e| RobotError::DoesNotFit(format!("{} observations: {e}", obs.len())))?;
-        match self.ask(&request, "Explore")? {
+        self.wire.send(&request).map_err(RobotError::Link)
+    }
+
+    /// The answer to the tick [`Self::send_explore`] sent.
+    pub fn receive_explored(&mut self) -> Result<Explored, RobotError> {
+        let answer = match self.wire.receive().map_err(RobotError::Link)? {
+            Response::Error { code } => {
+                return Err(RobotError::Refused {
+                    wire: self.wire.name(),
+                    request: "Explore",
+                    code,
+                });
+            }
+            answer => answer,
+        };
+        match answer {
             Response::Explored {
                 action,
                 instructions,
@@ -402,18 +437,16 @@ impl Clock for Nanos {
 }
 
 impl Wire for InProcess {
-    fn exchange(&mut self, request: &Request) -> Result<Response, SimError> {
+    fn send(&mut self, request: &Request) -> Result<(), SimError> {
         let len = wire::encode(request, &mut self.frame)
             .map_err(|e| SimError::Pil(format!("cannot encode: {e}")))?;
         if let Err(e) = self.stream.write_all(&self.frame[..len]) {
             return Err(self.gone(&format!("cannot send ({e})")));
         }
-        if matches!(request, Request::Stop) {
-            return Ok(Response::Ready {
-                obs_dim: 0,
-                action_dim: 0,
-            });
-        }
+        Ok(())
+    }
+
+    fn receive(&mut self) -> Result<Response, SimError> {
         let mut prefix = [0u8; 4];
         if let Err(e) = self.stream.read_exact(&mut prefix) {
             return Err(self.gone(&format!("no answer ({e})")));

@@ -445,6 +445,8 @@ pub struct RobotSeat {
     run_dir: PathBuf,
     faults: Vec<Fault>,
     first_miss_said: bool,
+    /// The observation of a tick sent ahead ([`Self::prefetch`]), whose answer is on its way.
+    pending: Option<Vec<f32>>,
 }
 
 impl RobotSeat {
@@ -475,6 +477,7 @@ impl RobotSeat {
             run_dir: run_dir.to_path_buf(),
             faults,
             first_miss_said: false,
+            pending: None,
         };
         if spec.explorer == Explorer::Pil {
             let qemu =
@@ -761,6 +764,35 @@ impl RobotSeat {
         }
     }
 
+    /// The tick budget in the controller's clock counts.
+    fn budget(&self) -> Option<u64> {
+        self.spec
+            .deadline_us
+            .map(|us| (us * self.spec.counts_per_us()) as u64)
+    }
+
+    /// Sends the tick of `step` for `obs` ahead, so the controller computes it while the host
+    /// learns (as a robot ticks while its trainer learns): only when that tick is a plain one
+    /// (no push, no sampler to set, no check due, no fault planned), so its answer is exactly
+    /// what [`Self::explore`] would have got. A send that fails leaves the tick to `explore`.
+    pub fn prefetch(&mut self, step: u64, obs: &[f32]) {
+        let plain = self.live.is_some()
+            && self.pending.is_none()
+            && !self.reseed
+            && !self.push_due(step)
+            && self.state.since_check + 1 < self.spec.check_every
+            && !self
+                .faults
+                .iter()
+                .any(|f| matches!(f, Fault::KillAt(s) | Fault::GarbleAt(s) if *s == step));
+        let budget = self.budget();
+        if let (true, Some(robot)) = (plain, self.robot.as_mut())
+            && robot.send_explore(obs, budget).is_ok()
+        {
+            self.pending = Some(obs.to_vec());
+        }
+    }
+
     /// The controller's action for `obs` at `step` (env units), and what it checked. `next_state`
     /// draws a fresh sampler state from the run's SELECT stream when the host sets one; `twin`
     /// gives the current float networks for a checked tick.
@@ -776,10 +808,16 @@ impl RobotSeat {
         };
         self.state.since_check += 1;
         let check = self.reseed || self.state.since_check >= self.spec.check_every;
-        let budget = self
-            .spec
-            .deadline_us
-            .map(|us| (us * self.spec.counts_per_us()) as u64);
+        let budget = self.budget();
+        // A tick sent ahead: its answer, if the session held (else the tick runs below).
+        if let Some(sent) = self.pending.take()
+            && let Some(robot) = self.robot.as_mut()
+        {
+            let answer = robot.receive_explored();
+            if let (Ok(explored), true) = (answer, sent == obs && !check) {
+                return self.finish_tick(step, explored);
+            }
+        }
         if take_fault(&mut self.faults, Fault::KillAt(step))
             && let Some(robot) = self.robot.as_mut()
         {
@@ -813,6 +851,20 @@ impl RobotSeat {
             }
         };
         self.reseed = false;
+        let action = self.finish_tick(step, explored.clone())?;
+        if let (true, Some(state)) = (check, state) {
+            self.state.since_check = 0;
+            self.check(&live, state, obs, &explored, twin());
+        }
+        Ok(action)
+    }
+
+    /// Checks and records a tick's answer: the model that chose it must be the live one.
+    fn finish_tick(
+        &mut self,
+        step: u64,
+        explored: Explored,
+    ) -> Result<Vec<f32>, crate::train::TrainError> {
         if explored.version != self.state.version {
             return Err(RobotFailure::Tick(format!(
                 "step {step}: the controller's action was chosen by model {}, the host pushed model {}: \
@@ -822,10 +874,6 @@ impl RobotSeat {
             .into());
         }
         self.record_tick(step, &explored)?;
-        if let (true, Some(state)) = (check, state) {
-            self.state.since_check = 0;
-            self.check(&live, state, obs, &explored, twin());
-        }
         Ok(explored.action)
     }
 

@@ -332,6 +332,20 @@ impl Seat {
         Ok(Some((robot.to_policy(&env), env)))
     }
 
+    /// Sends the controller the next tick (of `next_obs`, unless the episode `ended`) ahead of
+    /// learning, when its ensemble has learned and steps remain.
+    fn prefetch(&mut self, ended: bool, next_obs: &[f32]) {
+        let learned = self
+            .model
+            .as_ref()
+            .is_some_and(|m| m.ensemble.updates() > 0);
+        if let (Some(robot), false, true) = (self.robot.as_mut(), ended, learned)
+            && self.step < self.config.steps
+        {
+            robot.prefetch(self.step, next_obs);
+        }
+    }
+
     /// Step 5: the episode's end (the next step resets), or its next observation.
     fn end_step(&mut self, ended: bool, next_obs: Vec<f32>) {
         if ended {
@@ -611,6 +625,11 @@ impl Trainer {
         let mut ends = Vec::with_capacity(self.seats.len());
         for (seat, agent) in self.seats.iter_mut().zip(&self.agents) {
             ends.push(seat.act(agent)?);
+        }
+
+        // A controller in the loop computes its next tick while the host learns.
+        for (seat, (ended, next_obs)) in self.seats.iter_mut().zip(&ends) {
+            seat.prefetch(*ended, next_obs);
         }
 
         // 4. Learn once past learning_starts (SB3 trains when num_timesteps > learning_starts):

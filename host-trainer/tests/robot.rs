@@ -59,8 +59,11 @@ fn run(root: &Path, name: &str, spec: &RobotSpec, faults: Vec<Fault>) -> std::pa
     dir
 }
 
-/// The replay buffer of the run's last checkpoint: `(obs, action)` per transition, in order.
-fn transitions(dir: &Path) -> Vec<(Vec<f32>, Vec<f32>)> {
+/// One stored transition: observation, action, next observation.
+type Transition = (Vec<f32>, Vec<f32>, Vec<f32>);
+
+/// The replay buffer of the run's last checkpoint, in order.
+fn transitions(dir: &Path) -> Vec<Transition> {
     let run = RunDir::open(dir, None).unwrap();
     let path = run.latest_checkpoint().unwrap().unwrap();
     let file = CheckpointFile::read(&path, Device::Cpu).unwrap();
@@ -72,7 +75,11 @@ fn transitions(dir: &Path) -> Vec<(Vec<f32>, Vec<f32>)> {
     (0..n)
         .map(|t| {
             let row = &flat[t * width..(t + 1) * width];
-            (row[..d].to_vec(), row[d..d + a].to_vec())
+            (
+                row[..d].to_vec(),
+                row[d..d + a].to_vec(),
+                row[d + a + 2..].to_vec(),
+            )
         })
         .collect()
 }
@@ -87,25 +94,42 @@ fn live_versions(pushes: &[PushRecord]) -> Vec<(u64, u32)> {
 }
 
 /// Every stored action from the first controller tick on is what the host's own int8 controller
-/// chooses for that observation, with the model live at that step and the sampler state the
-/// host set (every tick is checked, so one state of the SELECT stream per tick).
-fn assert_stored_actions_are_the_controllers(dir: &Path, config: &Config) {
+/// chooses for that observation, with the model live at that step and the sampler as the
+/// protocol leaves it: set by the host (the next state of the SELECT stream) at every episode
+/// start and every `check_every`-th tick, carried on by the controller in between (across
+/// pushes too), the ticks in between sent ahead while the host learned.
+fn assert_stored_actions_are_the_controllers(dir: &Path, config: &Config, check_every: u64) {
     let pushes = read_pushes(dir).unwrap();
     let live = live_versions(&pushes);
     assert!(live.len() >= 3, "pushes: {pushes:?}");
     let first = live[0].0;
     let mut select = bex_core::Rng::new(config.seed ^ bex::train::stream::SELECT);
     let (scale, bias) = (3.0f32, 0.0f32);
-    for (t, (obs, action)) in transitions(dir).iter().enumerate() {
+    let stored = transitions(dir);
+    let (mut rng, mut since_check, mut reseed) = ([0u64; 2], 0u64, true);
+    for (t, (obs, action, _)) in stored.iter().enumerate() {
+        let episode_start = t == 0 || stored[t - 1].2 != *obs;
         let t = t as u64;
         if t < first {
             continue;
         }
+        reseed |= episode_start;
+        since_check += 1;
+        if reseed || since_check >= check_every {
+            let seed = (u64::from(select.next_u32()) << 32) | u64::from(select.next_u32());
+            rng = bex_core::Rng::new(seed).state();
+            (reseed, since_check) = (false, 0);
+        }
         let version = live.iter().rev().find(|(s, _)| *s <= t).unwrap().1;
         let file = std::fs::read(model_path(dir, version)).unwrap();
-        let seed = (u64::from(select.next_u32()) << 32) | u64::from(select.next_u32());
-        let state = bex_core::Rng::new(seed).state();
-        let (env, _, _) = firmware_sim::robot::host_tick(&file, state, obs).unwrap();
+        let model = bex_core::Model::from_bytes(&file).unwrap();
+        let mut controller = Box::new(bex_core::HostController::new(model, 0).unwrap());
+        *controller.rng_mut() = bex_core::Rng::from_state(rng).unwrap();
+        let env = controller
+            .act(obs, bex_core::Mode::Bounded)
+            .unwrap()
+            .to_vec();
+        rng = controller.rng_mut().state();
         let expected = ((env[0] - bias) / scale).clamp(-1.0, 1.0);
         assert_eq!(
             action[0].to_bits(),
@@ -120,8 +144,13 @@ fn assert_stored_actions_are_the_controllers(dir: &Path, config: &Config) {
 fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
     tch::set_num_threads(1);
     let root = common::scratch("robot", "int8");
-    let dir = run(&root, "int8", &spec(Explorer::Int8), vec![]);
-    assert_stored_actions_are_the_controllers(&dir, &small());
+    // Checked every 7th tick: the ticks between are sent ahead while the host learns.
+    let sparse = RobotSpec {
+        check_every: 7,
+        ..spec(Explorer::Int8)
+    };
+    let dir = run(&root, "int8", &sparse, vec![]);
+    assert_stored_actions_are_the_controllers(&dir, &small(), 7);
     let columns = bex::metrics::read_robot(&dir.join("metrics.csv")).unwrap();
     assert_eq!(columns.len(), 2);
     let ticks: u64 = columns.iter().map(|c| c.ticks).sum();
@@ -130,12 +159,15 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
         columns.iter().all(|c| c.twin_mismatches == 0),
         "{columns:?}"
     );
-    assert!(columns.iter().map(|c| c.checks).sum::<u64>() > 300);
+    assert!(columns.iter().map(|c| c.checks).sum::<u64>() > 40);
     let same = columns[1].same_candidate.unwrap();
     assert!((0.0..=1.0).contains(&same));
     assert_eq!(columns.iter().map(|c| c.pushes).sum::<u64>(), 4);
 
-    // A session's faults lose and duplicate nothing: the run equals the clean one bit for bit.
+    // A session's faults lose and duplicate nothing: the run equals the clean one bit for bit
+    // (every tick checked, so a re-established session's sampler is set as the clean run's).
+    let clean = run(&root, "clean", &spec(Explorer::Int8), vec![]);
+    assert_stored_actions_are_the_controllers(&clean, &small(), 1);
     let faulty = run(
         &root,
         "faults",
@@ -146,8 +178,8 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
             Fault::DropDuringPush(3),
         ],
     );
-    assert_eq!(common::curve(&faulty), common::curve(&dir));
-    assert_eq!(transitions(&faulty), transitions(&dir));
+    assert_eq!(common::curve(&faulty), common::curve(&clean));
+    assert_eq!(transitions(&faulty), transitions(&clean));
     let restarts: u64 = bex::metrics::read_robot(&faulty.join("metrics.csv"))
         .unwrap()
         .iter()
@@ -170,14 +202,13 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
         .iter()
         .find(|p| p.version == refused[0].version && p.outcome == "ok");
     assert_eq!(retried.map(|p| p.step), Some(refused[0].step + 1));
-    assert_stored_actions_are_the_controllers(&corrupt, &small());
+    assert_stored_actions_are_the_controllers(&corrupt, &small(), 1);
 
     // Killed and resumed: the same run.
     let killed = root.join("killed");
     let run_dir = RunDir::create(&killed, &small()).unwrap();
-    let spec = spec(Explorer::Int8);
     assert_eq!(
-        train(&run_dir, &options(&spec, vec![], Some(370))).unwrap(),
+        train(&run_dir, &options(&sparse, vec![], Some(370))).unwrap(),
         Outcome::Stopped { step: 370 }
     );
     drop(run_dir);
@@ -245,19 +276,24 @@ fn pil_in_the_loop_on_qemu_equals_int8_and_refuses_a_corrupted_push() {
     }
     tch::set_num_threads(1);
     let root = common::scratch("robot", "pil");
+    // Every 7th tick checked: the others are sent ahead over the FIFOs while the host learns.
+    let sparse = |explorer| RobotSpec {
+        check_every: 7,
+        ..spec(explorer)
+    };
     let pil = run(
         &root,
         "pil",
-        &spec(Explorer::Pil),
+        &sparse(Explorer::Pil),
         vec![Fault::CorruptPush(2)],
     );
     let int8 = run(
         &root,
         "int8",
-        &spec(Explorer::Int8),
+        &sparse(Explorer::Int8),
         vec![Fault::CorruptPush(2)],
     );
-    assert_stored_actions_are_the_controllers(&pil, &small());
+    assert_stored_actions_are_the_controllers(&pil, &small(), 7);
     assert_eq!(transitions(&pil), transitions(&int8));
     assert_eq!(common::curve(&pil), common::curve(&int8));
     let refused = read_pushes(&pil)

@@ -21,6 +21,9 @@ pub enum Bench {
     Train(super::bench_train::TrainArgs),
     /// Seconds to render and encode one recorded episode headless, as GIF and MP4.
     Video(super::bench_video::VideoArgs),
+    /// Steps per second with the controller in the training loop (float, int8, pil), and what
+    /// each push costs, measured and on serial and USB links.
+    Explorer(super::bench_explorer::ExplorerArgs),
 }
 
 #[derive(clap::Args)]
@@ -44,6 +47,7 @@ pub fn run(bench: Bench) -> Result<()> {
         Bench::Env(args) => env(args),
         Bench::Train(args) => super::bench_train::run(args),
         Bench::Video(args) => super::bench_video::run(args),
+        Bench::Explorer(args) => super::bench_explorer::run(args),
     }
 }
 

@@ -1,5 +1,6 @@
 //! One module per `bex` subcommand: argument parsing and user-facing output only.
 pub mod bench;
+pub mod bench_explorer;
 pub mod bench_train;
 pub mod bench_video;
 pub mod compare;
