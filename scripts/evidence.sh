@@ -15,7 +15,8 @@
 # rows at 100k steps), anchor (Stable-Baselines3 SAC, defaults, on HalfCheetah-v4, Hopper-v4,
 # Walker2d-v4 and Ant-v4 with the campaigns' seeds, budget and evaluation, through
 # scripts/sb3-anchor.sh and its pinned venv), tdk (MVE with and without TD-k, HalfCheetah-v4, 2
-# seeds, 50k), campaign2 (the second campaign's bex runs: `bex sweep run studies/campaign2.toml`,
+# seeds, 50k), robot (the controller in the training loop: InvertedPendulum-v4 float vs pil, Hopper-v4
+# int8), campaign2 (the second campaign's bex runs: `bex sweep run studies/campaign2.toml`,
 # then studies/campaign2-mve.toml, into runs/campaign2), or all (default: every one but campaign2,
 # whose study files list their runs). Seeds were
 # fixed before any result was seen: 100, 101 for the ablation, 0-4 (Swimmer) and 0-2
@@ -97,6 +98,24 @@ anchor() {
   done
 }
 
+# The controller in the training loop (`bex train --explorer`): InvertedPendulum-v4 sac-be with the
+# robot-sized networks of studies/robot/config.toml, the float explorer against the firmware on
+# the emulated Cortex-M4 (pil), seeds 0-2, 30k steps, evaluated every 1000; and Hopper-v4 sac-be
+# with the in-process int8 controller, seeds 0-2, on the exact configs of the comparison's float
+# BE runs (results/comparison), so the two differ in the explorer alone. Seeds fixed before any
+# run was seen.
+robot() {
+  local seed explorer
+  for seed in 0 1 2; do
+    for explorer in float pil; do
+      echo "robot InvertedPendulum-v4-sac-be-$explorer-s$seed --task InvertedPendulum-v4 --algo sac-be --seed $seed --steps $(steps 30000) --eval-every $(every 1000) --config studies/robot/config.toml --explorer $explorer"
+    done
+  done
+  for seed in 0 1 2; do
+    echo "robot Hopper-v4-sac-be-int8-s$seed --config results/comparison/Hopper-v4-sac-be-s$seed/config.toml --steps $(steps 100000) --eval-every $(every 5000) --explorer int8"
+  done
+}
+
 # MVE's TD-k (Feinberg et al.) on and off, the evidence behind its default.
 tdk() {
   local n=$(steps 50000) e=$(every 5000) seed flag
@@ -113,8 +132,9 @@ list() {
     comparison) comparison ;;
     anchor) anchor ;;
     tdk) tdk ;;
-    all) ablation; comparison; anchor; tdk ;;
-    *) echo "evidence.sh: unknown study \`$1\` (ablation, comparison, anchor, tdk, all)" >&2; exit 2 ;;
+    robot) robot ;;
+    all) ablation; comparison; anchor; tdk; robot ;;
+    *) echo "evidence.sh: unknown study \`$1\` (ablation, comparison, anchor, tdk, robot, all)" >&2; exit 2 ;;
   esac
 }
 
@@ -163,8 +183,12 @@ collect_one() {
   [[ -f $src/DONE ]] || return 0
   mkdir -p "$dst"
   cp "$src/config.toml" "$src/metrics.csv" "$dst/"
-  # Where it was trained (bex::machine; runs of binaries before it have none).
-  if [[ -f $src/machine.toml ]]; then cp "$src/machine.toml" "$dst/"; fi
+  # Where it was trained (bex::machine; runs of binaries before it have none), and how the
+  # controller in the loop explored and what it was pushed (--explorer runs only).
+  local extra
+  for extra in machine.toml explorer.toml pushes.csv; do
+    if [[ -f $src/$extra ]]; then cp "$src/$extra" "$dst/"; fi
+  done
 }
 
 case ${1:-} in
