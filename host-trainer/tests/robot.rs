@@ -304,3 +304,81 @@ fn pil_in_the_loop_on_qemu_equals_int8_and_refuses_a_corrupted_push() {
     assert_eq!(refused, 1);
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// The QEMU firmware's UART build on a pseudo-terminal, as a board on its USB serial port: a
+/// training session over `--explorer hil:/dev/pts/N` explores exactly as the in-process
+/// controller does (the board path, without a board: nothing of it has run on hardware here).
+#[test]
+fn hil_in_the_loop_over_a_serial_line_equals_int8() {
+    use std::io::BufRead;
+    if firmware_sim::pil::check_qemu().is_err() {
+        eprintln!("skipped: qemu-system-arm is not installed (scripts/setup.sh installs it)");
+        return;
+    }
+    tch::set_num_threads(1);
+    let root = common::scratch("robot", "hil");
+    // The firmware is sized for a model of the run's architecture (any weights).
+    let info = bex::tasks::make("InvertedPendulum-v4")
+        .unwrap()
+        .info()
+        .clone();
+    let mut shape = firmware_sim::synthetic::Shape::for_task(&info);
+    shape.actor_hidden = vec![16, 16];
+    shape.ensemble = Some((3, vec![16, 16]));
+    shape.selection.candidates = 8;
+    let model = root.join("architecture.bexq");
+    std::fs::write(&model, firmware_sim::synthetic::model(&shape, 1).unwrap()).unwrap();
+    let image = firmware_sim::pil::build_image(&model, "pil-uart").unwrap();
+    let mut child = std::process::Command::new(firmware_sim::pil::QEMU)
+        .args([
+            "-machine",
+            "mps2-an386",
+            "-cpu",
+            "cortex-m4",
+            "-icount",
+            "shift=0",
+            "-display",
+            "none",
+            "-monitor",
+            "none",
+            "-serial",
+            "pty",
+            "-semihosting-config",
+            "enable=on,target=native",
+            "-kernel",
+        ])
+        .arg(&image)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let pts = line
+        .split_whitespace()
+        .find(|w| w.starts_with("/dev/pts/"))
+        .unwrap_or_else(|| panic!("no pty in QEMU's output: {line:?}"))
+        .to_string();
+    let hil = RobotSpec {
+        check_every: 7,
+        baud: 921_600,
+        // QEMU notices a new reader of its pty within a second; CI machines are slow.
+        timeout_ms: 20_000,
+        ..spec(Explorer::Hil(pts.into()))
+    };
+    let board = run(&root, "hil", &hil, vec![]);
+    let _ = child.kill();
+    let _ = child.wait();
+    let int8 = RobotSpec {
+        check_every: 7,
+        ..spec(Explorer::Int8)
+    };
+    let native = run(&root, "int8", &int8, vec![]);
+    assert_stored_actions_are_the_controllers(&board, &small(), 7);
+    assert_eq!(transitions(&board), transitions(&native));
+    assert_eq!(common::curve(&board), common::curve(&native));
+    std::fs::remove_dir_all(&root).unwrap();
+}
