@@ -12,9 +12,10 @@ use std::process::ExitCode;
     after_help = "Exit codes: 0 ok; 1 error (one line on stderr, never a backtrace); 2 usage; \
                   11 disk full (the file named is left as it was, and a run resumes from its \
                   last checkpoint with --resume); \
-                  12-15 the controller in the loop (--explorer): 12 lost and not reached again, \
-                  13 pushes refused, 14 a tick over its deadline with --on-deadline-miss stop, \
-                  15 the model cannot run on it (each run resumes with --resume); \
+                  12 the controller in the loop (--explorer) was lost and not reached again; \
+                  13 it refused the pushes; \
+                  14 a tick over its deadline with --on-deadline-miss stop; \
+                  15 the model cannot run on the controller (12 to 14: the run resumes with --resume); \
                   141 stdout closed early (SIGPIPE, after every output file was written)."
 )]
 struct Cli {
