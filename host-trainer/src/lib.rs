@@ -28,7 +28,7 @@
 //! | networks | [`nn`] | flat-buffer MLPs, their Adam, the run's seeded streams |
 //! | agent | [`sac`] | the actor, twin critics, temperature and SAC's update (SB3's order) |
 //! | world model | [`world_model`] | the ensemble of probabilistic dynamics models and its normalisers |
-//! | exploration | [`exploration`] | candidates -> ensemble uncertainty -> `bex_core::select` (BE, QU) |
+//! | exploration | [`exploration`], [`robot`] | candidates -> ensemble uncertainty -> `bex_core::select` (BE, QU); or the int8 controller in the loop (`--explorer int8|pil|hil`: pushes, checks, deadlines, sessions re-established after faults) |
 //! | value expansion | [`mve`] | MVE's H-step critic targets |
 //! | memory | [`replay`] | the replay buffer |
 //! | loop | [`train`] | the one training loop over K >= 1 seeds: `Trainer::step` (the algorithm), `Seat::explore` (the exploration seam every rule plugs into), `train` / `train_seeds` (evaluations, checkpoints, groups of seeds on threads) |

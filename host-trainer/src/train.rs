@@ -6,8 +6,9 @@
 //! replay buffer, random streams, world model, selection and metrics, computes with the single
 //! run's kernels and draws its random numbers in the order its single run does, so its run
 //! directory is what `bex train --seed k` writes, bit for bit on any machine. The exploration
-//! step, [`Seat::explore`], is the one seam where a rule (the float policy, BE, QU) chooses the
-//! executed action.
+//! step is the one seam where a rule chooses the executed action: [`Seat::explore`] (the float
+//! policy, BE, QU) or, with a controller in the loop, [`Seat::robot_explore`] (the int8 rule's
+//! choice, [`crate::robot`]).
 //!
 //! [`train`] and [`train_seeds`] wrap the loop with what a run on disk needs (evaluations into
 //! `metrics.csv`, checkpoints, progress, `DONE`) and keep those lines out of the algorithm.
