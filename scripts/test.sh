@@ -13,7 +13,7 @@ mkdir -p target && cargo run -q -p bex-core --features std --example make_model 
 cargo test --workspace
 # docs/results.md's generated blocks (Table 1, every cell's statistics, the facts its prose cites)
 # must be what the committed runs give.
-python3 scripts/results_page.py target/debug/bex docs/results.md --check
+python3 scripts/results_page.py "${CARGO_TARGET_DIR:-target}/debug/bex" docs/results.md --check
 # Every fuzz target for a few seconds (50 s of fuzzing in all): a crash fails the suite.
 if [[ ${BEX_SKIP_FUZZ:-0} != 1 ]]; then
   scripts/fuzz.sh 10
