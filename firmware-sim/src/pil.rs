@@ -66,6 +66,66 @@ pub fn qemu_args(kernel: &Path) -> Vec<std::ffi::OsString> {
     args
 }
 
+/// The `pil-uart` firmware under QEMU with its UART0 on a pseudo-terminal: a stand-in for a
+/// board on its USB serial port (`--hil`'s tests, and `bex train --explorer hil:` without a
+/// board). Killed on drop.
+pub struct UartQemu {
+    child: Child,
+    /// The pseudo-terminal QEMU opened, e.g. `/dev/pts/3`.
+    pub pty: String,
+}
+
+impl UartQemu {
+    /// Starts `image` (a `pil-uart` build) and waits for QEMU to name its pseudo-terminal.
+    pub fn start(qemu: &Path, image: &Path) -> Result<Self, SimError> {
+        use std::io::BufRead;
+        let mut args = qemu_args(image);
+        // The UART on a pty instead of the console on stdio.
+        args.retain(|a| a != "-nographic");
+        let kernel = args.split_off(args.len() - 2);
+        args.extend(["-display", "none", "-serial", "pty"].map(Into::into));
+        args.extend(kernel);
+        let mut child = Command::new(qemu)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .map_err(|e| SimError::Pil(format!("cannot start {}: {e}", qemu.display())))?;
+        let mut line = String::new();
+        if let Some(out) = child.stdout.take() {
+            let _ = std::io::BufReader::new(out).read_line(&mut line);
+        }
+        let pty = line
+            .split_whitespace()
+            .find(|w| w.starts_with("/dev/pts/"))
+            .map(str::to_string);
+        match pty {
+            Some(pty) => Ok(Self { child, pty }),
+            None => {
+                stop(&mut child);
+                Err(SimError::Pil(format!(
+                    "QEMU named no pseudo-terminal: {:?}",
+                    line.trim()
+                )))
+            }
+        }
+    }
+}
+
+impl UartQemu {
+    /// QEMU's exit status, if it has exited (the UART server exits after `Stop`).
+    pub fn try_wait(&mut self) -> std::io::Result<Option<std::process::ExitStatus>> {
+        self.child.try_wait()
+    }
+}
+
+impl Drop for UartQemu {
+    fn drop(&mut self) {
+        stop(&mut self.child);
+    }
+}
+
 /// The path of `program` on `PATH`, if it is there.
 fn find_on_path(program: &str) -> Option<PathBuf> {
     std::env::split_paths(&std::env::var_os("PATH")?)

@@ -13,7 +13,7 @@ use firmware_sim::synthetic::{Shape, model};
 use nix::pty::openpty;
 use nix::sys::termios;
 use std::fs::File;
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::os::fd::{AsFd, OwnedFd};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -50,55 +50,14 @@ fn report(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
-/// QEMU running the UART PIL server, its UART0 on a pseudo-terminal; killed on drop.
-struct Qemu(std::process::Child);
-
-impl Drop for Qemu {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[test]
 fn hil_against_qemu_on_a_pty_returns_equal_native_and_counts_cycles() {
     let dir = Scratch::new("hil", "qemu");
     let model = write_model(&dir.0);
     let image = firmware_sim::pil::build_image(&model, "pil-uart").expect("firmware builds");
-    let mut child = Command::new(firmware_sim::pil::QEMU)
-        .args([
-            "-machine",
-            "mps2-an386",
-            "-cpu",
-            "cortex-m4",
-            "-icount",
-            "shift=0",
-            "-display",
-            "none",
-            "-monitor",
-            "none",
-            "-serial",
-            "pty",
-            "-semihosting-config",
-            "enable=on,target=native",
-            "-kernel",
-        ])
-        .arg(&image)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("qemu-system-arm runs (scripts/setup.sh installs it)");
-    let stdout = child.stdout.take().unwrap();
-    let mut qemu = Qemu(child);
-    // QEMU names the pseudo-terminal on its first line.
-    let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).unwrap();
-    let pts = line
-        .split_whitespace()
-        .find(|w| w.starts_with("/dev/pts/"))
-        .unwrap_or_else(|| panic!("no pty in QEMU's output: {line:?}"))
-        .to_string();
+    let qemu = firmware_sim::pil::check_qemu().expect("scripts/setup.sh installs qemu-system-arm");
+    let mut qemu = firmware_sim::pil::UartQemu::start(&qemu, &image).expect("QEMU starts on a pty");
+    let pts = qemu.pty.clone();
 
     let json = dir.0.join("report.json");
     let out = sim(&[
@@ -152,7 +111,7 @@ fn hil_against_qemu_on_a_pty_returns_equal_native_and_counts_cycles() {
     // firmware-sim ended the session with Stop: the firmware exits QEMU with status 0.
     let deadline = Instant::now() + Duration::from_secs(20);
     let status = loop {
-        if let Some(status) = qemu.0.try_wait().unwrap() {
+        if let Some(status) = qemu.try_wait().unwrap() {
             break status;
         }
         assert!(Instant::now() < deadline, "QEMU did not exit after Stop");

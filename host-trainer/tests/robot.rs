@@ -310,7 +310,6 @@ fn pil_in_the_loop_on_qemu_equals_int8_and_refuses_a_corrupted_push() {
 /// controller does (the board path, without a board: nothing of it has run on hardware here).
 #[test]
 fn hil_in_the_loop_over_a_serial_line_equals_int8() {
-    use std::io::BufRead;
     if firmware_sim::pil::check_qemu().is_err() {
         eprintln!("skipped: qemu-system-arm is not installed (scripts/setup.sh installs it)");
         return;
@@ -329,56 +328,24 @@ fn hil_in_the_loop_over_a_serial_line_equals_int8() {
     let model = root.join("architecture.bexq");
     std::fs::write(&model, firmware_sim::synthetic::model(&shape, 1).unwrap()).unwrap();
     let image = firmware_sim::pil::build_image(&model, "pil-uart").unwrap();
-    let mut child = std::process::Command::new(firmware_sim::pil::QEMU)
-        .args([
-            "-machine",
-            "mps2-an386",
-            "-cpu",
-            "cortex-m4",
-            "-icount",
-            "shift=0",
-            "-display",
-            "none",
-            "-monitor",
-            "none",
-            "-serial",
-            "pty",
-            "-semihosting-config",
-            "enable=on,target=native",
-            "-kernel",
-        ])
-        .arg(&image)
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let pts = line
-        .split_whitespace()
-        .find(|w| w.starts_with("/dev/pts/"))
-        .unwrap_or_else(|| panic!("no pty in QEMU's output: {line:?}"))
-        .to_string();
+    let qemu = firmware_sim::pil::check_qemu().unwrap();
+    let board = firmware_sim::pil::UartQemu::start(&qemu, &image).unwrap();
     let hil = RobotSpec {
         check_every: 7,
         baud: 921_600,
         // QEMU notices a new reader of its pty within a second; CI machines are slow.
         timeout_ms: 20_000,
-        ..spec(Explorer::Hil(pts.into()))
+        ..spec(Explorer::Hil(board.pty.clone().into()))
     };
-    let board = run(&root, "hil", &hil, vec![]);
-    let _ = child.kill();
-    let _ = child.wait();
+    let hil = run(&root, "hil", &hil, vec![]);
+    drop(board);
     let int8 = RobotSpec {
         check_every: 7,
         ..spec(Explorer::Int8)
     };
     let native = run(&root, "int8", &int8, vec![]);
-    assert_stored_actions_are_the_controllers(&board, &small(), 7);
-    assert_eq!(transitions(&board), transitions(&native));
-    assert_eq!(common::curve(&board), common::curve(&native));
+    assert_stored_actions_are_the_controllers(&hil, &small(), 7);
+    assert_eq!(transitions(&hil), transitions(&native));
+    assert_eq!(common::curve(&hil), common::curve(&native));
     std::fs::remove_dir_all(&root).unwrap();
 }
