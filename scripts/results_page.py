@@ -120,7 +120,7 @@ def left():
 def hopper_facts():
     lines = ["| run | final return | highest evaluation (step) | lowest (step) | first step above 500 | last step at or below 500 |",
              "|---|---:|---:|---:|---:|---:|"]
-    runs = sorted(glob.glob(os.path.join(ROOT, "results", "*", "Hopper-v4-*")))
+    runs = sorted(r for d in RUN_DIRS for r in glob.glob(os.path.join(ROOT, d, "Hopper-v4-*")))
     for run in runs:
         evals = rows(os.path.relpath(run, ROOT))
         hi = max(evals, key=lambda t: t[1])
@@ -165,6 +165,81 @@ def reproduce():
     return "\n".join(lines)
 
 
+def robot_columns(run):
+    """The controller's columns of a run with `--explorer`, per metrics row."""
+    with open(os.path.join(ROOT, run, "metrics.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def welch(a, b):
+    """Difference of means b - a and its Welch 95 % interval (t quantile by the normal for large
+    df, a small table below)."""
+    ma, mb = statistics.mean(a), statistics.mean(b)
+    va, vb = statistics.variance(a) / len(a), statistics.variance(b) / len(b)
+    se = (va + vb) ** 0.5
+    if se == 0:
+        return mb - ma, mb - ma, mb - ma
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    t = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306}
+    q = t.get(int(df), 2.0) if df < 9 else 1.96 + 2.4 / df
+    d = mb - ma
+    return d, d - q * se, d + q * se
+
+
+def robot():
+    """The controller in the training loop: InvertedPendulum-v4 float against pil, Hopper-v4 int8
+    against the comparison's float BE runs of the same seeds."""
+    out = ["| run | final return | first evaluation at 1000 (step) | evaluations at 1000, of the last 10 | pushes | int8 twin mismatches | same candidate as the float rule | tick, us (mean / max) | ticks over the 40 ms period |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    first = {"float": [], "pil": []}
+    for explorer in ("float", "pil"):
+        for seed in (0, 1, 2):
+            name = f"InvertedPendulum-v4-sac-be-{explorer}-s{seed}"
+            run = os.path.join("results", "robot", name)
+            if not os.path.exists(os.path.join(ROOT, run, "metrics.csv")):
+                out.append(f"| {name} | not yet run | | | | | | | |")
+                continue
+            evals = rows(run)
+            at = next((st for st, e, _ in evals if e >= 1000), None)
+            if at is not None:
+                first[explorer].append(at)
+            full = sum(1 for _, e, _ in evals[-10:] if e >= 1000)
+            cells = ["—"] * 5
+            if explorer != "float":
+                cols = robot_columns(run)
+                num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
+                checks = sum(num("checks"))
+                same = sum(c * s for c, s in zip(num("checks"), [float(r["same_candidate"]) if r["same_candidate"] != "" else 0.0 for r in cols]))
+                ticks = sum(num("ticks"))
+                mean = sum(t * m for t, m in zip(num("ticks"), num("tick_us_mean"))) / ticks
+                cells = [f"{int(sum(num('pushes')))}", f"{int(sum(num('twin_mismatches')))}",
+                         f"{100 * same / checks:.1f} % of {int(checks)}",
+                         f"{mean:.0f} / {max(num('tick_us_max')):.0f}", f"{int(sum(num('ticks_missed')))}"]
+            out.append(f"| {name} | {final(evals):.1f} | {at if at is not None else '—'} | {full} | " + " | ".join(cells) + " |")
+    if len(first["float"]) >= 2 and len(first["pil"]) >= 2:
+        d, lo, hi = welch(first["float"], first["pil"])
+        fmt = lambda xs: f"{statistics.mean(xs):.0f} ± {statistics.stdev(xs):.0f}"
+        out += ["", f"First evaluation at 1000: float {fmt(first['float'])} ({len(first['float'])} seeds), "
+                f"pil {fmt(first['pil'])} ({len(first['pil'])} seeds); pil − float {d:+.0f} steps, "
+                f"Welch 95 % [{lo:+.0f}, {hi:+.0f}]."]
+    out += ["", "| Hopper-v4 sac-be, seed | float explorer (results/comparison) | int8 controller in the loop | pushes | int8 twin mismatches | same candidate as the float rule |",
+            "|---|---:|---:|---:|---:|---:|"]
+    for seed in (0, 1, 2):
+        base = os.path.join("results", "comparison", f"Hopper-v4-sac-be-s{seed}")
+        run = os.path.join("results", "robot", f"Hopper-v4-sac-be-int8-s{seed}")
+        f = f"{final(rows(base)):.1f}"
+        if not os.path.exists(os.path.join(ROOT, run, "metrics.csv")):
+            out.append(f"| {seed} | {f} | not yet run | | | |")
+            continue
+        cols = robot_columns(run)
+        num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
+        checks = sum(num("checks"))
+        same = sum(float(r["checks"]) * float(r["same_candidate"]) for r in cols if r["same_candidate"] != "")
+        out.append(f"| {seed} | {f} | {final(rows(run)):.1f} | {int(sum(num('pushes')))} | {int(sum(num('twin_mismatches')))} "
+                   f"| {100 * same / checks:.1f} % of {int(checks)} |")
+    return "\n".join(out)
+
+
 BLOCKS = {
     "table1": table1,
     "cells": cells,
@@ -172,6 +247,7 @@ BLOCKS = {
     "hopper-facts": hopper_facts,
     "halfcheetah-curves": halfcheetah_curves,
     "reproduce": reproduce,
+    "robot": robot,
 }
 PATTERN = re.compile(r"(<!-- generated: ([a-z0-9-]+) -->\n)(.*?)(<!-- end generated -->)", re.S)
 
