@@ -97,8 +97,14 @@ fn live_versions(pushes: &[PushRecord]) -> Vec<(u64, u32)> {
 /// chooses for that observation, with the model live at that step and the sampler as the
 /// protocol leaves it: set by the host (the next state of the SELECT stream) at every episode
 /// start and every `check_every`-th tick, carried on by the controller in between (across
-/// pushes too), the ticks in between sent ahead while the host learned.
-fn assert_stored_actions_are_the_controllers(dir: &Path, config: &Config, check_every: u64) {
+/// pushes too), the ticks in between sent ahead while the host learned; and at the ticks of
+/// `restarts` (a re-established session, whose sampler the host sets again).
+fn assert_stored_actions_are_the_controllers(
+    dir: &Path,
+    config: &Config,
+    check_every: u64,
+    restarts: &[u64],
+) {
     let pushes = read_pushes(dir).unwrap();
     let live = live_versions(&pushes);
     assert!(live.len() >= 3, "pushes: {pushes:?}");
@@ -113,7 +119,7 @@ fn assert_stored_actions_are_the_controllers(dir: &Path, config: &Config, check_
         if t < first {
             continue;
         }
-        reseed |= episode_start;
+        reseed |= episode_start || restarts.contains(&t);
         since_check += 1;
         if reseed || since_check >= check_every {
             let seed = (u64::from(select.next_u32()) << 32) | u64::from(select.next_u32());
@@ -150,7 +156,7 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
         ..spec(Explorer::Int8)
     };
     let dir = run(&root, "int8", &sparse, vec![]);
-    assert_stored_actions_are_the_controllers(&dir, &small(), 7);
+    assert_stored_actions_are_the_controllers(&dir, &small(), 7, &[]);
     let columns = bex::metrics::read_robot(&dir.join("metrics.csv")).unwrap();
     assert_eq!(columns.len(), 2);
     let ticks: u64 = columns.iter().map(|c| c.ticks).sum();
@@ -167,7 +173,7 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
     // A session's faults lose and duplicate nothing: the run equals the clean one bit for bit
     // (every tick checked, so a re-established session's sampler is set as the clean run's).
     let clean = run(&root, "clean", &spec(Explorer::Int8), vec![]);
-    assert_stored_actions_are_the_controllers(&clean, &small(), 1);
+    assert_stored_actions_are_the_controllers(&clean, &small(), 1, &[]);
     let faulty = run(
         &root,
         "faults",
@@ -202,7 +208,7 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
         .iter()
         .find(|p| p.version == refused[0].version && p.outcome == "ok");
     assert_eq!(retried.map(|p| p.step), Some(refused[0].step + 1));
-    assert_stored_actions_are_the_controllers(&corrupt, &small(), 1);
+    assert_stored_actions_are_the_controllers(&corrupt, &small(), 1, &[]);
 
     // Killed and resumed: the same run.
     let killed = root.join("killed");
@@ -269,7 +275,7 @@ fn a_controller_explorer_needs_a_bounded_algo_and_a_model_that_fits() {
 /// the firmware's choice (equal to the in-process controller's, bit for bit), and a corrupted push
 /// is refused while the old model keeps ticking.
 #[test]
-fn pil_in_the_loop_on_qemu_equals_int8_and_refuses_a_corrupted_push() {
+fn pil_in_the_loop_on_qemu_equals_int8_refuses_a_corrupted_push_and_survives_a_restart() {
     if firmware_sim::pil::check_qemu().is_err() {
         eprintln!("skipped: qemu-system-arm is not installed (scripts/setup.sh installs it)");
         return;
@@ -281,19 +287,12 @@ fn pil_in_the_loop_on_qemu_equals_int8_and_refuses_a_corrupted_push() {
         check_every: 7,
         ..spec(explorer)
     };
-    let pil = run(
-        &root,
-        "pil",
-        &sparse(Explorer::Pil),
-        vec![Fault::CorruptPush(2)],
-    );
-    let int8 = run(
-        &root,
-        "int8",
-        &sparse(Explorer::Int8),
-        vec![Fault::CorruptPush(2)],
-    );
-    assert_stored_actions_are_the_controllers(&pil, &small(), 7);
+    // QEMU killed at step 250: restarted, the live model re-sent, the tick retried; the same
+    // fault in process leaves the same run.
+    let faults = vec![Fault::CorruptPush(2), Fault::KillAt(250)];
+    let pil = run(&root, "pil", &sparse(Explorer::Pil), faults.clone());
+    let int8 = run(&root, "int8", &sparse(Explorer::Int8), faults);
+    assert_stored_actions_are_the_controllers(&pil, &small(), 7, &[250]);
     assert_eq!(transitions(&pil), transitions(&int8));
     assert_eq!(common::curve(&pil), common::curve(&int8));
     let refused = read_pushes(&pil)
@@ -302,6 +301,12 @@ fn pil_in_the_loop_on_qemu_equals_int8_and_refuses_a_corrupted_push() {
         .filter(|p| p.outcome != "ok")
         .count();
     assert_eq!(refused, 1);
+    let restarts: u64 = bex::metrics::read_robot(&pil.join("metrics.csv"))
+        .unwrap()
+        .iter()
+        .map(|c| c.restarts)
+        .sum();
+    assert_eq!(restarts, 1);
     std::fs::remove_dir_all(&root).unwrap();
 }
 
@@ -344,7 +349,7 @@ fn hil_in_the_loop_over_a_serial_line_equals_int8() {
         ..spec(Explorer::Int8)
     };
     let native = run(&root, "int8", &int8, vec![]);
-    assert_stored_actions_are_the_controllers(&hil, &small(), 7);
+    assert_stored_actions_are_the_controllers(&hil, &small(), 7, &[]);
     assert_eq!(transitions(&hil), transitions(&native));
     assert_eq!(common::curve(&hil), common::curve(&native));
     std::fs::remove_dir_all(&root).unwrap();
