@@ -307,6 +307,26 @@ fn pil_in_the_loop_on_qemu_equals_int8_refuses_a_corrupted_push_and_survives_a_r
         .map(|c| c.restarts)
         .sum();
     assert_eq!(restarts, 1);
+
+    // Killed at step 370 and resumed (a fresh QEMU, the checkpoint's model re-sent): the same
+    // run as an uninterrupted one.
+    let whole = run(&root, "whole", &sparse(Explorer::Pil), vec![]);
+    let killed = root.join("killed");
+    let run_dir = RunDir::create(&killed, &small()).unwrap();
+    let stopped = train(
+        &run_dir,
+        &options(&sparse(Explorer::Pil), vec![], Some(370)),
+    );
+    assert_eq!(stopped.unwrap(), Outcome::Stopped { step: 370 });
+    drop(run_dir);
+    let run_dir = RunDir::open(&killed, None).unwrap();
+    assert!(matches!(
+        train(&run_dir, &common::options(None)).unwrap(),
+        Outcome::Finished { .. }
+    ));
+    drop(run_dir);
+    assert_eq!(transitions(&killed), transitions(&whole));
+    assert_eq!(common::curve(&killed), common::curve(&whole));
     std::fs::remove_dir_all(&root).unwrap();
 }
 
