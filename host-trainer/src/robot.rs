@@ -25,7 +25,8 @@ use bex_core::pil;
 use firmware_sim::robot::{Explored, InProcess, Robot, RobotError, Wire, host_tick};
 use serde::{Deserialize, Serialize};
 
-use crate::eval::ActionMap;
+use bex_core::export::{ActionMap, FloatEnsemble};
+
 use crate::tasks::TaskInfo;
 
 /// The file in a run directory that holds its [`RobotSpec`] (absent: the float explorer).
@@ -254,13 +255,19 @@ pub enum RobotFailure {
     },
     #[error("explorer: {0}")]
     Tick(String),
+    #[error("cannot write {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 impl RobotFailure {
     /// The process exit code of this failure.
     pub fn exit_code(&self) -> u8 {
         match self {
-            Self::Spec(_) | Self::Tick(_) => 1,
+            Self::Spec(_) | Self::Tick(_) | Self::Io { .. } => 1,
             Self::Unfit(_) => EXIT_UNFIT,
             Self::Lost { .. } => EXIT_LOST,
             Self::Refused { .. } => EXIT_REFUSED,
@@ -411,17 +418,6 @@ pub struct RobotState {
     pub log: Vec<PushRecord>,
 }
 
-/// What the seat hands the controller to export a push from: the current float networks and
-/// recent replay states.
-pub struct PushSource<'a> {
-    pub actor: FloatActor,
-    pub ensemble: crate::world_model::ExportedEnsemble,
-    /// Recent replay observations, `K x D`.
-    pub states: Vec<f32>,
-    pub selection: bex_core::SelectionParams,
-    pub task: &'a str,
-}
-
 /// One seed's controller in the loop.
 pub struct RobotSeat {
     spec: RobotSpec,
@@ -465,7 +461,7 @@ impl RobotSeat {
             spec: spec.clone(),
             obs_dim: info.obs_dim,
             action_dim: info.action_dim,
-            action_map: crate::eval::action_map(info),
+            action_map: ActionMap::from_bounds(&info.action_low, &info.action_high),
             control_period_us: info.dt * 1e6,
             initial,
             image: None,
@@ -579,17 +575,16 @@ impl RobotSeat {
         self.live.is_none() || step >= self.state.last_push + self.spec.push_every
     }
 
-    /// Exports `source` and pushes it as the next version before the tick of `step`. A refused
-    /// push is logged and the old model keeps running; the next step tries again (the run stops
-    /// after [`REFUSALS_BEFORE_STOP`] in a row).
+    /// Pushes `file` (exported in `export_seconds`, from the trainer's current networks) as the
+    /// next version before the tick of `step`. A refused push is logged and the old model keeps
+    /// running; the next step tries again (the run stops after three in a row).
     pub fn push(
         &mut self,
         step: u64,
-        source: &PushSource<'_>,
-    ) -> Result<(), crate::train::TrainError> {
+        file: Vec<u8>,
+        export_seconds: f64,
+    ) -> Result<(), RobotFailure> {
         let start = Instant::now();
-        let file = quantise(source)?;
-        let export_seconds = start.elapsed().as_secs_f64();
         let version = self.state.version + 1;
         self.attempts += 1;
         let attempt = self.attempts;
@@ -610,7 +605,7 @@ impl RobotSeat {
                 }
             })
         });
-        let seconds = start.elapsed().as_secs_f64();
+        let seconds = export_seconds + start.elapsed().as_secs_f64();
         let record = |outcome: String, wire_bytes| PushRecord {
             step,
             version,
@@ -627,9 +622,7 @@ impl RobotSeat {
                 let path = model_path(&self.run_dir, version);
                 std::fs::create_dir_all(&dir)
                     .and_then(|()| crate::fsio::write_atomic(&path, &file))
-                    .map_err(|source| {
-                        crate::train::TrainError::Run(crate::run::RunError::Io { path, source })
-                    })?;
+                    .map_err(|source| RobotFailure::Io { path, source })?;
                 self.state.version = version;
                 self.state.last_push = step;
                 self.state.pushes_made += 1;
@@ -655,11 +648,10 @@ impl RobotSeat {
                         step,
                         refusals: self.state.refusals_in_row,
                         last: why,
-                    }
-                    .into());
+                    });
                 }
             }
-            Err(PushOrFail::Fail(failure)) => return Err(failure.into()),
+            Err(PushOrFail::Fail(failure)) => return Err(failure),
         }
         self.write_log()?;
         Ok(())
@@ -672,7 +664,7 @@ impl RobotSeat {
     }
 
     /// `pushes.csv`, rewritten from the log (atomically: a kill leaves the old file).
-    fn write_log(&self) -> Result<(), crate::train::TrainError> {
+    fn write_log(&self) -> Result<(), RobotFailure> {
         let mut csv = csv::Writer::from_writer(Vec::new());
         for record in &self.state.log {
             csv.serialize(record)
@@ -682,13 +674,7 @@ impl RobotSeat {
             .into_inner()
             .map_err(|e| RobotFailure::Spec(format!("pushes.csv: {e}")))?;
         let path = self.run_dir.join(PUSHES_FILE);
-        crate::fsio::write_atomic(&path, &bytes).map_err(|source| {
-            crate::train::TrainError::Run(crate::run::RunError::Io {
-                path: path.clone(),
-                source,
-            })
-        })?;
-        Ok(())
+        crate::fsio::write_atomic(&path, &bytes).map_err(|source| RobotFailure::Io { path, source })
     }
 
     /// Runs `f` on the session, re-establishing it (a new session, the live model re-sent with
@@ -802,9 +788,9 @@ impl RobotSeat {
         obs: &[f32],
         mut next_state: impl FnMut() -> [u64; 2],
         twin: impl FnOnce() -> Option<FloatNetworks>,
-    ) -> Result<Vec<f32>, crate::train::TrainError> {
+    ) -> Result<Vec<f32>, RobotFailure> {
         let Some(live) = self.live.clone() else {
-            return Err(RobotFailure::Tick("no model has been pushed".into()).into());
+            return Err(RobotFailure::Tick("no model has been pushed".into()));
         };
         self.state.since_check += 1;
         let check = self.reseed || self.state.since_check >= self.spec.check_every;
@@ -845,9 +831,9 @@ impl RobotSeat {
                 // The session was re-established inside: set the sampler and tick again.
                 Ok(_) => continue,
                 Err(PushOrFail::Refused(why)) => {
-                    return Err(RobotFailure::Tick(format!("step {step}: {why}")).into());
+                    return Err(RobotFailure::Tick(format!("step {step}: {why}")));
                 }
-                Err(PushOrFail::Fail(failure)) => return Err(failure.into()),
+                Err(PushOrFail::Fail(failure)) => return Err(failure),
             }
         };
         self.reseed = false;
@@ -860,18 +846,13 @@ impl RobotSeat {
     }
 
     /// Checks and records a tick's answer: the model that chose it must be the live one.
-    fn finish_tick(
-        &mut self,
-        step: u64,
-        explored: Explored,
-    ) -> Result<Vec<f32>, crate::train::TrainError> {
+    fn finish_tick(&mut self, step: u64, explored: Explored) -> Result<Vec<f32>, RobotFailure> {
         if explored.version != self.state.version {
             return Err(RobotFailure::Tick(format!(
                 "step {step}: the controller's action was chosen by model {}, the host pushed model {}: \
                  the transition is not stored",
                 explored.version, self.state.version
-            ))
-            .into());
+            )));
         }
         self.record_tick(step, &explored)?;
         Ok(explored.action)
@@ -935,9 +916,9 @@ impl RobotSeat {
         let twin = FloatTwin {
             params: model.selection(),
             actor: &networks.actor,
-            ensemble: &networks.ensemble.ensemble,
-            obs_mean: &networks.ensemble.obs_mean,
-            obs_std: &networks.ensemble.obs_std,
+            ensemble: &networks.ensemble,
+            obs_mean: &networks.obs_mean,
+            obs_std: &networks.obs_std,
         };
         let mut rng = bex_core::Rng::from_state(state).unwrap_or_else(|| bex_core::Rng::new(0));
         if let Ok(float) = twin.tick(obs, &mut rng) {
@@ -956,10 +937,13 @@ impl RobotSeat {
     }
 }
 
-/// The float networks a checked tick compares the int8 choice with.
+/// The float networks a checked tick compares the int8 choice with: the trainer's current actor
+/// and ensemble, with the ensemble's observation normalisation.
 pub struct FloatNetworks {
     pub actor: FloatActor,
-    pub ensemble: crate::world_model::ExportedEnsemble,
+    pub ensemble: FloatEnsemble,
+    pub obs_mean: Vec<f32>,
+    pub obs_std: Vec<f32>,
 }
 
 /// Whether `fault` is planned, removing it (each fires once).
@@ -975,19 +959,4 @@ enum PushOrFail {
 
 fn same_bits(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
-}
-
-/// The weights file of a push: the `bex export` path (its default Gumbel sampler and the run's
-/// selection), calibrated on the recent replay states.
-pub(crate) fn quantise(source: &PushSource<'_>) -> Result<Vec<u8>, crate::train::TrainError> {
-    let parts = crate::export::Parts {
-        task: source.task.to_string(),
-        actor: source.actor.clone(),
-        ensemble: Some(source.ensemble.clone()),
-        states: source.states.clone(),
-        selection: source.selection,
-    };
-    crate::export::quantise(&parts, &source.states, &Default::default())
-        .map(|(bytes, _)| bytes)
-        .map_err(|e| RobotFailure::Unfit(format!("the push could not be exported: {e}")).into())
 }

@@ -309,14 +309,14 @@ impl Seat {
             return Ok(None);
         }
         if robot.push_due(self.step) {
-            let source = crate::robot::PushSource {
-                actor: policy.float_actor(),
-                ensemble: model.ensemble.export()?,
-                states: self.replay.recent_states(PUSH_CALIBRATION_STATES),
-                selection: self.config.selection_params(),
-                task: &self.config.task,
-            };
-            robot.push(self.step, &source)?;
+            let start = Instant::now();
+            let file = push_file(
+                &self.config,
+                policy.float_actor(),
+                model.ensemble.export()?,
+                self.replay.recent_states(PUSH_CALIBRATION_STATES),
+            )?;
+            robot.push(self.step, file, start.elapsed().as_secs_f64())?;
         }
         let select_rng = &mut self.select_rng;
         let next_state = || {
@@ -324,9 +324,12 @@ impl Seat {
             bex_core::Rng::new(seed).state()
         };
         let networks = || {
+            let exported = model.ensemble.export().ok()?;
             Some(crate::robot::FloatNetworks {
                 actor: policy.float_actor(),
-                ensemble: model.ensemble.export().ok()?,
+                ensemble: exported.ensemble,
+                obs_mean: exported.obs_mean,
+                obs_std: exported.obs_std,
             })
         };
         let env = robot.explore(self.step, obs, next_state, networks)?;
@@ -483,6 +486,29 @@ impl Seat {
     }
 }
 
+/// The weights file a controller in the loop is pushed: the `bex export` path (its default
+/// Gumbel sampler, the run's selection) on `actor` and `ensemble`, calibrated on `states` (the
+/// recent replay observations, `K x D`).
+fn push_file(
+    config: &Config,
+    actor: bex_core::export::FloatActor,
+    ensemble: crate::world_model::ExportedEnsemble,
+    states: Vec<f32>,
+) -> Result<Vec<u8>, TrainError> {
+    let parts = crate::export::Parts {
+        task: config.task.clone(),
+        actor,
+        ensemble: Some(ensemble),
+        states,
+        selection: config.selection_params(),
+    };
+    crate::export::quantise(&parts, &parts.states, &Default::default())
+        .map(|(bytes, _)| bytes)
+        .map_err(|e| {
+            crate::robot::RobotFailure::Unfit(format!("the push could not be exported: {e}")).into()
+        })
+}
+
 /// The observations of [`PROBE_STATES`] uniform random steps on a task of `config`'s own (its
 /// PROBE stream, so the training task and streams are untouched).
 fn probe_states(config: &Config, info: &tasks::TaskInfo) -> Result<Vec<f32>, TrainError> {
@@ -596,14 +622,12 @@ impl Trainer {
             };
             let info = seat.task.info().clone();
             let states = probe_states(config, &info)?;
-            let source = crate::robot::PushSource {
-                actor: agent.float_actor(),
-                ensemble: model.ensemble.export()?,
+            let initial = push_file(
+                config,
+                agent.float_actor(),
+                model.ensemble.export()?,
                 states,
-                selection: config.selection_params(),
-                task: &config.task,
-            };
-            let initial = crate::robot::quantise(&source)?;
+            )?;
             seat.robot = Some(crate::robot::RobotSeat::start(
                 spec,
                 &info,
