@@ -181,6 +181,18 @@ impl RobotSpec {
         Ok(())
     }
 
+    /// Whether a run explored with `self` continues the same with `other`: everything the run's
+    /// numbers depend on is equal (the board's device path, line rate and timeout may change,
+    /// as a board plugged into another port does).
+    pub fn same_run(&self, other: &Self) -> bool {
+        let kind = |e: &Explorer| std::mem::discriminant(e);
+        kind(&self.explorer) == kind(&other.explorer)
+            && (self.push_every, self.check_every) == (other.push_every, other.check_every)
+            && self.deadline_us == other.deadline_us
+            && self.on_deadline_miss == other.on_deadline_miss
+            && self.mcu_mhz == other.mcu_mhz
+    }
+
     /// The spec saved in `run_dir`, if any.
     pub fn load(run_dir: &Path) -> Result<Option<Self>, RobotFailure> {
         let path = run_dir.join(SPEC_FILE);
@@ -336,11 +348,14 @@ pub struct RobotColumns {
     /// int8 twin chose other action bits than the controller (0 unless a controller is broken).
     pub checks: u64,
     pub same_candidate: Option<f64>,
+    /// The same rate against the float networks the live model was quantised from (the
+    /// quantisation's share alone), over the checks where they were known.
+    pub same_candidate_pushed: Option<f64>,
     pub twin_mismatches: u64,
 }
 
 /// The column names [`RobotColumns`] adds to `metrics.csv`, in order.
-pub const COLUMNS: [&str; 15] = [
+pub const COLUMNS: [&str; 16] = [
     "version_first",
     "version_last",
     "pushes",
@@ -355,6 +370,7 @@ pub const COLUMNS: [&str; 15] = [
     "scored_mean",
     "checks",
     "same_candidate",
+    "same_candidate_pushed",
     "twin_mismatches",
 ];
 
@@ -375,6 +391,8 @@ pub struct RobotWindow {
     pub scored_sum: u64,
     pub checks: u64,
     pub same: u64,
+    pub checks_pushed: u64,
+    pub same_pushed: u64,
     pub twin_mismatches: u64,
 }
 
@@ -398,6 +416,7 @@ impl RobotWindow {
             scored_mean: per(w.scored_sum as f64, w.ticks),
             checks: w.checks,
             same_candidate: per(w.same as f64, w.checks),
+            same_candidate_pushed: per(w.same_pushed as f64, w.checks_pushed),
             twin_mismatches: w.twin_mismatches,
         }
     }
@@ -443,6 +462,9 @@ pub struct RobotSeat {
     first_miss_said: bool,
     /// The observation of a tick sent ahead ([`Self::prefetch`]), whose answer is on its way.
     pending: Option<Vec<f32>>,
+    /// The float networks the live model was quantised from (`None` after a resume, until the
+    /// next push: checkpoints do not carry them).
+    pushed: Option<FloatNetworks>,
 }
 
 impl RobotSeat {
@@ -474,6 +496,7 @@ impl RobotSeat {
             faults,
             first_miss_said: false,
             pending: None,
+            pushed: None,
         };
         if spec.explorer == Explorer::Pil {
             let qemu =
@@ -575,14 +598,15 @@ impl RobotSeat {
         self.live.is_none() || step >= self.state.last_push + self.spec.push_every
     }
 
-    /// Pushes `file` (exported in `export_seconds`, from the trainer's current networks) as the
-    /// next version before the tick of `step`. A refused push is logged and the old model keeps
-    /// running; the next step tries again (the run stops after three in a row).
+    /// Pushes `file` (quantised in `export_seconds` from `networks`, the trainer's current
+    /// ones) as the next version before the tick of `step`. A refused push is logged and the old
+    /// model keeps running; the next step tries again (the run stops after three in a row).
     pub fn push(
         &mut self,
         step: u64,
         file: Vec<u8>,
         export_seconds: f64,
+        networks: FloatNetworks,
     ) -> Result<(), RobotFailure> {
         let start = Instant::now();
         let version = self.state.version + 1;
@@ -633,6 +657,7 @@ impl RobotSeat {
                 w.push_bytes = Some(file.len());
                 self.state.log.push(record("ok".into(), pushed.wire_bytes));
                 self.live = Some(file);
+                self.pushed = Some(networks);
             }
             Err(PushOrFail::Refused(why)) => {
                 self.state.refusals_in_row += 1;
@@ -907,23 +932,32 @@ impl RobotSeat {
         if scored_all && !same_bits(&action, &explored.action) {
             w.twin_mismatches += 1;
         }
-        let (Some(networks), Some(chosen)) = (networks, chosen) else {
+        let (Some(chosen), Ok(model)) = (chosen, bex_core::Model::from_bytes(live)) else {
             return;
         };
-        let Ok(model) = bex_core::Model::from_bytes(live) else {
-            return;
+        // The float rule on the same observation and draws: the trainer's networks now
+        // (quantisation and the weights' age together), and the ones the live model was
+        // quantised from (quantisation alone).
+        let same = |networks: &FloatNetworks| {
+            let twin = FloatTwin {
+                params: model.selection(),
+                actor: &networks.actor,
+                ensemble: &networks.ensemble,
+                obs_mean: &networks.obs_mean,
+                obs_std: &networks.obs_std,
+            };
+            let mut rng = bex_core::Rng::from_state(state).unwrap_or_else(|| bex_core::Rng::new(0));
+            twin.tick(obs, &mut rng)
+                .ok()
+                .map(|float| float.chosen == chosen)
         };
-        let twin = FloatTwin {
-            params: model.selection(),
-            actor: &networks.actor,
-            ensemble: &networks.ensemble,
-            obs_mean: &networks.obs_mean,
-            obs_std: &networks.obs_std,
-        };
-        let mut rng = bex_core::Rng::from_state(state).unwrap_or_else(|| bex_core::Rng::new(0));
-        if let Ok(float) = twin.tick(obs, &mut rng) {
+        if let Some(same) = networks.as_ref().and_then(same) {
             w.checks += 1;
-            w.same += u64::from(float.chosen == chosen);
+            w.same += u64::from(same);
+        }
+        if let Some(same) = self.pushed.as_ref().and_then(same) {
+            w.checks_pushed += 1;
+            w.same_pushed += u64::from(same);
         }
     }
 
@@ -959,4 +993,79 @@ enum PushOrFail {
 
 fn same_bits(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn explorers_parse_and_print_back() {
+        for text in ["float", "int8", "pil", "hil:/dev/ttyACM0"] {
+            assert_eq!(text.parse::<Explorer>().unwrap().to_string(), text);
+        }
+        for bad in ["", "hil:", "gpu", "Int8"] {
+            assert!(bad.parse::<Explorer>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_run_continues_on_another_port_but_not_with_other_numbers() {
+        let board = RobotSpec::new(Explorer::Hil("/dev/ttyACM0".into()));
+        let moved = RobotSpec {
+            explorer: Explorer::Hil("/dev/ttyACM1".into()),
+            baud: 921_600,
+            timeout_ms: 5000,
+            ..board.clone()
+        };
+        assert!(board.same_run(&moved));
+        let other = [
+            RobotSpec::new(Explorer::Pil),
+            RobotSpec {
+                push_every: 500,
+                ..board.clone()
+            },
+            RobotSpec {
+                deadline_us: Some(20_000.0),
+                ..board.clone()
+            },
+            RobotSpec {
+                mcu_mhz: 180.0,
+                ..board.clone()
+            },
+        ];
+        for spec in &other {
+            assert!(!board.same_run(spec), "{spec:?}");
+        }
+    }
+
+    #[test]
+    fn a_spec_round_trips_through_its_file_and_bad_values_are_refused() {
+        let dir = std::env::temp_dir().join(format!("bex-robot-spec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        assert_eq!(RobotSpec::load(&dir).unwrap(), None);
+        let spec = RobotSpec {
+            deadline_us: Some(4000.0),
+            ..RobotSpec::new(Explorer::Hil("/dev/ttyUSB0".into()))
+        };
+        spec.save(&dir).unwrap();
+        assert_eq!(RobotSpec::load(&dir).unwrap(), Some(spec));
+        std::fs::write(dir.join(SPEC_FILE), "explorer = \"gpu\"\n").unwrap();
+        let err = RobotSpec::load(&dir).unwrap_err().to_string();
+        assert!(err.contains("unknown explorer"), "{err}");
+        for bad in [
+            RobotSpec {
+                push_every: 0,
+                ..RobotSpec::new(Explorer::Int8)
+            },
+            RobotSpec {
+                deadline_us: Some(-1.0),
+                ..RobotSpec::new(Explorer::Int8)
+            },
+            RobotSpec::new(Explorer::Float),
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -310,13 +310,11 @@ impl Seat {
         }
         if robot.push_due(self.step) {
             let start = Instant::now();
-            let file = push_file(
-                &self.config,
-                policy.float_actor(),
-                model.ensemble.export()?,
-                self.replay.recent_states(PUSH_CALIBRATION_STATES),
-            )?;
-            robot.push(self.step, file, start.elapsed().as_secs_f64())?;
+            let (actor, ensemble) = (policy.float_actor(), model.ensemble.export()?);
+            let networks = float_networks(actor.clone(), ensemble.clone());
+            let states = self.replay.recent_states(PUSH_CALIBRATION_STATES);
+            let file = push_file(&self.config, actor, ensemble, states)?;
+            robot.push(self.step, file, start.elapsed().as_secs_f64(), networks)?;
         }
         let select_rng = &mut self.select_rng;
         let next_state = || {
@@ -324,13 +322,10 @@ impl Seat {
             bex_core::Rng::new(seed).state()
         };
         let networks = || {
-            let exported = model.ensemble.export().ok()?;
-            Some(crate::robot::FloatNetworks {
-                actor: policy.float_actor(),
-                ensemble: exported.ensemble,
-                obs_mean: exported.obs_mean,
-                obs_std: exported.obs_std,
-            })
+            Some(float_networks(
+                policy.float_actor(),
+                model.ensemble.export().ok()?,
+            ))
         };
         let env = robot.explore(self.step, obs, next_state, networks)?;
         Ok(Some((robot.to_policy(&env), env)))
@@ -483,6 +478,19 @@ impl Seat {
         self.obs = None;
         self.episode_return = 0.0;
         Ok(())
+    }
+}
+
+/// The float networks a checked tick compares the controller's choice with.
+fn float_networks(
+    actor: bex_core::export::FloatActor,
+    exported: crate::world_model::ExportedEnsemble,
+) -> crate::robot::FloatNetworks {
+    crate::robot::FloatNetworks {
+        actor,
+        ensemble: exported.ensemble,
+        obs_mean: exported.obs_mean,
+        obs_std: exported.obs_std,
     }
 }
 
@@ -1213,7 +1221,7 @@ fn robot_spec(
     for (run, _) in runs {
         let saved = RobotSpec::load(run.path())?;
         let chosen = match (saved, &options.robot) {
-            (Some(saved), Some(given)) if saved != *given => {
+            (Some(saved), Some(given)) if !saved.same_run(given) => {
                 return Err(RobotFailure::Spec(format!(
                     "{}: the explorer flags differ from the run's {} ({saved:?}); resume with the                      same flags, or with none",
                     run.path().display(),
@@ -1221,7 +1229,16 @@ fn robot_spec(
                 ))
                 .into());
             }
-            (Some(saved), _) => Some(saved),
+            // The same run on another port (or line rate, or timeout): saved for the next resume.
+            (Some(saved), Some(given)) => {
+                if saved != *given {
+                    given.save(run.path()).map_err(|e| {
+                        RobotFailure::Spec(format!("{}: {e}", run.path().display()))
+                    })?;
+                }
+                Some(given.clone())
+            }
+            (Some(saved), None) => Some(saved),
             (None, Some(given)) => {
                 if run.latest_checkpoint()?.is_some() {
                     return Err(RobotFailure::Spec(format!(

@@ -168,6 +168,8 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
     assert!(columns.iter().map(|c| c.checks).sum::<u64>() > 40);
     let same = columns[1].same_candidate.unwrap();
     assert!((0.0..=1.0).contains(&same));
+    let pushed = columns[1].same_candidate_pushed.unwrap();
+    assert!((0.0..=1.0).contains(&pushed));
     assert_eq!(columns.iter().map(|c| c.pushes).sum::<u64>(), 4);
 
     // A session's faults lose and duplicate nothing: the run equals the clean one bit for bit
