@@ -165,6 +165,13 @@ def reproduce():
     return "\n".join(lines)
 
 
+def rate_over(cols, rate, count):
+    """A rate column averaged over the rows, weighted by its count column: `x % of n`."""
+    pairs = [(float(r[count]), float(r[rate])) for r in cols if r.get(rate, "") != ""]
+    n = sum(c for c, _ in pairs)
+    return f"{100 * sum(c * x for c, x in pairs) / n:.1f} % of {int(n)}" if n else "—"
+
+
 def robot_columns(run):
     """The controller's columns of a run with `--explorer`, per metrics row."""
     with open(os.path.join(ROOT, run, "metrics.csv")) as f:
@@ -189,7 +196,7 @@ def welch(a, b):
 def robot():
     """The controller in the training loop: InvertedPendulum-v4 float against pil, Hopper-v4 int8
     against the comparison's float BE runs of the same seeds."""
-    out = ["| run | final return | first evaluation at 1000 (step) | evaluations at 1000, of the last 10 | pushes | int8 twin mismatches | same candidate as the float rule | tick, us (mean / max) | ticks over the 40 ms period |",
+    out = ["| run | final return | first evaluation at 1000 (step) | evaluations at 1000, of the last 10 | pushes | int8 twin mismatches | same candidate as the float rule: now / as pushed | tick, us (mean / max) | ticks over the 40 ms period |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     first = {"float": [], "pil": []}
     for explorer in ("float", "pil"):
@@ -208,12 +215,11 @@ def robot():
             if explorer != "float":
                 cols = robot_columns(run)
                 num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
-                checks = sum(num("checks"))
-                same = sum(c * s for c, s in zip(num("checks"), [float(r["same_candidate"]) if r["same_candidate"] != "" else 0.0 for r in cols]))
                 ticks = sum(num("ticks"))
-                mean = sum(t * m for t, m in zip(num("ticks"), num("tick_us_mean"))) / ticks
+                mean = sum(float(r["ticks"]) * float(r["tick_us_mean"]) for r in cols if r["tick_us_mean"] != "") / ticks
                 cells = [f"{int(sum(num('pushes')))}", f"{int(sum(num('twin_mismatches')))}",
-                         f"{100 * same / checks:.1f} % of {int(checks)}",
+                         rate_over(cols, "same_candidate", "checks") + " / "
+                         + rate_over(cols, "same_candidate_pushed", "checks"),
                          f"{mean:.0f} / {max(num('tick_us_max')):.0f}", f"{int(sum(num('ticks_missed')))}"]
             out.append(f"| {name} | {final(evals):.1f} | {at if at is not None else '—'} | {full} | " + " | ".join(cells) + " |")
     if len(first["float"]) >= 2 and len(first["pil"]) >= 2:
@@ -222,7 +228,7 @@ def robot():
         out += ["", f"First evaluation at 1000: float {fmt(first['float'])} ({len(first['float'])} seeds), "
                 f"pil {fmt(first['pil'])} ({len(first['pil'])} seeds); pil − float {d:+.0f} steps, "
                 f"Welch 95 % [{lo:+.0f}, {hi:+.0f}]."]
-    out += ["", "| Hopper-v4 sac-be, seed | float explorer (results/comparison) | int8 controller in the loop | pushes | int8 twin mismatches | same candidate as the float rule |",
+    out += ["", "| Hopper-v4 sac-be, seed | float explorer (results/comparison) | int8 controller in the loop | pushes | int8 twin mismatches | same candidate as the float rule: now / as pushed |",
             "|---|---:|---:|---:|---:|---:|"]
     for seed in (0, 1, 2):
         base = os.path.join("results", "comparison", f"Hopper-v4-sac-be-s{seed}")
@@ -233,10 +239,8 @@ def robot():
             continue
         cols = robot_columns(run)
         num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
-        checks = sum(num("checks"))
-        same = sum(float(r["checks"]) * float(r["same_candidate"]) for r in cols if r["same_candidate"] != "")
         out.append(f"| {seed} | {f} | {final(rows(run)):.1f} | {int(sum(num('pushes')))} | {int(sum(num('twin_mismatches')))} "
-                   f"| {100 * same / checks:.1f} % of {int(checks)} |")
+                   f"| {rate_over(cols, 'same_candidate', 'checks')} / {rate_over(cols, 'same_candidate_pushed', 'checks')} |")
     return "\n".join(out)
 
 
