@@ -499,9 +499,9 @@ impl RobotSeat {
             pushed: None,
         };
         if spec.explorer == Explorer::Pil {
-            let qemu =
-                firmware_sim::pil::check_qemu().map_err(|e| RobotFailure::Unfit(e.to_string()))?;
-            let _ = qemu;
+            // Said before the firmware is built: QEMU is what a missing tool most often is.
+            firmware_sim::pil::check_qemu().map_err(|e| RobotFailure::Unfit(e.to_string()))?;
+            // The firmware is sized for (and starts on) the run's first model.
             let model = run_dir.join("explorer-initial.bexq");
             crate::fsio::write_atomic(&model, &seat.initial)
                 .map_err(|e| RobotFailure::Spec(format!("{}: {e}", model.display())))?;
