@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Fuzzes every target for SECONDS each (default 300) and reports executions and coverage:
-#   core-nostd/fuzz:   from_bytes (the weights reader), pil_frame (the PIL/HIL frame decoder)
+#   core-nostd/fuzz:   from_bytes (the weights reader), pil_frame (the PIL/HIL frame decoder),
+#                      pil_session (the firmware's server with live pushes, any request sequence)
 #   host-trainer/fuzz: config_toml (config.toml / --config), study_toml (bex sweep's study file),
 #                      rollout_inputs (bex rollout's --init state and --actions files)
 # Each target's corpus grows in <crate>/fuzz/corpus/<target> (ignored), seeded from the committed
@@ -20,6 +21,7 @@ wanted=("$@")
 targets=(
   "core-nostd address from_bytes"
   "core-nostd address pil_frame"
+  "core-nostd address pil_session"
   "host-trainer none config_toml"
   "host-trainer none study_toml"
   "host-trainer none rollout_inputs"
