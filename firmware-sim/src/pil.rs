@@ -165,6 +165,20 @@ pub fn build_image(model: &Path, bin: &str) -> Result<PathBuf, SimError> {
         ))
     })?;
     let target_dir = crate_dir.join("../../target/firmware");
+    // The build embeds the model by path: a copy named by its contents lets an unchanged model
+    // reuse the last image (a training run resumed, a test's runs of one architecture and seed).
+    let bytes = std::fs::read(&model)
+        .map_err(|e| SimError::Pil(format!("cannot read {}: {e}", model.display())))?;
+    let stored = target_dir.join("models").join(format!(
+        "{:08x}-{}.bexq",
+        bex_core::crc::crc32(&bytes),
+        bytes.len()
+    ));
+    if !stored.is_file() {
+        std::fs::create_dir_all(target_dir.join("models"))
+            .and_then(|()| bex_core::export::write_atomic(&stored, &bytes))
+            .map_err(|e| SimError::Pil(format!("cannot write {}: {e}", stored.display())))?;
+    }
     let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
     eprintln!(
         "firmware-sim: building the {TARGET} firmware for {}",
@@ -184,7 +198,7 @@ pub fn build_image(model: &Path, bin: &str) -> Result<PathBuf, SimError> {
             "--target-dir",
         ])
         .arg(&target_dir)
-        .env("BEX_MODEL", &model)
+        .env("BEX_MODEL", &stored)
         // Host flags (e.g. -C target-cpu=native) must not leak into the Cortex-M build.
         .env_remove("RUSTFLAGS")
         .env_remove("CARGO_ENCODED_RUSTFLAGS")
