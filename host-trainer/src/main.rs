@@ -79,10 +79,8 @@ fn main() -> ExitCode {
             }
             // The controller in the loop's failures each have their own code (README's "Exit
             // codes").
-            if let Some(failure) = e
-                .chain()
-                .find_map(|c| c.downcast_ref::<bex::robot::RobotFailure>())
-            {
+            // (`TrainError::Robot` is transparent: the failure is the variant, not a source.)
+            if let Some(failure) = e.chain().find_map(robot_failure) {
                 eprintln!("bex: {e:#}");
                 return ExitCode::from(failure.exit_code());
             }
@@ -91,6 +89,17 @@ fn main() -> ExitCode {
             eprintln!("bex: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// The controller-in-the-loop failure `cause` is or carries (`TrainError::Robot` is transparent:
+/// the failure is its variant, not its source).
+fn robot_failure<'a>(
+    cause: &'a (dyn std::error::Error + 'static),
+) -> Option<&'a bex::robot::RobotFailure> {
+    match cause.downcast_ref() {
+        Some(bex::train::TrainError::Robot(failure)) => Some(failure),
+        _ => cause.downcast_ref(),
     }
 }
 

@@ -237,7 +237,8 @@ pub const EXIT_UNFIT: u8 = 15;
 pub enum RobotFailure {
     #[error("explorer: {0}")]
     Spec(String),
-    #[error("explorer: the model cannot run on the controller: {0}")]
+    /// The controller cannot be started (a tool or device missing), or cannot hold the model.
+    #[error("explorer: {0}")]
     Unfit(String),
     #[error(
         "explorer: lost {wire} at step {step} and could not reach it again ({attempts} attempts): {last}; the run resumes from its last checkpoint with --resume"
@@ -500,22 +501,25 @@ impl RobotSeat {
         };
         if spec.explorer == Explorer::Pil {
             // Said before the firmware is built: QEMU is what a missing tool most often is.
-            firmware_sim::pil::check_qemu().map_err(|e| RobotFailure::Unfit(e.to_string()))?;
+            firmware_sim::pil::check_qemu()
+                .map_err(|e| RobotFailure::Unfit(format!("cannot start the controller: {e}")))?;
             // The firmware is sized for (and starts on) the run's first model.
             let model = run_dir.join("explorer-initial.bexq");
             crate::fsio::write_atomic(&model, &seat.initial)
                 .map_err(|e| RobotFailure::Spec(format!("{}: {e}", model.display())))?;
             let image = firmware_sim::pil::build_image(&model, firmware_sim::pil::FIRMWARE_BIN)
-                .map_err(|e| RobotFailure::Unfit(e.to_string()))?;
+                .map_err(|e| RobotFailure::Unfit(format!("cannot start the controller: {e}")))?;
             seat.image = Some(image);
         }
         let robot = seat.connect().map_err(|e| match e {
-            RobotError::DoesNotFit(why) => RobotFailure::Unfit(why),
+            RobotError::DoesNotFit(why) => {
+                RobotFailure::Unfit(format!("the model cannot run on the controller: {why}"))
+            }
             other => RobotFailure::Unfit(format!("cannot start the controller: {other}")),
         })?;
-        robot
-            .check_fits(&seat.initial)
-            .map_err(|e| RobotFailure::Unfit(e.to_string()))?;
+        robot.check_fits(&seat.initial).map_err(|e| {
+            RobotFailure::Unfit(format!("the model cannot run on the controller: {e}"))
+        })?;
         seat.robot = Some(robot);
         Ok(seat)
     }
@@ -722,7 +726,9 @@ impl RobotSeat {
                         return Err(PushOrFail::Refused(e.to_string()));
                     }
                     Err(RobotError::DoesNotFit(why)) => {
-                        return Err(PushOrFail::Fail(RobotFailure::Unfit(why)));
+                        return Err(PushOrFail::Fail(RobotFailure::Unfit(format!(
+                            "the model cannot run on the controller: {why}"
+                        ))));
                     }
                     Err(e) => e.to_string(),
                 },

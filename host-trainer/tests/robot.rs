@@ -376,3 +376,32 @@ fn hil_in_the_loop_over_a_serial_line_equals_int8() {
     assert_eq!(common::curve(&hil), common::curve(&native));
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// `bex train`'s own exit codes for a controller that cannot be used, and no run folder left.
+#[test]
+fn the_cli_refuses_a_controller_it_cannot_reach_with_code_15_and_bad_flags_before_any_folder() {
+    let root = common::scratch("robot", "cli");
+    let bex = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_bex"))
+            .args(["train", "--task", "InvertedPendulum-v4", "--algo", "sac-be"])
+            .args(["--steps", "300", "--quiet", "--runs-dir"])
+            .arg(&root)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let out = bex(&["--explorer", "hil:/dev/bex-no-such-port"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(15), "{stderr}");
+    assert!(
+        stderr.contains("no serial device at /dev/bex-no-such-port"),
+        "{stderr}"
+    );
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    let out = bex(&["--push-every", "10"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("need --explorer"), "{stderr}");
+    assert_eq!(std::fs::read_dir(&root).unwrap().count(), 0);
+    std::fs::remove_dir_all(&root).unwrap();
+}

@@ -102,7 +102,8 @@ impl ExplorerArgs {
             None | Some(Explorer::Float) => {
                 anyhow::ensure!(
                     !any_tuning,
-                    "--push-every, --deadline-us, --on-deadline-miss, --check-every, --mcu-mhz, --baud and                      --hil-timeout-ms need --explorer int8, pil or hil:DEVICE"
+                    "--push-every, --deadline-us, --on-deadline-miss, --check-every, --mcu-mhz, --baud and \
+                     --hil-timeout-ms need --explorer int8, pil or hil:DEVICE"
                 );
                 return Ok(None);
             }
@@ -144,7 +145,12 @@ fn open_or_create(args: &Args, path: &std::path::Path, config: &Config) -> Resul
 }
 
 /// `--seeds`: one run per seed, trained together (`train::train_seeds`).
-fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
+fn run_seeds(
+    args: &Args,
+    config: &Config,
+    device: tch::Device,
+    robot: Option<crate::robot::RobotSpec>,
+) -> Result<()> {
     let mut seen = std::collections::BTreeSet::new();
     anyhow::ensure!(
         args.seeds.iter().all(|s| seen.insert(*s)),
@@ -181,7 +187,7 @@ fn run_seeds(args: &Args, config: &Config, device: tch::Device) -> Result<()> {
         Progress::Silent
     };
     let mut options = Options::new(device, progress, args.stop_after);
-    options.robot = args.explorer.spec()?;
+    options.robot = robot;
     crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
         .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
     // The threads go to groups of seeds first (`train::Workers`), then to torch within each.
@@ -262,8 +268,10 @@ pub fn run(args: Args) -> Result<()> {
     tch::set_num_threads(args.threads);
     tch::set_num_interop_threads(1);
     let config = resolve(&args)?;
+    // Checked before any run folder is made.
+    let robot = args.explorer.spec()?;
     if !args.seeds.is_empty() {
-        return run_seeds(&args, &config, device);
+        return run_seeds(&args, &config, device, robot);
     }
     let name = args
         .name
@@ -288,7 +296,7 @@ pub fn run(args: Args) -> Result<()> {
     crate::stop::on_signals(&[libc::SIGTERM, libc::SIGUSR1])
         .context("cannot install the SIGTERM/SIGUSR1 handlers")?;
     let mut options = Options::new(device, progress, args.stop_after);
-    options.robot = args.explorer.spec()?;
+    options.robot = robot;
     let outcome = match train::train(&run, &options) {
         Ok(outcome) => outcome,
         // A folder this command made and that holds nothing yet would only block the next start.
