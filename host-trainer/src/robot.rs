@@ -300,6 +300,9 @@ pub enum Fault {
     DropDuringPush(u32),
     /// Push number `n` has one byte flipped on the wire (its CRC no longer matches).
     CorruptPush(u32),
+    /// The controller dies just before the tick of this step and cannot be reached again (a
+    /// board unplugged).
+    UnplugAt(u64),
 }
 
 /// One push, as `pushes.csv` lists it.
@@ -466,6 +469,8 @@ pub struct RobotSeat {
     /// The float networks the live model was quantised from (`None` after a resume, until the
     /// next push: checkpoints do not carry them).
     pushed: Option<FloatNetworks>,
+    /// A fault made the controller unreachable ([`Fault::UnplugAt`]).
+    unplugged: bool,
 }
 
 impl RobotSeat {
@@ -498,6 +503,7 @@ impl RobotSeat {
             first_miss_said: false,
             pending: None,
             pushed: None,
+            unplugged: false,
         };
         if spec.explorer == Explorer::Pil {
             // Said before the firmware is built: QEMU is what a missing tool most often is.
@@ -526,6 +532,11 @@ impl RobotSeat {
 
     /// A new session: the wire started and `Hello` answered.
     fn connect(&self) -> Result<Robot, RobotError> {
+        if self.unplugged {
+            return Err(RobotError::Link(firmware_sim::SimError::SerialDevice(
+                "the controller is unplugged (fault test)".into(),
+            )));
+        }
         let wire: Box<dyn Wire> = match &self.spec.explorer {
             Explorer::Int8 => Box::new(
                 InProcess::start(self.initial.clone(), IN_PROCESS_SLOT)
@@ -801,7 +812,7 @@ impl RobotSeat {
             && !self
                 .faults
                 .iter()
-                .any(|f| matches!(f, Fault::KillAt(s) | Fault::GarbleAt(s) if *s == step));
+                .any(|f| matches!(f, Fault::KillAt(s) | Fault::GarbleAt(s) | Fault::UnplugAt(s) if *s == step));
         let budget = self.budget();
         if let (true, Some(robot)) = (plain, self.robot.as_mut())
             && robot.send_explore(obs, budget).is_ok()
@@ -834,6 +845,10 @@ impl RobotSeat {
             if let (Ok(explored), true) = (answer, sent == obs && !check) {
                 return self.finish_tick(step, explored);
             }
+        }
+        if take_fault(&mut self.faults, Fault::UnplugAt(step)) {
+            self.unplugged = true;
+            self.faults.push(Fault::KillAt(step));
         }
         if take_fault(&mut self.faults, Fault::KillAt(step))
             && let Some(robot) = self.robot.as_mut()

@@ -405,3 +405,40 @@ fn the_cli_refuses_a_controller_it_cannot_reach_with_code_15_and_bad_flags_befor
     assert_eq!(std::fs::read_dir(&root).unwrap().count(), 0);
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// A controller lost for good stops the run with code 12, one that refuses every push with code
+/// 13; each run then resumes from its last checkpoint and finishes.
+#[test]
+fn a_lost_controller_and_refused_pushes_stop_with_their_codes_and_the_run_resumes() {
+    tch::set_num_threads(1);
+    let root = common::scratch("robot", "stops");
+    let int8 = spec(Explorer::Int8);
+    for (name, faults, code) in [
+        ("lost", vec![Fault::UnplugAt(260)], bex::robot::EXIT_LOST),
+        (
+            "refused",
+            vec![
+                Fault::CorruptPush(2),
+                Fault::CorruptPush(3),
+                Fault::CorruptPush(4),
+            ],
+            bex::robot::EXIT_REFUSED,
+        ),
+    ] {
+        let dir = root.join(name);
+        let run_dir = RunDir::create(&dir, &small()).unwrap();
+        let err = train(&run_dir, &options(&int8, faults, None)).unwrap_err();
+        let TrainError::Robot(failure) = &err else {
+            panic!("{err}");
+        };
+        assert_eq!(failure.exit_code(), code, "{err}");
+        assert!(err.to_string().contains("--resume"), "{err}");
+        drop(run_dir);
+        let run_dir = RunDir::open(&dir, None).unwrap();
+        assert!(matches!(
+            train(&run_dir, &common::options(None)).unwrap(),
+            Outcome::Finished { .. }
+        ));
+    }
+    std::fs::remove_dir_all(&root).unwrap();
+}
