@@ -9,8 +9,9 @@
 //! this module only ever sees "an observation came in", never where from.
 //!
 //! Owns the controller's side of a run: the session ([`firmware_sim::robot::Robot`]), the
-//! pushes of fresh weights every `push_every` steps (the `bex export` path, calibrated on recent
-//! replay states), the sampler's state (set by the host at every episode start and before every
+//! pushes of fresh weights every `push_every` steps (the file the trainer quantises through the
+//! `bex export` path on recent replay states: `train.rs`, which this module never imports), the
+//! next tick sent ahead while the host learns, the sampler's state (set by the host at every episode start and before every
 //! checked tick, from the run's SELECT stream, so checkpoints and resumes are exact), the tick
 //! costs against the deadline, the faithfulness checks (on a sample of ticks the host's own int8
 //! twin must choose the same action bits, and the float BE rule on the same observation and
