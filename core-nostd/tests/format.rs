@@ -379,3 +379,17 @@ fn random_and_mutated_inputs_never_panic() {
         "only {accepted} mutated inputs were accepted"
     );
 }
+
+#[test]
+fn the_unmeasured_build_writes_the_same_bytes() {
+    for seed in [1, 2] {
+        let fixture = hopper_like(seed);
+        let spec = fixture.spec();
+        let measured = bex_core::export::build(&spec).unwrap();
+        assert!(!measured.report.layers.is_empty());
+        assert_eq!(
+            bex_core::export::build_unmeasured(&spec).unwrap(),
+            measured.bytes
+        );
+    }
+}

@@ -315,9 +315,9 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
     } else {
         parts.ensemble.as_ref()
     };
-    let (built, selection) = build_file(parts, info, &calibration, options)?;
+    let (bytes, report, selection) = build_file(parts, info, &calibration, options, true)?;
     let model =
-        Model::from_bytes(&built.bytes).map_err(|e| ExportError::Build(BuildError::ReadBack(e)))?;
+        Model::from_bytes(&bytes).map_err(|e| ExportError::Build(BuildError::ReadBack(e)))?;
     let cannot_run = |e| ExportError::Capacity(format!("the host controller cannot run it: {e}"));
     let selection_fidelity = match ensemble {
         Some(e) => {
@@ -338,17 +338,17 @@ pub fn export(parts: &Parts, options: &ExportOptions) -> Result<Exported, Export
     drop(model);
     Ok(Exported {
         task: info.id.to_string(),
-        file_bytes: built.bytes.len(),
+        file_bytes: bytes.len(),
         obs_dim: d,
         action_dim: a,
         actor_hidden,
         members,
         ensemble_hidden,
         selection,
-        calibration: built.report,
+        calibration: report.expect("a measured build has its report"),
         held_out,
         selection_fidelity,
-        bytes: built.bytes,
+        bytes,
         float_policy: FloatPolicy {
             task: info.id.to_string(),
             actor: parts.actor.clone(),
@@ -367,16 +367,19 @@ pub fn quantise(
     options: &ExportOptions,
 ) -> Result<(Vec<u8>, SelectionParams), ExportError> {
     let task = crate::tasks::make(&parts.task)?;
-    let (built, selection) = build_file(parts, task.info(), calibration, options)?;
-    Ok((built.bytes, selection))
+    let (bytes, _, selection) = build_file(parts, task.info(), calibration, options, false)?;
+    Ok((bytes, selection))
 }
 
+/// `measured`: with the per-layer quantisation report (`bex export` prints it; a push needs
+/// only the bytes, which are the same).
 fn build_file(
     parts: &Parts,
     info: &TaskInfo,
     calibration: &[f32],
     options: &ExportOptions,
-) -> Result<(bex_core::export::Built, SelectionParams), ExportError> {
+    measured: bool,
+) -> Result<(Vec<u8>, Option<QuantReport>, SelectionParams), ExportError> {
     let (d, a) = (info.obs_dim, info.action_dim);
     let actions = crate::eval::action_map(info);
     let ensemble = if options.actor_only {
@@ -413,15 +416,20 @@ fn build_file(
         selection,
         calibration,
     };
-    let built = build(&spec)?;
+    let (bytes, report) = if measured {
+        let built = build(&spec)?;
+        (built.bytes, Some(built.report))
+    } else {
+        (bex_core::export::build_unmeasured(&spec)?, None)
+    };
     let model =
-        Model::from_bytes(&built.bytes).map_err(|e| ExportError::Build(BuildError::ReadBack(e)))?;
+        Model::from_bytes(&bytes).map_err(|e| ExportError::Build(BuildError::ReadBack(e)))?;
     options
         .capacities
-        .check(&model, built.bytes.len())
+        .check(&model, bytes.len())
         .map_err(ExportError::Capacity)?;
     drop(model);
-    Ok((built, selection))
+    Ok((bytes, report, selection))
 }
 
 /// Shuffles the rows of `states` (deterministically) into calibration and held-out sets: a

@@ -184,7 +184,14 @@ fn frame(magic: [u8; 4], version: u16, payload: &[u8]) -> Vec<u8> {
 /// layer it feeds is too wide for that), the ensemble's hidden activations
 /// [`crate::weights::ENSEMBLE_ACTIVATION_BITS`].
 pub fn build(spec: &ModelSpec<'_>) -> Result<Built, BuildError> {
-    quantize::build(spec, None)
+    quantize::build(spec, None, true)
+}
+
+/// The weights file [`build`] writes for `spec`, byte for byte, without measuring each layer's
+/// error (about half of [`build`]'s time): for a trainer that pushes fresh weights to a
+/// controller every few hundred steps.
+pub fn build_unmeasured(spec: &ModelSpec<'_>) -> Result<Vec<u8>, BuildError> {
+    quantize::build(spec, None, false).map(|built| built.bytes)
 }
 
 /// [`build`] with every hidden layer (actor and ensemble) and the ensemble's action inputs
@@ -199,5 +206,5 @@ pub fn build_with_activation_bits(spec: &ModelSpec<'_>, bits: u8) -> Result<Buil
             what: "ensemble activation width (8 to 16 bits)",
         });
     }
-    quantize::build(spec, Some(bits))
+    quantize::build(spec, Some(bits), true)
 }

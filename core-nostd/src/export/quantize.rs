@@ -799,7 +799,12 @@ fn calibration_rows(calibration: &[f32], d: usize, max: usize) -> Vec<&[f32]> {
 
 /// `forced_bits` forces every hidden layer's width, the ensemble's action inputs' too (`None`:
 /// [`wide_bits`], 12-bit actions).
-pub(super) fn build(spec: &ModelSpec<'_>, forced_bits: Option<u8>) -> Result<Built, BuildError> {
+/// `report`: measure each layer's error on the calibration set (the bytes are the same without).
+pub(super) fn build(
+    spec: &ModelSpec<'_>,
+    forced_bits: Option<u8>,
+    report: bool,
+) -> Result<Built, BuildError> {
     let (d, a) = (spec.obs_dim, spec.action_dim);
     if d == 0 || a == 0 || d > usize::from(u16::MAX) || a > usize::from(u16::MAX) {
         return Err(BuildError::Shape {
@@ -870,15 +875,18 @@ pub(super) fn build(spec: &ModelSpec<'_>, forced_bits: Option<u8>) -> Result<Bui
     };
     let bytes = frame(&payload);
     let model = Model::from_bytes(&bytes).map_err(BuildError::ReadBack)?;
+    let measure = report;
     let mut report = QuantReport {
         samples: rows.len(),
         layers: Vec::new(),
         action_max_abs_error: 0.0,
         action_rms_error: 0.0,
     };
-    actor.report(&model, spec, &rows, &mut report);
-    if let (Some(e), Some(inputs)) = (&ensemble, &ensemble_inputs) {
-        e.report(&model, spec, inputs, &mut report);
+    if measure {
+        actor.report(&model, spec, &rows, &mut report);
+        if let (Some(e), Some(inputs)) = (&ensemble, &ensemble_inputs) {
+            e.report(&model, spec, inputs, &mut report);
+        }
     }
     drop(model);
     Ok(Built { bytes, report })
