@@ -486,17 +486,16 @@ impl Drop for InProcess {
     }
 }
 
-/// What a tick of the model `file` chooses on `obs` with the sampler at `rng`, computed by the
-/// host's own controller: the twin every controller in the loop must equal bit for bit.
+/// What a tick of `model` chooses on `obs` with the sampler at `rng` (the action and the executed
+/// candidate), computed by the host's own controller: the twin every controller in the loop must
+/// equal bit for bit.
 pub fn host_tick(
-    file: &[u8],
+    model: &Model<'_>,
     rng: [u64; 2],
     obs: &[f32],
-) -> Result<(Vec<f32>, Option<usize>, usize), bex_core::Error> {
-    let model = Model::from_bytes(file)?;
-    let mut controller = Box::new(HostController::new(model, 0)?);
+) -> Result<(Vec<f32>, Option<usize>), bex_core::Error> {
+    let mut controller = Box::new(HostController::new(model.clone(), 0)?);
     *controller.rng_mut() = bex_core::Rng::from_state(rng).unwrap_or_else(|| bex_core::Rng::new(0));
     let action = controller.act(obs, bex_core::Mode::Bounded)?.to_vec();
-    let selection = controller.last_selection();
-    Ok((action, selection.chosen, selection.uncertainty.len()))
+    Ok((action, controller.last_selection().chosen))
 }

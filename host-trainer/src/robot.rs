@@ -832,9 +832,9 @@ impl RobotSeat {
         mut next_state: impl FnMut() -> [u64; 2],
         twin: impl FnOnce() -> Option<FloatNetworks>,
     ) -> Result<Vec<f32>, RobotFailure> {
-        let Some(live) = self.live.clone() else {
+        if self.live.is_none() {
             return Err(RobotFailure::Tick("no model has been pushed".into()));
-        };
+        }
         self.state.since_check += 1;
         let check = self.reseed || self.state.since_check >= self.spec.check_every;
         let budget = self.budget();
@@ -885,9 +885,10 @@ impl RobotSeat {
         };
         self.reseed = false;
         let action = self.finish_tick(step, explored.clone())?;
-        if let (true, Some(state)) = (check, state) {
+        if let (true, Some(state), Some(live)) = (check, state, self.live.take()) {
             self.state.since_check = 0;
             self.check(&live, state, obs, &explored, twin());
+            self.live = Some(live);
         }
         Ok(action)
     }
@@ -948,13 +949,16 @@ impl RobotSeat {
         let w = &mut self.state.window;
         // The twin scores all N; a deadline-limited tick scored fewer, so only whole ticks compare.
         let scored_all = self.spec.deadline_us.is_none();
-        let Ok((action, chosen, _)) = host_tick(live, state, obs) else {
+        let Ok(model) = bex_core::Model::from_bytes(live) else {
+            return;
+        };
+        let Ok((action, chosen)) = host_tick(&model, state, obs) else {
             return;
         };
         if scored_all && !same_bits(&action, &explored.action) {
             w.twin_mismatches += 1;
         }
-        let (Some(chosen), Ok(model)) = (chosen, bex_core::Model::from_bytes(live)) else {
+        let Some(chosen) = chosen else {
             return;
         };
         // The float rule on the same observation and draws: the trainer's networks now
