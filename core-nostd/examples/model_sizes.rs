@@ -19,25 +19,11 @@ fn main() {
                 let ensemble =
                     FloatEnsemble::random(5, obs, &[members_width; 2], actions, &mut rng);
                 let calibration: Vec<f32> = (0..64 * obs).map(|_| rng.normal()).collect();
-                let (zeros, ones) = (vec![0.0; obs], vec![1.0; obs]);
-                let spec = ModelSpec {
-                    task,
-                    obs_dim: obs,
-                    action_dim: actions,
-                    actor: &actor,
-                    ensemble: Some(&ensemble),
-                    obs_mean: &zeros,
-                    obs_std: &ones,
-                    delta_mean: &zeros,
-                    delta_std: &ones,
-                    action_scale: &vec![1.0; actions],
-                    action_bias: &vec![0.0; actions],
-                    selection: SelectionParams {
-                        candidates: 32,
-                        ..SelectionParams::default()
-                    },
-                    calibration: &calibration,
+                let selection = SelectionParams {
+                    candidates: 32,
+                    ..SelectionParams::default()
                 };
+                let spec = ModelSpec::unit(task, &actor, Some(&ensemble), selection, &calibration);
                 let bytes = match build(&spec) {
                     Ok(built) => built.bytes.len().to_string(),
                     Err(e) => format!("export failed: {e}"),

@@ -31,25 +31,12 @@ fn models() -> &'static [Vec<u8>; 2] {
             let mut rng = Rng::new(seed);
             let actor = FloatActor::random(D, &[8], A, &mut rng);
             let ensemble = FloatEnsemble::random(2, D, &[8], A, &mut rng);
-            let (zeros, ones) = ([0.0; D], [1.0; D]);
-            let spec = ModelSpec {
-                task: "Fuzz-v0",
-                obs_dim: D,
-                action_dim: A,
-                actor: &actor,
-                ensemble: Some(&ensemble),
-                obs_mean: &zeros,
-                obs_std: &ones,
-                delta_mean: &zeros,
-                delta_std: &ones,
-                action_scale: &[1.0; A],
-                action_bias: &[0.0; A],
-                selection: SelectionParams {
-                    candidates: 4,
-                    ..Default::default()
-                },
-                calibration: &[0.25; D * 4],
+            let selection = SelectionParams {
+                candidates: 4,
+                ..Default::default()
             };
+            let calibration = [0.25; D * 4];
+            let spec = ModelSpec::unit("Fuzz-v0", &actor, Some(&ensemble), selection, &calibration);
             build(&spec).expect("a fuzz model builds").bytes
         })
     })

@@ -69,11 +69,11 @@ pub struct ModelSpec<'a> {
     pub calibration: &'a [f32],
 }
 
-#[cfg(test)]
 impl<'a> ModelSpec<'a> {
-    /// The unit-tests' spec: dims from `actor`, zero means, unit deviations, actions in
-    /// `[-1, 1]` (at most 16 observation or action values).
-    pub(crate) fn unit(
+    /// A spec with no task statistics: dims from `actor`, zero means, unit deviations, actions in
+    /// `[-1, 1]` (tests, fuzzing, size tables). At most 16 observation or action values: wider
+    /// dims give statistics too short, which [`build`] refuses.
+    pub fn unit(
         task: &'a str,
         actor: &'a FloatActor,
         ensemble: Option<&'a FloatEnsemble>,
@@ -89,12 +89,12 @@ impl<'a> ModelSpec<'a> {
             action_dim: a,
             actor,
             ensemble,
-            obs_mean: &ZEROS[..d],
-            obs_std: &ONES[..d],
-            delta_mean: &ZEROS[..d],
-            delta_std: &ONES[..d],
-            action_scale: &ONES[..a],
-            action_bias: &ZEROS[..a],
+            obs_mean: ZEROS.get(..d).unwrap_or(&ZEROS),
+            obs_std: ONES.get(..d).unwrap_or(&ONES),
+            delta_mean: ZEROS.get(..d).unwrap_or(&ZEROS),
+            delta_std: ONES.get(..d).unwrap_or(&ONES),
+            action_scale: ONES.get(..a).unwrap_or(&ONES),
+            action_bias: ZEROS.get(..a).unwrap_or(&ZEROS),
             selection,
             calibration,
         }
