@@ -213,6 +213,22 @@ impl Request {
     }
 }
 
+/// The requests of one whole push of `file` as model `version`, in order: `Begin` (its length and
+/// CRC), every [`Request::chunk`], `Commit`. What a host sends for a push, one frame each.
+pub fn upload(file: &[u8], version: u32) -> impl Iterator<Item = Request> + '_ {
+    let begin = Request::Begin {
+        version,
+        len: file.len() as u32,
+        crc: crate::crc::crc32(file),
+    };
+    let chunks = (0..file.len())
+        .step_by(MAX_CHUNK)
+        .map(|offset| Request::chunk(file, offset));
+    core::iter::once(begin)
+        .chain(chunks)
+        .chain(core::iter::once(Request::Commit { version }))
+}
+
 /// Firmware -> host.
 #[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

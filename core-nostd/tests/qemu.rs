@@ -12,9 +12,8 @@
 
 mod common;
 
-use bex_core::crc::crc32;
 use bex_core::pil::serve::{self, Clock, Ended, Link, LinkError, Server};
-use bex_core::pil::{self, ACT_PATH, MAX_CHUNK, MAX_FRAME, OBS_PATH, Request, Response};
+use bex_core::pil::{self, ACT_PATH, MAX_FRAME, OBS_PATH, Request, Response};
 use bex_core::{HostController, Mode, Model, Rng};
 use std::io::{Read, Write};
 use std::process::{Command, Stdio};
@@ -304,18 +303,7 @@ fn host_server(initial: &[u8], requests: &[Request]) -> (Ended, Vec<Response>) {
 
 /// The whole push of `file` as `version`: `Begin`, the chunks, `Commit`.
 fn push(file: &[u8], version: u32) -> Vec<Request> {
-    let mut requests = vec![Request::Begin {
-        version,
-        len: file.len() as u32,
-        crc: crc32(file),
-    }];
-    requests.extend(
-        (0..file.len())
-            .step_by(MAX_CHUNK)
-            .map(|at| Request::chunk(file, at)),
-    );
-    requests.push(Request::Commit { version });
-    requests
+    bex_core::pil::upload(file, version).collect()
 }
 
 /// A training session against the firmware: `Hello`, a push of a second model (same dims,

@@ -233,30 +233,22 @@ impl Robot {
             wire_bytes += wire::encode(request, &mut frame).unwrap_or(0);
             robot.ask(request, what)
         };
-        let begin = Request::Begin {
-            version,
-            len: file.len() as u32,
-            crc: bex_core::crc::crc32(file),
-        };
-        match send(self, &begin, "Begin")? {
-            Response::Received { bytes: 0 } => {}
-            other => return Err(protocol(&*self.wire, "Begin", &other)),
-        }
-        let mut offset = 0;
-        while offset < file.len() {
-            let mut chunk = Request::chunk(file, offset);
-            if let Request::Chunk { bytes, .. } = &mut chunk {
-                tamper(offset, bytes);
-                offset += bytes.len();
+        let mut received = 0;
+        for mut request in wire::upload(file, version) {
+            let (what, answer) = match &mut request {
+                Request::Begin { .. } => ("Begin", send(self, &request, "Begin")?),
+                Request::Chunk { offset, bytes } => {
+                    tamper(*offset as usize, bytes);
+                    received += bytes.len();
+                    ("Chunk", send(self, &request, "Chunk")?)
+                }
+                _ => ("Commit", send(self, &request, "Commit")?),
+            };
+            match answer {
+                Response::Received { bytes } if what != "Commit" && bytes as usize == received => {}
+                Response::Committed { version: live } if what == "Commit" && live == version => {}
+                other => return Err(protocol(&*self.wire, what, &other)),
             }
-            match send(self, &chunk, "Chunk")? {
-                Response::Received { bytes } if bytes as usize == offset => {}
-                other => return Err(protocol(&*self.wire, "Chunk", &other)),
-            }
-        }
-        match send(self, &Request::Commit { version }, "Commit")? {
-            Response::Committed { version: live } if live == version => {}
-            other => return Err(protocol(&*self.wire, "Commit", &other)),
         }
         Ok(Pushed {
             file_bytes: file.len(),
@@ -273,18 +265,16 @@ impl Robot {
         version: u32,
         chunks: usize,
     ) -> Result<(), RobotError> {
-        let begin = Request::Begin {
-            version,
-            len: file.len() as u32,
-            crc: bex_core::crc::crc32(file),
-        };
-        self.ask(&begin, "Begin")?;
-        for k in 0..chunks {
-            let offset = k * wire::MAX_CHUNK;
-            if offset >= file.len() {
+        // Begin and the chunks, never the Commit.
+        for request in wire::upload(file, version).take(1 + chunks) {
+            if matches!(request, Request::Commit { .. }) {
                 break;
             }
-            self.ask(&Request::chunk(file, offset), "Chunk")?;
+            let what = match request {
+                Request::Begin { .. } => "Begin",
+                _ => "Chunk",
+            };
+            self.ask(&request, what)?;
         }
         Ok(())
     }

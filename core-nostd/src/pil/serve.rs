@@ -542,18 +542,7 @@ mod tests {
 
     /// The whole push of `file` as `version`: `Begin`, the chunks, `Commit`.
     fn push(file: &[u8], version: u32) -> Vec<Request> {
-        let mut requests = std::vec![Request::Begin {
-            version,
-            len: file.len() as u32,
-            crc: crc32(file),
-        }];
-        requests.extend(
-            (0..file.len())
-                .step_by(MAX_CHUNK)
-                .map(|at| Request::chunk(file, at)),
-        );
-        requests.push(Request::Commit { version });
-        requests
+        crate::pil::upload(file, version).collect()
     }
 
     /// A small controller type (every test model fits; hidden 16 does not).
