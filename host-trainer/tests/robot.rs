@@ -84,6 +84,33 @@ fn transitions(dir: &Path) -> Vec<Transition> {
         .collect()
 }
 
+/// Sessions the run in `dir` re-established, from its metrics.
+fn restarts(dir: &Path) -> u64 {
+    bex::metrics::read_robot(&dir.join("metrics.csv"))
+        .unwrap()
+        .iter()
+        .map(|c| c.restarts)
+        .sum()
+}
+
+/// A run of `spec` killed at step 370 and resumed without the explorer flags (its
+/// `explorer.toml` says how it explores) writes the same curve and transitions as `whole`.
+fn assert_killed_and_resumed_equals(root: &Path, spec: &RobotSpec, whole: &Path) {
+    let killed = root.join("killed");
+    let run_dir = RunDir::create(&killed, &small()).unwrap();
+    let stopped = train(&run_dir, &options(spec, vec![], Some(370)));
+    assert_eq!(stopped.unwrap(), Outcome::Stopped { step: 370 });
+    drop(run_dir);
+    let run_dir = RunDir::open(&killed, None).unwrap();
+    assert!(matches!(
+        train(&run_dir, &common::options(None)).unwrap(),
+        Outcome::Finished { .. }
+    ));
+    drop(run_dir);
+    assert_eq!(common::curve(&killed), common::curve(whole));
+    assert_eq!(transitions(&killed), transitions(whole));
+}
+
 /// The committed pushes: (step from which it chose, version).
 fn live_versions(pushes: &[PushRecord]) -> Vec<(u64, u32)> {
     pushes
@@ -188,12 +215,7 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
     );
     assert_eq!(common::curve(&faulty), common::curve(&clean));
     assert_eq!(transitions(&faulty), transitions(&clean));
-    let restarts: u64 = bex::metrics::read_robot(&faulty.join("metrics.csv"))
-        .unwrap()
-        .iter()
-        .map(|c| c.restarts)
-        .sum();
-    assert_eq!(restarts, 3);
+    assert_eq!(restarts(&faulty), 3);
 
     // A corrupted push is refused, the old model keeps choosing, and the next step pushes again.
     let corrupt = run(
@@ -213,22 +235,7 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
     assert_stored_actions_are_the_controllers(&corrupt, &small(), 1, &[]);
 
     // Killed and resumed: the same run.
-    let killed = root.join("killed");
-    let run_dir = RunDir::create(&killed, &small()).unwrap();
-    assert_eq!(
-        train(&run_dir, &options(&sparse, vec![], Some(370))).unwrap(),
-        Outcome::Stopped { step: 370 }
-    );
-    drop(run_dir);
-    // Resumed without the flags: the run's explorer.toml says how it explores.
-    let run_dir = RunDir::open(&killed, None).unwrap();
-    assert!(matches!(
-        train(&run_dir, &common::options(None)).unwrap(),
-        Outcome::Finished { .. }
-    ));
-    drop(run_dir);
-    assert_eq!(common::curve(&killed), common::curve(&dir));
-    assert_eq!(transitions(&killed), transitions(&dir));
+    assert_killed_and_resumed_equals(&root, &sparse, &dir);
     std::fs::remove_dir_all(&root).unwrap();
 }
 
@@ -303,32 +310,12 @@ fn pil_in_the_loop_on_qemu_equals_int8_refuses_a_corrupted_push_and_survives_a_r
         .filter(|p| p.outcome != "ok")
         .count();
     assert_eq!(refused, 1);
-    let restarts: u64 = bex::metrics::read_robot(&pil.join("metrics.csv"))
-        .unwrap()
-        .iter()
-        .map(|c| c.restarts)
-        .sum();
-    assert_eq!(restarts, 1);
+    assert_eq!(restarts(&pil), 1);
 
-    // Killed at step 370 and resumed (a fresh QEMU, the checkpoint's model re-sent): the same
-    // run as an uninterrupted one.
+    // Killed and resumed (a fresh QEMU, the checkpoint's model re-sent): the same run as an
+    // uninterrupted one.
     let whole = run(&root, "whole", &sparse(Explorer::Pil), vec![]);
-    let killed = root.join("killed");
-    let run_dir = RunDir::create(&killed, &small()).unwrap();
-    let stopped = train(
-        &run_dir,
-        &options(&sparse(Explorer::Pil), vec![], Some(370)),
-    );
-    assert_eq!(stopped.unwrap(), Outcome::Stopped { step: 370 });
-    drop(run_dir);
-    let run_dir = RunDir::open(&killed, None).unwrap();
-    assert!(matches!(
-        train(&run_dir, &common::options(None)).unwrap(),
-        Outcome::Finished { .. }
-    ));
-    drop(run_dir);
-    assert_eq!(transitions(&killed), transitions(&whole));
-    assert_eq!(common::curve(&killed), common::curve(&whole));
+    assert_killed_and_resumed_equals(&root, &sparse(Explorer::Pil), &whole);
     std::fs::remove_dir_all(&root).unwrap();
 }
 
