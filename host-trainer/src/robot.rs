@@ -885,7 +885,10 @@ impl RobotSeat {
         };
         self.reseed = false;
         let action = self.finish_tick(step, explored.clone())?;
-        if let (true, Some(state), Some(live)) = (check, state, self.live.take()) {
+        // The live model is lent to the check and put back (taken only when a check runs).
+        if let (true, Some(state)) = (check, state)
+            && let Some(live) = self.live.take()
+        {
             self.state.since_check = 0;
             self.check(&live, state, obs, &explored, twin());
             self.live = Some(live);

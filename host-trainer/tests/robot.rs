@@ -180,6 +180,7 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
     // Checked every 7th tick: the ticks between are sent ahead while the host learns.
     let sparse = RobotSpec {
         check_every: 7,
+        push_every: 130,
         ..spec(Explorer::Int8)
     };
     let dir = run(&root, "int8", &sparse, vec![]);
@@ -197,6 +198,14 @@ fn int8_in_the_loop_pushes_and_stores_the_controllers_choices() {
     assert!((0.0..=1.0).contains(&same));
     let pushed = columns[1].same_candidate_pushed.unwrap();
     assert!((0.0..=1.0).contains(&pushed));
+    // On the schedule and only on it: a push at the first tick, then every `push_every` steps
+    // (an unchecked tick must leave the live model in place, or every later step pushes again).
+    let steps: Vec<u64> = live_versions(&read_pushes(&dir).unwrap())
+        .iter()
+        .map(|(step, _)| *step)
+        .collect();
+    let schedule: Vec<u64> = (0..4).map(|k| steps[0] + k * sparse.push_every).collect();
+    assert_eq!(steps, schedule);
     assert_eq!(columns.iter().map(|c| c.pushes).sum::<u64>(), 4);
 
     // A session's faults lose and duplicate nothing: the run equals the clean one bit for bit
