@@ -1,8 +1,12 @@
-//! SAC learns: InvertedPendulum-v4, 20 000 steps, three seeds fixed before looking at results.
+//! SAC learns: InvertedPendulum-v4, 30 000 steps, three seeds fixed before looking at results.
 //!
 //! SAC is bimodal on this task (Stable-Baselines3's SAC solved it by 15 000 steps for 3 of 4 seeds
-//! here), so one seed is a coin toss; two of three reaching 900 is the claim.
-use bex::config::Config;
+//! here), so one seed is a coin toss; two of three reaching 900 is the claim. The networks are the
+//! demo's (64-64, α starting at 0.1), a thirteenth of the multiply-adds of SB3's 256-256: on an
+//! AMD EPYC seeds 1 and 3 evaluate at 1000 from step 20 000 on (about 300 at 18 000) and seed 2
+//! reaches 1000 at 30 000, so the claim has a seed to spare. (With SB3's 256-256 and α = 1 at 20 000 steps the
+//! test took six times as long, most of the suite's time.)
+use bex::config::{Config, Layers};
 use bex::metrics;
 use bex::run::RunDir;
 use bex::train::{Options, Outcome, Progress, train};
@@ -15,9 +19,11 @@ fn best_evaluation(seed: u64, root: &std::path::Path) -> f64 {
     let config = Config {
         task: "InvertedPendulum-v4".into(),
         seed,
-        steps: 20_000,
+        steps: 30_000,
         eval_every: 2_000,
-        checkpoint_every: 20_000,
+        checkpoint_every: 30_000,
+        hidden: Layers(vec![64, 64]),
+        initial_alpha: 0.1,
         ..Config::default()
     };
     let dir = root.join(format!("seed-{seed}"));
@@ -25,10 +31,10 @@ fn best_evaluation(seed: u64, root: &std::path::Path) -> f64 {
     let options = Options::new(Device::Cpu, Progress::Silent, None);
     assert!(matches!(
         train(&run, &options).unwrap(),
-        Outcome::Finished { step: 20_000, .. }
+        Outcome::Finished { step: 30_000, .. }
     ));
     let rows = metrics::read(&dir.join("metrics.csv")).unwrap();
-    assert_eq!(rows.len(), 10);
+    assert_eq!(rows.len(), 15);
     rows.iter()
         .map(|r| r.eval_return_mean)
         .fold(f64::NEG_INFINITY, f64::max)
