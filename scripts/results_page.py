@@ -228,19 +228,33 @@ def robot():
         out += ["", f"First evaluation at 1000: float {fmt(first['float'])} ({len(first['float'])} seeds), "
                 f"pil {fmt(first['pil'])} ({len(first['pil'])} seeds); pil − float {d:+.0f} steps, "
                 f"Welch 95 % [{lo:+.0f}, {hi:+.0f}]."]
-    out += ["", "| Hopper-v4 sac-be, seed | float explorer (results/comparison) | int8 controller in the loop | pushes | int8 twin mismatches | same candidate as the float rule: now / as pushed |",
-            "|---|---:|---:|---:|---:|---:|"]
+    out += ["", "| Hopper-v4 sac-be, seed | float explorer (results/comparison) | int8 controller in the loop | pushes | int8 twin mismatches | same candidate as the float rule: now / as pushed | tick, us (mean / max) | ticks over the 8 ms period |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    finals = {"float": [], "int8": []}
     for seed in (0, 1, 2):
         base = os.path.join("results", "comparison", f"Hopper-v4-sac-be-s{seed}")
         run = os.path.join("results", "robot", f"Hopper-v4-sac-be-int8-s{seed}")
         f = f"{final(rows(base)):.1f}"
         if not os.path.exists(os.path.join(ROOT, run, "metrics.csv")):
-            out.append(f"| {seed} | {f} | not yet run | | | |")
+            out.append(f"| {seed} | {f} | not yet run | | | | | |")
             continue
+        finals["float"].append(final(rows(base)))
+        finals["int8"].append(final(rows(run)))
         cols = robot_columns(run)
         num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
+        ticks = sum(num("ticks"))
+        mean = sum(float(r["ticks"]) * float(r["tick_us_mean"]) for r in cols if r["tick_us_mean"] != "") / ticks
         out.append(f"| {seed} | {f} | {final(rows(run)):.1f} | {int(sum(num('pushes')))} | {int(sum(num('twin_mismatches')))} "
-                   f"| {rate_over(cols, 'same_candidate', 'checks')} / {rate_over(cols, 'same_candidate_pushed', 'checks')} |")
+                   f"| {rate_over(cols, 'same_candidate', 'checks')} / {rate_over(cols, 'same_candidate_pushed', 'checks')} "
+                   f"| {mean:.0f} / {max(num('tick_us_max')):.0f} | {int(sum(num('ticks_missed')))} of {int(ticks)} |")
+    if len(finals["int8"]) >= 2:
+        d, lo, hi = welch(finals["float"], finals["int8"])
+        fmt = lambda xs: f"{statistics.mean(xs):.1f} ± {statistics.stdev(xs):.1f}"
+        escaped = lambda xs: sum(1 for x in xs if x > 450)
+        n = len(finals["int8"])
+        out += ["", f"Final return on the {n} seeds with both: float explorer {fmt(finals['float'])}, "
+                f"int8 controller {fmt(finals['int8'])}; int8 − float {d:+.1f}, Welch 95 % [{lo:+.1f}, {hi:+.1f}]; "
+                f"above 450: float {escaped(finals['float'])} / {n}, int8 {escaped(finals['int8'])} / {n}."]
     return "\n".join(out)
 
 
