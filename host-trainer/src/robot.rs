@@ -147,7 +147,65 @@ pub struct RobotSpec {
     pub timeout_ms: u64,
 }
 
+/// The keys of `explorer.toml`: what a study file may set beside the config keys (`bex sweep`).
+pub const SPEC_KEYS: [&str; 8] = [
+    "explorer",
+    "push_every",
+    "deadline_us",
+    "on_deadline_miss",
+    "check_every",
+    "mcu_mhz",
+    "baud",
+    "timeout_ms",
+];
+
 impl RobotSpec {
+    /// The spec that `keys` (some of [`SPEC_KEYS`], `explorer` among them) give, the others at
+    /// their defaults: `None` for `explorer = "float"` (which ignores the rest), an error naming
+    /// what is wrong otherwise.
+    pub fn from_keys(keys: &toml::Table) -> Result<Option<Self>, String> {
+        let explorer: Explorer = match keys.get("explorer") {
+            Some(toml::Value::String(name)) => name.parse()?,
+            Some(other) => return Err(format!("`explorer` = {other} is not an explorer name")),
+            None => {
+                let key = keys.keys().next().map_or("", String::as_str);
+                return Err(format!(
+                    "`{key}` is a setting of the controller in the loop: give `explorer` too (int8, pil or hil:DEVICE)"
+                ));
+            }
+        };
+        if explorer == Explorer::Float {
+            return Ok(None);
+        }
+        let defaults = toml::Table::try_from(Self::new(explorer)).map_err(|e| e.to_string())?;
+        let with = |keys: &mut dyn Iterator<Item = (&String, &toml::Value)>| {
+            let mut table = defaults.clone();
+            table.extend(keys.map(|(k, v)| (k.clone(), v.clone())));
+            table.try_into::<Self>()
+        };
+        // One key at a time first, so an error names its key.
+        for (key, value) in keys {
+            if let Err(e) = with(&mut std::iter::once((key, value))) {
+                return Err(format!("`{key}` = {value}: {}", e.message()));
+            }
+        }
+        let spec = with(&mut keys.iter()).map_err(|e| e.message().to_string())?;
+        spec.validate()?;
+        Ok(Some(spec))
+    }
+
+    /// The spec in one line, as `explorer.toml` has it (`explorer="pil", push_every=1000, ...`).
+    pub fn summary(&self) -> String {
+        toml::Table::try_from(self)
+            .map(|t| {
+                t.iter()
+                    .map(|(k, v)| format!("{k}={v}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            })
+            .unwrap_or_default()
+    }
+
     /// The defaults for `explorer`.
     pub fn new(explorer: Explorer) -> Self {
         Self {

@@ -356,6 +356,68 @@ fn a_runs_folder_holding_other_configs_under_the_study_names_is_refused_untouche
     fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A study that sweeps the explorer: the int8 run explores with the controller in the loop (its
+/// `explorer.toml` written by the sweep, its pushes on schedule), the float run does not, and a
+/// study that then changes a started run's controller is refused.
+#[test]
+fn a_study_puts_the_controller_in_the_loop_of_its_explorer_runs() {
+    let dir = scratch("explorer");
+    let runs = dir.join("runs");
+    let body = |explorer: &str| {
+        format!(
+            "runs_dir = \"{}\"\n[base]\ntask = \"InvertedPendulum-v4\"\nalgo = \"sac-be\"\nsteps = 400\n\
+             hidden = [16, 16]\nmodel_hidden = [16, 16]\nmembers = 3\ncandidates = 8\nbatch_size = 32\n\
+             model_batch_size = 32\neval_every = 200\neval_episodes = 1\ncheckpoint_every = 200\n\
+             push_every = 150\n[grid]\nseed = [0]\nexplorer = [\"float\", {explorer}]\n",
+            runs.display()
+        )
+    };
+    let study = dir.join("explorer.toml");
+    fs::write(&study, body("\"int8\"")).unwrap();
+    let out = bex(&["sweep", "run", study.to_str().unwrap(), "--jobs", "2"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let int8 = runs.join("InvertedPendulum-v4-sac-be-s0-explorer=int8");
+    let float = runs.join("InvertedPendulum-v4-sac-be-s0-explorer=float");
+    for run in [&int8, &float] {
+        assert!(run.join("DONE").exists(), "{}", run.display());
+    }
+    assert!(!float.join("explorer.toml").exists());
+    let spec = fs::read_to_string(int8.join("explorer.toml")).unwrap();
+    assert!(
+        spec.contains("explorer = \"int8\"") && spec.contains("push_every = 150"),
+        "{spec}"
+    );
+    let pushes = bex::robot::read_pushes(&int8).unwrap();
+    let steps: Vec<u64> = pushes.iter().map(|p| p.step).collect();
+    assert_eq!(steps, [steps[0], steps[0] + 150], "{pushes:?}");
+
+    // The int8 run has trained: a study that pushes it on another schedule is refused, naming
+    // both, and nothing is touched (the float run ignores the controller's keys).
+    fs::write(
+        &study,
+        body("\"int8\"").replace("push_every = 150", "push_every = 300"),
+    )
+    .unwrap();
+    let out = bex(&["sweep", "run", study.to_str().unwrap()]);
+    assert!(
+        !out.status.success(),
+        "a started run's explorer was changed"
+    );
+    let said = text(&out);
+    assert!(
+        said.contains("InvertedPendulum-v4-sac-be-s0-explorer=int8: saved -> study")
+            && said.contains("push_every=150")
+            && said.contains("push_every=300")
+            && !said.contains("explorer=float:"),
+        "{said}"
+    );
+    assert_eq!(
+        fs::read_to_string(int8.join("explorer.toml")).unwrap(),
+        spec
+    );
+    fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_failing_run_is_retried_once_then_marked_failed_with_its_log() {
     let dir = scratch("failing");

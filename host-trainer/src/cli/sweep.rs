@@ -77,7 +77,13 @@ fn plan(study: &Study) -> Result<()> {
         study.threads
     );
     for (i, run) in study.runs.iter().enumerate() {
-        println!("{i:>4}  {}  steps={}", run.name, run.config.steps);
+        match &run.robot {
+            None => println!("{i:>4}  {}  steps={}", run.name, run.config.steps),
+            Some(spec) => println!(
+                "{i:>4}  {}  steps={}  explorer={} push_every={}",
+                run.name, run.config.steps, spec.explorer, spec.push_every
+            ),
+        }
     }
     println!("{} runs", study.runs.len());
     Ok(())

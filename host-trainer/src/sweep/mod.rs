@@ -24,6 +24,13 @@
 //! draws = [1, 5]             # any config key (a list-valued key takes a list of lists)
 //! ```
 //!
+//! The controller in the loop (`bex train --explorer`) is set by the keys of `explorer.toml`
+//! beside the config keys, in `[base]` or a grid: `explorer = ["float", "pil"]` trains each point
+//! both ways (the names end `-explorer=float` / `-explorer=pil`), and `push_every`,
+//! `check_every`, `deadline_us`, `on_deadline_miss`, `mcu_mhz`, `baud` and `timeout_ms` tune the
+//! controller runs (the float explorer ignores them). The sweep writes each controller run's
+//! `explorer.toml` with its `config.toml`, so its `bex train --resume` explores as the study says.
+//!
 //! `[[grid]]` (several blocks) is the union of their products; a non-list value in a block is a
 //! fixed setting of that block only (e.g. a `horizon` for the MVE methods alone). Run names are
 //! `<task>-<algo>-s<seed>` (as `bex train` names a run) followed by `-<key>=<value>` for every other
@@ -34,7 +41,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use crate::config::{Config, Preset};
+use crate::config::{Config, Exploration, Preset};
+use crate::robot::{RobotSpec, SPEC_KEYS};
 use crate::run::{RunDir, RunError};
 
 pub mod pool;
@@ -82,6 +90,8 @@ pub struct PlannedRun {
     pub dir: PathBuf,
     /// `key=value` of every swept key apart from task, algo and seed (what the name appends).
     pub variant: Vec<String>,
+    /// The controller in the loop (`None`: the float explorer), saved as the run's `explorer.toml`.
+    pub robot: Option<RobotSpec>,
 }
 
 /// A study file, expanded.
@@ -168,11 +178,21 @@ impl Study {
             .get("base")
             .and_then(|b| b.as_table())
             .is_some_and(|b| b.contains_key("steps"));
+        // The controller's keys (explorer.toml's) apart from the config's.
+        let mut base_explorer = toml::Table::new();
         match table.get("base") {
             None => {}
             Some(toml::Value::Table(keys)) => {
+                let (explorer, config): (toml::Table, toml::Table) = keys
+                    .clone()
+                    .into_iter()
+                    .partition(|(key, _)| SPEC_KEYS.contains(&key.as_str()));
+                base_explorer = explorer;
                 base = base
-                    .merge_toml(&toml::to_string(keys).unwrap_or_default(), &label("base"))
+                    .merge_toml(
+                        &toml::to_string(&config).unwrap_or_default(),
+                        &label("base"),
+                    )
                     .map_err(config_error)?;
             }
             Some(_) => return Err(invalid("`base` must be a table ([base])".into())),
@@ -205,9 +225,11 @@ impl Study {
                 format!("grid {}", b + 1)
             };
             let mut fixed = toml::Table::new();
+            let mut fixed_explorer = base_explorer.clone();
             let mut swept: Vec<(&str, &Vec<toml::Value>)> = Vec::new();
             for (key, value) in block.iter() {
-                if !known.contains_key(key) {
+                let for_explorer = SPEC_KEYS.contains(&key.as_str());
+                if !known.contains_key(key) && !for_explorer {
                     return Err(invalid(format!("[{section}]: unknown config key `{key}`")));
                 }
                 match value {
@@ -217,6 +239,9 @@ impl Study {
                         )));
                     }
                     toml::Value::Array(values) => swept.push((key.as_str(), values)),
+                    other if for_explorer => {
+                        fixed_explorer.insert(key.clone(), other.clone());
+                    }
                     other => {
                         fixed.insert(key.clone(), other.clone());
                     }
@@ -249,8 +274,14 @@ impl Study {
             };
             for point in product(&swept) {
                 let mut keys = toml::Table::new();
+                let mut explorer = fixed_explorer.clone();
                 for (key, value) in &point {
-                    keys.insert(key.to_string(), (*value).clone());
+                    let into = if SPEC_KEYS.contains(key) {
+                        &mut explorer
+                    } else {
+                        &mut keys
+                    };
+                    into.insert(key.to_string(), (*value).clone());
                 }
                 let mut config = block_base
                     .merge_toml(
@@ -264,7 +295,10 @@ impl Study {
                 let variant: Vec<String> = point
                     .iter()
                     .filter(|(key, _)| !NAME_KEYS.contains(key))
-                    .map(|(key, _)| format!("{key}={}", render(&saved[*key])))
+                    .map(|(key, value)| {
+                        // A config key as the run saves it; a controller key as written.
+                        format!("{key}={}", render(saved.get(*key).unwrap_or(value)))
+                    })
                     .collect();
                 let mut name = format!("{}-{}-s{}", config.task, config.algo, config.seed);
                 for v in &variant {
@@ -275,11 +309,26 @@ impl Study {
                 config
                     .validate()
                     .map_err(|e| invalid(format!("run {name}: {e}")))?;
+                let robot = if explorer.is_empty() {
+                    None
+                } else {
+                    RobotSpec::from_keys(&explorer)
+                        .map_err(|e| invalid(format!("run {name}: {e}")))?
+                };
+                if let Some(spec) = &robot
+                    && config.algo.exploration() != Exploration::Bounded
+                {
+                    return Err(invalid(format!(
+                        "run {name}: explorer = \"{}\" runs the bounded rule on the controller: it needs a BE algo (sac-be, sac-mve-be), not {}",
+                        spec.explorer, config.algo
+                    )));
+                }
                 runs.push(PlannedRun {
                     dir: runs_dir.join(&name),
                     name,
                     config,
                     variant,
+                    robot,
                 });
             }
         }
@@ -355,6 +404,28 @@ impl Study {
                 }
                 Err(e) => details.push(format!("  {}: {e}", run.name)),
             }
+            // The explorer too; a run that has not started takes the study's.
+            let explorer = |spec: Option<&RobotSpec>| {
+                spec.map_or("explorer=\"float\"".into(), RobotSpec::summary)
+            };
+            match RobotSpec::load(&run.dir) {
+                Ok(saved) => {
+                    let same = match (&saved, &run.robot) {
+                        (Some(saved), Some(study)) => saved.same_run(study),
+                        (None, None) => true,
+                        _ => !started(&run.dir),
+                    };
+                    if !same {
+                        details.push(format!(
+                            "  {}: saved -> study: {} -> {}",
+                            run.name,
+                            explorer(saved.as_ref()),
+                            explorer(run.robot.as_ref())
+                        ));
+                    }
+                }
+                Err(e) => details.push(format!("  {}: {e}", run.name)),
+            }
         }
         if !details.is_empty() {
             return Err(StudyError::Mismatch {
@@ -370,6 +441,19 @@ impl Study {
                     Err(e) => return Err(e.into()),
                 }
             }
+            // The same run on another port, line rate or timeout takes the study's (as a resume
+            // with those flags does).
+            if let Some(spec) = &run.robot
+                && RobotSpec::load(&run.dir).ok().flatten().as_ref() != Some(spec)
+            {
+                let path = run.dir.join(crate::robot::SPEC_FILE);
+                spec.save(&run.dir).map_err(|source| {
+                    StudyError::Run(RunError::Io {
+                        source: crate::fsio::disk_full_at(&path, source),
+                        path,
+                    })
+                })?;
+            }
         }
         Ok(())
     }
@@ -378,6 +462,11 @@ impl Study {
     pub fn has_variants(&self) -> bool {
         self.runs.iter().any(|r| !r.variant.is_empty())
     }
+}
+
+/// Whether the run in `dir` has a checkpoint (it has trained).
+fn started(dir: &Path) -> bool {
+    fs::read_dir(dir.join("checkpoints")).is_ok_and(|mut entries| entries.next().is_some())
 }
 
 /// Every combination of the swept values, the first key outermost.
@@ -535,6 +624,65 @@ mod tests {
         assert!(err("[grid]\nsteps = 5\n").contains("empty grid"));
         assert!(err("[grid]\ntask = [\"Nope-v9\"]\n").contains("Nope-v9"));
         assert!(err("[grid]\ngamma = [1.5]\n").contains("gamma"));
+    }
+
+    #[test]
+    fn the_explorer_is_swept_like_a_config_key_and_checked_per_run() {
+        use crate::robot::Explorer;
+        let study = parse(
+            "[base]\ntask = \"InvertedPendulum-v4\"\npush_every = 250\n[grid]\nalgo = [\"sac-be\"]\nseed = [0]\nexplorer = [\"float\", \"pil\"]\n",
+        )
+        .unwrap();
+        let names: Vec<&str> = study.runs.iter().map(|r| r.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "InvertedPendulum-v4-sac-be-s0-explorer=float",
+                "InvertedPendulum-v4-sac-be-s0-explorer=pil",
+            ]
+        );
+        assert_eq!(study.runs[0].robot, None);
+        let pil = study.runs[1].robot.as_ref().unwrap();
+        assert_eq!((&pil.explorer, pil.push_every), (&Explorer::Pil, 250));
+        assert_eq!(pil.check_every, RobotSpec::new(Explorer::Pil).check_every);
+        // Not swept: the same for every run, and the name does not change.
+        let study =
+            parse("[base]\nexplorer = \"int8\"\n[grid]\nalgo = [\"sac-be\"]\nseed = [0, 1]\n")
+                .unwrap();
+        assert_eq!(study.runs[1].name, "HalfCheetah-v4-sac-be-s1");
+        assert_eq!(
+            study.runs[1].robot.as_ref().unwrap().explorer,
+            Explorer::Int8
+        );
+
+        let err = |text: &str| parse(text).unwrap_err().to_string();
+        assert!(
+            err("[grid]\nalgo = [\"sac\"]\nexplorer = [\"int8\"]\n").contains("needs a BE algo")
+        );
+        assert!(
+            err("[grid]\nalgo = [\"sac-be\"]\nexplorer = [\"fpga\"]\n")
+                .contains("unknown explorer `fpga`")
+        );
+        assert!(
+            err("[base]\npush_every = 10\n[grid]\nalgo = [\"sac-be\"]\n")
+                .contains("`push_every` is a setting of the controller in the loop")
+        );
+        assert!(
+            err("[grid]\nalgo = [\"sac-be\"]\nexplorer = [\"pil\"]\ncheck_every = 0\n")
+                .contains("at least 1")
+        );
+        assert!(
+            err("[grid]\nalgo = [\"sac-be\"]\nexplorer = [\"pil\"]\npush_every = \"often\"\n")
+                .contains("often")
+        );
+    }
+
+    #[test]
+    fn explorer_keys_are_not_config_keys() {
+        let config = toml::Table::try_from(Config::default()).unwrap();
+        for key in SPEC_KEYS {
+            assert!(!config.contains_key(key), "{key}");
+        }
     }
 
     #[test]
