@@ -247,6 +247,9 @@ pub fn dot4_rows16(block: &[u8], stride: usize, width: usize, lanes: &[i16], acc
 #[inline(always)]
 fn portable_dot4_from16(w: &[u8], lanes: &[i16], first: usize, mut acc: [i32; 4]) -> [i32; 4] {
     let width = w.len() / 2;
+    // Whole groups first, straight-line (not on the DSP, whose assembly loop did them).
+    #[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+    let first = portable_groups16(w, lanes, first, width & !3, &mut acc);
     for k in first..width {
         let slot = wide_slot(k, width);
         let wk = w
@@ -263,6 +266,40 @@ fn portable_dot4_from16(w: &[u8], lanes: &[i16], first: usize, mut acc: [i32; 4]
         }
     }
     acc
+}
+
+/// [`portable_dot4_from16`]'s whole groups from column `first` up to `whole`, added to `acc`:
+/// per group the four stored halfwords (columns 0, 2, 1, 3) against its 16 lane halfwords in
+/// straight-line code, which a host compiler vectorises (the same integer sums as the column
+/// loop). Returns the first column left: `whole`, or where a group's halfwords or lanes are
+/// missing (the column loop takes it from there). Not built for the DSP, whose assembly loop
+/// does the whole groups, so the controller's `.text` does not carry it.
+#[cfg(not(all(feature = "dsp", target_arch = "arm")))]
+#[inline(always)]
+fn portable_groups16(
+    w: &[u8],
+    lanes: &[i16],
+    mut first: usize,
+    whole: usize,
+    acc: &mut [i32; 4],
+) -> usize {
+    while first & 3 == 0 && first + 4 <= whole {
+        let (Some(h), Some(x)) = (
+            w.get(2 * first..2 * first + 8),
+            lanes.get(4 * first..4 * first + 16),
+        ) else {
+            break;
+        };
+        let s = [0, 1, 2, 3].map(|j| i32::from(i16::from_le_bytes([h[2 * j], h[2 * j + 1]])));
+        for (c, a) in acc.iter_mut().enumerate() {
+            *a += s[0] * i32::from(x[2 * c])
+                + s[1] * i32::from(x[2 * c + 1])
+                + s[2] * i32::from(x[8 + 2 * c])
+                + s[3] * i32::from(x[8 + 2 * c + 1]);
+        }
+        first += 4;
+    }
+    first
 }
 
 /// [`dot4`]'s columns `first..` added to `acc`, reading `lanes` halfword by halfword.
