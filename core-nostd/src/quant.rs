@@ -290,7 +290,9 @@ fn portable_groups16(
         ) else {
             break;
         };
-        let s = [0, 1, 2, 3].map(|j| i32::from(i16::from_le_bytes([h[2 * j], h[2 * j + 1]])));
+        // Spelled out rather than `[0, 1, 2, 3].map(..)`, which the compiler left as a call.
+        let half = |j: usize| i32::from(i16::from_le_bytes([h[2 * j], h[2 * j + 1]]));
+        let s = [half(0), half(1), half(2), half(3)];
         for (c, a) in acc.iter_mut().enumerate() {
             *a += s[0] * i32::from(x[2 * c])
                 + s[1] * i32::from(x[2 * c + 1])
