@@ -12,7 +12,7 @@
 
 mod common;
 
-use bex_core::pil::serve::{self, Clock, Ended, Link, LinkError, Server};
+use bex_core::pil::serve::{self, Clock, Ended, LinkError, Server};
 use bex_core::pil::{self, ACT_PATH, MAX_FRAME, OBS_PATH, Request, Response};
 use bex_core::{HostController, Mode, Model, Rng};
 use std::io::{Read, Write};
@@ -230,26 +230,6 @@ impl Firmware {
     }
 }
 
-/// Requests in, responses out, in memory: the host server's link.
-struct Memory {
-    input: Vec<u8>,
-    at: usize,
-    output: Vec<u8>,
-}
-
-impl Link for Memory {
-    fn read_exact(&mut self, buf: &mut [u8]) -> Result<(), LinkError> {
-        let rest = self.input.get(self.at..self.at + buf.len());
-        buf.copy_from_slice(rest.ok_or(LinkError::Closed)?);
-        self.at += buf.len();
-        Ok(())
-    }
-    fn write_all(&mut self, buf: &[u8]) -> Result<(), LinkError> {
-        self.output.extend_from_slice(buf);
-        Ok(())
-    }
-}
-
 /// Nanoseconds since the server started, the host's clock.
 struct Nanos(std::time::Instant);
 
@@ -272,11 +252,7 @@ fn host_server(initial: &[u8], requests: &[Request]) -> (Ended, Vec<Response>) {
     std::thread::Builder::new()
         .stack_size(8 << 20)
         .spawn(move || {
-            let mut link = Memory {
-                input,
-                at: 0,
-                output: Vec::new(),
-            };
+            let mut link = serve::Script::new(input);
             let (mut a, mut b) = (vec![0u8; 1 << 20], vec![0u8; 1 << 20]);
             let mut server = Box::new(Server::new());
             let end = serve::run::<128, 256, 8, 128, 16>(

@@ -14,7 +14,7 @@
 #![no_main]
 
 use bex_core::export::{FloatActor, FloatEnsemble, ModelSpec, build};
-use bex_core::pil::serve::{self, Clock, Link, LinkError};
+use bex_core::pil::serve::{self, Clock};
 use bex_core::pil::{MAX_FRAME, Request, Response, body_len, decode, encode};
 use bex_core::{Mode, Rng, SelectionParams};
 use libfuzzer_sys::fuzz_target;
@@ -40,26 +40,6 @@ fn models() -> &'static [Vec<u8>; 2] {
             build(&spec).expect("a fuzz model builds").bytes
         })
     })
-}
-
-/// Requests in, responses out.
-struct Memory {
-    input: Vec<u8>,
-    at: usize,
-    output: Vec<u8>,
-}
-
-impl Link for Memory {
-    fn read_exact(&mut self, buf: &mut [u8]) -> Result<(), LinkError> {
-        let rest = self.input.get(self.at..self.at + buf.len());
-        buf.copy_from_slice(rest.ok_or(LinkError::Closed)?);
-        self.at += buf.len();
-        Ok(())
-    }
-    fn write_all(&mut self, buf: &[u8]) -> Result<(), LinkError> {
-        self.output.extend_from_slice(buf);
-        Ok(())
-    }
 }
 
 struct Ticks(u64);
@@ -183,11 +163,7 @@ fuzz_target!(|data: &[u8]| {
             _ => push(&mut frames, &Request::Stop),
         }
     }
-    let mut link = Memory {
-        input: frames,
-        at: 0,
-        output: Vec::new(),
-    };
+    let mut link = serve::Script::new(frames);
     let (mut a, mut b) = (vec![0u8; 8192], vec![0u8; 8192]);
     let mut server = serve::Server::new();
     let ended = serve::run::<4, 8, 2, 4, 2>(

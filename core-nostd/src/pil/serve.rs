@@ -56,6 +56,43 @@ pub enum LinkError {
     Line,
 }
 
+/// A link over bytes in memory (`std`): the host's requests in, the server's responses collected
+/// in [`Self::output`]. Reading past the requests is [`LinkError::Closed`], as a host closing its
+/// end. What a server's tests, its fuzz target and a replay of a recorded session run on.
+#[cfg(feature = "std")]
+#[derive(Clone, Debug, Default)]
+pub struct Script {
+    input: std::vec::Vec<u8>,
+    at: usize,
+    /// Every byte the server wrote, in order.
+    pub output: std::vec::Vec<u8>,
+}
+
+#[cfg(feature = "std")]
+impl Script {
+    /// A link that reads `input` (whole frames, or any bytes) and then is closed.
+    pub fn new(input: std::vec::Vec<u8>) -> Self {
+        Self {
+            input,
+            ..Self::default()
+        }
+    }
+}
+
+#[cfg(feature = "std")]
+impl Link for Script {
+    fn read_exact(&mut self, buf: &mut [u8]) -> Result<(), LinkError> {
+        let rest = self.input.get(self.at..self.at + buf.len());
+        buf.copy_from_slice(rest.ok_or(LinkError::Closed)?);
+        self.at += buf.len();
+        Ok(())
+    }
+    fn write_all(&mut self, buf: &[u8]) -> Result<(), LinkError> {
+        self.output.extend_from_slice(buf);
+        Ok(())
+    }
+}
+
 /// A free-running counter that times one tick: the cost reported is the difference of two
 /// readings (wrapping), so it must not wrap twice within a tick.
 pub trait Clock {
@@ -458,37 +495,9 @@ mod tests {
     use std::boxed::Box;
     use std::vec::Vec;
 
-    /// Requests in, responses out, in memory.
-    struct Memory {
-        input: Vec<u8>,
-        at: usize,
-        output: Vec<u8>,
-    }
-
-    impl Memory {
-        fn new(requests: &[Request]) -> Self {
-            Self::raw(frames(requests))
-        }
-        fn raw(input: Vec<u8>) -> Self {
-            Self {
-                input,
-                at: 0,
-                output: Vec::new(),
-            }
-        }
-    }
-
-    impl Link for Memory {
-        fn read_exact(&mut self, buf: &mut [u8]) -> Result<(), LinkError> {
-            let rest = self.input.get(self.at..self.at + buf.len());
-            buf.copy_from_slice(rest.ok_or(LinkError::Closed)?);
-            self.at += buf.len();
-            Ok(())
-        }
-        fn write_all(&mut self, buf: &[u8]) -> Result<(), LinkError> {
-            self.output.extend_from_slice(buf);
-            Ok(())
-        }
+    /// The requests' frames, as a host sends them.
+    fn script(requests: &[Request]) -> Script {
+        Script::new(frames(requests))
     }
 
     /// Advances 7 per reading.
@@ -549,7 +558,7 @@ mod tests {
     fn serve(initial: &[u8], requests: &[Request], slot: usize) -> (Ended, Vec<Response>) {
         let mut server = Server::new();
         let (mut a, mut b) = (std::vec![0u8; slot], std::vec![0u8; slot + 5]);
-        let mut link = Memory::new(requests);
+        let mut link = script(requests);
         let end = run::<8, 8, 3, 8, 2>(
             &mut server,
             initial,
@@ -583,7 +592,7 @@ mod tests {
         let model = Model::from_bytes(&bytes).unwrap();
         let mut reference = HostController::new(model, 0).unwrap();
         let obs = [0.1, -0.2, 0.3, 0.0];
-        let mut link = Memory::new(&[
+        let mut link = script(&[
             Request::Reset { seed: 5 },
             Request::tick(Mode::Mean, &obs).unwrap(),
             Request::tick(Mode::Bounded, &obs).unwrap(),
@@ -629,7 +638,7 @@ mod tests {
             (std::vec![1, 0, 0, 0, 9], PilError::Malformed),
         ] {
             let mut server = Server::new();
-            let mut link = Memory::raw(input);
+            let mut link = Script::new(input);
             let slots = [&mut [0u8; 16][..], &mut [0u8; 16]];
             let end = run::<8, 8, 3, 8, 2>(&mut server, &bytes, slots, &mut link, &mut Steps(0));
             assert_eq!(end, Ended::Broken(why));
