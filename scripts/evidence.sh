@@ -160,9 +160,17 @@ one() { # study name flags...
     # A new run, or a killed one continued exactly; the flags must match the saved config.
     train=("$BIN" train "$@" $eval_flags --runs-dir "$dir" --name "$name" --resume)
   fi
-  "${train[@]}" >"$dir/$name.log" 2>&1 \
-    && echo "done  $study/$name" >&2 && collect_one "$study" "$name" \
-    || { echo "FAILED $study/$name (log: $dir/$name.log)" >&2; return 1; }
+  if ! "${train[@]}" >"$dir/$name.log" 2>&1; then
+    echo "FAILED $study/$name (log: $dir/$name.log)" >&2
+    return 1
+  fi
+  # A run stopped by a signal exits 0 with a checkpoint and no DONE: it resumes next time.
+  if [[ -f $dir/$name/DONE ]]; then
+    echo "done  $study/$name" >&2
+    collect_one "$study" "$name"
+  else
+    echo "stopped $study/$name (it resumes from its checkpoint next time)" >&2
+  fi
 }
 
 # The second campaign's finished runs (runs/campaign2, the study files' runs_dir) to
