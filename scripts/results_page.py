@@ -198,11 +198,16 @@ def robot():
     against the comparison's float BE runs of the same seeds."""
     out = ["| run | final return | first evaluation at 1000 (step) | evaluations at 1000, of the last 10 | pushes | int8 twin mismatches | same candidate as the float rule: now / as pushed | tick, us (mean / max) | ticks over the 40 ms period |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    first = {"float": [], "pil": []}
-    for explorer in ("float", "pil"):
+    # The pil runs again with a push every 100 steps (studies/robot-push.toml): the cause test.
+    first = {"float": [], "pil": [], "pil-K100": []}
+    for explorer in ("float", "pil", "pil-K100"):
         for seed in (0, 1, 2):
-            name = f"InvertedPendulum-v4-sac-be-{explorer}-s{seed}"
-            run = os.path.join("results", "robot", name)
+            if explorer == "pil-K100":
+                name = f"InvertedPendulum-v4-sac-be-s{seed}-push_every=100"
+                run = os.path.join("results", "robot-push", name)
+            else:
+                name = f"InvertedPendulum-v4-sac-be-{explorer}-s{seed}"
+                run = os.path.join("results", "robot", name)
             if not os.path.exists(os.path.join(ROOT, run, "metrics.csv")):
                 out.append(f"| {name} | not yet run | | | | | | | |")
                 continue
@@ -222,12 +227,16 @@ def robot():
                          + rate_over(cols, "same_candidate_pushed", "checks"),
                          f"{mean:.0f} / {max(num('tick_us_max')):.0f}", f"{int(sum(num('ticks_missed')))}"]
             out.append(f"| {name} | {final(evals):.1f} | {at if at is not None else '—'} | {full} | " + " | ".join(cells) + " |")
+    fmt = lambda xs: f"{statistics.mean(xs):.0f} ± {statistics.stdev(xs):.0f}"
     if len(first["float"]) >= 2 and len(first["pil"]) >= 2:
         d, lo, hi = welch(first["float"], first["pil"])
-        fmt = lambda xs: f"{statistics.mean(xs):.0f} ± {statistics.stdev(xs):.0f}"
         out += ["", f"First evaluation at 1000: float {fmt(first['float'])} ({len(first['float'])} seeds), "
                 f"pil {fmt(first['pil'])} ({len(first['pil'])} seeds); pil − float {d:+.0f} steps, "
                 f"Welch 95 % [{lo:+.0f}, {hi:+.0f}]."]
+    if len(first["float"]) >= 2 and len(first["pil-K100"]) >= 2:
+        d, lo, hi = welch(first["float"], first["pil-K100"])
+        out += ["", f"Pushed every 100 steps: pil {fmt(first['pil-K100'])} ({len(first['pil-K100'])} seeds); "
+                f"pil − float {d:+.0f} steps, Welch 95 % [{lo:+.0f}, {hi:+.0f}]."]
     out += ["", "| Hopper-v4 sac-be, seed | float explorer (results/comparison) | int8 controller in the loop | pushes | int8 twin mismatches | same candidate as the float rule: now / as pushed | tick, us (mean / max) | ticks over the 8 ms period |",
             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     finals = {"float": [], "int8": []}
