@@ -413,7 +413,8 @@ impl Study {
                     let same = match (&saved, &run.robot) {
                         (Some(saved), Some(study)) => saved.same_run(study),
                         (None, None) => true,
-                        _ => !started(&run.dir),
+                        // Only a run that has a checkpoint has explored one way.
+                        _ => status::checkpoint_step(&run.dir) == 0,
                     };
                     if !same {
                         details.push(format!(
@@ -462,11 +463,6 @@ impl Study {
     pub fn has_variants(&self) -> bool {
         self.runs.iter().any(|r| !r.variant.is_empty())
     }
-}
-
-/// Whether the run in `dir` has a checkpoint (it has trained).
-fn started(dir: &Path) -> bool {
-    fs::read_dir(dir.join("checkpoints")).is_ok_and(|mut entries| entries.next().is_some())
 }
 
 /// Every combination of the swept values, the first key outermost.

@@ -97,7 +97,13 @@ pub fn is_locked(dir: &Path) -> bool {
 /// The newest step on disk and the last row's speed. Reads files only, never the lock (a probe
 /// of a run's `LOCK` at the moment its trainer takes it would make the trainer fail).
 pub fn progress(dir: &Path) -> (u64, Option<f64>) {
-    let checkpoint = std::fs::read_dir(dir.join("checkpoints"))
+    let (row, speed) = last_row(&dir.join("metrics.csv")).unwrap_or((0, None));
+    (checkpoint_step(dir).max(row), speed)
+}
+
+/// The step of the run's newest checkpoint (`checkpoints/step-*.pt`), 0 when it has none.
+pub fn checkpoint_step(dir: &Path) -> u64 {
+    std::fs::read_dir(dir.join("checkpoints"))
         .into_iter()
         .flatten()
         .filter_map(|e| {
@@ -108,9 +114,7 @@ pub fn progress(dir: &Path) -> (u64, Option<f64>) {
                 .ok()
         })
         .max()
-        .unwrap_or(0);
-    let (row, speed) = last_row(&dir.join("metrics.csv")).unwrap_or((0, None));
-    (checkpoint.max(row), speed)
+        .unwrap_or(0)
 }
 
 /// Step and steps/s of the last complete row of a `metrics.csv` (read from its tail only).
