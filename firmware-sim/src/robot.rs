@@ -235,18 +235,19 @@ impl Robot {
         };
         let mut received = 0;
         for mut request in wire::upload(file, version) {
-            let (what, answer) = match &mut request {
-                Request::Begin { .. } => ("Begin", send(self, &request, "Begin")?),
+            let what = match &mut request {
+                Request::Begin { .. } => "Begin",
                 Request::Chunk { offset, bytes } => {
                     tamper(*offset as usize, bytes);
                     received += bytes.len();
-                    ("Chunk", send(self, &request, "Chunk")?)
+                    "Chunk"
                 }
-                _ => ("Commit", send(self, &request, "Commit")?),
+                _ => "Commit",
             };
-            match answer {
-                Response::Received { bytes } if what != "Commit" && bytes as usize == received => {}
-                Response::Committed { version: live } if what == "Commit" && live == version => {}
+            let commit = matches!(request, Request::Commit { .. });
+            match send(self, &request, what)? {
+                Response::Received { bytes } if !commit && bytes as usize == received => {}
+                Response::Committed { version: live } if commit && live == version => {}
                 other => return Err(protocol(&*self.wire, what, &other)),
             }
         }
