@@ -799,11 +799,11 @@ fn calibration_rows(calibration: &[f32], d: usize, max: usize) -> Vec<&[f32]> {
 
 /// `forced_bits` forces every hidden layer's width, the ensemble's action inputs' too (`None`:
 /// [`wide_bits`], 12-bit actions).
-/// `report`: measure each layer's error on the calibration set (the bytes are the same without).
+/// `measure`: measure each layer's error on the calibration set (the bytes are the same without).
 pub(super) fn build(
     spec: &ModelSpec<'_>,
     forced_bits: Option<u8>,
-    report: bool,
+    measure: bool,
 ) -> Result<Built, BuildError> {
     let (d, a) = (spec.obs_dim, spec.action_dim);
     if d == 0 || a == 0 || d > usize::from(u16::MAX) || a > usize::from(u16::MAX) {
@@ -875,7 +875,6 @@ pub(super) fn build(
     };
     let bytes = frame(&payload);
     let model = Model::from_bytes(&bytes).map_err(BuildError::ReadBack)?;
-    let measure = report;
     let mut report = QuantReport {
         samples: rows.len(),
         layers: Vec::new(),
