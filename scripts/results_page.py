@@ -178,6 +178,17 @@ def robot_columns(run):
         return list(csv.DictReader(f))
 
 
+def controller_cells(cols):
+    """A controller run's pushes, twin mismatches, same-candidate rates (now / as pushed), tick
+    time (mean over all ticks / max) and ticks over the period, with the total of ticks."""
+    num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
+    ticks = sum(num("ticks"))
+    mean = sum(float(r["ticks"]) * float(r["tick_us_mean"]) for r in cols if r["tick_us_mean"] != "") / ticks
+    return (f"{int(sum(num('pushes')))}", f"{int(sum(num('twin_mismatches')))}",
+            rate_over(cols, "same_candidate", "checks") + " / " + rate_over(cols, "same_candidate_pushed", "checks"),
+            f"{mean:.0f} / {max(num('tick_us_max')):.0f}", int(sum(num("ticks_missed"))), int(ticks))
+
+
 def welch(a, b):
     """Difference of means b - a and its Welch 95 % interval (t quantile by the normal for large
     df, a small table below)."""
@@ -218,14 +229,8 @@ def robot():
             full = sum(1 for _, e, _ in evals[-10:] if e >= 1000)
             cells = ["—"] * 5
             if explorer != "float":
-                cols = robot_columns(run)
-                num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
-                ticks = sum(num("ticks"))
-                mean = sum(float(r["ticks"]) * float(r["tick_us_mean"]) for r in cols if r["tick_us_mean"] != "") / ticks
-                cells = [f"{int(sum(num('pushes')))}", f"{int(sum(num('twin_mismatches')))}",
-                         rate_over(cols, "same_candidate", "checks") + " / "
-                         + rate_over(cols, "same_candidate_pushed", "checks"),
-                         f"{mean:.0f} / {max(num('tick_us_max')):.0f}", f"{int(sum(num('ticks_missed')))}"]
+                *cells, missed, _ = controller_cells(robot_columns(run))
+                cells.append(f"{missed}")
             out.append(f"| {name} | {final(evals):.1f} | {at if at is not None else '—'} | {full} | " + " | ".join(cells) + " |")
     fmt = lambda xs: f"{statistics.mean(xs):.0f} ± {statistics.stdev(xs):.0f}"
     if len(first["float"]) >= 2 and len(first["pil"]) >= 2:
@@ -249,13 +254,8 @@ def robot():
             continue
         finals["float"].append(final(rows(base)))
         finals["int8"].append(final(rows(run)))
-        cols = robot_columns(run)
-        num = lambda k: [float(r[k]) for r in cols if r[k] != ""]
-        ticks = sum(num("ticks"))
-        mean = sum(float(r["ticks"]) * float(r["tick_us_mean"]) for r in cols if r["tick_us_mean"] != "") / ticks
-        out.append(f"| {seed} | {f} | {final(rows(run)):.1f} | {int(sum(num('pushes')))} | {int(sum(num('twin_mismatches')))} "
-                   f"| {rate_over(cols, 'same_candidate', 'checks')} / {rate_over(cols, 'same_candidate_pushed', 'checks')} "
-                   f"| {mean:.0f} / {max(num('tick_us_max')):.0f} | {int(sum(num('ticks_missed')))} of {int(ticks)} |")
+        *cells, missed, ticks = controller_cells(robot_columns(run))
+        out.append(f"| {seed} | {f} | {final(rows(run)):.1f} | " + " | ".join(cells) + f" | {missed} of {ticks} |")
     if len(finals["int8"]) >= 2:
         d, lo, hi = welch(finals["float"], finals["int8"])
         fmt = lambda xs: f"{statistics.mean(xs):.1f} ± {statistics.stdev(xs):.1f}"
